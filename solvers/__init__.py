@@ -1,0 +1,11 @@
+"""soundgeom solvers: TOA / TDOA matrices in metres -> geometry.
+
+The solvers know nothing of audio: they take distance (TOA) or range-difference (TDOA)
+matrices in metres, NaN where missing, and return :class:`Geometry`.
+"""
+
+from . import align
+from .errors import DegenerateError, InputError
+from .geometry import Geometry
+
+__all__ = ["DegenerateError", "Geometry", "InputError", "align"]

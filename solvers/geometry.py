@@ -1,0 +1,274 @@
+"""The one result type that carries geometry through every stage of soundgeom."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["Geometry"]
+
+
+def _as_points(name: str, x: Any) -> np.ndarray:
+    a = np.array(x, dtype=float, copy=True)
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.ndim != 2:
+        raise InputError(f"{name} must have shape (k, d), got an array of shape {np.shape(x)}")
+    return a
+
+
+@dataclass
+class Geometry:
+    """Receiver and sender positions, with everything a later stage learned about them.
+
+    Coordinates are in metres. All solvers, refinement, alignment and the pipeline take and
+    return this type; optional fields stay ``None`` until a stage fills them.
+
+    Parameters
+    ----------
+    receivers : ndarray, shape (m, d)
+        Receiver (microphone) positions, metres.
+    senders : ndarray, shape (n, d)
+        Sender (speaker, clap, sound event) positions, metres.
+    offsets : ndarray, shape (n,), optional
+        Per-sender offset in metres for the TDOA model ``z_ij = ||r_i - s_j|| + o_j``
+        (emission time times the speed of sound, up to a common constant).
+    receiver_dim : int, optional
+        ``p`` when the receivers are known to span a ``p``-dimensional affine subspace and the
+        coordinates are expressed so that their last ``d - p`` coordinates are zero. Senders
+        are then determined only up to a mirror in that subspace (the sign of each sender's
+        last coordinate); :func:`solvers.align.compare` resolves it per sender.
+    residuals : ndarray, shape (m, n), optional
+        Measured minus modelled value for each entry, metres (NaN where missing).
+    inliers : ndarray of bool, shape (m, n), optional
+        Entries used by the estimate.
+    receiver_cov : ndarray, shape (m, d, d), optional
+        Covariance of each receiver position, m^2.
+    sender_cov : ndarray, shape (n, d, d), optional
+        Covariance of each sender position, m^2.
+    offset_std : ndarray, shape (n,), optional
+        1-sigma uncertainty of each offset, metres.
+    receiver_names, sender_names : list of str, optional
+        Labels used when writing results.
+    metadata : dict
+        Free-form provenance: solver chain, settings, stopping reasons.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from solvers import Geometry
+    >>> g = Geometry(receivers=np.zeros((3, 3)), senders=np.ones((2, 3)))
+    >>> g.m, g.n, g.dim
+    (3, 2, 3)
+    >>> g.distances().shape
+    (3, 2)
+    """
+
+    receivers: np.ndarray
+    senders: np.ndarray
+    offsets: np.ndarray | None = None
+    receiver_dim: int | None = None
+    residuals: np.ndarray | None = None
+    inliers: np.ndarray | None = None
+    receiver_cov: np.ndarray | None = None
+    sender_cov: np.ndarray | None = None
+    offset_std: np.ndarray | None = None
+    receiver_names: list[str] | None = None
+    sender_names: list[str] | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.receivers = _as_points("receivers", self.receivers)
+        self.senders = _as_points("senders", self.senders)
+        if self.receivers.shape[1] != self.senders.shape[1]:
+            raise InputError(
+                f"receivers and senders must have the same dimension, got "
+                f"{self.receivers.shape[1]} and {self.senders.shape[1]}"
+            )
+        if self.offsets is not None:
+            self.offsets = np.array(self.offsets, dtype=float).reshape(-1)
+            if self.offsets.shape != (self.n,):
+                raise InputError(f"offsets must have shape ({self.n},), got {self.offsets.shape}")
+        if self.receiver_dim is not None:
+            self.receiver_dim = int(self.receiver_dim)
+            if not 0 <= self.receiver_dim <= self.dim:
+                raise InputError(
+                    f"receiver_dim must lie in [0, {self.dim}], got {self.receiver_dim}"
+                )
+        for name in ("receiver_names", "sender_names"):
+            names = getattr(self, name)
+            if names is not None:
+                names = [str(s) for s in names]
+                want = self.m if name == "receiver_names" else self.n
+                if len(names) != want:
+                    raise InputError(f"{name} must have {want} entries, got {len(names)}")
+                setattr(self, name, names)
+
+    # ------------------------------------------------------------------ shape
+    @property
+    def m(self) -> int:
+        """Number of receivers."""
+        return int(self.receivers.shape[0])
+
+    @property
+    def n(self) -> int:
+        """Number of senders."""
+        return int(self.senders.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Dimension ``d`` of the coordinates."""
+        return int(self.receivers.shape[1])
+
+    @property
+    def points(self) -> np.ndarray:
+        """All positions stacked, receivers first: shape (m + n, d), metres."""
+        return np.vstack([self.receivers, self.senders])
+
+    # ---------------------------------------------------------------- model
+    def distances(self) -> np.ndarray:
+        """Receiver–sender distances ``||r_i - s_j||``, shape (m, n), metres."""
+        diff = self.receivers[:, None, :] - self.senders[None, :, :]
+        return np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+
+    def tdoa(self) -> np.ndarray:
+        """Modelled TDOA matrix ``||r_i - s_j|| + o_j``, shape (m, n), metres.
+
+        Raises
+        ------
+        InputError
+            If the geometry has no offsets.
+        """
+        if self.offsets is None:
+            raise InputError("this geometry has no offsets: it is a TOA geometry")
+        return self.distances() + self.offsets[None, :]
+
+    # ------------------------------------------------------------- transform
+    def transformed(
+        self,
+        rotation: np.ndarray | None = None,
+        translation: np.ndarray | None = None,
+        scale: float = 1.0,
+    ) -> Geometry:
+        """Return a copy with every point mapped by ``x -> scale * R x + t``.
+
+        Offsets are multiplied by ``scale``; covariances are rotated and scaled. The
+        ``receiver_dim`` tag is dropped unless the map keeps the last coordinates zero.
+
+        Parameters
+        ----------
+        rotation : ndarray, shape (d, d), optional
+            Orthogonal matrix (a reflection is allowed). Identity when omitted.
+        translation : ndarray, shape (d,), optional
+            Metres. Zero when omitted.
+        scale : float
+            Unitless scale factor.
+        """
+        d = self.dim
+        R = np.eye(d) if rotation is None else np.asarray(rotation, dtype=float)
+        t = np.zeros(d) if translation is None else np.asarray(translation, dtype=float)
+        if R.shape != (d, d) or t.shape != (d,):
+            raise InputError(f"transform must be ({d}, {d}) and ({d},) for {d}-D geometry")
+        out = self.copy()
+        out.receivers = scale * self.receivers @ R.T + t
+        out.senders = scale * self.senders @ R.T + t
+        if self.offsets is not None:
+            out.offsets = scale * self.offsets
+        if self.offset_std is not None:
+            out.offset_std = abs(scale) * self.offset_std
+        for name in ("receiver_cov", "sender_cov"):
+            cov = getattr(self, name)
+            if cov is not None:
+                setattr(out, name, scale**2 * np.einsum("ab,kbc,dc->kad", R, cov, R))
+        if self.receiver_dim is not None and self.receiver_dim < d:
+            p = self.receiver_dim
+            keeps = np.allclose(R[p:, :p], 0) and np.allclose(t[p:], 0)
+            if not keeps:
+                out.receiver_dim = None
+        return out
+
+    def copy(self) -> Geometry:
+        """Deep copy (arrays and metadata are copied)."""
+        kw = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                v = v.copy()
+            elif isinstance(v, (list, dict)):
+                v = _deepcopy(v)
+            kw[f.name] = v
+        return Geometry(**kw)
+
+    # ------------------------------------------------------------ serialize
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary (arrays as nested lists, NaN as ``None``)."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = _jsonable(v)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Geometry:
+        """Inverse of :meth:`to_dict`."""
+        kw: dict[str, Any] = {}
+        array_fields = {
+            "receivers",
+            "senders",
+            "offsets",
+            "residuals",
+            "inliers",
+            "receiver_cov",
+            "sender_cov",
+            "offset_std",
+        }
+        for f in dataclasses.fields(cls):
+            if f.name not in data or data[f.name] is None:
+                continue
+            v = data[f.name]
+            if f.name in array_fields:
+                dtype = bool if f.name == "inliers" else float
+                v = np.array(_unnull(v), dtype=dtype)
+            kw[f.name] = v
+        return cls(**kw)
+
+
+def _deepcopy(v: Any) -> Any:
+    import copy
+
+    return copy.deepcopy(v)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        if v.dtype.kind == "f":
+            return (
+                [_jsonable(x) for x in v]
+                if v.ndim > 1
+                else [None if not np.isfinite(x) else float(x) for x in v]
+            )
+        return v.tolist()
+    if isinstance(v, (np.floating, float)):
+        return None if not np.isfinite(v) else float(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+def _unnull(v: Any) -> Any:
+    if v is None:
+        return np.nan
+    if isinstance(v, list):
+        return [_unnull(x) for x in v]
+    return v

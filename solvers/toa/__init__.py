@@ -1,0 +1,10 @@
+"""TOA calibration: distance matrices (metres, rows = receivers) -> Geometry.
+
+- :func:`solve_lower_dim` / :func:`solve_lower_dim_batch` — receivers in a p-D affine
+  subspace, senders in p+1 dimensions (Burgess, Kuang, Åström 2013), minimal and
+  overdetermined.
+"""
+
+from .lower_dim import LowerDimBatch, min_receivers, solve_lower_dim, solve_lower_dim_batch
+
+__all__ = ["LowerDimBatch", "min_receivers", "solve_lower_dim", "solve_lower_dim_batch"]
