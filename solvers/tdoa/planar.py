@@ -1,0 +1,75 @@
+"""TDOA with the receivers in a p-dimensional subspace (microphones on a table, claps in 3D).
+
+This is the critical configuration of the stratified method: with coplanar receivers the
+doubly compacted matrix has rank ``p`` instead of ``p + 1`` and the 3-D offset solvers
+break down. But the receivers' last coordinate is zero, so in
+
+    z_ij^2 - 2 z_ij o_j = [1, r_i, r_i^T r_i] [s_j^T s_j - o_j^2, -2 s_j, 1]^T
+
+only the ``p`` in-plane coordinates of ``s_j`` appear next to ``r_i`` (the height enters only
+``s_j^T s_j``): ``F`` has exactly the structure of a ``p``-dimensional TDOA problem. The
+offsets therefore follow from the rank-``(p + 1)`` constraints of the p-D solvers (linear
+7r/4s, polynomial 5r/6s for a table), and the positions from the dimension-difference TOA
+solver :func:`solvers.toa.solve_lower_dim`, which returns every sender with its mirror image
+ambiguity resolved to height >= 0 (``receiver_dim = p``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import Geometry
+from ._common import check_complete, check_dim
+
+__all__ = ["solve_tdoa_planar"]
+
+
+def solve_tdoa_planar(Z: np.ndarray, receiver_dim: int = 2) -> list[Geometry]:
+    """TDOA self-calibration with receivers in a p-D affine subspace, senders in p + 1.
+
+    Parameters
+    ----------
+    Z : ndarray, shape (m, n)
+        ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete.
+        ``m >= 2p + 3`` and ``n >= p + 2`` for the linear offsets (7r/4s for a plane), or
+        the sizes of the p-D polynomial solver (5r/6s for a plane; then ``m >= 6`` is still
+        needed by the TOA step when ``p = 2``).
+    receiver_dim : int
+        ``p``: 2 for microphones in a plane, 1 for microphones on a line.
+
+    Returns
+    -------
+    list of Geometry
+        Receivers (m, p+1) with last coordinate 0, senders (n, p+1) with height >= 0,
+        ``offsets`` (n,) and ``receiver_dim = p``; one per real offset solution with a real
+        TOA solution, best RMS residual first.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(3)
+    >>> r = np.column_stack([rng.uniform(-1, 1, (7, 2)), np.zeros(7)])
+    >>> s, o = rng.normal(size=(4, 3)), 10 * rng.normal(size=4)
+    >>> Z = np.linalg.norm(r[:, None] - s[None], axis=2) + o
+    >>> g = solve_tdoa_planar(Z, 2)[0]
+    >>> bool(np.allclose(g.offsets, o)), bool(np.allclose(g.tdoa(), Z))
+    (True, True)
+    """
+    from .offsets import solve_offsets
+    from .upgrade import positions_from_offsets
+
+    p = check_dim(receiver_dim)
+    Z = check_complete(Z)
+    if Z.shape[0] < 1 + p + p * (p + 1) // 2:
+        raise InputError(
+            f"too few receivers for TDOA with receivers in a {p}-D subspace: the TOA step "
+            f"needs at least {1 + p + p * (p + 1) // 2}, got {Z.shape[0]}"
+        )
+    out = []
+    for o in solve_offsets(Z, p):
+        for g in positions_from_offsets(Z, o, p + 1, receiver_dim=p):
+            g.metadata["offset_solver"] = f"{p}-D rank constraints (planar receivers)"
+            out.append(g)
+    out.sort(key=lambda g: float(np.sqrt(np.mean(g.residuals**2))))
+    return out

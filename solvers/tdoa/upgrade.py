@@ -1,0 +1,119 @@
+"""From offsets to positions: TDOA -> TOA -> Euclidean (paper §3.2–3.3).
+
+Once the offsets are known, ``d_ij = z_ij - o_j`` is a TOA matrix, solved by the
+factorization solver (:func:`solvers.toa.solve_factorization`: linear 10r/4s, companion
+matrix 9r/5s in 3D) or, for receivers in a p-dimensional subspace, by the
+dimension-difference solver (:func:`solvers.toa.solve_lower_dim`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import Geometry
+from ..toa.factorization import solve_factorization
+from ..toa.lower_dim import solve_lower_dim
+from ._common import check_complete, check_dim
+
+__all__ = ["positions_from_offsets", "solve_tdoa"]
+
+
+def positions_from_offsets(
+    Z: np.ndarray, offsets: np.ndarray, dim: int = 3, receiver_dim: int | None = None
+) -> list[Geometry]:
+    """Positions from a complete TDOA matrix and known sender offsets.
+
+    Parameters
+    ----------
+    Z : ndarray, shape (m, n)
+        TDOA matrix in metres, rows = receivers.
+    offsets : ndarray, shape (n,)
+        Sender offsets in metres.
+    dim : int
+        Dimension of the senders.
+    receiver_dim : int, optional
+        ``p < dim`` when the receivers lie in a p-D affine subspace (then ``dim = p + 1``).
+
+    Returns
+    -------
+    list of Geometry
+        Zero or one solutions, with ``offsets`` set and ``residuals = Z - model``.
+    """
+    K = check_dim(dim)
+    Z = check_complete(Z)
+    o = np.asarray(offsets, dtype=float).reshape(-1)
+    if o.shape != (Z.shape[1],):
+        raise InputError(f"offsets must have shape ({Z.shape[1]},), got {o.shape}")
+    D = Z - o[None, :]
+    if receiver_dim is not None and receiver_dim < K:
+        if receiver_dim != K - 1:
+            raise InputError(
+                f"receiver_dim={receiver_dim} needs dim={receiver_dim + 1}, got dim={K}"
+            )
+        sols = solve_lower_dim(D, receiver_dim)
+    else:
+        sols = solve_factorization(D, K)
+    out = []
+    for g in sols:
+        g.offsets = o.copy()
+        g.residuals = Z - g.tdoa()
+        g.metadata["toa_solver"] = g.metadata.pop("solver", None)
+        out.append(g)
+    return out
+
+
+def solve_tdoa(
+    Z: np.ndarray,
+    dim: int = 3,
+    *,
+    receiver_dim: int | None = None,
+    method: str = "auto",
+) -> list[Geometry]:
+    """Full non-iterative TDOA self-calibration of a complete matrix: offsets, TOA, upgrade.
+
+    Parameters
+    ----------
+    Z : ndarray, shape (m, n)
+        ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete.
+    dim : int
+        Dimension of the senders (and of the receivers unless ``receiver_dim`` is given).
+    receiver_dim : int, optional
+        ``dim - 1`` when the receivers lie in a plane (3D) or on a line (2D): the offsets
+        then come from the rank-(p+1) constraints of a p-D problem and the positions from the
+        dimension-difference TOA solver (see :mod:`solvers.tdoa.planar`).
+    method : {"auto", "linear", "poly", "pollefeys"}
+        Offset solver; "auto" chooses from (m, n, dim) as :func:`solve_offsets` does.
+
+    Returns
+    -------
+    list of Geometry
+        One geometry per real offset solution that gives a real TOA solution, ordered by
+        RMS residual (best first). Each has ``offsets`` and ``residuals``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> r, s, o = rng.normal(size=(9, 3)), rng.normal(size=(5, 3)), 10 * rng.normal(size=5)
+    >>> Z = np.linalg.norm(r[:, None] - s[None], axis=2) + o
+    >>> g = solve_tdoa(Z, 3)[0]
+    >>> bool(np.allclose(g.offsets, o)), bool(np.allclose(g.tdoa(), Z))
+    (True, True)
+    """
+    from .offsets import solve_offsets
+
+    K = check_dim(dim)
+    Z = check_complete(Z)
+    if receiver_dim is not None and receiver_dim < K:
+        from .planar import solve_tdoa_planar
+
+        return solve_tdoa_planar(Z, receiver_dim)
+    cands = solve_offsets(Z, K, method=method)
+    out = []
+    for o in cands:
+        for g in positions_from_offsets(Z, o, K):
+            g.metadata["offset_solver"] = method
+            out.append(g)
+    out.sort(key=lambda g: float(np.sqrt(np.mean(g.residuals**2))))
+    return out
