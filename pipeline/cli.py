@@ -17,20 +17,16 @@ from collections.abc import Sequence
 from solvers.errors import DegenerateError, InputError
 
 from . import __version__
+from .errors import CLIError
 
 COMMANDS = [
+    "pipeline.commands.solve",
     "pipeline.commands.reproduce",
 ]
 
+__all__ = ["CLIError", "build_parser", "main"]
+
 log = logging.getLogger("soundgeom")
-
-
-class CLIError(Exception):
-    """A failure to report as one line with an exit code (2 bad input, 1 cannot solve)."""
-
-    def __init__(self, message: str, code: int = 2) -> None:
-        super().__init__(message)
-        self.code = code
 
 
 def build_parser() -> argparse.ArgumentParser:

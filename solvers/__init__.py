@@ -4,8 +4,8 @@ The solvers know nothing of audio: they take distance (TOA) or range-difference 
 matrices in metres, NaN where missing, and return :class:`Geometry`.
 """
 
-from . import align
+from . import align, synthetic
 from .errors import DegenerateError, InputError
 from .geometry import Geometry
 
-__all__ = ["DegenerateError", "Geometry", "InputError", "align"]
+__all__ = ["DegenerateError", "Geometry", "InputError", "align", "synthetic"]

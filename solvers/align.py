@@ -276,7 +276,7 @@ def compare(
 
     signs = np.ones(n)
     if mirror_senders and n > 0:
-        if n <= 10:  # small: exhaustive over all 2^n mirror patterns
+        if n <= 6:  # small: exhaustive over all 2^n mirror patterns
             starts = [np.array(s, dtype=float) for s in itertools.product([1, -1], repeat=n)]
             iterate = False
         else:  # large: alternate transform fit and per-sender signs from two starts

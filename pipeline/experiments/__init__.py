@@ -9,7 +9,9 @@ import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
-MODULES: list[str] = []
+MODULES = [
+    "pipeline.experiments.toa_paper",
+]
 
 
 @dataclass(frozen=True)

@@ -8,10 +8,17 @@
 """
 
 from .factorization import solve_factorization
-from .lower_dim import LowerDimBatch, min_receivers, solve_lower_dim, solve_lower_dim_batch
+from .lower_dim import (
+    LowerDimBatch,
+    diagnose_lower_dim,
+    min_receivers,
+    solve_lower_dim,
+    solve_lower_dim_batch,
+)
 
 __all__ = [
     "LowerDimBatch",
+    "diagnose_lower_dim",
     "min_receivers",
     "solve_factorization",
     "solve_lower_dim",

@@ -16,6 +16,8 @@ fix the rest up to a rotation in the subspace.
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -25,6 +27,7 @@ from ..geometry import Geometry
 
 __all__ = [
     "LowerDimBatch",
+    "diagnose_lower_dim",
     "min_receivers",
     "solve_lower_dim",
     "solve_lower_dim_batch",
@@ -79,16 +82,22 @@ def _check_D(D: np.ndarray, p: int, batch: bool) -> np.ndarray:
             f"too few receivers or senders for p={p}: need at least {mmin} receivers "
             f"(rows) and {p + 1} senders (columns), got D of shape {m} x {n}"
         )
-    if np.isnan(D).any():
-        raise InputError(
-            "D has missing entries (NaN): this solver needs a complete matrix; "
-            "use solvers.toa.calibrate for missing data"
-        )
-    if not np.isfinite(D).all():
-        raise InputError("D has infinite entries")
-    if (D < 0).any():
+    if not (D.min(initial=0.0) >= 0.0 and np.isfinite(D).all()):  # one pass when valid
+        if np.isnan(D).any():
+            raise InputError(
+                "D has missing entries (NaN): this solver needs a complete matrix; "
+                "use solvers.toa.calibrate for missing data"
+            )
+        if not np.isfinite(D).all():
+            raise InputError("D has infinite entries")
         raise InputError("D has negative distances")
     return D
+
+
+@functools.lru_cache(maxsize=16)
+def _triu(p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ia, ib = np.triu_indices(p)
+    return ia, ib, np.where(ia == ib, 1.0, 2.0)
 
 
 def _quadratic_design(V: np.ndarray) -> np.ndarray:
@@ -97,13 +106,69 @@ def _quadratic_design(V: np.ndarray) -> np.ndarray:
     V has shape (..., k, p); the result (..., k, p(p+1)/2 + p) so that
     ``design @ [C_upper, b] = v C v^T - 4 v b``.
     """
-    p = V.shape[-1]
-    ia, ib = np.triu_indices(p)
-    quad = V[..., ia] * V[..., ib] * np.where(ia == ib, 1.0, 2.0)
+    ia, ib, wt = _triu(V.shape[-1])
+    quad = V[..., ia] * V[..., ib] * wt
     return np.concatenate([quad, -4.0 * V], axis=-1)
 
 
-def _core(D: np.ndarray, p: int) -> dict[str, np.ndarray]:
+def _solve_one(
+    D: np.ndarray, p: int, clamp_heights: bool = False
+) -> tuple[np.ndarray, np.ndarray, str | None]:
+    """Algorithm 1 for one (m, n) matrix: the lean path behind :func:`solve_lower_dim`.
+
+    Same arithmetic as :func:`_core` without the batch axis (numpy's per-call overhead
+    dominates at these sizes). Returns receivers, senders and ``None``, or the name of the
+    failed postcondition ("rank", "step5", "complex").
+    """
+    m, n = D.shape
+    q1 = p + 1
+    D2 = D * D
+    S = D2[1:] - D2[0]
+    U, sv, Vt = np.linalg.svd(S, full_matrices=False)
+    if not sv[p] > RANK_TOL * sv[0]:
+        return S, sv, "rank"
+    sig = sv[:q1]
+    Vq = Vt[:q1]
+    b0 = Vq.sum(axis=1) / sig
+    nb = math.sqrt(b0 @ b0)
+    q = b0 / nb
+    sgn = 1.0 if q[-1] >= 0 else -1.0
+    u = q.copy()
+    u[-1] += sgn
+    H = np.eye(q1) - np.outer(u, u) * (2.0 / (u @ u))
+    H[-1] *= -sgn
+    X1 = (U[:, :q1] @ H.T) / nb
+    Y1 = (H * (nb * sig)) @ Vq
+    V = X1[:, :p]
+    M = _quadratic_design(V)
+    k = M.shape[1]
+    Um, Ms, Vtm = np.linalg.svd(M, full_matrices=False)
+    if not Ms[-1] > COND_TOL * Ms[0]:
+        return S, sv, "step5"
+    sol = Vtm.T @ ((Um.T @ (4.0 * X1[:, p])) / Ms)
+    ia, ib, _ = _triu(p)
+    nq = k - p
+    C = np.empty((p, p))
+    C[ia, ib] = sol[:nq]
+    C[ib, ia] = sol[:nq]
+    try:
+        A = np.linalg.cholesky(C)
+    except np.linalg.LinAlgError:
+        return S, sv, "complex"
+    R_t = -0.5 * (V @ A)
+    S_t = np.linalg.solve(A, Y1[:p] - np.outer(sol[nq:], Y1[p])).T
+    z2 = D2[0] - (S_t * S_t).sum(axis=1)
+    if not clamp_heights and (z2 < -1e-9 * D2[0]).any():
+        return S, sv, "complex"
+    receivers = np.zeros((m, q1))
+    receivers[1:, :p] = R_t
+    senders = np.empty((n, q1))
+    senders[:, :p] = S_t
+    senders[:, p] = np.sqrt(np.maximum(z2, 0.0))
+    return receivers, senders, None
+
+
+def _core(D: np.ndarray, p: int, clamp_heights: bool = False) -> dict[str, np.ndarray]:
     """Algorithm 1, vectorized over the leading axis of D (shape (N, m, n))."""
     N, m, n = D.shape
     q1 = p + 1
@@ -151,7 +216,7 @@ def _core(D: np.ndarray, p: int) -> dict[str, np.ndarray]:
         Ms_safe = np.where(Ms > 0, Ms, 1.0)
         sol = np.einsum("nji,nj->ni", Vtm, np.einsum("nij,ni->nj", Um, rhs) / Ms_safe)
     nq = p * (p + 1) // 2
-    ia, ib = np.triu_indices(p)
+    ia, ib, _ = _triu(p)
     C = np.zeros((N, p, p))
     C[:, ia, ib] = sol[:, :nq]
     C[:, ib, ia] = sol[:, :nq]
@@ -169,7 +234,7 @@ def _core(D: np.ndarray, p: int) -> dict[str, np.ndarray]:
     # step 8: heights from the first receiver (at the origin)
     z2 = D2[:, 0, :] - np.einsum("nij,nij->ni", S_t, S_t)
     tol = 1e-9 * np.maximum(D2[:, 0, :], np.finfo(float).tiny)
-    height_ok = (z2 >= -tol).all(axis=1)
+    height_ok = np.full(N, True) if clamp_heights else (z2 >= -tol).all(axis=1)
     z = np.sqrt(np.maximum(z2, 0.0))
     receivers = np.zeros((N, m, q1))
     receivers[:, 1:, :p] = R_t
@@ -186,11 +251,11 @@ def _core(D: np.ndarray, p: int) -> dict[str, np.ndarray]:
     }
 
 
-def _rank_cause(S: np.ndarray, p: int) -> str:
+def _rank_cause(S: np.ndarray, p: int, rank_tol: float = RANK_TOL) -> str:
     """Explain a rank-deficient S (Theorem 3.1 i): receivers or sender projections."""
     sv = np.linalg.svd(S, compute_uv=False)
     scale = sv[0] if sv[0] > 0 else 1.0
-    rank = int(np.sum(sv > RANK_TOL * scale)) if sv[0] > 0 else 0
+    rank = int(np.sum(sv > rank_tol * scale)) if sv[0] > 0 else 0
     low = {1: "coincide", 2: "are collinear", 3: "are coplanar"}
     recv_msg = (
         f"receivers {low[p]}" if p in low else f"receivers span only a {p - 1}-D affine subspace"
@@ -230,7 +295,7 @@ def _rank_cause(S: np.ndarray, p: int) -> str:
     rhs = 4.0 * X1[:, p - 1]
     sol, *_ = np.linalg.lstsq(M, rhs, rcond=None)
     resid = np.linalg.norm(M @ sol - rhs) / max(np.linalg.norm(rhs), 1e-300)
-    return recv_msg if resid < 1e-6 else send_msg
+    return recv_msg if resid < max(1e-6, 10 * rank_tol) else send_msg
 
 
 def _step5_cause(p: int) -> str:
@@ -243,7 +308,45 @@ def _step5_cause(p: int) -> str:
     )
 
 
-def solve_lower_dim(D: np.ndarray, p: int) -> list[Geometry]:
+def diagnose_lower_dim(D: np.ndarray, p: int, *, tol: float = 1e-4) -> str | None:
+    """Explain why the lower-dimensional solver may fail on (noisy) data, if it can.
+
+    :func:`solve_lower_dim` raises :class:`DegenerateError` only for exactly degenerate
+    input. Measured data are never exactly degenerate; this looks for a configuration that
+    is degenerate within ``tol`` (relative size of the (p+1)-th singular value of S, or
+    reciprocal condition number of the step-5 system) and names the cause.
+
+    Parameters
+    ----------
+    D : ndarray, shape (m, n)
+        Complete distance matrix, metres.
+    p : int
+        Receiver-subspace dimension.
+    tol : float
+        Relative threshold.
+
+    Returns
+    -------
+    str or None
+        The cause, or None when the configuration is well conditioned.
+    """
+    p = _check_p(p)
+    D = _check_D(D, p, batch=False)
+    D2 = D * D
+    S = D2[1:] - D2[0]
+    sv = np.linalg.svd(S, compute_uv=False)
+    if sv[p] <= tol * sv[0]:
+        return f"nearly degenerate (sigma_{p + 1}/sigma_1 of S = {sv[p] / sv[0]:.1e}): " + (
+            _rank_cause(S, p, rank_tol=tol)
+        )
+    U, _, _ = np.linalg.svd(S, full_matrices=False)
+    Ms = np.linalg.svd(_quadratic_design(U[:, :p]), compute_uv=False)
+    if Ms[-1] <= tol * Ms[0]:
+        return f"nearly degenerate: {_step5_cause(p)}"
+    return None
+
+
+def solve_lower_dim(D: np.ndarray, p: int, *, clamp_heights: bool = False) -> list[Geometry]:
     """Solve TOA calibration with receivers in a ``p``-D subspace and senders in ``p + 1``.
 
     Parameters
@@ -255,6 +358,12 @@ def solve_lower_dim(D: np.ndarray, p: int) -> list[Geometry]:
         :func:`solvers.refine.bundle_adjust`.
     p : int
         Dimension of the affine subspace the receivers span (1: line, 2: plane, ...).
+    clamp_heights : bool
+        On noisy data a sender close to the receiver subspace can get a negative squared
+        height (step 8), which makes the solution complex. By default that solution is not
+        returned; with ``clamp_heights=True`` such heights are set to 0 instead (useful
+        as an initial estimate for bundle adjustment). C not positive definite still
+        means no real solution.
 
     Returns
     -------
@@ -289,17 +398,17 @@ def solve_lower_dim(D: np.ndarray, p: int) -> list[Geometry]:
     """
     p = _check_p(p)
     D = _check_D(D, p, batch=False)
-    out = _core(D[None], p)
-    if not out["rank_ok"][0]:
-        raise DegenerateError(_rank_cause(out["S"][0], p))
-    if not out["cond_ok"][0]:
+    receivers, senders, failed = _solve_one(D, p, clamp_heights)
+    if failed == "rank":
+        raise DegenerateError(_rank_cause(receivers, p))
+    if failed == "step5":
         raise DegenerateError(_step5_cause(p))
-    if not (out["pd"][0] and out["height_ok"][0]):
+    if failed == "complex":
         return []
     m, n = D.shape
     g = Geometry(
-        receivers=out["receivers"][0],
-        senders=out["senders"][0],
+        receivers=receivers,
+        senders=senders,
         receiver_dim=p,
         metadata={
             "solver": "toa.lower_dim",
@@ -311,7 +420,7 @@ def solve_lower_dim(D: np.ndarray, p: int) -> list[Geometry]:
     return [g]
 
 
-def solve_lower_dim_batch(D: np.ndarray, p: int) -> LowerDimBatch:
+def solve_lower_dim_batch(D: np.ndarray, p: int, *, clamp_heights: bool = False) -> LowerDimBatch:
     """Vectorized :func:`solve_lower_dim` over a stack of distance matrices.
 
     Parameters
@@ -320,6 +429,8 @@ def solve_lower_dim_batch(D: np.ndarray, p: int) -> LowerDimBatch:
         N complete distance matrices in metres, rows = receivers.
     p : int
         Receiver-subspace dimension.
+    clamp_heights : bool
+        As in :func:`solve_lower_dim`.
 
     Returns
     -------
@@ -344,7 +455,7 @@ def solve_lower_dim_batch(D: np.ndarray, p: int) -> LowerDimBatch:
     if D.shape[0] == 0:
         m, n = D.shape[1:]
         return LowerDimBatch(np.zeros((0, m, p + 1)), np.zeros((0, n, p + 1)), np.zeros(0, bool))
-    out = _core(D, p)
+    out = _core(D, p, clamp_heights)
     real = out["rank_ok"] & out["cond_ok"] & out["pd"] & out["height_ok"]
     rec = np.where(real[:, None, None], out["receivers"], np.nan)
     snd = np.where(real[:, None, None], out["senders"], np.nan)

@@ -1,0 +1,130 @@
+"""``soundgeom solve toa D.csv ...``: measurement matrix in, positions out.
+
+The matrix CSV has one row per receiver (microphone) and one column per sender, values in
+metres, an empty cell for a missing entry (see :mod:`pipeline.tables`). Results go to
+``OUT/positions.csv`` (name,kind,x,y,z) and ``OUT/geometry.json``, written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from solvers import Geometry
+from solvers.toa import diagnose_lower_dim, solve_lower_dim
+
+from .. import __version__
+from ..atomic import staged_dir, write_text
+from ..errors import CLIError
+from ..tables import read_matrix, write_positions
+
+log = logging.getLogger("soundgeom")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "solve",
+        help="solve a TOA or TDOA matrix (CSV, metres) for positions",
+        description="Turn a measurement matrix into receiver and sender positions.",
+    )
+    kinds = p.add_subparsers(dest="model", metavar="MODEL")
+    toa = kinds.add_parser(
+        "toa",
+        help="distance matrix (known emission times)",
+        description=(
+            "TOA: D[i, j] = ||r_i - s_j|| in metres, rows = receivers (microphones), "
+            "columns = senders (speakers); empty cell = missing."
+        ),
+    )
+    toa.add_argument("matrix", type=Path, help="CSV distance matrix, rows = receivers")
+    toa.add_argument(
+        "--receiver-dim",
+        type=int,
+        default=None,
+        metavar="P",
+        help="receivers lie in a P-dimensional affine subspace (2: on a table, 1: on a line); "
+        "senders are then solved in P+1 dimensions",
+    )
+    toa.add_argument(
+        "--transpose", action="store_true", help="the CSV has one row per sender instead"
+    )
+    toa.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    toa.set_defaults(func=run_toa, parser=toa)
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+def _summary(g: Geometry, D: np.ndarray, solver: str, out: Path) -> str:
+    res = D - g.distances()
+    ok = np.isfinite(res)
+    rms = float(np.sqrt(np.mean(res[ok] ** 2))) if ok.any() else float("nan")
+    mx = float(np.max(np.abs(res[ok]))) if ok.any() else float("nan")
+    lines = [
+        f"solver        {solver}",
+        f"receivers     {g.m}",
+        f"senders       {g.n}",
+        f"entries       {int(ok.sum())} of {D.size}",
+        f"residual RMS  {1000 * rms:.3f} mm (max {1000 * mx:.3f} mm)",
+        f"written       {out / 'positions.csv'}, {out / 'geometry.json'}",
+    ]
+    return "\n".join(lines)
+
+
+def run_toa(args: argparse.Namespace) -> int:
+    D, row_names, col_names = read_matrix(args.matrix)
+    if args.transpose:
+        D, row_names, col_names = D.T, col_names, row_names
+    p = args.receiver_dim
+    if p is None:
+        raise CLIError(
+            "give --receiver-dim P (receivers on a line: 1, on a table: 2); the "
+            "same-dimensional TOA solver is not part of this command yet"
+        )
+    if p not in (1, 2):
+        raise CLIError(f"--receiver-dim must be 1 or 2 for positions in 3-D space, got {p}")
+    if np.isnan(D).any():
+        raise CLIError(
+            f"{args.matrix} has {int(np.isnan(D).sum())} missing entries: the "
+            "lower-dimensional solver needs a complete matrix"
+        )
+    sols = solve_lower_dim(D, p)
+    hint = diagnose_lower_dim(D, p)
+    if not sols:
+        raise CLIError(
+            hint
+            or "no real solution: the data are too noisy or inconsistent for the linear "
+            "solver (C not positive definite or a negative squared sender height)",
+            code=1,
+        )
+    if hint:
+        log.warning("warning: %s", hint)
+    g = sols[0]
+    if g.dim < 3:  # a line and senders in a plane: embed in 3-D
+        g = Geometry(
+            receivers=np.pad(g.receivers, ((0, 0), (0, 3 - g.dim))),
+            senders=np.pad(g.senders, ((0, 0), (0, 3 - g.dim))),
+            receiver_dim=p,
+            residuals=g.residuals,
+            metadata=g.metadata,
+        )
+    if row_names and len(row_names) == g.m:
+        g.receiver_names = row_names
+    if col_names and len(col_names) == g.n:
+        g.sender_names = col_names
+    g.metadata.update(
+        {
+            "input": str(args.matrix),
+            "model": "toa",
+            "receiver_dim": p,
+            "soundgeom": __version__,
+            "note": "each sender is determined up to its mirror image in the receiver subspace",
+        }
+    )
+    with staged_dir(args.out) as tmp:
+        write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="speaker")
+        write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
+    print(_summary(g, D, f"toa.lower_dim (p={p})", args.out))
+    return 0

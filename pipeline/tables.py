@@ -1,0 +1,150 @@
+"""Reading and writing the plain-text tables users edit: measurement matrices and positions.
+
+Matrix CSV: rows = receivers, columns = senders, values in metres, an empty cell (or
+``nan``) = missing. An optional header row and an optional first column of labels are
+recognised when they are not numbers.
+
+``positions.csv``: ``name,kind,x,y,z`` and, where known, ``offset`` (TDOA, metres) and the
+1-σ uncertainties ``sx,sy,sz`` (metres).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from solvers import Geometry
+
+from .atomic import write_text
+from .errors import CLIError
+
+__all__ = ["positions_table", "read_matrix", "write_matrix", "write_positions"]
+
+
+def _num(cell: str) -> float | None:
+    c = cell.strip()
+    if c == "" or c.lower() in ("nan", "na", "-"):
+        return math.nan
+    try:
+        return float(c)
+    except ValueError:
+        return None
+
+
+def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[str] | None]:
+    """Read a measurement matrix CSV.
+
+    Returns
+    -------
+    M : ndarray, shape (m, n)
+        Values in metres (NaN where missing).
+    row_names, col_names : list of str or None
+        Labels from a first column / header row, when present.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CLIError(f"no such file: {path}")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise CLIError(f"{path} is not a text CSV file") from exc
+    rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
+    if not rows:
+        raise CLIError(f"{path} is empty")
+    col_names = None
+    head = [c for c in rows[0][1:] if c.strip()]
+    if head and all(_num(c) is None for c in head):
+        col_names = [c.strip() for c in rows[0]]
+        rows = rows[1:]
+    row_names = None
+    if rows and all(_num(r[0]) is None for r in rows if r):
+        row_names = [r[0].strip() for r in rows]
+        rows = [r[1:] for r in rows]
+        if col_names is not None and len(col_names) == len(rows[0]) + 1:
+            col_names = col_names[1:]
+    widths = {len(r) for r in rows}
+    if len(widths) != 1:
+        raise CLIError(f"{path}: rows have different numbers of columns {sorted(widths)}")
+    vals = []
+    for i, r in enumerate(rows):
+        out = []
+        for j, c in enumerate(r):
+            v = _num(c)
+            if v is None:
+                raise CLIError(f"{path}: row {i + 1}, column {j + 1}: {c!r} is not a number")
+            out.append(v)
+        vals.append(out)
+    M = np.array(vals, dtype=float)
+    if M.size == 0:
+        raise CLIError(f"{path} holds no values")
+    if col_names is not None and len(col_names) != M.shape[1]:
+        col_names = None
+    return M, row_names, col_names
+
+
+def write_matrix(path: str | Path, M: np.ndarray, fmt: str = "%.12g") -> None:
+    """Write a matrix as CSV (empty cell for NaN), atomically."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    for row in np.asarray(M, dtype=float):
+        w.writerow(["" if not np.isfinite(v) else fmt % v for v in row])
+    write_text(Path(path), buf.getvalue())
+
+
+def positions_table(
+    g: Geometry,
+    *,
+    receiver_kind: str = "mic",
+    sender_kind: str = "speaker",
+) -> list[dict[str, object]]:
+    """Rows of ``positions.csv`` for a geometry (coordinates padded to x, y, z)."""
+    if g.dim > 3:
+        raise CLIError(f"cannot write {g.dim}-D positions as x,y,z")
+    rnames = g.receiver_names or [f"mic{i + 1}" for i in range(g.m)]
+    snames = g.sender_names or [
+        f"{'spk' if sender_kind == 'speaker' else 'event'}{j + 1}" for j in range(g.n)
+    ]
+
+    def std(cov: np.ndarray | None, k: int) -> list[float] | None:
+        if cov is None:
+            return None
+        return [math.sqrt(max(float(cov[k, a, a]), 0.0)) for a in range(g.dim)]
+
+    rows: list[dict[str, object]] = []
+    for kind, names, pts, cov in (
+        (receiver_kind, rnames, g.receivers, g.receiver_cov),
+        (sender_kind, snames, g.senders, g.sender_cov),
+    ):
+        for k, name in enumerate(names):
+            xyz = list(pts[k]) + [0.0] * (3 - g.dim)
+            row: dict[str, object] = {"name": name, "kind": kind}
+            row.update(dict(zip("xyz", xyz)))
+            if g.offsets is not None:
+                row["offset"] = float(g.offsets[k]) if kind == sender_kind else ""
+            s = std(cov, k)
+            if s is not None:
+                s = s + [0.0] * (3 - g.dim)
+                row.update({"sx": s[0], "sy": s[1], "sz": s[2]})
+            rows.append(row)
+    return rows
+
+
+def write_positions(
+    path: str | Path, g: Geometry, *, receiver_kind: str = "mic", sender_kind: str = "speaker"
+) -> None:
+    """Write ``positions.csv`` (name,kind,x,y,z[,offset][,sx,sy,sz]) atomically."""
+    rows = positions_table(g, receiver_kind=receiver_kind, sender_kind=sender_kind)
+    fields = ["name", "kind", "x", "y", "z"]
+    for extra in ("offset", "sx", "sy", "sz"):
+        if any(extra in r for r in rows):
+            fields.append(extra)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n", restval="")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in r.items()})
+    write_text(Path(path), buf.getvalue())

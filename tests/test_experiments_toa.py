@@ -1,0 +1,75 @@
+"""Reproductions of the TOA dimension-difference paper (real data and simulations)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.io as sio
+from conftest import FULL, shared_path
+
+from pipeline.cli import main
+from pipeline.experiments import toa_paper
+from solvers import Geometry
+from solvers.align import compare
+from solvers.toa import solve_lower_dim
+
+
+@pytest.mark.parametrize(("k", "published"), [(1, 0.0235), (2, 0.0395)])
+def test_table_experiment_reproduces_published_rmse(k, published):
+    res = toa_paper.table_experiment(k)
+    assert res.rmse == pytest.approx(published, abs=0.0005)  # ±0.05 cm
+    assert res.estimate.receiver_dim == 2
+
+
+def test_bundled_fixture_matches_the_authors_files():
+    base = "data", "table-experiment"
+    D1 = sio.loadmat(shared_path(*base, "TOAmeasurements4sounds7micsInPlane_experiment1.mat"))
+    v = sio.loadmat(shared_path(*base, "cvReconPoints.mat"))["visPoints"]
+    D, ref = toa_paper.load_table_experiment(1)
+    np.testing.assert_array_equal(D, D1["D"].T)
+    np.testing.assert_allclose(ref.points, (v[:3] / v[3]).T)
+    # straight from the authors' experiment-2 files, without the fixture
+    D2 = sio.loadmat(shared_path(*base, "DMatrix_7mics2D_4sounds3D_20140415.mat"))["D"]
+    name = "CVReconstructedCoords_First7Mics2D_Last4SOunds3D_20140415.mat"
+    R2 = sio.loadmat(shared_path(*base, name))["CV_reconstructedPts"].T
+    [g] = solve_lower_dim(D2, 2)
+    c = compare(g, Geometry(R2[:7], R2[7:]), scale=True, direction="reference_to_estimate")
+    assert c.rmse == pytest.approx(0.0395, abs=0.0005)
+
+
+def test_reproduce_table_experiment_cli(tmp_path, capsys):
+    assert main(["reproduce", "table-experiment", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| 1 | 2.35 |" in out and "| 2 | 3.95 |" in out
+    d = tmp_path / "table-experiment"
+    assert (d / "table-experiment.png").stat().st_size > 10_000
+    assert (d / "table.md").exists() and (d / "results.json").exists()
+
+
+@pytest.mark.slow
+def test_fig1_minimal_solver_errors_are_tiny(tmp_path):
+    runs = 1000 if FULL else 150
+    res = toa_paper.fig1(runs=runs, seed=1)
+    for p in (2, 3, 4):
+        assert res.complex_count[p] == 0
+        assert np.median(res.receivers[p]) < -11 and np.median(res.senders[p]) < -11
+        assert np.percentile(res.receivers[p], 99) < -8
+    toa_paper.plot_fig1(res, tmp_path / "f1.png")
+    assert (tmp_path / "f1.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_fig2_error_grows_with_noise(tmp_path):
+    runs = 1000 if FULL else 60
+    sigmas = (1e-5, 1e-4, 1e-3, 1e-2)
+    res = toa_paper.fig2(runs=runs, sizes=((6, 3), (20, 10)), sigmas=sigmas, seed=2)
+    for a in range(2):
+        med = res.receiver_median[a]
+        assert np.all(np.diff(np.log10(med)) > 0)
+        # about a decade of error per decade of noise while the noise is small
+        assert np.all(np.diff(np.log10(med[:3])) > 0.7)
+        assert np.all(np.diff(res.complex_pct[a]) >= -10)  # complex share grows with noise
+    # more receivers and senders: smaller errors at the same noise
+    assert np.all(res.receiver_median[1] < res.receiver_median[0])
+    toa_paper.plot_fig2(res, tmp_path / "f2.png")
+    assert (tmp_path / "f2.png").stat().st_size > 10_000
