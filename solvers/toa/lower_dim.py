@@ -21,6 +21,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from scipy.linalg import lapack
 
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
@@ -32,6 +33,9 @@ __all__ = [
     "solve_lower_dim",
     "solve_lower_dim_batch",
 ]
+
+_gesdd, _getrf, _getri, _potrf = lapack.dgesdd, lapack.dgetrf, lapack.dgetri, lapack.dpotrf
+_gesv = lapack.dgesv
 
 #: Relative size of the (p+1)-th singular value of S below which S counts as rank deficient.
 RANK_TOL = 1e-9
@@ -124,11 +128,15 @@ def _solve_one(
     q1 = p + 1
     D2 = D * D
     S = D2[1:] - D2[0]
-    U, sv, Vt = np.linalg.svd(S, full_matrices=False)
-    if not sv[p] > RANK_TOL * sv[0]:
+    # step 2: compact SVD, rank p+1 (LAPACK called directly: numpy's wrappers cost more
+    # than the arithmetic at these sizes)
+    U, sv, Vt, info = _gesdd(S, full_matrices=0)
+    if info != 0 or not sv[p] > RANK_TOL * sv[0]:
         return S, sv, "rank"
     sig = sv[:q1]
     Vq = Vt[:q1]
+    # step 3: b0 @ Y0 = 1 in least squares (Y0 Y0^T = Sigma^2), completed to
+    # B0 = |b0| H with H orthogonal, last row b0/|b0| (a Householder reflector)
     b0 = Vq.sum(axis=1) / sig
     nb = math.sqrt(b0 @ b0)
     q = b0 / nb
@@ -137,26 +145,41 @@ def _solve_one(
     u[-1] += sgn
     H = np.eye(q1) - np.outer(u, u) * (2.0 / (u @ u))
     H[-1] *= -sgn
+    # step 4
     X1 = (U[:, :q1] @ H.T) / nb
     Y1 = (H * (nb * sig)) @ Vq
     V = X1[:, :p]
+    # step 5: v C v^T - 4 v b = 4 v_{p+1}
     M = _quadratic_design(V)
     k = M.shape[1]
-    Um, Ms, Vtm = np.linalg.svd(M, full_matrices=False)
-    if not Ms[-1] > COND_TOL * Ms[0]:
-        return S, sv, "step5"
-    sol = Vtm.T @ ((Um.T @ (4.0 * X1[:, p])) / Ms)
+    rhs = 4.0 * X1[:, p]
+    if m - 1 == k:
+        lu, piv, info = _getrf(M)
+        if info != 0:
+            return S, sv, "step5"
+        Minv, info = _getri(lu, piv)
+        rcond = 1.0 / (np.abs(M).sum(axis=0).max() * np.abs(Minv).sum(axis=0).max())
+        if info != 0 or not rcond > COND_TOL:
+            return S, sv, "step5"
+        sol = Minv @ rhs
+    else:
+        Um, Ms, Vtm, info = _gesdd(M, full_matrices=0)
+        if info != 0 or not Ms[-1] > COND_TOL * Ms[0]:
+            return S, sv, "step5"
+        sol = Vtm.T @ ((Um.T @ rhs) / Ms)
     ia, ib, _ = _triu(p)
     nq = k - p
     C = np.empty((p, p))
     C[ia, ib] = sol[:nq]
     C[ib, ia] = sol[:nq]
-    try:
-        A = np.linalg.cholesky(C)
-    except np.linalg.LinAlgError:
+    # step 6: C = A A^T (C not positive definite: the solution is complex)
+    A, info = _potrf(C, lower=1)
+    if info != 0:
         return S, sv, "complex"
+    # step 7
     R_t = -0.5 * (V @ A)
-    S_t = np.linalg.solve(A, Y1[:p] - np.outer(sol[nq:], Y1[p])).T
+    S_t = _gesv(A, Y1[:p] - np.outer(sol[nq:], Y1[p]))[2].T
+    # step 8
     z2 = D2[0] - (S_t * S_t).sum(axis=1)
     if not clamp_heights and (z2 < -1e-9 * D2[0]).any():
         return S, sv, "complex"
@@ -174,16 +197,23 @@ def _core(D: np.ndarray, p: int, clamp_heights: bool = False) -> dict[str, np.nd
     q1 = p + 1
     D2 = D * D
     S = D2[:, 1:, :] - D2[:, :1, :]  # (N, m-1, n)
-    # step 2: compact SVD, rank p+1
-    U, sv, Vt = np.linalg.svd(S, full_matrices=False)
-    X0 = U[:, :, :q1]
-    sig = sv[:, :q1]
-    Y0 = sig[:, :, None] * Vt[:, :q1, :]
+    # step 2: rank-(p+1) factorization S = X0 Y0 (QR for p+1 senders, else compact SVD)
+    if n == q1:
+        X0, Y0 = np.linalg.qr(S)
+        sv = np.linalg.svd(Y0, compute_uv=False)
+    else:
+        U, sv, Vt = np.linalg.svd(S, full_matrices=False)
+        X0 = U[:, :, :q1]
+        Y0 = sv[:, :q1, None] * Vt[:, :q1, :]
     scale = np.where(sv[:, 0] > 0, sv[:, 0], 1.0)
     rank_ok = sv[:, p] > RANK_TOL * scale
-    sig_safe = np.where(sig > 0, sig, 1.0)
-    # step 3: b0 with b0 @ Y0 = 1 (least squares; Y0 Y0^T = Sigma^2) ...
-    b0 = (Vt[:, :q1, :] @ np.ones(n)) / sig_safe  # (N, q1)
+    # step 3: b0 with b0 @ Y0 = 1 (least squares) ...
+    if n == q1:
+        Ysafe = np.where(rank_ok[:, None, None], Y0, np.eye(q1)[None])
+        b0 = np.linalg.solve(np.swapaxes(Ysafe, 1, 2), np.ones((N, q1, 1)))[:, :, 0]
+    else:
+        sig = sv[:, :q1]
+        b0 = (Vt[:, :q1, :] @ np.ones(n)) / np.where(sig > 0, sig, 1.0)  # Y0 Y0^T = Sigma^2
     nb = np.linalg.norm(b0, axis=1)
     nb = np.where(nb > 0, nb, 1.0)
     q = b0 / nb[:, None]
@@ -191,10 +221,8 @@ def _core(D: np.ndarray, p: int, clamp_heights: bool = False) -> dict[str, np.nd
     s = np.where(q[:, -1] >= 0, 1.0, -1.0)
     u = q.copy()
     u[:, -1] += s
-    H = (
-        np.eye(q1)[None]
-        - 2.0 * u[:, :, None] * u[:, None, :] / np.einsum("ij,ij->i", u, u)[:, None, None]
-    )
+    uu = np.einsum("ij,ij->i", u, u)
+    H = np.eye(q1)[None] - 2.0 * u[:, :, None] * u[:, None, :] / uu[:, None, None]
     H[:, -1, :] *= -s[:, None]  # last row becomes q
     # step 4
     X1 = (X0 @ np.swapaxes(H, 1, 2)) / nb[:, None, None]
@@ -205,16 +233,22 @@ def _core(D: np.ndarray, p: int, clamp_heights: bool = False) -> dict[str, np.nd
     M = _quadratic_design(V)  # (N, m-1, k)
     k = M.shape[-1]
     rhs = 4.0 * w
+    sol = None
     if m - 1 == k:
-        Ms = np.linalg.svd(M, compute_uv=False)
-        cond_ok = Ms[:, -1] > COND_TOL * np.where(Ms[:, 0] > 0, Ms[:, 0], 1.0)
-        Msafe = np.where(cond_ok[:, None, None], M, np.eye(k)[None])
-        sol = np.linalg.solve(Msafe, rhs[:, :, None])[:, :, 0]
-    else:
+        try:
+            Minv = np.linalg.inv(M)
+        except np.linalg.LinAlgError:  # an exactly singular instance: take the SVD path
+            Minv = None
+        if Minv is not None:
+            norm1 = np.abs(M).sum(axis=1).max(axis=1) * np.abs(Minv).sum(axis=1).max(axis=1)
+            cond_ok = 1.0 / norm1 > COND_TOL
+            sol = (Minv @ rhs[:, :, None])[:, :, 0]
+    if sol is None:
         Um, Ms, Vtm = np.linalg.svd(M, full_matrices=False)
         cond_ok = Ms[:, -1] > COND_TOL * np.where(Ms[:, 0] > 0, Ms[:, 0], 1.0)
         Ms_safe = np.where(Ms > 0, Ms, 1.0)
         sol = np.einsum("nji,nj->ni", Vtm, np.einsum("nij,ni->nj", Um, rhs) / Ms_safe)
+    sol = np.where(np.isfinite(sol), sol, 0.0)
     nq = p * (p + 1) // 2
     ia, ib, _ = _triu(p)
     C = np.zeros((N, p, p))
