@@ -1,0 +1,675 @@
+"""The recording folder: what ``soundgeom`` reads (and ``soundgeom synth`` writes).
+
+::
+
+    FOLDER/
+      *.wav | *.flac     one multichannel file, or one mono file per channel (name order)
+      session.toml       optional description of the set-up
+      reference.csv      optional reference geometry: name,kind,x,y,z (kind = mic|speaker|clap)
+      truth.json         optional ground truth (written by ``soundgeom synth``)
+
+Audio files are taken from the top level of the folder only (``signals/`` holds what the
+speakers played, never recorded channels). With several audio files every file must be
+mono, with the same sample rate and length; they are ordered by name, numbers inside a
+name comparing numerically (``ch2`` before ``ch10``). Hidden files (``.name``) are ignored.
+
+``session.toml`` (every key optional; an unknown key is an error that names it)::
+
+    speed_of_sound = 343.0          # m/s; or temperature_c = 20.1 (then c is derived)
+    microphones = [0, 1, 2, 3]      # channel indices that are microphones (default: all)
+    loopback = 7                    # channel carrying the emitted signal, if recorded
+    receiver_dim = 2                # hint: microphones lie in a plane (1 = on a line)
+    [[speakers]]                    # present -> TOA mode (emission times known)
+    name = "spk1"
+    signal = "signals/sweep.wav"    # what was played, mono, relative to the folder
+    start_s = 0.50                  # when it started, on the recording's clock (seconds)
+
+Every failure raises :class:`RecordingError` (a ``ValueError``) with a one-line message.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import re
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import soundfile as sf
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+from . import atomic
+
+__all__ = [
+    "AUDIO_SUFFIXES",
+    "KINDS",
+    "Recording",
+    "RecordingError",
+    "Reference",
+    "Session",
+    "Speaker",
+    "parse_reference",
+    "parse_session",
+    "read_folder",
+    "speed_from_temperature",
+    "write_folder",
+]
+
+AUDIO_SUFFIXES = (".wav", ".flac")
+KINDS = ("mic", "speaker", "clap")
+SESSION_KEYS = ("speed_of_sound", "temperature_c", "microphones", "loopback", "receiver_dim")
+SPEAKER_KEYS = ("name", "signal", "start_s")
+SUBTYPES = {".wav": ("PCM_16", "PCM_24", "FLOAT"), ".flac": ("PCM_16", "PCM_24")}
+FLAC_MAX_CHANNELS = 8
+OWNED_FILES = ("session.toml", "reference.csv", "truth.json")
+
+
+class RecordingError(ValueError):
+    """A recording folder (or one of its files) is missing or invalid; the message says why."""
+
+
+def speed_from_temperature(temperature_c: float) -> float:
+    """Speed of sound in dry air, m/s, at ``temperature_c`` degrees Celsius.
+
+    ``c = 331.3 sqrt(1 + T / 273.15)`` (343.2 m/s at 20 °C).
+    """
+    return 331.3 * math.sqrt(1.0 + temperature_c / 273.15)
+
+
+# --------------------------------------------------------------------------- session
+@dataclass
+class Speaker:
+    """One speaker driven by the recording's sound card (TOA mode).
+
+    Attributes
+    ----------
+    name : str
+        Label, matched against ``reference.csv`` names.
+    signal : str
+        Path of the emitted mono signal, relative to the recording folder.
+    start_s : float
+        When the signal started, seconds on the recording's clock.
+    audio : ndarray, shape (samples,), optional
+        The signal, loaded by :func:`read_folder` (at the recording's sample rate).
+    """
+
+    name: str
+    signal: str
+    start_s: float
+    audio: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+
+@dataclass
+class Session:
+    """The parsed ``session.toml`` (all fields optional, see the module docstring)."""
+
+    speed_of_sound: float | None = None
+    temperature_c: float | None = None
+    microphones: list[int] | None = None
+    loopback: int | None = None
+    receiver_dim: int | None = None
+    speakers: list[Speaker] = field(default_factory=list)
+
+    @property
+    def mode(self) -> str:
+        """``"toa"`` when speakers with known start times are listed, else ``"tdoa"``."""
+        return "toa" if self.speakers else "tdoa"
+
+    def c(self, default: float = 343.0) -> float:
+        """Speed of sound in m/s: given, derived from the temperature, or ``default``."""
+        if self.speed_of_sound is not None:
+            return self.speed_of_sound
+        if self.temperature_c is not None:
+            return speed_from_temperature(self.temperature_c)
+        return float(default)
+
+    def to_toml(self) -> str:
+        """The TOML text of this session (round-trips through :func:`parse_session`)."""
+        lines = []
+        for key in SESSION_KEYS:
+            v = getattr(self, key)
+            if v is not None:
+                lines.append(f"{key} = {_toml_value(v)}")
+        for spk in self.speakers:
+            lines += [
+                "",
+                "[[speakers]]",
+                f"name = {_toml_value(spk.name)}",
+                f"signal = {_toml_value(spk.signal)}",
+                f"start_s = {_toml_value(float(spk.start_s))}",
+            ]
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        if not math.isfinite(v):
+            raise RecordingError(f"cannot write non-finite number {v} to session.toml")
+        return repr(float(v))
+    if isinstance(v, str):  # a TOML basic string: JSON's escapes, but raw non-ASCII and no DEL
+        return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise RecordingError(f"cannot write {type(v).__name__} to session.toml")
+
+
+def _number(where: str, v: Any, *, positive: bool = False, nonneg: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise RecordingError(f"{where} must be a number, got {v!r}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise RecordingError(f"{where} must be finite, got {v}")
+    if positive and v <= 0:
+        raise RecordingError(f"{where} must be positive, got {v}")
+    if nonneg and v < 0:
+        raise RecordingError(f"{where} must be >= 0, got {v}")
+    return v
+
+
+def _index(where: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise RecordingError(f"{where} must be a channel index (integer), got {v!r}")
+    if v < 0:
+        raise RecordingError(f"{where} must be >= 0, got {v}")
+    return v
+
+
+def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) -> Session:
+    """Validate a ``session.toml`` (its text or its parsed table) into a :class:`Session`.
+
+    Parameters
+    ----------
+    data : dict or str
+        The TOML text, or the table ``tomllib`` parsed from it.
+    n_channels : int, optional
+        Number of recorded channels; channel indices are checked against it.
+
+    Raises
+    ------
+    RecordingError
+        Invalid TOML, an unknown key, or a value of the wrong type or range; the message
+        names the key (``session.toml: speakers[1].start_s must be a number, ...``).
+    """
+    if isinstance(data, str):
+        try:
+            data = tomllib.loads(data)
+        except tomllib.TOMLDecodeError as exc:
+            raise RecordingError(f"session.toml: invalid TOML: {exc}") from None
+    p = "session.toml: "
+    unknown = [k for k in data if k not in (*SESSION_KEYS, "speakers")]
+    if unknown:
+        raise RecordingError(
+            f"{p}unknown key {unknown[0]!r} (known: {', '.join((*SESSION_KEYS, 'speakers'))})"
+        )
+    s = Session()
+    if "speed_of_sound" in data:
+        s.speed_of_sound = _number(f"{p}speed_of_sound", data["speed_of_sound"], positive=True)
+    if "temperature_c" in data:
+        t = _number(f"{p}temperature_c", data["temperature_c"])
+        if not -60.0 <= t <= 100.0:
+            raise RecordingError(f"{p}temperature_c must lie in [-60, 100] °C, got {t}")
+        s.temperature_c = t
+    if s.speed_of_sound is not None and s.temperature_c is not None:
+        raise RecordingError(f"{p}give speed_of_sound or temperature_c, not both")
+    if "microphones" in data:
+        mics = data["microphones"]
+        if not isinstance(mics, list) or not mics:
+            raise RecordingError(f"{p}microphones must be a non-empty list of channel indices")
+        s.microphones = [_index(f"{p}microphones[{k}]", v) for k, v in enumerate(mics)]
+        if len(set(s.microphones)) != len(s.microphones):
+            raise RecordingError(f"{p}microphones lists a channel twice")
+    if "loopback" in data:
+        s.loopback = _index(f"{p}loopback", data["loopback"])
+        if s.microphones is not None and s.loopback in s.microphones:
+            raise RecordingError(f"{p}loopback channel {s.loopback} is also in microphones")
+    if "receiver_dim" in data:
+        rd = data["receiver_dim"]
+        if isinstance(rd, bool) or rd not in (1, 2, 3):
+            raise RecordingError(f"{p}receiver_dim must be 1, 2 or 3, got {rd!r}")
+        s.receiver_dim = int(rd)
+    if n_channels is not None:
+        for k, ch in enumerate(s.microphones or []):
+            if ch >= n_channels:
+                raise RecordingError(
+                    f"{p}microphones[{k}] = {ch} but the recording has {n_channels} channels"
+                )
+        if s.loopback is not None and s.loopback >= n_channels:
+            raise RecordingError(
+                f"{p}loopback = {s.loopback} but the recording has {n_channels} channels"
+            )
+    if "speakers" in data:
+        spk = data["speakers"]
+        if not isinstance(spk, list) or not all(isinstance(x, dict) for x in spk):
+            raise RecordingError(f"{p}speakers must be an array of tables ([[speakers]])")
+        names: set[str] = set()
+        for j, entry in enumerate(spk):
+            w = f"{p}speakers[{j}]"
+            bad = [k for k in entry if k not in SPEAKER_KEYS]
+            if bad:
+                raise RecordingError(
+                    f"{w}: unknown key {bad[0]!r} (known: {', '.join(SPEAKER_KEYS)})"
+                )
+            for k in SPEAKER_KEYS:
+                if k not in entry:
+                    raise RecordingError(f"{w}.{k} is missing")
+            name, sig = entry["name"], entry["signal"]
+            if not isinstance(name, str) or not name.strip():
+                raise RecordingError(f"{w}.name must be a non-empty string")
+            if name in names:
+                raise RecordingError(f"{w}.name {name!r} is used twice")
+            names.add(name)
+            if not isinstance(sig, str) or not sig.strip():
+                raise RecordingError(f"{w}.signal must be a path (string)")
+            if Path(sig).is_absolute() or ".." in Path(sig).parts:
+                raise RecordingError(f"{w}.signal must be a path inside the folder, got {sig!r}")
+            start = _number(f"{w}.start_s", entry["start_s"], nonneg=True)
+            s.speakers.append(Speaker(name=name, signal=sig, start_s=start))
+    return s
+
+
+# ------------------------------------------------------------------------- reference
+@dataclass
+class Reference:
+    """The reference geometry of ``reference.csv``.
+
+    Attributes
+    ----------
+    names : list of str
+    kinds : list of str
+        Each ``"mic"``, ``"speaker"`` or ``"clap"``.
+    positions : ndarray, shape (k, 3)
+        Metres.
+    """
+
+    names: list[str]
+    kinds: list[str]
+    positions: np.ndarray
+
+    def select(self, kind: str | tuple[str, ...]) -> tuple[list[str], np.ndarray]:
+        """Names and positions (shape (k, 3), metres) of the rows of the given kind(s)."""
+        kinds = (kind,) if isinstance(kind, str) else tuple(kind)
+        idx = [i for i, k in enumerate(self.kinds) if k in kinds]
+        return [self.names[i] for i in idx], self.positions[idx].reshape(-1, 3)
+
+    def to_csv(self) -> str:
+        """CSV text with the header ``name,kind,x,y,z``."""
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["name", "kind", "x", "y", "z"])
+        for n, k, p in zip(self.names, self.kinds, self.positions, strict=True):
+            w.writerow([n, k, *(repr(float(x)) for x in p)])
+        return buf.getvalue()
+
+
+def parse_reference(text: str) -> Reference:
+    """Parse ``reference.csv`` text (header ``name,kind,x,y,z``; blank lines ignored).
+
+    Raises
+    ------
+    RecordingError
+        Wrong header, wrong number of fields, unknown kind, non-numeric or non-finite
+        coordinates, or a repeated name; the message gives the line number.
+    """
+    rows = list(csv.reader(io.StringIO(text)))
+    rows = [(i + 1, r) for i, r in enumerate(rows) if r and any(c.strip() for c in r)]
+    if not rows:
+        raise RecordingError("reference.csv is empty (expected header name,kind,x,y,z)")
+    header = [c.strip().lower() for c in rows[0][1]]
+    if header != ["name", "kind", "x", "y", "z"]:
+        raise RecordingError(
+            f"reference.csv: header must be name,kind,x,y,z, got {','.join(rows[0][1])}"
+        )
+    names, kinds, pos = [], [], []
+    for line, r in rows[1:]:
+        if len(r) != 5:
+            raise RecordingError(f"reference.csv line {line}: expected 5 fields, got {len(r)}")
+        name, kind = r[0].strip(), r[1].strip().lower()
+        if not name:
+            raise RecordingError(f"reference.csv line {line}: empty name")
+        if kind not in KINDS:
+            raise RecordingError(
+                f"reference.csv line {line}: kind must be mic, speaker or clap, got {r[1]!r}"
+            )
+        if name in names:
+            raise RecordingError(f"reference.csv line {line}: name {name!r} is used twice")
+        try:
+            xyz = [float(c) for c in r[2:]]
+        except ValueError:
+            raise RecordingError(
+                f"reference.csv line {line}: x, y, z must be numbers, got {','.join(r[2:])}"
+            ) from None
+        if not all(math.isfinite(c) for c in xyz):
+            raise RecordingError(f"reference.csv line {line}: coordinates must be finite")
+        names.append(name)
+        kinds.append(kind)
+        pos.append(xyz)
+    return Reference(names, kinds, np.array(pos, dtype=float).reshape(-1, 3))
+
+
+# ------------------------------------------------------------------------- recording
+@dataclass
+class Recording:
+    """A recording folder in memory.
+
+    Attributes
+    ----------
+    path : Path
+    audio : ndarray, shape (channels, samples)
+        float64 samples in [-1, 1].
+    fs : int
+        Sample rate, Hz.
+    channel_names : list of str
+        ``ch0``, ``ch1``, ... for one multichannel file; file stems for one file per channel.
+    session : Session
+        Empty :class:`Session` when there is no ``session.toml``.
+    reference : Reference or None
+    truth : dict or None
+        The parsed ``truth.json`` of a synthetic recording.
+    """
+
+    path: Path
+    audio: np.ndarray
+    fs: int
+    channel_names: list[str]
+    session: Session
+    reference: Reference | None = None
+    truth: dict[str, Any] | None = None
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.audio.shape[0])
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.audio.shape[1])
+
+    @property
+    def duration(self) -> float:
+        """Seconds."""
+        return self.n_samples / self.fs
+
+    @property
+    def mic_channels(self) -> list[int]:
+        """Channel indices of the microphones (``session.microphones``, else all but loopback)."""
+        if self.session.microphones is not None:
+            return list(self.session.microphones)
+        return [c for c in range(self.n_channels) if c != self.session.loopback]
+
+    def truth_geometry(self):
+        """The ground truth as a :class:`solvers.Geometry` (None without ``truth.json``)."""
+        if self.truth is None or "geometry" not in self.truth:
+            return None
+        from solvers import Geometry
+
+        return Geometry.from_dict(self.truth["geometry"])
+
+
+def _natural_key(name: str) -> list[Any]:
+    return [(0, int(t), t) if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", name)]
+
+
+def audio_files(folder: Path) -> list[Path]:
+    """The audio files of a recording folder, in channel order."""
+    files = [
+        f
+        for f in Path(folder).iterdir()
+        if f.is_file() and not f.name.startswith(".") and f.suffix.lower() in AUDIO_SUFFIXES
+    ]
+    return sorted(files, key=lambda f: _natural_key(f.name))
+
+
+def _read_audio(f: Path) -> tuple[np.ndarray, int]:
+    try:
+        data, fs = sf.read(str(f), dtype="float64", always_2d=True)
+    except (sf.LibsndfileError, RuntimeError, OSError) as exc:
+        raise RecordingError(f"cannot read audio file {f.name}: {exc}") from None
+    return data.T, int(fs)
+
+
+def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
+    """Read a recording folder.
+
+    Parameters
+    ----------
+    path : str or Path
+        The folder.
+    load_signals : bool
+        Load each speaker's emitted signal into :attr:`Speaker.audio`.
+
+    Returns
+    -------
+    Recording
+
+    Raises
+    ------
+    RecordingError
+        Missing folder, no audio, several files that are not mono or whose sample rates or
+        lengths differ, an invalid ``session.toml`` (naming the key), ``reference.csv`` or
+        ``truth.json``, or a speaker signal that is missing, not mono or at another rate.
+    """
+    folder = Path(path)
+    if not folder.exists():
+        raise RecordingError(f"recording folder not found: {folder}")
+    if not folder.is_dir():
+        raise RecordingError(f"not a folder: {folder} (a recording is a folder of audio files)")
+    files = audio_files(folder)
+    if not files:
+        raise RecordingError(f"no audio (*.wav or *.flac) in {folder}")
+    if len(files) == 1:
+        audio, fs = _read_audio(files[0])
+        names = [f"ch{k}" for k in range(audio.shape[0])]
+    else:
+        chans, rates, lengths = [], [], []
+        for f in files:
+            a, r = _read_audio(f)
+            if a.shape[0] != 1:
+                raise RecordingError(
+                    f"{f.name} has {a.shape[0]} channels; with several audio files each "
+                    "must be mono (one file per channel)"
+                )
+            chans.append(a[0])
+            rates.append(r)
+            lengths.append(a.shape[1])
+        if len(set(rates)) > 1:
+            k = next(i for i, r in enumerate(rates) if r != rates[0])
+            raise RecordingError(
+                f"sample rates differ: {files[0].name} is {rates[0]} Hz, "
+                f"{files[k].name} is {rates[k]} Hz"
+            )
+        if len(set(lengths)) > 1:
+            k = next(i for i, n in enumerate(lengths) if n != lengths[0])
+            raise RecordingError(
+                f"lengths differ: {files[0].name} has {lengths[0]} samples, "
+                f"{files[k].name} has {lengths[k]}"
+            )
+        audio, fs = np.vstack(chans), rates[0]
+        names = [f.stem for f in files]
+    if audio.shape[1] == 0:
+        raise RecordingError(f"the audio in {folder} is empty (0 samples)")
+
+    session = Session()
+    st = folder / "session.toml"
+    if st.exists():
+        session = parse_session(_read_text(st), n_channels=audio.shape[0])
+        if load_signals:
+            for j, spk in enumerate(session.speakers):
+                spk.audio = _speaker_signal(folder, j, spk, fs)
+
+    reference = None
+    rc = folder / "reference.csv"
+    if rc.exists():
+        reference = parse_reference(_read_text(rc))
+
+    truth = None
+    tj = folder / "truth.json"
+    if tj.exists():
+        try:
+            truth = json.loads(_read_text(tj))
+        except json.JSONDecodeError as exc:
+            raise RecordingError(f"truth.json: invalid JSON: {exc}") from None
+        if not isinstance(truth, dict):
+            raise RecordingError("truth.json must hold a JSON object")
+    return Recording(folder, audio, fs, names, session, reference, truth)
+
+
+def _read_text(f: Path) -> str:
+    try:
+        return f.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise RecordingError(f"{f.name} is not UTF-8 text") from None
+
+
+def _speaker_signal(folder: Path, j: int, spk: Speaker, fs: int) -> np.ndarray:
+    w = f"session.toml: speakers[{j}].signal"
+    f = folder / spk.signal
+    if not f.is_file():
+        raise RecordingError(f"{w}: file not found: {spk.signal}")
+    a, r = _read_audio(f)
+    if a.shape[0] != 1:
+        raise RecordingError(f"{w}: {spk.signal} must be mono, has {a.shape[0]} channels")
+    if r != fs:
+        raise RecordingError(f"{w}: {spk.signal} is at {r} Hz, the recording at {fs} Hz")
+    return a[0]
+
+
+# --------------------------------------------------------------------------- writing
+def _check_subtype(suffix: str, subtype: str) -> None:
+    if suffix not in SUBTYPES:
+        raise RecordingError(f"audio format must be wav or flac, got {suffix.lstrip('.')!r}")
+    if subtype not in SUBTYPES[suffix]:
+        raise RecordingError(
+            f"{suffix.lstrip('.')} supports {', '.join(SUBTYPES[suffix])}, not {subtype!r}"
+        )
+
+
+def _pcm_ready(x: np.ndarray, subtype: str) -> np.ndarray:
+    """Clip to the representable range of ``subtype`` (libsndfile would wrap around)."""
+    if subtype.startswith("PCM_"):
+        bits = int(subtype[4:])
+        return np.clip(x, -1.0, 1.0 - 2.0 ** (1 - bits))
+    return x
+
+
+def write_audio(f: Path, x: np.ndarray, fs: int, subtype: str) -> None:
+    """Write ``x`` (shape (samples,) or (channels, samples)) to ``f`` (wav or flac)."""
+    suffix = f.suffix.lower()
+    _check_subtype(suffix, subtype)
+    x = np.asarray(x, dtype=float)
+    data = x if x.ndim == 1 else x.T
+    f.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        sf.write(str(f), _pcm_ready(data, subtype), int(fs), subtype=subtype)
+    except (sf.LibsndfileError, RuntimeError) as exc:
+        raise RecordingError(f"cannot write {f.name}: {exc}") from None
+
+
+def write_folder(
+    out: str | Path,
+    audio: np.ndarray,
+    fs: int,
+    *,
+    session: Session | None = None,
+    reference: Reference | None = None,
+    truth: dict[str, Any] | None = None,
+    signals: dict[str, np.ndarray] | None = None,
+    audio_format: str = "flac",
+    subtype: str = "PCM_24",
+    per_channel: bool = False,
+    force: bool = False,
+    extra_files: dict[str, str] | None = None,
+) -> Path:
+    """Write a recording folder atomically (all files appear, or none).
+
+    Parameters
+    ----------
+    out : str or Path
+        The folder; it must be empty or absent unless ``force``.
+    audio : ndarray, shape (channels, samples)
+        Samples in [-1, 1]; values outside are clipped for PCM subtypes.
+    fs : int
+        Sample rate, Hz.
+    session, reference, truth : optional
+        Written as ``session.toml``, ``reference.csv`` and ``truth.json``.
+    signals : dict, optional
+        Relative path (e.g. ``"signals/sweep.wav"``) -> mono signal written there, float
+        for wav and PCM_24 for flac.
+    audio_format : {"flac", "wav"}
+    subtype : {"PCM_16", "PCM_24", "FLOAT"}
+        Bit depth (FLOAT is wav only).
+    per_channel : bool
+        One mono file per channel (``ch01.flac``, ``ch02.flac``, ...) instead of one file;
+        always so for FLAC with more than 8 channels (the FLAC format's limit).
+    force : bool
+        Replace the recording files of a non-empty folder (audio at its top level,
+        ``session.toml``, ``reference.csv``, ``truth.json``, ``signals/``, and any
+        ``extra_files`` names); other files are kept.
+    extra_files : dict, optional
+        Relative path -> text, for example a README.
+
+    Returns
+    -------
+    Path
+        ``out``.
+    """
+    out = Path(out)
+    suffix = "." + audio_format.lower().lstrip(".")
+    _check_subtype(suffix, subtype)
+    audio = np.asarray(audio, dtype=float)
+    if audio.ndim != 2 or audio.shape[1] == 0:
+        raise RecordingError(f"audio must have shape (channels, samples), got {audio.shape}")
+    if not np.all(np.isfinite(audio)):
+        raise RecordingError("audio contains NaN or infinite samples")
+    if out.exists() and not out.is_dir():
+        raise RecordingError(f"output {out} exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not force:
+        raise RecordingError(f"output folder {out} is not empty (use --force to overwrite)")
+    for rel in [*(signals or {}), *(extra_files or {})]:
+        if Path(rel).is_absolute() or ".." in Path(rel).parts:
+            raise RecordingError(f"file name must be relative to the folder, got {rel!r}")
+    if suffix == ".flac" and audio.shape[0] > FLAC_MAX_CHANNELS:
+        per_channel = True
+    with atomic.staged_dir(out) as tmp:
+        if per_channel:
+            width = max(2, len(str(audio.shape[0])))
+            for k, ch in enumerate(audio):
+                write_audio(tmp / f"ch{k + 1:0{width}d}{suffix}", ch, fs, subtype)
+        else:
+            write_audio(tmp / f"audio{suffix}", audio, fs, subtype)
+        for rel, sig in (signals or {}).items():
+            sig_sub = "FLOAT" if Path(rel).suffix.lower() == ".wav" else "PCM_24"
+            write_audio(tmp / rel, np.asarray(sig, dtype=float).reshape(-1), fs, sig_sub)
+        if session is not None:
+            (tmp / "session.toml").write_text(session.to_toml(), encoding="utf-8")
+        if reference is not None:
+            (tmp / "reference.csv").write_text(reference.to_csv(), encoding="utf-8")
+        if truth is not None:
+            (tmp / "truth.json").write_text(json.dumps(truth, indent=1) + "\n", encoding="utf-8")
+        for rel, text in (extra_files or {}).items():
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            (tmp / rel).write_text(text, encoding="utf-8")
+        if force and out.exists():  # last step: everything is staged, clear the old recording
+            _clear_recording(out, extra=list(extra_files or {}))
+    return out
+
+
+def _clear_recording(out: Path, extra: list[str]) -> None:
+    for f in out.iterdir():
+        if f.is_file() and (
+            f.suffix.lower() in AUDIO_SUFFIXES or f.name in OWNED_FILES or f.name in extra
+        ):
+            f.unlink()
+        elif f.is_dir() and f.name == "signals":
+            shutil.rmtree(f)
