@@ -203,3 +203,28 @@ def test_bad_input_is_rejected_clearly(D, p, match):
 def test_batch_bad_shape():
     with pytest.raises(InputError, match=r"\(N, m, n\)"):
         solve_lower_dim_batch(np.ones((6, 3)), 2)
+
+
+@pytest.mark.parametrize("p", [2, 3, 4])
+@pytest.mark.parametrize("extra", [0, 4])
+def test_rank_deficiency_cause_for_every_p(p, extra):
+    m, n = min_receivers(p) + extra, p + 1 + extra
+    rng = np.random.default_rng(p + 10 * extra)
+    t = lower_dim_scene(m, n, p, seed=rng)
+    t.receivers[:, p - 1] = t.receivers[:, : p - 1] @ rng.normal(size=p - 1)  # (p-1)-D
+    with pytest.raises(DegenerateError, match=rf"receivers .*use p={p - 1}"):
+        solve_lower_dim(toa_matrix(t), p)
+    t = lower_dim_scene(m, n, p, seed=rng)
+    t.senders[:, p - 1] = 0.1 + t.senders[:, : p - 1] @ rng.normal(size=p - 1)
+    with pytest.raises(DegenerateError, match="senders' projections"):
+        solve_lower_dim(toa_matrix(t), p)
+
+
+def test_diagnose_flags_nearly_degenerate_noisy_data():
+    from solvers.toa import diagnose_lower_dim
+
+    t = lower_dim_scene(10, 5, 2, seed=8)
+    assert diagnose_lower_dim(toa_matrix(t, 1e-4, seed=1), 2) is None
+    t.receivers[:, 1] = 0.5 * t.receivers[:, 0]
+    msg = diagnose_lower_dim(toa_matrix(t, 1e-7, seed=1), 2)
+    assert msg is not None and "nearly degenerate" in msg and "collinear" in msg
