@@ -22,6 +22,7 @@ from .errors import CLIError
 COMMANDS = [
     "pipeline.commands.solve",
     "pipeline.commands.reproduce",
+    "pipeline.commands.synth",
 ]
 
 __all__ = ["CLIError", "build_parser", "main"]

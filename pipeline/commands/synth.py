@@ -1,0 +1,95 @@
+"""``soundgeom synth SCENARIO --out DIR``: write a synthetic recording folder with ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from ..errors import CLIError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from ..synth.scenarios import DEFAULTS, HELP, SCENARIOS
+
+    lines = "\n".join(f"  {n:<8} {HELP[n]}" for n in SCENARIOS)
+    p = sub.add_parser(
+        "synth",
+        help="write a synthetic recording folder (room simulation, known geometry)",
+        description=(
+            "Render a seeded scenario in a simulated shoebox room and write it as a recording "
+            "folder (audio, session.toml, reference.csv, truth.json).\n\nscenarios:\n" + lines
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("scenario", choices=SCENARIOS, metavar="SCENARIO", help="scenario name")
+    p.add_argument("--out", type=Path, required=True, help="output folder (must be empty)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--take",
+        type=int,
+        default=0,
+        help="another recording with the same microphones (claps, chirps; default 0)",
+    )
+    p.add_argument(
+        "--rt60",
+        type=float,
+        default=None,
+        help=f"reverberation time, s (default {DEFAULTS['rt60']}; 0 = anechoic)",
+    )
+    p.add_argument(
+        "--snr",
+        type=float,
+        default=None,
+        help=f"sensor SNR, dB (default {DEFAULTS['snr_db']}; inf = none)",
+    )
+    p.add_argument(
+        "--fs", type=int, default=None, help=f"sample rate, Hz (default {DEFAULTS['fs']})"
+    )
+    p.add_argument("--format", choices=("flac", "wav"), default="flac", help="audio format")
+    p.add_argument(
+        "--bit-depth",
+        choices=("16", "24", "float"),
+        default="24",
+        help="sample format (float: wav only; default 24)",
+    )
+    p.add_argument("--per-channel", action="store_true", help="one mono file per channel")
+    p.add_argument("--level", type=float, default=-6.0, help="peak level, dBFS (>0 clips)")
+    p.add_argument("--loopback", action="store_true", help="table: record the loopback channel")
+    p.add_argument("--ray-tracing", action="store_true", help="hybrid ISM + ray tracing")
+    p.add_argument("--air-absorption", action="store_true", help="air absorption")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..synth import make_scenario
+
+    if args.rt60 is not None and (not math.isfinite(args.rt60) or args.rt60 < 0):
+        raise CLIError(f"--rt60 must be >= 0 seconds, got {args.rt60}")
+    if args.snr is not None and math.isnan(args.snr):
+        raise CLIError("--snr must be a number of dB")
+    if args.take < 0:
+        raise CLIError(f"--take must be >= 0, got {args.take}")
+    subtype = {"16": "PCM_16", "24": "PCM_24", "float": "FLOAT"}[args.bit_depth]
+    if subtype == "FLOAT" and args.format == "flac":
+        raise CLIError("--bit-depth float needs --format wav (FLAC stores integers)")
+    out = make_scenario(
+        args.scenario,
+        args.out,
+        seed=args.seed,
+        take=args.take,
+        rt60=args.rt60,
+        snr_db=args.snr,
+        fs=args.fs,
+        force=args.force,
+        audio_format=args.format,
+        subtype=subtype,
+        per_channel=args.per_channel,
+        level_dbfs=args.level,
+        loopback=args.loopback,
+        ray_tracing=args.ray_tracing,
+        air_absorption=args.air_absorption,
+    )
+    print(f"wrote {args.scenario} recording to {out}")
+    return 0

@@ -1,0 +1,263 @@
+"""Shoebox room simulation through pyroomacoustics, with exact ground-truth timing.
+
+pyroomacoustics builds every image source's arrival with a windowed-sinc fractional
+delay of ``frac_delay_length`` taps centred ``frac_delay_length // 2`` samples late (40
+samples by default). :func:`render` computes the room impulse responses with the library
+and does the mixing itself, placing each source's signal ``frac_delay_length // 2``
+samples early, so a sound emitted at sample ``n0`` from distance ``d`` arrives exactly at
+``n0 + d / c * fs`` samples on the recording clock (see :func:`arrival_times`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyroomacoustics as pra
+from scipy.signal import oaconvolve
+
+__all__ = [
+    "Emission",
+    "RoomSpec",
+    "acoustics",
+    "add_sensor_noise",
+    "arrival_times",
+    "fd_offset",
+    "render",
+]
+
+
+def fd_offset() -> int:
+    """The library's global fractional-delay offset, samples (40 by default)."""
+    return int(pra.constants.get("frac_delay_length")) // 2
+
+
+@dataclass(frozen=True)
+class RoomSpec:
+    """A shoebox room.
+
+    Attributes
+    ----------
+    dims : tuple of 3 floats
+        Length, width, height, metres; the room spans ``[0, dims]``.
+    rt60 : float
+        Reverberation time, seconds; 0 gives an anechoic room (direct path only).
+    max_order : int, optional
+        Image-source order; default from Sabine's formula (``pra.inverse_sabine``), or 3
+        with ray tracing.
+    ray_tracing : bool
+        Hybrid simulation: low-order image sources plus ray tracing for the late tail.
+    air_absorption : bool
+        Frequency-dependent air absorption (octave bands).
+    temperature_c : float, optional
+        Air temperature, °C; sets the speed of sound (343 m/s when omitted).
+    """
+
+    dims: tuple[float, float, float]
+    rt60: float = 0.3
+    max_order: int | None = None
+    ray_tracing: bool = False
+    air_absorption: bool = False
+    temperature_c: float | None = None
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.dims, dtype=float)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or np.any(d <= 0):
+            raise ValueError(f"room dims must be 3 positive lengths in metres, got {self.dims}")
+        if not np.isfinite(self.rt60) or self.rt60 < 0:
+            raise ValueError(f"rt60 must be >= 0 seconds, got {self.rt60}")
+        if self.max_order is not None and self.max_order < 0:
+            raise ValueError(f"max_order must be >= 0, got {self.max_order}")
+
+
+@dataclass
+class Emission:
+    """One sound in the room.
+
+    Attributes
+    ----------
+    position : ndarray, shape (3,)
+        Metres, inside the room.
+    signal : ndarray, shape (samples,)
+        What the source emits.
+    start : int
+        Emission onset on the recording clock, samples (the signal's first sample).
+    gain : float
+        Amplitude factor applied to ``signal``.
+    """
+
+    position: np.ndarray
+    signal: np.ndarray = field(repr=False)
+    start: int
+    gain: float = 1.0
+
+
+def acoustics(dims: tuple[float, float, float], rt60: float, c: float = 343.0) -> tuple[float, int]:
+    """Wall energy absorption and image order for ``rt60`` seconds (Sabine's formula inverted).
+
+    Returns ``(1.0, 0)`` (anechoic) for ``rt60 == 0``.
+
+    Raises
+    ------
+    ValueError
+        When the room is too large for so short a reverberation time.
+    """
+    if rt60 == 0:
+        return 1.0, 0
+    try:
+        e_abs, order = pra.inverse_sabine(rt60, list(dims), c=c)
+    except ValueError:
+        raise ValueError(
+            f"rt60 = {rt60} s is too short for a {dims[0]} x {dims[1]} x {dims[2]} m room "
+            "(walls would absorb more than everything); use a longer rt60 or 0 for anechoic"
+        ) from None
+    return float(e_abs), int(order)
+
+
+def arrival_times(
+    mics: np.ndarray, positions: np.ndarray, emit_s: np.ndarray, c: float
+) -> np.ndarray:
+    """Direct-path arrival times, seconds, shape (m, n): ``emit_s[j] + ||r_i - s_j|| / c``."""
+    d = np.linalg.norm(np.asarray(mics)[:, None, :] - np.asarray(positions)[None, :, :], axis=2)
+    return np.asarray(emit_s, dtype=float)[None, :] + d / c
+
+
+def _check_inside(name: str, pts: np.ndarray, dims: np.ndarray) -> None:
+    bad = np.flatnonzero(np.any((pts <= 0) | (pts >= dims), axis=1))
+    if bad.size:
+        raise ValueError(f"{name} {int(bad[0])} at {pts[bad[0]].tolist()} m is outside the room")
+
+
+def render(
+    room: RoomSpec,
+    mics: np.ndarray,
+    emissions: list[Emission],
+    fs: int,
+    *,
+    length: int | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Noise-free microphone signals of ``emissions`` in ``room``.
+
+    Parameters
+    ----------
+    room : RoomSpec
+    mics : ndarray, shape (m, 3)
+        Microphone positions, metres.
+    emissions : list of Emission
+    fs : int
+        Sample rate, Hz.
+    length : int, optional
+        Samples in the output; default long enough for every reverberation tail.
+
+    Returns
+    -------
+    clean : ndarray, shape (m, length)
+        What each microphone hears (float64, arbitrary scale).
+    info : dict
+        ``c`` (m/s), ``absorption``, ``max_order``, ``fd_offset`` (samples), ``rir_samples``.
+    """
+    mics = np.asarray(mics, dtype=float).reshape(-1, 3)
+    dims = np.asarray(room.dims, dtype=float)
+    if not emissions:
+        raise ValueError("render needs at least one emission")
+    if fs <= 0:
+        raise ValueError(f"fs must be a positive sample rate, got {fs}")
+    _check_inside("microphone", mics, dims)
+    _check_inside("source", np.array([e.position for e in emissions], dtype=float), dims)
+    kw = {}
+    if room.temperature_c is not None:
+        kw["temperature"] = room.temperature_c
+    probe = pra.ShoeBox(list(dims), fs=fs, max_order=0, **kw)
+    c = float(probe.c)
+    absorption, order = acoustics(room.dims, room.rt60, c)
+    if room.ray_tracing and room.rt60 > 0:
+        order = 3
+    if room.max_order is not None:
+        order = room.max_order
+    sim = pra.ShoeBox(
+        list(dims),
+        fs=fs,
+        materials=pra.Material(absorption),
+        max_order=order,
+        air_absorption=room.air_absorption,
+        ray_tracing=room.ray_tracing and room.rt60 > 0,
+        **kw,
+    )
+    if room.ray_tracing and room.rt60 > 0:
+        sim.set_ray_tracing(receiver_radius=0.5, n_rays=2000, energy_thres=1e-5)
+    for e in emissions:
+        sim.add_source(np.asarray(e.position, dtype=float))
+    sim.add_microphone_array(mics.T)
+    sim.compute_rir()
+    off = fd_offset()
+    rir_len = max(len(h) for row in sim.rir for h in row)
+    if length is None:
+        length = max(e.start + len(e.signal) for e in emissions) + rir_len - off
+    out = np.zeros((mics.shape[0], int(length)))
+    for s, e in enumerate(emissions):
+        sig = e.gain * np.asarray(e.signal, dtype=float)
+        for m in range(mics.shape[0]):
+            y = oaconvolve(np.asarray(sim.rir[m][s], dtype=float), sig)
+            at = int(e.start) - off
+            if at < 0:
+                y, at = y[-at:], 0
+            y = y[: max(0, length - at)]
+            out[m, at : at + len(y)] += y
+    info = {
+        "c": c,
+        "absorption": absorption,
+        "max_order": int(order),
+        "fd_offset": off,
+        "rir_samples": int(rir_len),
+    }
+    return out, info
+
+
+def add_sensor_noise(
+    clean: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    snr_db: float | None,
+    active: np.ndarray | None = None,
+    level_dbfs: float = -6.0,
+) -> tuple[np.ndarray, dict]:
+    """Scale to a peak level, add white sensor noise at ``snr_db``, clip to [-1, 1].
+
+    Parameters
+    ----------
+    clean : ndarray, shape (m, samples)
+    rng : numpy.random.Generator
+    snr_db : float or None
+        Signal-to-noise ratio in dB: mean power of the clean signal over the ``active``
+        samples (all samples when omitted) over the noise power, the same noise level on
+        every channel. None or ``inf`` adds no noise.
+    active : ndarray of bool, shape (m, samples), optional
+        Where sound is arriving (the direct sound of each emission).
+    level_dbfs : float
+        Peak of the clean signal over all channels, dB relative to full scale; above 0 the
+        recording clips.
+
+    Returns
+    -------
+    audio : ndarray, shape (m, samples)
+        In [-1, 1].
+    info : dict
+        ``gain``, ``noise_rms``, ``clipped_fraction``.
+    """
+    peak = float(np.max(np.abs(clean)))
+    if peak == 0:
+        raise ValueError("the clean signal is silent")
+    gain = 10 ** (level_dbfs / 20) / peak
+    x = clean * gain
+    noise_rms = 0.0
+    if snr_db is not None and np.isfinite(snr_db):
+        p = float(np.mean(x[active] ** 2)) if active is not None and active.any() else None
+        p = float(np.mean(x**2)) if p is None else p
+        noise_rms = float(np.sqrt(p / 10 ** (snr_db / 10)))
+        x = x + rng.normal(0.0, noise_rms, size=x.shape)
+    clipped = float(np.mean(np.abs(x) > 1.0))
+    return np.clip(x, -1.0, 1.0), {
+        "gain": gain,
+        "noise_rms": noise_rms,
+        "clipped_fraction": clipped,
+    }
