@@ -401,3 +401,26 @@ def test_cli_synth(tmp_path, capsys):
         assert main([*args, "--force", *bad]) == 2
         err = capsys.readouterr().err.strip()
         assert msg in err and "\n" not in err
+
+
+@pytest.mark.parametrize(("layout", "tol"), [("experiment1", 0.02), ("experiment2", 0.1)])
+def test_table_layout_of_the_real_experiment(layout, tol):
+    """The real experiment's reference, scaled to metres, reproduces its measured distances."""
+    from pipeline.synth.scenarios import TABLE_FIXTURES
+
+    scene = build_scene("table", layout=layout, fs=8000)
+    D = np.load(TABLE_FIXTURES / f"{layout}.npz")["D"]
+    pos = np.array([s.position for s in scene.sources])
+    dist = np.linalg.norm(scene.mics[:, None] - pos[None], axis=2)
+    assert np.max(np.abs(dist - D)) < tol  # the reference's own error against D
+    assert np.ptp(scene.mics[:, 2]) == 0 and np.all(pos[:, 2] > scene.mics[0, 2])
+    assert scene.params["layout"] == layout
+    syn = synthesize(scene, snr_db=np.inf)
+    assert syn.truth["params"]["layout"] == layout
+
+
+def test_layout_only_for_table():
+    with pytest.raises(ValueError, match="table scenario only"):
+        build_scene("claps", layout="experiment1")
+    with pytest.raises(ValueError, match="layout must be one of"):
+        build_scene("table", layout="paper")

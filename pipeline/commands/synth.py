@@ -53,6 +53,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="24",
         help="sample format (float: wav only; default 24)",
     )
+    p.add_argument(
+        "--layout",
+        choices=("random", "experiment1", "experiment2"),
+        default="random",
+        help="table: seeded random layout or the real experiment's geometry",
+    )
     p.add_argument("--per-channel", action="store_true", help="one mono file per channel")
     p.add_argument("--level", type=float, default=-6.0, help="peak level, dBFS (>0 clips)")
     p.add_argument("--loopback", action="store_true", help="table: record the loopback channel")
@@ -90,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         loopback=args.loopback,
         ray_tracing=args.ray_tracing,
         air_absorption=args.air_absorption,
+        layout=args.layout,
     )
     print(f"wrote {args.scenario} recording to {out}")
     return 0

@@ -104,10 +104,50 @@ def _spread(rng, n, low, high, ok, tries=20000) -> np.ndarray:
     raise RuntimeError("could not place the points (constraints too tight)")  # pragma: no cover
 
 
-def _table(seed: int, take: int, fs: int, room: rooms.RoomSpec) -> Scene:
+TABLE_FIXTURES = Path(__file__).resolve().parents[2] / "fixtures" / "table-experiment"
+LAYOUTS = ("random", "experiment1", "experiment2")
+
+
+def table_experiment_layout(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Microphones and speakers of the real table experiment, in metres, table frame.
+
+    Reads ``fixtures/table-experiment/{name}.npz`` (the computer-vision reference, known
+    only up to scale, and the measured distances ``D``, shape (7, 4)), scales the
+    reference to metres by least squares against ``D``, and rotates it so the
+    microphones' best-fit plane is ``z = 0`` with the speakers above it; the microphones
+    are projected onto the plane (so they are exactly planar).
+
+    Returns
+    -------
+    mics : ndarray, shape (7, 3)
+    speakers : ndarray, shape (4, 3)
+        Metres, centred on the microphones' centroid.
+    """
+    f = TABLE_FIXTURES / f"{name}.npz"
+    if not f.is_file():
+        raise rec.RecordingError(f"table layout {name!r} needs {f}, which is missing")
+    with np.load(f) as data:
+        D, ref = np.asarray(data["D"], float), np.asarray(data["reference"], float)
+    m, s = ref[:7], ref[7:]
+    dr = np.linalg.norm(m[:, None] - s[None], axis=2)
+    scale = float(np.sum(dr * D) / np.sum(dr * dr))
+    m, s = scale * m, scale * s
+    centre = m.mean(axis=0)
+    basis = np.linalg.svd(m - centre)[2]
+    m, s = (m - centre) @ basis.T, (s - centre) @ basis.T
+    if np.mean(s[:, 2]) < 0:  # speakers above the table
+        m, s = m * [1, -1, -1], s * [1, -1, -1]
+    m[:, 2] = 0.0
+    return m, s
+
+
+def _table(seed: int, take: int, fs: int, room: rooms.RoomSpec, layout: str = "random") -> Scene:
     rng = _rng("table", seed, 0)
     dims = np.asarray(room.dims)
     centre = np.array([dims[0] / 2, dims[1] / 2, 0.75])
+    if layout != "random":
+        m, s = table_experiment_layout(layout)
+        return _table_scene(room, centre + m, list(centre + s), fs, layout)
     half = np.array([0.8, 0.45, 0.0])
     low, high = centre - half, centre + half
 
@@ -123,12 +163,26 @@ def _table(seed: int, take: int, fs: int, room: rooms.RoomSpec) -> Scene:
         p = centre + np.array([r * np.cos(ang), r * np.sin(ang), 0.0])
         p[2] = rng.uniform(1.0, 2.2)
         speakers.append(np.clip(p, 0.4, dims - 0.4))
+    return _table_scene(room, mics, speakers, fs, layout)
+
+
+def _table_scene(room, mics, speakers, fs, layout) -> Scene:
     sweep = signals.sweep(fs, 1.0, 100.0)
     sources = [
         SceneSource(f"spk{k + 1}", "speaker", p, _on_grid(0.3 + 1.6 * k, fs), "sweep")
         for k, p in enumerate(speakers)
     ]
-    return Scene("table", room, mics, sources, {"sweep": sweep}, fs, "toa", receiver_dim=2)
+    return Scene(
+        "table",
+        room,
+        mics,
+        sources,
+        {"sweep": sweep},
+        fs,
+        "toa",
+        receiver_dim=2,
+        params={"layout": layout},
+    )
 
 
 def _claps(seed: int, take: int, fs: int, room: rooms.RoomSpec, n_claps: int = 30) -> Scene:
@@ -208,6 +262,7 @@ def build_scene(
     max_order: int | None = None,
     ray_tracing: bool = False,
     air_absorption: bool = False,
+    layout: str = "random",
 ) -> Scene:
     """Draw a scenario's geometry and sounds.
 
@@ -225,6 +280,9 @@ def build_scene(
         Reverberation time, seconds (0.3); 0 is anechoic.
     max_order, ray_tracing, air_absorption
         Room simulation options, see :class:`rooms.RoomSpec`.
+    layout : {"random", "experiment1", "experiment2"}
+        ``table`` only: a seeded random layout, or the geometry of the real table
+        experiment (see :func:`table_experiment_layout`).
     """
     if name not in BUILDERS:
         raise ValueError(f"unknown scenario {name!r} (choose from {', '.join(SCENARIOS)})")
@@ -240,7 +298,12 @@ def build_scene(
         ray_tracing=ray_tracing,
         air_absorption=air_absorption,
     )
-    scene = BUILDERS[name](int(seed), int(take), fs, room)
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if layout != "random" and name != "table":
+        raise ValueError(f"layout {layout!r} is for the table scenario only")
+    extra = {"layout": layout} if name == "table" else {}
+    scene = BUILDERS[name](int(seed), int(take), fs, room, **extra)
     scene.params.update({"seed": int(seed), "take": int(take)})
     return scene
 
@@ -330,6 +393,7 @@ def synthesize(
         "mode": scene.mode,
         "seed": scene.params.get("seed", 0),
         "take": scene.params.get("take", 0),
+        "params": {k: v for k, v in scene.params.items() if k not in ("seed", "take")},
         "fs": fs,
         "speed_of_sound": c,
         "n_samples": int(audio.shape[1]),
@@ -395,6 +459,7 @@ def make_scenario(
     max_order: int | None = None,
     ray_tracing: bool = False,
     air_absorption: bool = False,
+    layout: str = "random",
     extra_files: dict[str, str] | None = None,
 ) -> Path:
     """Render scenario ``name`` and write it as a recording folder at ``out_dir``.
@@ -421,6 +486,7 @@ def make_scenario(
         max_order=max_order,
         ray_tracing=ray_tracing,
         air_absorption=air_absorption,
+        layout=layout,
     )
     syn = synthesize(
         scene, snr_db=snr_db, level_dbfs=level_dbfs, subtype=subtype, loopback=loopback
