@@ -424,3 +424,35 @@ def test_layout_only_for_table():
         build_scene("claps", layout="experiment1")
     with pytest.raises(ValueError, match="layout must be one of"):
         build_scene("table", layout="paper")
+
+
+def test_demo_fixture_is_valid_and_reproducible(tmp_path):
+    """fixtures/demo is what scripts/make_demo.py writes, and stays well under 2 MB."""
+    import importlib.util
+    from pathlib import Path
+
+    ROOT = Path(__file__).resolve().parents[1]
+    demo = ROOT / "fixtures" / "demo"
+    size = sum(f.stat().st_size for f in demo.rglob("*") if f.is_file())
+    assert size < 1.5e6
+    r = read_folder(demo)
+    assert r.fs == 16000 and r.audio.shape[0] == 7 and 5 < r.duration < 10
+    assert r.session.mode == "toa" and len(r.session.speakers) == 4
+    assert "synthetic" in (demo / "README.md").read_text().lower()
+    spec = importlib.util.spec_from_file_location("make_demo", ROOT / "scripts" / "make_demo.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = mod.SETTINGS
+    again = read_folder(
+        make_scenario(
+            "table",
+            tmp_path / "d",
+            seed=s["seed"],
+            fs=s["fs"],
+            rt60=s["rt60"],
+            snr_db=s["snr_db"],
+            subtype=s["subtype"],
+        )
+    )
+    assert again.truth == r.truth and again.session == r.session
+    assert np.max(np.abs(again.audio - r.audio)) <= 2 * 2.0**-15
