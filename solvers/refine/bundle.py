@@ -1,0 +1,497 @@
+"""Bundle adjustment: maximum-likelihood TOA / TDOA geometry with covariances.
+
+``bundle_adjust`` minimizes ``sum_ij rho((model_ij - M_ij) / f_scale)`` over all receiver and
+sender positions (and TDOA offsets) with :func:`scipy.optimize.least_squares` (method
+``trf``), an analytic Jacobian and its sparsity pattern. With ``loss="linear"`` and i.i.d.
+Gaussian noise this is the maximum-likelihood estimate.
+
+Gauge
+-----
+The gauge (translation, rotation) is **fixed by reparametrization** during the
+optimization, so the problem is well posed: ``k = pr`` well-spread receivers carry
+``k(k+1)/2`` constraints (one is held fixed, the next moves only along the line to the
+first, the next only in their plane, ...; see :mod:`solvers.refine.gauge`). The mirror is a
+discrete ambiguity and stays whatever the initial geometry chose. The *reported
+covariances* are in the gauge of the pseudo-inverse: they describe the error left after
+the best rigid alignment of all points. When the user holds nodes fixed with ``fixed``,
+those nodes define the frame instead: no gauge constraints are added and covariances are
+relative to the fixed nodes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..errors import DegenerateError, InputError
+from ..geometry import Geometry
+from ._threads import single_thread
+from .crlb import covariance
+from .gauge import Layout, gauge_basis
+from .model import evaluate, jacobian, sparsity
+
+__all__ = ["LOSSES", "Refinement", "bundle_adjust"]
+
+#: Robust losses and their tuning constant c: ``f_scale = c * sigma`` (95 % asymptotic
+#: efficiency at Gaussian noise for huber and cauchy; soft_l1 uses huber's transition).
+ROBUST_C = {"huber": 1.345, "soft_l1": 1.345, "cauchy": 2.385}
+LOSSES = ("linear", *ROBUST_C)
+#: With a robust loss, entries with ``|residual| > INLIER_K * sigma`` are outliers.
+INLIER_K = 3.0
+#: Problems up to this many free parameters use a dense Jacobian and the exact TR solver.
+DENSE_PARAMS = 1000
+#: Evaluation budget of one least-squares pass.
+MAX_NFEV = 200
+#: Robust passes with re-estimated scale (sigma unknown) and inlier polishing passes.
+MAX_SCALE_PASSES = 4
+MAX_POLISH = 3
+
+
+@dataclass
+class Refinement:
+    """Result of :func:`bundle_adjust`.
+
+    Attributes
+    ----------
+    geometry : Geometry
+        The refined geometry, with ``residuals``, ``inliers``, ``receiver_cov``,
+        ``sender_cov`` and (TDOA) ``offset_std`` filled in. With ``receiver_dim=p`` it is
+        expressed in a frame where the receivers' last coordinate is zero (the initial
+        frame when the initial geometry already had that form).
+    residuals : ndarray, shape (m, n)
+        Measured minus modelled value, metres (NaN where missing).
+    inliers : ndarray of bool, shape (m, n)
+        Entries treated as inliers: every observed entry with ``loss="linear"``, else those
+        with ``|residual| <= INLIER_K * sigma``.
+    cost_before, cost_after : float
+        ``0.5 * sum rho`` at the initial and the refined geometry (the loss of the final
+        pass, same scale), m^2.
+    iterations : int
+        Jacobian evaluations (trust-region iterations), all passes.
+    nfev : int
+        Function evaluations, all passes.
+    status : int
+        :func:`scipy.optimize.least_squares` status of the final pass (> 0: converged).
+    message : str
+        Its stopping reason.
+    sigma : float
+        Noise level used for the covariances and the robust scale, metres.
+    sigma_estimated : bool
+        True when ``sigma`` was estimated from the residuals.
+    covariance : ndarray, shape (P, P) or None
+        Full covariance of the packed parameters for small problems (see
+        :mod:`solvers.refine.gauge` for the layout), m^2.
+    layout : Layout
+        Layout of the packed parameter vector.
+    """
+
+    geometry: Geometry
+    residuals: np.ndarray
+    inliers: np.ndarray
+    cost_before: float
+    cost_after: float
+    iterations: int
+    nfev: int
+    status: int
+    message: str
+    sigma: float
+    sigma_estimated: bool
+    covariance: np.ndarray | None = None
+    layout: Layout | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        """True when the optimizer reported convergence."""
+        return self.status > 0
+
+
+def _rho(z: np.ndarray, loss: str) -> np.ndarray:
+    if loss == "linear":
+        return z
+    if loss == "huber":
+        return np.where(z <= 1, z, 2 * np.sqrt(z) - 1)
+    if loss == "soft_l1":
+        return 2 * (np.sqrt(1 + z) - 1)
+    return np.log1p(z)  # cauchy
+
+
+def _cost(f: np.ndarray, loss: str, f_scale: float) -> float:
+    return float(0.5 * f_scale**2 * np.sum(_rho((f / f_scale) ** 2, loss)))
+
+
+def _index_set(name: str, v: Any, size: int) -> np.ndarray:
+    a = np.asarray(v)
+    if a.dtype == bool:
+        if a.shape != (size,):
+            raise InputError(f"fixed[{name!r}] as a mask must have shape ({size},)")
+        return a
+    a = a.astype(int).reshape(-1)
+    if a.size and (a.min() < -size or a.max() >= size):
+        raise InputError(f"fixed[{name!r}] has an index out of range for {size} {name}")
+    out = np.zeros(size, dtype=bool)
+    out[a] = True
+    return out
+
+
+def _parse_fixed(
+    fixed: Mapping[str, Iterable[int] | np.ndarray] | None, layout: Layout
+) -> tuple[np.ndarray, bool]:
+    free = np.ones(layout.size, dtype=bool)
+    if not fixed:
+        return free, False
+    if not isinstance(fixed, Mapping):
+        raise InputError(
+            "fixed must be a dict with keys 'receivers', 'senders' and/or 'offsets' "
+            "(index lists or boolean masks)"
+        )
+    unknown = set(fixed) - {"receivers", "senders", "offsets"}
+    if unknown:
+        raise InputError(f"unknown keys in fixed: {sorted(unknown)}")
+    anchored = False
+    if "receivers" in fixed:
+        fr = _index_set("receivers", fixed["receivers"], layout.m)
+        free[layout.receiver_index(np.flatnonzero(fr)).ravel()] = False
+        anchored |= bool(fr.any())
+    if "senders" in fixed:
+        fsd = _index_set("senders", fixed["senders"], layout.n)
+        free[layout.sender_index(np.flatnonzero(fsd))[:, : layout.d].ravel()] = False
+        anchored |= bool(fsd.any())
+    if "offsets" in fixed:
+        if not layout.tdoa:
+            raise InputError("fixed['offsets'] needs model='tdoa'")
+        fo = _index_set("offsets", fixed["offsets"], layout.n)
+        free[layout.sender_index(np.flatnonzero(fo))[:, layout.d]] = False
+    return free, anchored
+
+
+def _plane_frame(g: Geometry, p: int) -> tuple[Geometry, np.ndarray, np.ndarray]:
+    """Express ``g`` in a frame whose first ``p`` axes span the receivers' plane."""
+    d = g.dim
+    scale = max(float(np.abs(g.points).max()), 1e-300)
+    if g.receiver_dim == p and np.abs(g.receivers[:, p:]).max() <= 1e-9 * scale:
+        out = g.copy()
+        out.receivers[:, p:] = 0.0
+        return out, np.eye(d), np.zeros(d)
+    c = g.receivers.mean(0)
+    _, _, Vt = np.linalg.svd(g.receivers - c)
+    if np.linalg.det(Vt) < 0:
+        Vt[-1] *= -1
+    out = g.transformed(Vt, -Vt @ c)
+    out.receivers[:, p:] = 0.0
+    return out, Vt, -Vt @ c
+
+
+def bundle_adjust(
+    M: np.ndarray,
+    init: Geometry,
+    *,
+    model: str,
+    receiver_dim: int | None = None,
+    loss: str = "linear",
+    sigma: float | None = None,
+    fixed: Mapping[str, Iterable[int] | np.ndarray] | None = None,
+) -> Refinement:
+    """Refine a TOA or TDOA geometry to the (robust) maximum-likelihood estimate.
+
+    Parameters
+    ----------
+    M : ndarray, shape (m, n)
+        Measurements in metres, rows = receivers, columns = senders, NaN where missing:
+        distances ``||r_i - s_j||`` (``model="toa"``) or ``||r_i - s_j|| + o_j``
+        (``model="tdoa"``).
+    init : Geometry
+        Starting geometry: receivers (m, d), senders (n, d) and, for TDOA, offsets (n,)
+        (when absent they are initialized to the median of ``M - distances`` per sender).
+    model : {"toa", "tdoa"}
+    receiver_dim : int, optional
+        ``p = d - 1``: the receivers are kept in a ``p``-dimensional affine subspace (table
+        case: microphones coplanar, senders free in ``p + 1``); they are parametrized by
+        ``p`` coordinates in that plane. ``p = d`` (or None) leaves them free.
+    loss : {"linear", "huber", "soft_l1", "cauchy"}
+        Loss of :func:`scipy.optimize.least_squares`. A robust loss uses
+        ``f_scale = ROBUST_C[loss] * sigma``; its estimate then classifies every entry
+        (inlier when ``|residual| <= INLIER_K * sigma``) and is polished by the
+        maximum-likelihood fit (linear loss) to the inliers, re-classifying until the
+        inlier set is stable. The polish removes the bias that the bounded but non-zero
+        influence of gross outliers leaves in a Huber-type estimate.
+    sigma : float, optional
+        Measurement standard deviation in metres. When omitted it is estimated from the
+        residuals (robust losses: 1.4826 MAD of the initial residuals for a first pass,
+        then of the first-pass residuals for a second pass; covariances use
+        ``sqrt(sum r^2 / (K - P))`` over the inliers).
+    fixed : dict, optional
+        Parameters to hold at their initial values: ``{"receivers": idx, "senders": idx,
+        "offsets": idx}``, each an index list or a boolean mask. Fixing any receiver or
+        sender makes those nodes define the frame (no automatic gauge constraints;
+        covariances relative to them); ``"offsets"`` alone keeps the automatic gauge.
+
+    Returns
+    -------
+    Refinement
+
+    Raises
+    ------
+    InputError
+        Bad shapes, non-finite values, unknown model or loss, bad ``fixed``.
+    DegenerateError
+        A node without enough measurements, or receivers too degenerate to fix the gauge.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from solvers import Geometry
+    >>> rng = np.random.default_rng(0)
+    >>> truth = Geometry(rng.uniform(-1, 1, (6, 3)), rng.uniform(-2, 2, (10, 3)))
+    >>> D = truth.distances() + 1e-3 * rng.normal(size=(6, 10))
+    >>> start = Geometry(truth.receivers + 0.05, truth.senders - 0.05)
+    >>> ref = bundle_adjust(D, start, model="toa")
+    >>> ref.success, bool(np.abs(ref.residuals).max() < 5e-3)
+    (True, True)
+    """
+    with single_thread():
+        return _bundle_adjust(
+            M, init, model=model, receiver_dim=receiver_dim, loss=loss, sigma=sigma, fixed=fixed
+        )
+
+
+def _bundle_adjust(
+    M: np.ndarray,
+    init: Geometry,
+    *,
+    model: str,
+    receiver_dim: int | None = None,
+    loss: str = "linear",
+    sigma: float | None = None,
+    fixed: Mapping[str, Iterable[int] | np.ndarray] | None = None,
+) -> Refinement:
+    if model not in ("toa", "tdoa"):
+        raise InputError(f"model must be 'toa' or 'tdoa', got {model!r}")
+    if loss not in LOSSES:
+        raise InputError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if not isinstance(init, Geometry):
+        raise InputError("init must be a solvers.Geometry")
+    M = np.asarray(M, dtype=float)
+    if M.ndim != 2 or M.shape != (init.m, init.n):
+        raise InputError(
+            f"M must have shape (m, n) = ({init.m}, {init.n}) to match init, got {M.shape}"
+        )
+    if np.isinf(M).any():
+        raise InputError("M has infinite entries (use NaN for missing ones)")
+    if not (np.isfinite(init.receivers).all() and np.isfinite(init.senders).all()):
+        raise InputError("init has non-finite positions")
+    if sigma is not None and (not np.isfinite(sigma) or sigma <= 0):
+        raise InputError(f"sigma must be a positive number of metres, got {sigma!r}")
+    d = init.dim
+    pr = d
+    frame_R, frame_t = np.eye(d), np.zeros(d)
+    g0 = init.copy()
+    if receiver_dim is not None:
+        p = int(receiver_dim)
+        if p < 1 or p > d:
+            raise InputError(f"receiver_dim must lie in [1, {d}], got {receiver_dim}")
+        if p == d - 1:
+            pr = p
+            g0, frame_R, frame_t = _plane_frame(init, p)
+        elif p < d:
+            raise InputError(
+                f"receiver_dim={p} needs senders in {p + 1}-D, but init is {d}-D: "
+                f"express the geometry in {p + 1} coordinates"
+            )
+    tdoa = model == "tdoa"
+    layout = Layout(init.m, init.n, d, pr, tdoa)
+    obs = np.isfinite(M)
+    I, J = np.nonzero(obs)
+    z = M[I, J]
+    _check_counts(obs, layout)
+    if tdoa:
+        if g0.offsets is None:
+            off = np.nanmedian(M - g0.distances(), axis=0)
+        else:
+            off = g0.offsets
+            if not np.isfinite(off).all():
+                raise InputError("init has non-finite offsets")
+    else:
+        off = None
+    x0 = layout.pack(g0.receivers, g0.senders, off)
+    free, anchored = _parse_fixed(fixed, layout)
+    T, gauge_nodes = gauge_basis(x0, layout, free, fix_gauge=not anchored)
+    nth = T.shape[1]
+    if nth == 0:
+        raise InputError("everything is fixed: nothing to refine")
+    dense = nth <= DENSE_PARAMS and len(I) * nth <= 4_000_000
+    Tcsc = T.tocsc()
+
+    def xof(th: np.ndarray) -> np.ndarray:
+        return x0 + T @ th
+
+    def make(rows: np.ndarray) -> tuple[Any, Any, dict[str, Any]]:
+        Ir, Jr, zr = I[rows], J[rows], z[rows]
+
+        def fun(th: np.ndarray) -> np.ndarray:
+            v, _, _ = evaluate(xof(th), layout, Ir, Jr)
+            return v - zr
+
+        def jac(th: np.ndarray) -> Any:
+            _, gr, gs = evaluate(xof(th), layout, Ir, Jr)
+            Jt = jacobian(layout, Ir, Jr, gr, gs) @ Tcsc
+            return Jt.toarray() if dense else Jt.tocsr()
+
+        opts: dict[str, Any] = {"method": "trf", "x_scale": 1.0, "max_nfev": MAX_NFEV}
+        if dense:
+            opts.update(tr_solver="exact", ftol=1e-12, xtol=1e-12, gtol=1e-12)
+        else:
+            pattern = (sparsity(layout, Ir, Jr) @ Tcsc).tocsr()
+            pattern.data[:] = 1.0
+            opts.update(tr_solver="lsmr", jac_sparsity=pattern, ftol=1e-10, xtol=1e-10, gtol=1e-10)
+        return fun, jac, opts
+
+    everything = np.ones(len(z), dtype=bool)
+    fun_all, jac_all, opts_all = make(everything)
+    f0 = fun_all(np.zeros(nth))
+    scale_ref = max(float(np.median(np.abs(z))), 1e-300) if z.size else 1.0
+    floor = 1e-12 * scale_ref
+
+    def mad(f: np.ndarray) -> float:
+        # 1.4826 MAD, corrected for the degrees of freedom the fit absorbs
+        dof = np.sqrt(len(f) / max(len(f) - nth, 1)) if len(f) > nth else 1.0
+        return max(1.4826 * float(np.median(np.abs(f))) * dof, floor)
+
+    th = np.zeros(nth)
+    iterations = nfev = 0
+    passes: list[dict[str, Any]] = []
+    res = None
+
+    def run(fun: Any, jac: Any, opts: dict[str, Any], lo: str, fs: float, kind: str) -> None:
+        nonlocal th, iterations, nfev, res
+        res = least_squares(fun, th, jac, loss=lo, f_scale=fs, **opts)
+        th = res.x
+        iterations += int(res.njev or 0)
+        nfev += int(res.nfev)
+        passes.append(
+            {"kind": kind, "f_scale": fs, "status": int(res.status), "cost": float(res.cost)}
+        )
+
+    if loss == "linear":
+        f_scale = 1.0
+        run(fun_all, jac_all, opts_all, "linear", 1.0, "linear")
+        inl = everything.copy()
+    else:
+        # robust passes: the scale comes from sigma, or is re-estimated (MAD) until stable
+        s_cur = float(sigma) if sigma is not None else mad(f0)
+        for _ in range(1 if sigma is not None else MAX_SCALE_PASSES):
+            f_scale = ROBUST_C[loss] * s_cur
+            run(fun_all, jac_all, opts_all, loss, f_scale, loss)
+            if sigma is not None:
+                break
+            s_new = mad(res.fun)
+            done = abs(s_new - s_cur) <= 0.3 * s_cur
+            s_cur = s_new
+            if done:
+                break
+        # classify, then polish: maximum likelihood (linear loss) on the inliers only,
+        # re-classifying until the inlier set is stable
+        inl = np.abs(fun_all(th)) <= INLIER_K * s_cur
+        for _ in range(MAX_POLISH):
+            if inl.sum() == 0:
+                break
+            fun_in, jac_in, opts_in = make(inl)
+            run(fun_in, jac_in, opts_in, "linear", 1.0, "inlier polish")
+            f_all = fun_all(th)
+            if sigma is None:
+                s_cur = mad(f_all[inl]) if inl.any() else s_cur
+            new = np.abs(f_all) <= INLIER_K * s_cur
+            if np.array_equal(new, inl):
+                break
+            inl = new
+    f = fun_all(th)
+    x = xof(th)
+    sig_est = float(np.sqrt(np.sum(f[inl] ** 2) / max(int(inl.sum()) - nth, 1)))
+    sig_used = float(sigma) if sigma is not None else sig_est
+    cov = covariance(
+        x,
+        layout,
+        I,
+        J,
+        inl.astype(float),
+        free,
+        sigma=sig_used,
+        fix_gauge=not anchored,
+    )
+    R, S, o = layout.unpack(x)
+    residuals = np.full(M.shape, np.nan)
+    residuals[I, J] = -f
+    inliers = np.zeros(M.shape, dtype=bool)
+    inliers[I, J] = inl
+    meta = dict(g0.metadata)
+    meta["refine"] = {
+        "model": model,
+        "loss": loss,
+        "f_scale": f_scale,
+        "sigma": sig_used,
+        "sigma_estimated": sigma is None,
+        "status": int(res.status),
+        "message": str(res.message),
+        "iterations": iterations,
+        "jacobian": "dense" if dense else "sparse",
+        "gauge": "fixed nodes" if anchored else f"receivers {gauge_nodes}",
+        "frame_rotation": frame_R.tolist(),
+        "frame_translation": frame_t.tolist(),
+        "passes": passes,
+    }
+    geom = Geometry(
+        receivers=R,
+        senders=S,
+        offsets=o,
+        receiver_dim=pr if pr < d else (init.receiver_dim if receiver_dim is None else None),
+        residuals=residuals,
+        inliers=inliers,
+        receiver_cov=cov["receiver_cov"],
+        sender_cov=cov["sender_cov"],
+        offset_std=cov["offset_std"],
+        receiver_names=init.receiver_names,
+        sender_names=init.sender_names,
+        metadata=meta,
+    )
+    if geom.receiver_dim is not None and geom.receiver_dim < d and pr == d:
+        geom.receiver_dim = None  # free receivers no longer satisfy the subspace tag
+    return Refinement(
+        geometry=geom,
+        residuals=residuals,
+        inliers=inliers,
+        cost_before=_cost(f0, loss, f_scale),
+        cost_after=_cost(f, loss, f_scale),
+        iterations=iterations,
+        nfev=nfev,
+        status=int(res.status),
+        message=str(res.message),
+        sigma=sig_used,
+        sigma_estimated=sigma is None,
+        covariance=cov["full"],
+        layout=layout,
+        info={"passes": passes, "position_trace": cov["position_trace"]},
+    )
+
+
+def _check_counts(obs: np.ndarray, layout: Layout) -> None:
+    rc = obs.sum(1)
+    sc = obs.sum(0)
+    need_s = layout.d + (1 if layout.tdoa else 0)
+    bad_r = np.flatnonzero(rc < 1)
+    if bad_r.size:
+        raise DegenerateError(
+            f"receiver(s) {bad_r.tolist()} have no measurements (all NaN rows): drop them"
+        )
+    bad_s = np.flatnonzero(sc < need_s)
+    if bad_s.size:
+        shown = bad_s[:10].tolist()
+        more = "" if bad_s.size <= 10 else f" and {bad_s.size - 10} more"
+        raise DegenerateError(
+            f"sender(s) {shown}{more} have fewer than {need_s} measurements, too few to "
+            f"locate them in {layout.d}-D with model {'tdoa' if layout.tdoa else 'toa'}: "
+            "drop those columns"
+        )
