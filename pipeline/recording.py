@@ -57,6 +57,7 @@ __all__ = [
     "Reference",
     "Session",
     "Speaker",
+    "json_text",
     "parse_reference",
     "parse_session",
     "read_folder",
@@ -571,8 +572,13 @@ def write_audio(f: Path, x: np.ndarray, fs: int, subtype: str) -> None:
     data = x if x.ndim == 1 else x.T
     f.parent.mkdir(parents=True, exist_ok=True)
     try:
-        sf.write(str(f), _pcm_ready(data, subtype), int(fs), subtype=subtype)
-    except (sf.LibsndfileError, RuntimeError) as exc:
+        if suffix == ".wav" and subtype == "FLOAT":  # no time-stamped PEAK chunk: same bytes
+            from scipy.io import wavfile
+
+            wavfile.write(str(f), int(fs), np.ascontiguousarray(data, dtype=np.float32))
+        else:
+            sf.write(str(f), _pcm_ready(data, subtype), int(fs), subtype=subtype)
+    except (sf.LibsndfileError, RuntimeError, ValueError) as exc:
         raise RecordingError(f"cannot write {f.name}: {exc}") from None
 
 
@@ -656,13 +662,33 @@ def write_folder(
         if reference is not None:
             (tmp / "reference.csv").write_text(reference.to_csv(), encoding="utf-8")
         if truth is not None:
-            (tmp / "truth.json").write_text(json.dumps(truth, indent=1) + "\n", encoding="utf-8")
+            (tmp / "truth.json").write_text(json_text(truth) + "\n", encoding="utf-8")
         for rel, text in (extra_files or {}).items():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             (tmp / rel).write_text(text, encoding="utf-8")
         if force and out.exists():  # last step: everything is staged, clear the old recording
             _clear_recording(out, extra=list(extra_files or {}))
     return out
+
+
+def json_text(obj: Any, indent: str = "") -> str:
+    """Indented JSON with every list of numbers on one line (matrices one row per line)."""
+    step = indent + "  "
+
+    def scalar(v: Any) -> bool:
+        return v is None or isinstance(v, (bool, int, float, str))
+
+    if isinstance(obj, dict):
+        if not obj:
+            return "{}"
+        items = [f"{step}{json.dumps(str(k))}: {json_text(v, step)}" for k, v in obj.items()]
+        return "{\n" + ",\n".join(items) + "\n" + indent + "}"
+    if isinstance(obj, (list, tuple)):
+        if all(scalar(v) for v in obj):
+            return json.dumps(list(obj), allow_nan=False)
+        items = [f"{step}{json_text(v, step)}" for v in obj]
+        return "[\n" + ",\n".join(items) + "\n" + indent + "]"
+    return json.dumps(obj, allow_nan=False)
 
 
 def _clear_recording(out: Path, extra: list[str]) -> None:

@@ -171,6 +171,15 @@ def test_ray_tracing_runs_and_adds_a_tail(rng):
     assert info["max_order"] == 3 and hyb.shape[1] > 2 * ane.shape[1]
     tail = hyb[:, ane.shape[1] :]
     assert np.all(np.isfinite(hyb)) and np.sum(tail**2) > 1e-4 * np.sum(hyb**2)
+    again, _ = rooms.render(rooms.RoomSpec((5, 4, 3), rt60=0.5, ray_tracing=True), mics, e, fs)
+    assert np.array_equal(again, hyb)  # seeded: repeatable
+
+
+def test_very_long_rt60_asks_for_ray_tracing(rng):
+    e = [rooms.Emission(np.array([3.0, 2.5, 1.5]), signals.noise_burst(rng, 8000, 0.01), 0)]
+    room = rooms.RoomSpec((6.0, 6.6, 2.7), rt60=2.0)
+    with pytest.raises(ValueError, match=r"needs image order 278 .* use ray tracing"):
+        rooms.render(room, np.ones((1, 3)), e, 8000)
 
 
 # ------------------------------------------------------------- sensor model
@@ -361,6 +370,8 @@ def test_moving_path_stays_in_the_box(rng):
         (lambda: build_scene("kitchen"), "unknown scenario 'kitchen'"),
         (lambda: build_scene("table", fs=100), "fs must lie in"),
         (lambda: build_scene("claps", take=-1), "take must be >= 0"),
+        (lambda: synthesize(build_scene("table", fs=8000), snr_db=np.nan), "snr_db must be"),
+        (lambda: synthesize(build_scene("table", fs=8000), level_dbfs=np.inf), "level_dbfs"),
     ],
 )
 def test_bad_parameters(call, message):
@@ -392,10 +403,16 @@ def test_cli_synth(tmp_path, capsys):
     assert main([*args, "--force", "--format", "wav", "--bit-depth", "16"]) == 0
     r2 = read_folder(out)
     assert r2.truth["seed"] == 0 and len(list(out.glob("*.flac"))) == 0
+    hyb = ["-q", "synth", "table", "--out", str(tmp_path / "t"), "--fs", "8000", "--rt60"]
+    assert main([*hyb, "0.5", "--ray-tracing", "--air-absorption", "--max-order", "2"]) == 0
+    room = read_folder(tmp_path / "t").truth["room"]
+    assert room["max_order"] == 2 and room["ray_tracing"] and room["air_absorption"]
     for bad, msg in [
         (["--bit-depth", "float"], "needs --format wav"),
         (["--rt60", "-1"], "--rt60 must be >= 0"),
         (["--take", "-2"], "--take must be >= 0"),
+        (["--max-order", "-1"], "--max-order must be >= 0"),
+        (["--rt60", "2.5"], "use ray tracing or set max_order"),
         (["--rt60", "0.001"], "too short"),
     ]:
         assert main([*args, "--force", *bad]) == 2

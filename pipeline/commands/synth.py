@@ -62,6 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--per-channel", action="store_true", help="one mono file per channel")
     p.add_argument("--level", type=float, default=-6.0, help="peak level, dBFS (>0 clips)")
     p.add_argument("--loopback", action="store_true", help="table: record the loopback channel")
+    p.add_argument(
+        "--max-order", type=int, default=None, help="image-source order (default: from RT60)"
+    )
     p.add_argument("--ray-tracing", action="store_true", help="hybrid ISM + ray tracing")
     p.add_argument("--air-absorption", action="store_true", help="air absorption")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
@@ -75,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--rt60 must be >= 0 seconds, got {args.rt60}")
     if args.snr is not None and math.isnan(args.snr):
         raise CLIError("--snr must be a number of dB")
+    if args.max_order is not None and args.max_order < 0:
+        raise CLIError(f"--max-order must be >= 0, got {args.max_order}")
     if args.take < 0:
         raise CLIError(f"--take must be >= 0, got {args.take}")
     subtype = {"16": "PCM_16", "24": "PCM_24", "float": "FLOAT"}[args.bit_depth]
@@ -94,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         per_channel=args.per_channel,
         level_dbfs=args.level,
         loopback=args.loopback,
+        max_order=args.max_order,
         ray_tracing=args.ray_tracing,
         air_absorption=args.air_absorption,
         layout=args.layout,

@@ -27,6 +27,9 @@ __all__ = [
 ]
 
 
+MAX_IMAGE_ORDER = 100  # beyond this the image-source model takes minutes: use ray tracing
+
+
 def fd_offset() -> int:
     """The library's global fractional-delay offset, samples (40 by default)."""
     return int(pra.constants.get("frac_delay_length")) // 2
@@ -135,6 +138,7 @@ def render(
     fs: int,
     *,
     length: int | None = None,
+    seed: int = 0,
 ) -> tuple[np.ndarray, dict]:
     """Noise-free microphone signals of ``emissions`` in ``room``.
 
@@ -148,6 +152,9 @@ def render(
         Sample rate, Hz.
     length : int, optional
         Samples in the output; default long enough for every reverberation tail.
+    seed : int
+        Seeds the library's global random generators (used by its ray tracer; the
+        image-source model is deterministic) so that renders repeat exactly.
 
     Returns
     -------
@@ -174,6 +181,11 @@ def render(
         order = 3
     if room.max_order is not None:
         order = room.max_order
+    elif order > MAX_IMAGE_ORDER:
+        raise ValueError(
+            f"rt60 = {room.rt60} s needs image order {order} in this room (more than "
+            f"{MAX_IMAGE_ORDER}, too slow): use ray tracing or set max_order"
+        )
     sim = pra.ShoeBox(
         list(dims),
         fs=fs,
@@ -185,6 +197,8 @@ def render(
     )
     if room.ray_tracing and room.rt60 > 0:
         sim.set_ray_tracing(receiver_radius=0.5, n_rays=2000, energy_thres=1e-5)
+    # the ray tracer draws from the library's global generators (numpy and C++): seed both
+    pra.random.seed(numpy=int(seed), libroom=int(seed) % 2**63)
     for e in emissions:
         sim.add_source(np.asarray(e.position, dtype=float))
     sim.add_microphone_array(mics.T)

@@ -337,7 +337,12 @@ def synthesize(
         rooms.Emission(s.position, scene.signals[s.signal], round(s.emit_s * fs), s.gain)
         for s in scene.sources
     ]
-    clean, info = rooms.render(scene.room, scene.mics, emissions, fs)
+    if np.isnan(snr_db) or snr_db == -np.inf:
+        raise ValueError(f"snr_db must be a number of dB or inf, got {snr_db}")
+    if not np.isfinite(level_dbfs):
+        raise ValueError(f"level_dbfs must be finite, got {level_dbfs}")
+    seed = int(scene.params.get("seed", 0)) * 1000 + int(scene.params.get("take", 0))
+    clean, info = rooms.render(scene.room, scene.mics, emissions, fs, seed=seed)
     c = info["c"]
     pos = np.array([s.position for s in scene.sources])
     emit = np.array([s.emit_s for s in scene.sources])
