@@ -10,7 +10,7 @@ from scipy.optimize import minimize_scalar
 
 from pipeline.cli import main
 from pipeline.recording import read_folder
-from pipeline.synth import build_scene, make_scenario, rooms, signals, synthesize
+from pipeline.synth import build_scene, make_scenario, make_takes, rooms, signals, synthesize
 from solvers import Geometry
 
 
@@ -473,3 +473,15 @@ def test_demo_fixture_is_valid_and_reproducible(tmp_path):
     )
     assert again.truth == r.truth and again.session == r.session
     assert np.max(np.abs(again.audio - r.audio)) <= 2 * 2.0**-15
+
+
+def test_make_takes_share_microphones(tmp_path):
+    outs = make_takes("claps", tmp_path, takes=3, seed=7, fs=8000, rt60=0.0)
+    assert [p.name for p in outs] == ["take-0", "take-1", "take-2"]
+    recs = [read_folder(p) for p in outs]
+    mics = [r.reference.select("mic")[1] for r in recs]
+    claps = [r.reference.select("clap")[1] for r in recs]
+    assert all(np.array_equal(m, mics[0]) for m in mics)
+    assert not np.allclose(claps[0], claps[1]) and [r.truth["take"] for r in recs] == [0, 1, 2]
+    with pytest.raises(ValueError, match="takes must be >= 1"):
+        make_takes("claps", tmp_path / "x", takes=0)

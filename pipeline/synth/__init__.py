@@ -4,6 +4,22 @@
 >>> make_scenario("claps", "out/claps", seed=1, take=0)  # doctest: +SKIP
 """
 
-from .scenarios import SCENARIOS, Scene, Synthesis, build_scene, make_scenario, synthesize
+from .scenarios import (
+    SCENARIOS,
+    Scene,
+    Synthesis,
+    build_scene,
+    make_scenario,
+    make_takes,
+    synthesize,
+)
 
-__all__ = ["SCENARIOS", "Scene", "Synthesis", "build_scene", "make_scenario", "synthesize"]
+__all__ = [
+    "SCENARIOS",
+    "Scene",
+    "Synthesis",
+    "build_scene",
+    "make_scenario",
+    "make_takes",
+    "synthesize",
+]

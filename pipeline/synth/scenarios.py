@@ -27,6 +27,7 @@ __all__ = [
     "Synthesis",
     "build_scene",
     "make_scenario",
+    "make_takes",
     "synthesize",
 ]
 
@@ -510,3 +511,26 @@ def make_scenario(
         force=force,
         extra_files=extra_files,
     )
+
+
+def make_takes(
+    name: str, out_dir: str | Path, *, takes: int = 5, seed: int = 0, **kwargs: Any
+) -> list[Path]:
+    """Several recordings with the same microphones: ``out_dir/take-0``, ``take-1``, ...
+
+    For consistency experiments (the TDOA paper records five sessions with fixed
+    microphones): take ``k`` is :func:`make_scenario` with ``take=k``; other keyword
+    arguments are passed on.
+
+    Returns
+    -------
+    list of Path
+        The folders written, in take order.
+    """
+    if takes < 1:
+        raise ValueError(f"takes must be >= 1, got {takes}")
+    out_dir = Path(out_dir)
+    return [
+        make_scenario(name, out_dir / f"take-{k}", seed=seed, take=k, **kwargs)
+        for k in range(takes)
+    ]
