@@ -44,6 +44,10 @@ LOSSES = ("linear", *ROBUST_C)
 INLIER_K = 3.0
 #: Problems up to this many free parameters use a dense Jacobian and the exact TR solver.
 DENSE_PARAMS = 1000
+DENSE_ENTRIES = 4_000_000
+#: Extra least_squares options of the sparse (lsmr) path: Jacobian column scaling makes
+#: the inexact lsmr steps converge in ~10 iterations instead of ~100.
+SPARSE_OPTS: dict[str, Any] = {"x_scale": "jac"}
 #: Evaluation budget of one least-squares pass.
 MAX_NFEV = 200
 #: Robust passes with re-estimated scale (sigma unknown) and inlier polishing passes.
@@ -323,7 +327,7 @@ def _bundle_adjust(
     nth = T.shape[1]
     if nth == 0:
         raise InputError("everything is fixed: nothing to refine")
-    dense = nth <= DENSE_PARAMS and len(I) * nth <= 4_000_000
+    dense = nth <= DENSE_PARAMS and len(I) * nth <= DENSE_ENTRIES
     Tcsc = T.tocsc()
 
     def xof(th: np.ndarray) -> np.ndarray:
@@ -348,6 +352,7 @@ def _bundle_adjust(
             pattern = (sparsity(layout, Ir, Jr) @ Tcsc).tocsr()
             pattern.data[:] = 1.0
             opts.update(tr_solver="lsmr", jac_sparsity=pattern, ftol=1e-10, xtol=1e-10, gtol=1e-10)
+            opts.update(SPARSE_OPTS)
         return fun, jac, opts
 
     everything = np.ones(len(z), dtype=bool)

@@ -106,9 +106,10 @@ def covariance(
     Hss = np.where(ff, Hss, 0.0) + np.eye(ps)[None] * (~fs)[:, :, None]
     Dinv = np.linalg.pinv(Hss, hermitian=True) * ff
     E = np.einsum("anq,npq->anp", B, Dinv)  # B_j Dinv_j, (nthr, n, ps)
-    S = A - np.einsum("anp,bnp->ab", E, B)
+    S = A - E.reshape(nthr, -1) @ B.reshape(nthr, -1).T
     Crr = sla.pinvh(S) if nthr else np.zeros((0, 0))
-    Css = Dinv + np.einsum("anp,ab,bnq->npq", E, Crr, E)
+    F = (Crr @ E.reshape(nthr, -1)).reshape(nthr, n, ps)
+    Css = Dinv + np.einsum("anp,anq->npq", E, F, optimize=True)
     Cr_x = Tr @ Crr @ Tr.T  # (nr, nr)
     rec_blocks = np.stack([Cr_x[i * pr : (i + 1) * pr, i * pr : (i + 1) * pr] for i in range(m)])
     if Q is not None:
@@ -126,13 +127,13 @@ def covariance(
             rec_blocks
             - np.einsum("ipg,iqg->ipq", Qrb, Wrb)
             - np.einsum("ipg,iqg->ipq", Wrb, Qrb)
-            + np.einsum("ipg,gh,iqh->ipq", Qrb, M, Qrb)
+            + np.einsum("ipg,gh,iqh->ipq", Qrb, M, Qrb, optimize=True)
         )
         Css = (
             Css
             - np.einsum("npg,nqg->npq", Qs, xs)
             - np.einsum("npg,nqg->npq", xs, Qs)
-            + np.einsum("npg,gh,nqh->npq", Qs, M, Qs)
+            + np.einsum("npg,gh,nqh->npq", Qs, M, Qs, optimize=True)
         )
     s2 = float(sigma) ** 2
     receiver_cov = np.zeros((m, d, d))

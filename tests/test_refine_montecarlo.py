@@ -1,0 +1,69 @@
+"""Monte Carlo: bundle adjustment reaches the Cramér–Rao bound and its covariance is honest.
+
+For each configuration a fixed random geometry is measured ``TRIALS`` times with i.i.d.
+Gaussian noise, refined from ground truth perturbed by 2 cm, aligned rigidly to the truth,
+and compared with :func:`solvers.refine.crlb`:
+
+- RMS position error over all trials within 10 % of the CRLB prediction;
+- average NEES (normalized by its degrees of freedom) inside the 95 % interval of
+  ``chi2(TRIALS * dof) / (TRIALS * dof)``.
+
+Reduced run by default (40 trials); ``SOUNDGEOM_FULL=1`` runs the 200 trials of issue 4.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import FULL
+from scipy.stats import chi2
+
+from solvers import Geometry
+from solvers.align import procrustes
+from solvers.refine import bundle_adjust, crlb, nees
+
+TRIALS = 200 if FULL else 40
+CONFIGS = [("toa", 10, 20), ("tdoa", 12, 40)]
+SIGMAS = [1e-4, 1e-3, 1e-2]
+
+
+def _run(model: str, m: int, n: int, sigma: float, trials: int, seed: int):
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(-1, 1, (m, 3))
+    s = rng.uniform(-2, 2, (n, 3))
+    o = rng.uniform(-1, 1, n) if model == "tdoa" else None
+    truth = Geometry(r, s, offsets=o)
+    clean = truth.distances() if o is None else truth.tdoa()
+    bound = crlb(truth, model, sigma)
+    sq, ne, dofs = [], [], []
+    for _ in range(trials):
+        M = clean + sigma * rng.normal(size=clean.shape)
+        start = Geometry(
+            r + 0.02 * rng.normal(size=r.shape),
+            s + 0.02 * rng.normal(size=s.shape),
+            offsets=None if o is None else o + 0.02 * rng.normal(size=n),
+        )
+        ref = bundle_adjust(M, start, model=model, sigma=sigma)
+        assert ref.success
+        est = ref.geometry
+        T = procrustes(est.points, truth.points, reflection=True)
+        sq.append(np.sum((T.apply(est.points) - truth.points) ** 2))
+        v, dof = nees(est, truth, ref.covariance, ref.layout)
+        ne.append(v)
+        dofs.append(dof)
+    rms = float(np.sqrt(np.mean(sq) / (m + n)))
+    return rms, bound.rms, float(np.sum(ne)), int(np.sum(dofs))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model,m,n", CONFIGS)
+@pytest.mark.parametrize("sigma", SIGMAS)
+def test_rms_reaches_crlb_and_nees_is_consistent(model, m, n, sigma):
+    seed = 7 + SIGMAS.index(sigma) + 10 * CONFIGS.index((model, m, n))
+    rms, bound, nees_sum, dof = _run(model, m, n, sigma, TRIALS, seed)
+    ratio = rms / bound
+    assert 0.9 <= ratio <= 1.1, f"RMS {rms:.3g} m vs CRLB {bound:.3g} m (ratio {ratio:.3f})"
+    lo, hi = chi2.ppf([0.025, 0.975], dof)
+    assert lo <= nees_sum <= hi, (
+        f"NEES/dof {nees_sum / dof:.3f} outside [{lo / dof:.3f}, {hi / dof:.3f}]"
+    )
