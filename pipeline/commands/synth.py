@@ -10,7 +10,7 @@ from ..errors import CLIError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..synth.scenarios import DEFAULTS, HELP, SCENARIOS
+    from ..synth.catalog import DEFAULTS, HELP, LAYOUTS, SCENARIOS
 
     lines = "\n".join(f"  {n:<8} {HELP[n]}" for n in SCENARIOS)
     p = sub.add_parser(
@@ -55,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--layout",
-        choices=("random", "experiment1", "experiment2"),
+        choices=LAYOUTS,
         default="random",
         help="table: seeded random layout or the real experiment's geometry",
     )

@@ -18,6 +18,7 @@ import numpy as np
 
 from .. import recording as rec
 from . import rooms, signals
+from .catalog import DEFAULTS, LAYOUTS, SCENARIOS
 
 __all__ = [
     "DEFAULTS",
@@ -30,14 +31,6 @@ __all__ = [
     "make_takes",
     "synthesize",
 ]
-
-SCENARIOS = ("table", "claps", "chirps")
-DEFAULTS: dict[str, Any] = {"fs": 48000, "rt60": 0.3, "snr_db": 30.0}
-HELP = {
-    "table": "7 microphones on a table plane, 4 speakers on one sound card (TOA)",
-    "claps": "8 non-planar microphones, 30 hand claps at 1-2 m over 20 s (TDOA)",
-    "chirps": "12 microphones over 4 x 4.6 x 1.5 m, a moving speaker emitting chirps (TDOA)",
-}
 
 
 @dataclass
@@ -106,7 +99,6 @@ def _spread(rng, n, low, high, ok, tries=20000) -> np.ndarray:
 
 
 TABLE_FIXTURES = Path(__file__).resolve().parents[2] / "fixtures" / "table-experiment"
-LAYOUTS = ("random", "experiment1", "experiment2")
 
 
 def table_experiment_layout(name: str) -> tuple[np.ndarray, np.ndarray]:
