@@ -1,0 +1,401 @@
+"""GCC-PHAT time-delay estimation with sub-sample refinement and triplet consistency.
+
+Conventions: a delay ``tau`` of ``y`` relative to ``x`` is positive when ``y`` arrives later
+(``y(t) = x(t - tau)``). Internally lags are in samples; the public functions return
+seconds.
+
+Sub-sample refinement
+---------------------
+``"parabolic"``
+    Fit a parabola through the correlation peak and its two neighbours (classic; biased
+    toward the nearest integer lag for sharp, band-limited peaks).
+``"bandlimited"``
+    The generalized cross-correlation is band-limited: it is exactly the trigonometric
+    polynomial ``r(tau) = (1/n) sum_k w_k Re(G_k exp(2j pi k tau / n))`` of the cross spectrum
+    ``G``. Its maximum near the integer peak is found by Newton's method on ``r'(tau) = 0``
+    started from the parabolic estimate (no upsampling grid, no bias from the interpolator).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.fft as sfft
+
+from ._validate import DetectorError, check_fs
+
+__all__ = [
+    "INTERP",
+    "PairwiseTDOA",
+    "gcc_phat",
+    "pairwise_tdoa",
+    "refine_peak",
+    "solve_pairwise",
+    "triplet_consistency",
+]
+
+INTERP = ("bandlimited", "parabolic", "none")
+
+
+def _check_interp(interp: str) -> str:
+    if interp not in INTERP:
+        raise DetectorError(f"interp must be one of {INTERP}, got {interp!r}")
+    return interp
+
+
+def _spectrum_weights(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Angular frequencies (rad/sample) and real-signal weights of the rfft bins of length n."""
+    k = np.arange(n // 2 + 1)
+    w = np.full(k.size, 2.0)
+    w[0] = 1.0
+    if n % 2 == 0:
+        w[-1] = 1.0
+    return 2.0 * np.pi * k / n, w / n
+
+
+def refine_peak(
+    G: np.ndarray, r: np.ndarray, k0: np.ndarray, n: int, interp: str = "bandlimited"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-sample position and value of correlation maxima.
+
+    Parameters
+    ----------
+    G : ndarray, shape (p, n // 2 + 1)
+        One-sided cross spectra (``r = irfft(G, n)``).
+    r : ndarray, shape (p, n)
+        The correlations (circular lags, negative lags at the end).
+    k0 : ndarray of int, shape (p,)
+        Integer lags (samples, may be negative) of the maxima.
+    n : int
+        FFT length.
+    interp : {"bandlimited", "parabolic", "none"}
+
+    Returns
+    -------
+    lag : ndarray, shape (p,)
+        Refined lags in samples.
+    value : ndarray, shape (p,)
+        Correlation value at the refined lag.
+    """
+    k0 = np.asarray(k0, dtype=np.int64)
+    rows = np.arange(k0.size)
+    r0 = r[rows, k0 % n]
+    if interp == "none":
+        return k0.astype(float), r0
+    rm, rp = r[rows, (k0 - 1) % n], r[rows, (k0 + 1) % n]
+    den = rm - 2.0 * r0 + rp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.where(den < 0, 0.5 * (rm - rp) / den, 0.0)
+    d = np.clip(d, -0.5, 0.5)
+    lag = k0 + d
+    val = r0 - 0.25 * (rm - rp) * d
+    if interp == "parabolic":
+        return lag, val
+    om, w = _spectrum_weights(n)
+    Gw = G * w
+    tau = lag.copy()
+    for _ in range(5):
+        e = Gw * np.exp(1j * om * tau[:, None])
+        f1 = -np.sum(om * e.imag, axis=1)
+        f2 = -np.sum(om * om * e.real, axis=1)
+        ok = f2 < 0
+        step = np.where(ok, -f1 / np.where(ok, f2, -1.0), 0.0)
+        step = np.clip(step, -0.5, 0.5)
+        tau = tau + step
+        if np.max(np.abs(step)) < 1e-6:
+            break
+    # Stay within one sample of the integer peak (otherwise keep the parabolic estimate).
+    bad = np.abs(tau - k0) > 1.0
+    tau = np.where(bad, lag, tau)
+    val = np.sum((Gw * np.exp(1j * om * tau[:, None])).real, axis=1)
+    return tau, val
+
+
+def _check_1d(v: object, name: str) -> np.ndarray:
+    a = np.asarray(v)
+    if not np.issubdtype(a.dtype, np.floating):
+        raise DetectorError(f"{name} must be a floating-point array, got dtype {a.dtype}")
+    if a.ndim != 1:
+        raise DetectorError(f"{name} must be one-dimensional (samples,), got shape {a.shape}")
+    if a.size < 2:
+        raise DetectorError(f"{name} needs at least 2 samples, got {a.size}")
+    if not np.all(np.isfinite(a)):
+        raise DetectorError(f"{name} has NaN or infinite samples")
+    if not np.any(a != 0):
+        raise DetectorError(f"{name} is silent (all zeros)")
+    return a.astype(np.float64, copy=False)
+
+
+#: Regularization of the PHAT weighting, relative to the largest cross-spectrum magnitude:
+#: bins weaker than this (noise-only bins outside the signal band) are not amplified to
+#: unit weight. Measured on a 200 Hz-16 kHz sweep at 30 dB SNR: RMS error 0.042 samples
+#: with plain PHAT, 0.004 with REG = 1e-2 (clap bursts: 0.001 either way).
+REG = 1e-2
+
+
+def _phat(G: np.ndarray) -> np.ndarray:
+    mag = np.abs(G)
+    return G / (mag + REG * np.max(mag, axis=-1, keepdims=True) + 1e-300)
+
+
+def gcc_phat(
+    x: np.ndarray,
+    y: np.ndarray,
+    fs: float,
+    *,
+    max_delay: float | None = None,
+    interp: str = "bandlimited",
+) -> tuple[float, float]:
+    """Delay of ``y`` relative to ``x`` by GCC-PHAT.
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (samples,)
+        Floating-point signals (lengths may differ; sample 0 of both is the same instant).
+    fs : float
+        Sample rate in Hz.
+    max_delay : float, optional
+        Largest absolute delay searched, in seconds (default: every lag with overlap).
+    interp : {"bandlimited", "parabolic", "none"}
+        Sub-sample refinement (see the module docstring).
+
+    Returns
+    -------
+    delay : float
+        Delay in seconds, positive when ``y`` arrives later than ``x``.
+    peak : float
+        Height of the (regularized) PHAT-weighted correlation peak, in [0, 1]: near 1 for
+        a clean pure delay of a broadband signal, lower for band-limited signals, noise,
+        reverberation or no common signal.
+
+    Raises
+    ------
+    DetectorError
+        Non-float, non-1-D, too short, non-finite or silent input; bad ``fs``,
+        ``max_delay`` or ``interp``.
+    """
+    fs = check_fs(fs)
+    interp = _check_interp(interp)
+    x = _check_1d(x, "x")
+    y = _check_1d(y, "y")
+    lo, hi = -(x.size - 1), y.size - 1
+    if max_delay is not None:
+        if not np.isfinite(max_delay) or max_delay < 0:
+            raise DetectorError(
+                f"max_delay must be a non-negative number of seconds, got {max_delay}"
+            )
+        md = int(np.ceil(max_delay * fs))
+        lo, hi = max(lo, -md), min(hi, md)
+    n = sfft.next_fast_len(x.size + y.size, real=True)
+    G = _phat(np.conj(sfft.rfft(x, n)) * sfft.rfft(y, n))[None, :]
+    r = sfft.irfft(G, n)
+    lags = np.arange(lo, hi + 1)
+    k0 = lags[np.argmax(r[0, lags % n])]
+    tau, val = refine_peak(G, r, np.array([k0]), n, interp)
+    if max_delay is not None:
+        tau = np.clip(tau, -max_delay * fs, max_delay * fs)
+    return float(tau[0] / fs), float(val[0])
+
+
+class PairwiseTDOA(NamedTuple):
+    """Result of :func:`pairwise_tdoa`.
+
+    Attributes
+    ----------
+    delays : ndarray, shape (m,)
+        Per-channel arrival time in seconds relative to the mean of the accepted channels
+        (NaN for channels rejected by the consistency check).
+    tau : ndarray, shape (m, m)
+        Raw pairwise delays in seconds, ``tau[a, b]`` = delay of channel b relative to a.
+    peak : ndarray, shape (m, m)
+        PHAT peak heights.
+    accepted : ndarray of bool, shape (m, m)
+        Pairs kept by the triplet check and the least-squares residual test.
+    """
+
+    delays: np.ndarray
+    tau: np.ndarray
+    peak: np.ndarray
+    accepted: np.ndarray
+
+
+def _pairwise_windows(
+    win: np.ndarray,
+    lag_lo: np.ndarray,
+    lag_hi: np.ndarray,
+    interp: str,
+    nfft: int | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """GCC-PHAT between all channel pairs of ``win`` (m, L); lags in samples.
+
+    ``lag_lo``/``lag_hi`` (m, m) bound the integer lag searched for each pair.
+    Returns (ia, ib, lag, peak) for the pairs a < b.
+    """
+    m, L = win.shape
+    n = nfft or sfft.next_fast_len(2 * L, real=True)
+    X = sfft.rfft(win, n, axis=1)
+    ia, ib = np.triu_indices(m, 1)
+    G = _phat(np.conj(X[ia]) * X[ib])
+    r = sfft.irfft(G, n, axis=1)
+    lags = np.arange(-(L - 1), L)
+    rl = r[:, lags % n]
+    lo, hi = lag_lo[ia, ib][:, None], lag_hi[ia, ib][:, None]
+    rl = np.where((lags >= lo) & (lags <= hi), rl, -np.inf)
+    k0 = lags[np.argmax(rl, axis=1)]
+    lag, val = refine_peak(G, r, k0, n, interp)
+    return ia, ib, lag, val
+
+
+def triplet_consistency(tau: np.ndarray, valid: np.ndarray, tol: float) -> np.ndarray:
+    """Pairs that close consistently over microphone triplets.
+
+    For every pair (a, b) and third channel c with both (a, c) and (c, b) valid, the loop
+    residual is ``tau[a, b] - (tau[a, c] + tau[c, b])``. A pair is kept when at least half
+    of its loops close within ``tol`` (same unit as ``tau``); with no third channel the
+    pair is kept as is.
+
+    Parameters
+    ----------
+    tau : ndarray, shape (m, m)
+        Antisymmetric pairwise delays (``tau[b, a] = -tau[a, b]``).
+    valid : ndarray of bool, shape (m, m)
+        Symmetric mask of measured pairs.
+    tol : float
+
+    Returns
+    -------
+    ndarray of bool, shape (m, m), symmetric: pairs kept.
+    """
+    t = np.where(valid, tau, 0.0)
+    # res[a, b, c] = tau[a, b] - tau[a, c] - tau[c, b]
+    res = t[:, :, None] - t[:, None, :] - t.T[None, :, :]
+    have = valid[:, None, :] & valid.T[None, :, :]
+    good = have & (np.abs(res) <= tol)
+    nh, ng = have.sum(axis=2), good.sum(axis=2)
+    keep = valid & ((nh == 0) | (2 * ng >= nh))
+    return keep & keep.T
+
+
+def solve_pairwise(
+    tau: np.ndarray, weight: np.ndarray, keep: np.ndarray, tol: float, *, min_pairs: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel times from pairwise delays by weighted least squares with outlier removal.
+
+    Solves ``t[b] - t[a] ~ tau[a, b]`` over the kept pairs (gauge: mean of the solved
+    channels is 0), drops pairs whose residual exceeds ``tol`` and repeats. Channels outside
+    the largest connected group of kept pairs, or with fewer than ``min_pairs`` kept pairs,
+    are NaN.
+
+    Returns
+    -------
+    t : ndarray, shape (m,)
+    keep : ndarray of bool, shape (m, m)
+    """
+    m = tau.shape[0]
+    keep = keep.copy()
+    t = np.full(m, np.nan)
+    for _ in range(m + 2):
+        deg = keep.sum(axis=1)
+        alive = deg >= min_pairs
+        keep &= alive[:, None] & alive[None, :]
+        comp = _largest_component(keep)
+        if comp.sum() < 2:
+            return np.full(m, np.nan), np.zeros_like(keep)
+        ia, ib = np.nonzero(np.triu(keep & comp[:, None] & comp[None, :], 1))
+        idx = np.flatnonzero(comp)
+        pos = -np.ones(m, dtype=int)
+        pos[idx] = np.arange(idx.size)
+        A = np.zeros((ia.size + 1, idx.size))
+        sw = np.sqrt(np.maximum(weight[ia, ib], 1e-6))
+        A[np.arange(ia.size), pos[ib]] = sw
+        A[np.arange(ia.size), pos[ia]] = -sw
+        A[-1, :] = 1.0
+        rhs = np.concatenate((tau[ia, ib] * sw, [0.0]))
+        sol = np.linalg.lstsq(A, rhs, rcond=None)[0]
+        t = np.full(m, np.nan)
+        t[idx] = sol
+        res = np.abs(sol[pos[ib]] - sol[pos[ia]] - tau[ia, ib])
+        worst = np.argmax(res) if res.size else 0
+        if res.size == 0 or res[worst] <= tol:
+            keep &= comp[:, None] & comp[None, :]
+            deg = keep.sum(axis=1)
+            t[deg < min_pairs] = np.nan
+            return t, keep
+        keep[ia[worst], ib[worst]] = keep[ib[worst], ia[worst]] = False
+    return np.full(m, np.nan), np.zeros_like(keep)
+
+
+def _largest_component(adj: np.ndarray) -> np.ndarray:
+    m = adj.shape[0]
+    label = -np.ones(m, dtype=int)
+    best, best_size = None, 0
+    for s in range(m):
+        if label[s] >= 0 or not adj[s].any():
+            continue
+        stack, members = [s], []
+        label[s] = s
+        while stack:
+            u = stack.pop()
+            members.append(u)
+            for v in np.flatnonzero(adj[u]):
+                if label[v] < 0:
+                    label[v] = s
+                    stack.append(v)
+        if len(members) > best_size:
+            best, best_size = s, len(members)
+    return label == best if best is not None else np.zeros(m, dtype=bool)
+
+
+def pairwise_tdoa(
+    audio: np.ndarray,
+    fs: float,
+    *,
+    max_delay: float | None = None,
+    interp: str = "bandlimited",
+    tol: float = 0.5,
+    min_peak: float = 0.05,
+) -> PairwiseTDOA:
+    """GCC-PHAT over all channel pairs, triplet check, least-squares per-channel delays.
+
+    Parameters
+    ----------
+    audio : ndarray, shape (m, samples)
+        One sound event recorded on ``m >= 2`` channels (the same window on every channel).
+    fs : float
+        Sample rate in Hz.
+    max_delay : float, optional
+        Largest inter-channel delay in seconds (default: half the window).
+    interp : {"bandlimited", "parabolic", "none"}
+    tol : float
+        Triplet-loop and residual tolerance in samples.
+    min_peak : float
+        Pairs with a PHAT peak below this are not used.
+
+    Returns
+    -------
+    PairwiseTDOA
+    """
+    from ._validate import check_audio
+
+    fs = check_fs(fs)
+    interp = _check_interp(interp)
+    a = check_audio(audio)
+    m, L = a.shape
+    md = L // 2 if max_delay is None else int(np.ceil(max_delay * fs))
+    lo = np.full((m, m), -md)
+    ia, ib, lag, val = _pairwise_windows(a, lo, -lo, interp)
+    tau, peak, valid = _fill(m, ia, ib, lag, val, min_peak)
+    keep = triplet_consistency(tau, valid, tol)
+    t, keep = solve_pairwise(tau, np.where(keep, peak, 0.0), keep, tol)
+    return PairwiseTDOA(t / fs, tau / fs, peak, keep)
+
+
+def _fill(m, ia, ib, lag, val, min_peak):
+    tau = np.zeros((m, m))
+    peak = np.zeros((m, m))
+    tau[ia, ib], tau[ib, ia] = lag, -lag
+    peak[ia, ib] = peak[ib, ia] = val
+    valid = peak >= min_peak
+    np.fill_diagonal(valid, False)
+    return tau, peak, valid

@@ -1,0 +1,194 @@
+"""Times of flight for known emitted signals (speakers on the recording sound card).
+
+For each emission (start time known in the recording's clock) and channel, the segment
+after the start is deconvolved by the emitted signal (regularized, Wiener-style matched
+filtering: ``H = conj(S) X / (|S|^2 + reg max|S|^2)``), which gives a band-limited estimate
+of the impulse response from the speaker to the microphone. The **first** peak of its
+envelope within ``first_ratio`` of the strongest one is the direct path (reflections come
+later and can be stronger); it is refined to sub-sample resolution on the continuous
+band-limited response.
+
+With a loopback channel (the sound card output wired back to an input), each emission's
+electrical arrival on that channel is measured the same way and the times of flight are
+taken relative to it, which removes the unknown output/input latency.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.fft as sfft
+
+from ._validate import DetectorError, check_audio, check_fs, silent_channels, warn_clipping
+from .gcc import INTERP, refine_peak
+
+__all__ = ["Known", "detect_known"]
+
+
+class Known(NamedTuple):
+    """Detailed result of :func:`detect_known` (``full_output=True``).
+
+    Attributes
+    ----------
+    tof : ndarray, shape (m, n)
+        Times of flight in seconds (NaN where no arrival was found).
+    peak : ndarray, shape (m, n)
+        Height of the picked peak relative to the strongest peak in the search range
+        (1 when the direct path is the strongest arrival).
+    snr_db : ndarray, shape (m, n)
+        Picked peak over the median envelope of the search range, dB.
+    channels : ndarray of int, shape (m,)
+        Input channel of each row (the loopback channel is not a row).
+    """
+
+    tof: np.ndarray
+    peak: np.ndarray
+    snr_db: np.ndarray
+    channels: np.ndarray
+
+
+def _arrival(
+    seg: np.ndarray,
+    S: np.ndarray,
+    n: int,
+    lag_lo: int,
+    lag_hi: int,
+    reg: float,
+    first_ratio: float,
+    min_snr_db: float,
+    interp: str,
+) -> tuple[float, float, float]:
+    """First arrival (samples from seg[0]) of the template in ``seg``."""
+    X = sfft.rfft(seg, n)
+    P = np.abs(S) ** 2
+    G = (np.conj(S) * X / (P + reg * P.max()))[None, :]
+    h = sfft.irfft(G, n)[0]
+    lags = np.arange(lag_lo, lag_hi + 1)
+    env = np.abs(h[lags % n])
+    top = env.max()
+    noise = np.median(env) + 1e-300
+    if top <= 0 or 20 * np.log10(top / noise) < min_snr_db:
+        return np.nan, 0.0, 20 * np.log10(max(top, 1e-300) / noise)
+    ismax = np.r_[False, (env[1:-1] >= env[:-2]) & (env[1:-1] >= env[2:]), False]
+    cand = np.flatnonzero(ismax & (env >= first_ratio * top))
+    i = int(cand[0]) if cand.size else int(np.argmax(env))
+    k0 = lags[i]
+    sign = 1.0 if h[k0 % n] >= 0 else -1.0
+    lag, val = refine_peak(sign * G, sign * h[None, :], np.array([k0]), n, interp)
+    return float(lag[0]), float(abs(val[0]) / top), float(20 * np.log10(env[i] / noise))
+
+
+def detect_known(
+    audio: np.ndarray,
+    fs: float,
+    signal: np.ndarray,
+    starts_s: np.ndarray,
+    *,
+    max_tof: float = 0.05,
+    loopback: int | None = None,
+    first_ratio: float = 0.4,
+    min_snr_db: float = 20.0,
+    reg: float = 1e-3,
+    interp: str = "bandlimited",
+    full_output: bool = False,
+) -> np.ndarray | Known:
+    """Times of flight of a known signal emitted at known times.
+
+    Parameters
+    ----------
+    audio : ndarray, shape (m, samples)
+        Recorded channels (float).
+    fs : float
+        Sample rate in Hz.
+    signal : ndarray, shape (L,)
+        The emitted signal (sweep, MLS, noise burst), as sent to the speakers.
+    starts_s : array_like, shape (n,)
+        Emission start of each sound, seconds in the recording's clock.
+    max_tof : float
+        Largest time of flight searched, seconds (default 0.05 s = 17 m).
+    loopback : int, optional
+        Index of a loopback channel; times of flight are then relative to each emission's
+        arrival on it, and that channel is left out of the rows.
+    first_ratio : float
+        The direct path is the first envelope peak at least this fraction of the strongest.
+    min_snr_db : float
+        Entries whose strongest peak is less than this above the median envelope are NaN.
+    reg : float
+        Regularization of the deconvolution relative to the template's peak power.
+    interp : {"bandlimited", "parabolic", "none"}
+    full_output : bool
+        Return a :class:`Known` with peak heights and SNR instead of the bare matrix.
+
+    Returns
+    -------
+    ndarray, shape (m, n) (or (m - 1, n) with a loopback)
+        Times of flight in seconds; NaN where no arrival stands out of the noise.
+
+    Raises
+    ------
+    DetectorError
+        Invalid audio, signal, start times (non-finite, outside the recording), loopback
+        index or settings.
+    """
+    fs = check_fs(fs)
+    a = check_audio(audio, min_channels=1)
+    m, N = a.shape
+    sil = silent_channels(a)
+    if sil.size:
+        raise DetectorError(f"channel(s) {sil.tolist()} are silent (all samples zero)")
+    warn_clipping(a)
+    s = np.asarray(signal)
+    if not np.issubdtype(s.dtype, np.floating) or s.ndim != 1 or s.size < 8:
+        raise DetectorError(
+            f"signal must be a 1-D float array of at least 8 samples, got dtype {s.dtype} "
+            f"shape {s.shape}"
+        )
+    if not np.all(np.isfinite(s)) or not np.any(s != 0):
+        raise DetectorError("signal must be finite and not all zeros")
+    st = np.atleast_1d(np.asarray(starts_s, dtype=float))
+    if st.ndim != 1 or st.size == 0 or not np.all(np.isfinite(st)):
+        raise DetectorError("starts_s must be a non-empty 1-D array of finite times (seconds)")
+    if np.any(st < 0) or np.any(st * fs >= N):
+        raise DetectorError(
+            f"starts_s must lie within the recording (0 .. {N / fs:.6g} s), got "
+            f"{st.min():.6g} .. {st.max():.6g} s"
+        )
+    if not (np.isfinite(max_tof) and max_tof > 0):
+        raise DetectorError(f"max_tof must be a positive number of seconds, got {max_tof}")
+    if not 0 < first_ratio <= 1:
+        raise DetectorError(f"first_ratio must be in (0, 1], got {first_ratio}")
+    if interp not in INTERP:
+        raise DetectorError(f"interp must be one of {INTERP}, got {interp!r}")
+    rows = np.arange(m)
+    if loopback is not None:
+        if not isinstance(loopback, (int, np.integer)) or not 0 <= loopback < m:
+            raise DetectorError(f"loopback must be a channel index in 0..{m - 1}, got {loopback}")
+        if m < 2:
+            raise DetectorError("a loopback channel needs at least one other channel")
+        rows = rows[rows != loopback]
+    s = s.astype(np.float64)
+    guard = 8
+    span = int(np.ceil(max_tof * fs)) + guard
+    n = sfft.next_fast_len(s.size + span + 2 * guard + s.size, real=True)
+    S = sfft.rfft(s, n)
+    tof = np.full((m, st.size), np.nan)
+    pk = np.zeros((m, st.size))
+    snr = np.zeros((m, st.size))
+    for j, t0 in enumerate(st):
+        p0 = int(np.floor(t0 * fs)) - guard
+        lo, hi = max(p0, 0), min(p0 + s.size + span + guard, N)
+        for i in range(m):
+            seg = np.zeros(s.size + span + guard)
+            seg[lo - p0 : hi - p0] = a[i, lo:hi]
+            lag, ratio, sn = _arrival(
+                seg, S, n, 0, span + guard, reg, first_ratio, min_snr_db, interp
+            )
+            tof[i, j] = (p0 + lag) / fs - t0
+            pk[i, j], snr[i, j] = ratio, sn
+    if loopback is not None:
+        tof = tof[rows] - tof[loopback]
+        pk, snr = pk[rows], snr[rows]
+    if full_output:
+        return Known(tof, pk, snr, rows)
+    return tof

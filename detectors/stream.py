@@ -1,0 +1,496 @@
+"""Sound events in multichannel audio: onsets -> association -> windowed GCC-PHAT.
+
+:class:`StreamingDetector` is the one implementation; :func:`detect_events` feeds it a
+whole array at once and :func:`detect_events_stream` feeds it blocks, so both give the
+same numbers. Memory is bounded by the block size plus a few windows (about
+``2 * max_delay + window`` seconds of samples), not by the recording length.
+
+Per event the arrival times are refined by GCC-PHAT between all pairs of channels, each on
+a short window that starts just before that channel's own onset (so that every window
+holds the direct sound and as little reverberation as possible). The pairwise delays are
+checked over microphone triplets (``tau_ab + tau_bc = tau_ac`` within ``tol`` samples),
+pairs that fail are dropped, and the per-channel times are the weighted least-squares
+solution of the remaining pairs; a channel whose pairs are all rejected is NaN.
+The common offset of an event (its unknown emission time cancels in TDOA) is set from the
+channels' onset edges.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._validate import CLIP_MIN_RUNS, CLIP_RUN, DetectorError, check_finite, check_fs, warn_clipping
+from .associate import Associator
+from .gcc import INTERP, _pairwise_windows, solve_pairwise, triplet_consistency
+from .onset import FrontEnd, OnsetParams, refine_onset
+
+__all__ = ["Events", "StreamingDetector", "detect_events", "detect_events_stream"]
+
+DEFAULT_MAX_DELAY = 0.01
+_CHUNK = 1 << 16
+
+
+@dataclass(frozen=True)
+class Events:
+    """Detected sound events; unpacks as ``times, confidence = events``.
+
+    Attributes
+    ----------
+    times : ndarray, shape (m, n)
+        Arrival time of event j at channel i, seconds from the first sample; NaN where
+        missing or rejected. Columns are in chronological order.
+    confidence : ndarray, shape (m, n)
+        In [0, 1]: mean GCC-PHAT peak of the channel's accepted pairs times the fraction of
+        its pairs accepted (0 where ``times`` is NaN).
+    onsets : ndarray, shape (m, n)
+        The onset-detector times (seconds) before GCC refinement, NaN where no onset.
+    ids : ndarray of int, shape (n,)
+        Sequence number of each event among all candidate events (rejected candidates
+        leave gaps).
+    rejected : int
+        Candidate events dropped (too few consistent channels).
+    """
+
+    times: np.ndarray
+    confidence: np.ndarray
+    onsets: np.ndarray
+    ids: np.ndarray
+    rejected: int = 0
+
+    def __iter__(self):
+        return iter((self.times, self.confidence))
+
+    def __len__(self) -> int:
+        return 2
+
+    @property
+    def n(self) -> int:
+        """Number of events."""
+        return self.times.shape[1]
+
+    @staticmethod
+    def concatenate(m: int, parts: list[Events]) -> Events:
+        """Join event lists in time order (``rejected`` is summed)."""
+        if not parts:
+            e = np.zeros((m, 0))
+            return Events(e, e.copy(), e.copy(), np.zeros(0, dtype=int), 0)
+        return Events(
+            np.concatenate([p.times for p in parts], axis=1),
+            np.concatenate([p.confidence for p in parts], axis=1),
+            np.concatenate([p.onsets for p in parts], axis=1),
+            np.concatenate([p.ids for p in parts]),
+            sum(p.rejected for p in parts),
+        )
+
+
+@dataclass
+class _Pending:
+    ch: int
+    frame: int
+    strength: float
+    lo: int
+    hi: int
+
+
+@dataclass
+class _Event:
+    onsets: dict[int, tuple[float, float]]
+    lo: int = 0
+    hi: int = 0
+    starts: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
+class StreamingDetector:
+    """Detect sound events in audio fed block by block.
+
+    Parameters
+    ----------
+    fs : float
+        Sample rate in Hz.
+    channels : int
+        Number of channels m (>= 2).
+    max_delay : float, optional
+        Largest inter-microphone delay in seconds (array aperture / speed of sound);
+        default 0.01 s (3.4 m). Events closer in time than this cannot be separated.
+    method : {"energy", "flux"}
+        Onset front end (see :mod:`detectors.onset`).
+    interp : {"bandlimited", "parabolic", "none"}
+        Sub-sample GCC-PHAT refinement.
+    window_s : float
+        GCC window per channel (seconds), starting ``pre_s`` before the channel's onset.
+    pre_s : float
+        Part of the window before the onset (covers onset-picking errors).
+    tol : float
+        Triplet-loop and least-squares residual tolerance, samples.
+    min_channels : int, optional
+        Fewest consistent channels an event needs (default ``max(2, ceil(m / 2))``).
+    min_peak : float
+        Pairs whose PHAT peak is below this are not used.
+    onset : OnsetParams, optional
+        Onset detector settings (``method`` overrides ``onset.method``).
+
+    Examples
+    --------
+    >>> det = StreamingDetector(48000, 8, max_delay=0.01)       # doctest: +SKIP
+    >>> for block in sf.blocks(path, blocksize=48000):          # doctest: +SKIP
+    ...     det.feed(block.T)                                   # (channels, samples)
+    >>> times, confidence = det.finish()                        # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        fs: float,
+        channels: int,
+        *,
+        max_delay: float | None = None,
+        method: str = "energy",
+        interp: str = "bandlimited",
+        window_s: float = 0.005,
+        pre_s: float = 0.0005,
+        tol: float = 0.5,
+        min_channels: int | None = None,
+        min_peak: float = 0.1,
+        onset: OnsetParams | None = None,
+    ):
+        self.fs = check_fs(fs)
+        if not isinstance(channels, (int, np.integer)) or channels < 2:
+            raise DetectorError(f"need at least 2 channels, got {channels!r}")
+        self.m = m = int(channels)
+        md = DEFAULT_MAX_DELAY if max_delay is None else max_delay
+        if not (isinstance(md, (int, float, np.floating)) and math.isfinite(md) and md > 0):
+            raise DetectorError(f"max_delay must be a positive number of seconds, got {md!r}")
+        if interp not in INTERP:
+            raise DetectorError(f"interp must be one of {INTERP}, got {interp!r}")
+        if not (0 < pre_s < window_s):
+            raise DetectorError(f"need 0 < pre_s < window_s, got {pre_s}, {window_s}")
+        params = onset or OnsetParams()
+        if params.method != method:
+            params = OnsetParams(**{**params.__dict__, "method": method})
+        self.front = FrontEnd(params, self.fs, m)
+        self.D = md * self.fs  # samples
+        self.interp = interp
+        self.L = max(16, round(window_s * self.fs))
+        self.pre = max(2, round(pre_s * self.fs))
+        self.tol = float(tol)
+        self.min_peak = float(min_peak)
+        mc = max(2, -(-m // 2)) if min_channels is None else int(min_channels)
+        if not 2 <= mc <= m:
+            raise DetectorError(f"min_channels must be in 2..{m}, got {mc}")
+        self.min_channels = mc
+        self.assoc = Associator(m, self.D, mc)
+        self.taper = self._taper()
+        self.buf = np.zeros((m, 0))
+        self.buf_start = 0
+        self.pending: list[_Pending] = []
+        self.ready: list[_Event] = []
+        self.nonzero = np.zeros(m, dtype=bool)
+        self.clipped: set[int] = set()
+        self.n_candidates = 0
+        self.rejected = 0
+        self.finished = False
+        self.peak_buffer = 0  # largest buffer length seen (samples), for memory checks
+
+    # -- public -------------------------------------------------------------------------
+    @property
+    def samples_seen(self) -> int:
+        return self.buf_start + self.buf.shape[1]
+
+    def feed(self, block: np.ndarray) -> Events:
+        """Process one block of shape (channels, samples); return events completed so far.
+
+        Raises
+        ------
+        DetectorError
+            Wrong dtype, shape or channel count, or non-finite samples.
+        """
+        if self.finished:
+            raise DetectorError("feed() after finish()")
+        n_old = self.buf.shape[1]
+        self._check_block(block)
+        # one pass: append (and convert to float64) into a fresh contiguous buffer
+        self.buf = np.concatenate((self.buf, block), axis=1, dtype=np.float64)
+        self._check_new(self.buf[:, n_old:])
+        self.peak_buffer = max(self.peak_buffer, self.buf.shape[1])
+        for c, k, st in self.front.process(self.buf, self.buf_start):
+            lo, hi = self.front.edge_segment(k)
+            self.pending.append(_Pending(c, k, st, max(lo, 0), hi))
+        return self._advance(final=False)
+
+    def finish(self) -> Events:
+        """Flush: process what remains and return the last events.
+
+        Raises
+        ------
+        DetectorError
+            When nothing was fed, or some channel was silent (all zeros) throughout.
+        """
+        if self.finished:
+            raise DetectorError("finish() called twice")
+        self.finished = True
+        if self.samples_seen == 0:
+            raise DetectorError("audio is empty (no samples were fed)")
+        silent = np.flatnonzero(~self.nonzero)
+        if silent.size == self.m:
+            raise DetectorError("audio is silent (all samples are zero)")
+        if silent.size:
+            raise DetectorError(f"channel(s) {silent.tolist()} are silent (all samples zero)")
+        return self._advance(final=True)
+
+    # -- internals ----------------------------------------------------------------------
+    def _check_block(self, block: object) -> None:
+        if not isinstance(block, np.ndarray):
+            raise DetectorError(
+                f"audio block must be a numpy array (channels, samples), got {type(block).__name__}"
+            )
+        if not np.issubdtype(block.dtype, np.floating):
+            raise DetectorError(
+                f"audio must be a floating-point array, got dtype {block.dtype}; "
+                "convert integer PCM to float first"
+            )
+        if block.ndim != 2 or block.shape[0] != self.m:
+            raise DetectorError(
+                f"audio block must have shape ({self.m}, samples), got {block.shape} "
+                "(soundfile yields (samples, channels): pass block.T)"
+            )
+
+    def _check_new(self, b: np.ndarray) -> None:
+        if not b.shape[1]:
+            return
+        where = f" (block starting at sample {self.samples_seen - b.shape[1]})"
+        imax, imin = np.argmax(b, axis=1), np.argmin(b, axis=1)
+        rows = np.arange(self.m)
+        hi, lo = b[rows, imax], b[rows, imin]
+        if not (np.isfinite(hi).all() and np.isfinite(lo).all()):  # NaN/inf reach max/min
+            check_finite(b, "audio", where)
+        if not self.nonzero.all():
+            self.nonzero |= (hi != 0) | (lo != 0)
+        # clipping: cheap screen (enough samples at the extreme values?), then the full
+        # run-length check only for suspicious channels not yet reported
+        sus = [
+            c
+            for c in range(self.m)
+            if c not in self.clipped
+            and np.count_nonzero(b[c] == hi[c]) + np.count_nonzero(b[c] == lo[c])
+            >= CLIP_RUN * CLIP_MIN_RUNS
+        ]
+        if sus:
+            with np.errstate(all="ignore"):
+                hit = warn_clipping(
+                    b[sus], name="audio", offset=self.samples_seen - b.shape[1], channels=sus
+                )
+            self.clipped.update(hit)
+
+    def _taper(self) -> np.ndarray:
+        L, pre = self.L, self.pre
+        w = np.ones(L)
+        w[:pre] = 0.5 - 0.5 * np.cos(np.pi * (np.arange(pre) + 0.5) / pre)
+        q = L // 4
+        w[L - q :] = 0.5 + 0.5 * np.cos(np.pi * (np.arange(q) + 0.5) / q)
+        return w
+
+    def _get(self, ch: int | np.ndarray, lo: int, hi: int) -> np.ndarray:
+        """Samples [lo, hi) of channel(s) ``ch``, zero outside what is buffered."""
+        n = hi - lo
+        chs = np.atleast_1d(ch)
+        out = np.zeros((chs.size, n))
+        a, b = max(lo, self.buf_start), min(hi, self.samples_seen)
+        if b > a:
+            out[:, a - lo : b - lo] = self.buf[chs, a - self.buf_start : b - self.buf_start]
+        return out if np.ndim(ch) else out[0]
+
+    def _advance(self, final: bool) -> Events:
+        end = self.samples_seen
+        # 1. refine triggers whose edge segment is complete
+        keep = []
+        for p in self.pending:
+            if p.hi <= end or final:
+                hi = min(p.hi, end)
+                if hi - p.lo >= 8:
+                    o = p.lo + refine_onset(self._get(p.ch, p.lo, hi), self.front.p.refine)
+                    self.assoc.add(o, p.ch, p.strength)
+            else:
+                keep.append(p)
+        self.pending = keep
+        # 2. associate onsets that can no longer change
+        if final:
+            horizon = np.inf
+        else:
+            horizon = self.front.decided * self.front.hop + self.front.earliest_edge_offset
+            if self.pending:
+                horizon = min(horizon, min(p.lo for p in self.pending))
+        for ev in self.assoc.pop_ready(horizon):
+            e = _Event(ev)
+            o = np.array([t for t, _ in ev.values()])
+            e.starts = np.floor(o).astype(np.int64) - self.pre
+            e.lo, e.hi = int(e.starts.min()), int(e.starts.max()) + self.L
+            self.ready.append(e)
+        # 3. GCC-refine events whose windows are complete
+        out, waiting = [], []
+        for e in self.ready:
+            if e.hi <= end or final:
+                out.append(self._refine(e))
+            else:
+                waiting.append(e)
+        self.ready = waiting
+        # 4. drop samples nobody needs any more
+        need = [
+            self.front.need_from,
+            self.front.decided * self.front.hop + self.front.earliest_edge_offset - self.pre - 1,
+        ]
+        need += [p.lo for p in self.pending]
+        need += [e.lo for e in self.ready]
+        if self.assoc.pool:
+            need.append(math.floor(self.assoc.earliest) - self.pre - 1)
+        cut = min(need) - self.buf_start
+        if cut > 0:
+            self.buf = self.buf[:, cut:]
+            self.buf_start += cut
+        parts = [p for p in out if p is not None]
+        ev = Events.concatenate(self.m, parts)
+        return ev
+
+    def _refine(self, e: _Event) -> Events | None:
+        m, L, fs = self.m, self.L, self.fs
+        chs = np.array(sorted(e.onsets))
+        onsets = np.array([e.onsets[c][0] for c in chs])
+        starts = np.floor(onsets).astype(np.int64) - self.pre
+        win = np.stack(
+            [self._get(int(c), int(s), int(s) + L) for c, s in zip(chs, starts, strict=True)]
+        )
+        win *= self.taper
+        k = chs.size
+        ds = starts[None, :] - starts[:, None]  # start offset of b relative to a
+        Dm = math.ceil(self.D) + 2
+        lo = np.maximum(-(L // 2), -Dm - ds)
+        hi = np.minimum(L // 2, Dm - ds)
+        ia, ib, lag, val = _pairwise_windows(win, lo, hi, self.interp)
+        tau = np.zeros((k, k))
+        peak = np.zeros((k, k))
+        tau[ia, ib] = ds[ia, ib] + lag
+        tau[ib, ia] = -tau[ia, ib]
+        peak[ia, ib] = peak[ib, ia] = val
+        valid = (peak >= self.min_peak) & (lo <= hi)
+        valid &= valid.T
+        np.fill_diagonal(valid, False)
+        self.n_candidates += 1
+        cid = self.n_candidates - 1
+        keep = triplet_consistency(tau, valid, self.tol)
+        t, keep = solve_pairwise(tau, np.where(keep, peak, 0.0), keep, self.tol)
+        ok = np.isfinite(t)
+        if ok.sum() < self.min_channels:
+            self.rejected += 1
+            return None
+        offset = float(np.median(onsets[ok] - t[ok]))
+        times = np.full((m, 1), np.nan)
+        conf = np.zeros((m, 1))
+        ons = np.full((m, 1), np.nan)
+        times[chs[ok], 0] = (t[ok] + offset) / fs
+        npairs = keep.sum(axis=1)
+        mean_peak = np.where(npairs > 0, (peak * keep).sum(axis=1) / np.maximum(npairs, 1), 0.0)
+        conf[chs, 0] = np.clip(mean_peak * npairs / max(k - 1, 1), 0.0, 1.0) * ok
+        ons[chs, 0] = onsets / fs
+        return Events(times, conf, ons, np.array([cid]), 0)
+
+
+def _finish(det: StreamingDetector, parts: list[Events]) -> Events:
+    parts.append(det.finish())
+    ev = Events.concatenate(det.m, parts)
+    return Events(ev.times, ev.confidence, ev.onsets, ev.ids, det.rejected)
+
+
+def detect_events(
+    audio: np.ndarray, fs: float, *, max_delay: float | None = None, **kwargs
+) -> Events:
+    """Arrival times of sound events (claps) in multichannel audio.
+
+    Parameters
+    ----------
+    audio : ndarray, shape (m, samples)
+        Floating-point audio, m >= 2 channels.
+    fs : float
+        Sample rate in Hz.
+    max_delay : float, optional
+        Largest inter-microphone delay in seconds (aperture / speed of sound); default
+        0.01 s.
+    **kwargs
+        Settings of :class:`StreamingDetector` (``method``, ``interp``, ``window_s``,
+        ``tol``, ``min_channels``, ...).
+
+    Returns
+    -------
+    Events
+        Unpacks as ``times, confidence``: (m, n) arrival times in seconds (NaN where
+        missing) and per-entry confidence; events in chronological order.
+
+    Raises
+    ------
+    DetectorError
+        Wrong type/dtype/shape, fewer than 2 channels, empty, NaN samples, silent channels.
+
+    Warns
+    -----
+    ClippingWarning
+        A channel looks clipped.
+    """
+    from ._validate import check_audio
+
+    fs = check_fs(fs)
+    a = check_audio(audio)
+    det = StreamingDetector(fs, a.shape[0], max_delay=max_delay, **kwargs)
+    # Feeding chunks gives the same result as one block (the detector is block-size
+    # invariant) and keeps the working set in cache.
+    parts = [det.feed(a[:, i : i + _CHUNK]) for i in range(0, a.shape[1], _CHUNK)]
+    return _finish(det, parts)
+
+
+def detect_events_stream(
+    blocks: Iterable[np.ndarray],
+    fs: float,
+    *,
+    channels: int | None = None,
+    max_delay: float | None = None,
+    **kwargs,
+) -> Events:
+    """:func:`detect_events` on audio given as an iterable of (channels, samples) blocks.
+
+    Memory is bounded by the block size (plus about ``2 * max_delay + window_s`` seconds),
+    not by the total length. With ``soundfile``:
+    ``detect_events_stream((b.T for b in sf.blocks(path, blocksize=65536)), fs)``.
+
+    Parameters
+    ----------
+    blocks : iterable of ndarray, each shape (m, samples)
+    fs : float
+        Sample rate in Hz.
+    channels : int, optional
+        Number of channels (default: from the first block).
+    max_delay, **kwargs
+        As for :func:`detect_events`.
+
+    Returns
+    -------
+    Events
+    """
+    fs = check_fs(fs)
+    det: StreamingDetector | None = None
+    parts: list[Events] = []
+    for b in blocks:
+        if det is None:
+            if channels is None:
+                if not isinstance(b, np.ndarray) or b.ndim != 2:
+                    raise DetectorError(
+                        f"audio blocks must be arrays of shape (channels, samples), got "
+                        f"{getattr(b, 'shape', type(b).__name__)}"
+                    )
+                channels = b.shape[0]
+            det = StreamingDetector(fs, channels, max_delay=max_delay, **kwargs)
+        ev = det.feed(b)
+        if ev.n:
+            parts.append(ev)
+    if det is None:
+        raise DetectorError("audio is empty (no blocks)")
+    return _finish(det, parts)
