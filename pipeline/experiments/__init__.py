@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 MODULES = [
     "pipeline.experiments.toa_paper",
+    "pipeline.experiments.refine_table",
 ]
 
 
