@@ -191,3 +191,21 @@ def test_bad_input_raises_with_cause(rng):
     line = Geometry(np.column_stack([np.arange(6.0), np.zeros(6), np.zeros(6)]), g.senders)
     with pytest.raises(DegenerateError, match="collinear"):
         bundle_adjust(line.distances(), line, model="toa")
+
+
+def test_unplaced_nodes_are_left_out(rng):
+    g = _scene(rng, 10, 20, tdoa=True)
+    M = g.tdoa() + 1e-3 * rng.normal(size=(10, 20))
+    start = _perturbed(rng, g, 0.02)
+    start.senders[[3, 7]] = np.nan  # a solver could not place them
+    start.offsets[5] = np.nan  # unknown offset: re-initialized
+    ref = bundle_adjust(M, start, model="tdoa", loss="huber", fixed={"offsets": [0]})
+    geo = ref.geometry
+    assert np.isnan(geo.senders[[3, 7]]).all() and np.isnan(geo.sender_cov[[3, 7]]).all()
+    assert np.isnan(ref.residuals[:, [3, 7]]).all() and not ref.inliers[:, [3, 7]].any()
+    assert geo.offsets[0] == start.offsets[0]
+    keep = np.setdiff1d(np.arange(20), [3, 7])
+    sub = Geometry(g.receivers, g.senders[keep])
+    est = Geometry(geo.receivers, geo.senders[keep])
+    assert compare(est, sub).rmse < 0.05
+    assert ref.info["kept_senders"].tolist() == keep.tolist()

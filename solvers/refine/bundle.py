@@ -210,7 +210,11 @@ def bundle_adjust(
         (``model="tdoa"``).
     init : Geometry
         Starting geometry: receivers (m, d), senders (n, d) and, for TDOA, offsets (n,)
-        (when absent they are initialized to the median of ``M - distances`` per sender).
+        (absent or NaN offsets are initialized to the median of ``M - distances`` per
+        sender). Nodes whose initial position has a NaN (e.g. senders a solver could not
+        place) are left out together with their measurements and come back as NaN, with
+        NaN covariances and ``inliers`` False; ``Refinement.covariance`` and ``layout``
+        then refer to the kept nodes (``info["kept_receivers"]``, ``["kept_senders"]``).
     model : {"toa", "tdoa"}
     receiver_dim : int, optional
         ``p = d - 1``: the receivers are kept in a ``p``-dimensional affine subspace (table
@@ -257,10 +261,107 @@ def bundle_adjust(
     >>> ref.success, bool(np.abs(ref.residuals).max() < 5e-3)
     (True, True)
     """
+    kw = {"model": model, "receiver_dim": receiver_dim, "loss": loss, "sigma": sigma}
     with single_thread():
-        return _bundle_adjust(
-            M, init, model=model, receiver_dim=receiver_dim, loss=loss, sigma=sigma, fixed=fixed
+        if not isinstance(init, Geometry):
+            raise InputError("init must be a solvers.Geometry")
+        good_r = np.isfinite(init.receivers).all(1)
+        good_s = np.isfinite(init.senders).all(1)
+        if good_r.all() and good_s.all():
+            return _bundle_adjust(M, init, fixed=fixed, **kw)
+        return _without_unplaced(M, init, good_r, good_s, fixed, kw)
+
+
+def _without_unplaced(
+    M: np.ndarray,
+    init: Geometry,
+    good_r: np.ndarray,
+    good_s: np.ndarray,
+    fixed: Mapping[str, Iterable[int] | np.ndarray] | None,
+    kw: dict[str, Any],
+) -> Refinement:
+    """Refine the nodes with finite initial positions; the others come back as NaN."""
+    M = np.asarray(M, dtype=float)
+    if M.ndim != 2 or M.shape != (init.m, init.n):
+        raise InputError(
+            f"M must have shape (m, n) = ({init.m}, {init.n}) to match init, got {M.shape}"
         )
+    if not good_r.any() or not good_s.any():
+        raise InputError("init has no receiver or no sender with a finite position")
+    sub_fixed = None
+    if fixed:
+        if not isinstance(fixed, Mapping):
+            raise InputError("fixed must be a dict with keys 'receivers', 'senders', 'offsets'")
+        sizes = {"receivers": (init.m, good_r), "senders": (init.n, good_s)}
+        sizes["offsets"] = sizes["senders"]
+        sub_fixed = {}
+        for key, v in fixed.items():
+            if key not in sizes:
+                raise InputError(f"unknown keys in fixed: {[key]}")
+            size, good = sizes[key]
+            sub_fixed[key] = _index_set(key, v, size)[good]
+    names_r = None if init.receiver_names is None else list(np.array(init.receiver_names)[good_r])
+    names_s = None if init.sender_names is None else list(np.array(init.sender_names)[good_s])
+    sub = Geometry(
+        init.receivers[good_r],
+        init.senders[good_s],
+        offsets=None if init.offsets is None else init.offsets[good_s],
+        receiver_dim=init.receiver_dim,
+        receiver_names=names_r,
+        sender_names=names_s,
+        metadata=init.metadata,
+    )
+    r = _bundle_adjust(M[np.ix_(good_r, good_s)], sub, fixed=sub_fixed, **kw)
+    g = r.geometry
+    m, n = init.m, init.n
+
+    def spread(a: np.ndarray | None, good: np.ndarray, size: int, fill: Any = np.nan) -> Any:
+        if a is None:
+            return None
+        out = np.full((size, *a.shape[1:]), fill, dtype=a.dtype)
+        out[good] = a
+        return out
+
+    residuals = np.full((m, n), np.nan)
+    residuals[np.ix_(good_r, good_s)] = r.residuals
+    inliers = np.zeros((m, n), dtype=bool)
+    inliers[np.ix_(good_r, good_s)] = r.inliers
+    meta = dict(g.metadata)
+    meta["refine"] = dict(meta["refine"])
+    meta["refine"]["unplaced_receivers"] = np.flatnonzero(~good_r).tolist()
+    meta["refine"]["unplaced_senders"] = np.flatnonzero(~good_s).tolist()
+    geom = Geometry(
+        receivers=spread(g.receivers, good_r, m),
+        senders=spread(g.senders, good_s, n),
+        offsets=spread(g.offsets, good_s, n),
+        receiver_dim=g.receiver_dim,
+        residuals=residuals,
+        inliers=inliers,
+        receiver_cov=spread(g.receiver_cov, good_r, m),
+        sender_cov=spread(g.sender_cov, good_s, n),
+        offset_std=spread(g.offset_std, good_s, n),
+        receiver_names=init.receiver_names,
+        sender_names=init.sender_names,
+        metadata=meta,
+    )
+    info = dict(r.info)
+    info.update(kept_receivers=np.flatnonzero(good_r), kept_senders=np.flatnonzero(good_s))
+    return Refinement(
+        geometry=geom,
+        residuals=residuals,
+        inliers=inliers,
+        cost_before=r.cost_before,
+        cost_after=r.cost_after,
+        iterations=r.iterations,
+        nfev=r.nfev,
+        status=r.status,
+        message=r.message,
+        sigma=r.sigma,
+        sigma_estimated=r.sigma_estimated,
+        covariance=r.covariance,
+        layout=r.layout,
+        info=info,
+    )
 
 
 def _bundle_adjust(
@@ -313,12 +414,10 @@ def _bundle_adjust(
     z = M[I, J]
     _check_counts(obs, layout)
     if tdoa:
-        if g0.offsets is None:
-            off = np.nanmedian(M - g0.distances(), axis=0)
-        else:
-            off = g0.offsets
-            if not np.isfinite(off).all():
-                raise InputError("init has non-finite offsets")
+        off = np.nanmedian(M - g0.distances(), axis=0)
+        if g0.offsets is not None:
+            known = np.isfinite(g0.offsets)
+            off[known] = g0.offsets[known]
     else:
         off = None
     x0 = layout.pack(g0.receivers, g0.senders, off)
