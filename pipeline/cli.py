@@ -20,6 +20,8 @@ from . import __version__
 from .errors import CLIError
 
 COMMANDS = [
+    "pipeline.commands.process",
+    "pipeline.commands.detect",
     "pipeline.commands.solve",
     "pipeline.commands.reproduce",
     "pipeline.commands.synth",
@@ -73,8 +75,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         code, msg = 2, str(exc)
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:  # a bug: still one line (and the traceback with -v)
+        code, msg = 1, f"internal error: {type(exc).__name__}: {exc} (run with -v for details)"
     if args.verbose:
         log.exception("details")
+    msg = " ".join(str(msg).split())  # always one line
     print(f"soundgeom: error: {msg}", file=sys.stderr)
     return code
 

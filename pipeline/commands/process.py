@@ -1,0 +1,54 @@
+"""``soundgeom process [FOLDER] [--out OUT]``: a recording folder in, geometry out."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "process",
+        help="process a recording folder end to end (the bundled demo without FOLDER)",
+        description=(
+            "Detect arrivals, solve for microphone and source positions, refine, compare "
+            "with reference.csv if present, and write tables, figures and report.html."
+        ),
+    )
+    p.add_argument("folder", nargs="?", type=Path, help="recording folder (default: demo)")
+    p.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    p.add_argument(
+        "--receiver-dim",
+        type=int,
+        choices=(2, 3),
+        default=None,
+        help="2: microphones in a plane, 3: not (default: session hint, else estimated)",
+    )
+    p.add_argument("--speed-of-sound", type=float, default=None, metavar="M_PER_S")
+    p.add_argument(
+        "--max-delay",
+        type=float,
+        default=None,
+        metavar="S",
+        help="largest inter-microphone delay for event association (seconds)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="skip figures and report.html")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..process import DEMO, format_summary, process
+
+    folder = args.folder if args.folder is not None else DEMO
+    res = process(
+        folder,
+        args.out,
+        receiver_dim=args.receiver_dim,
+        speed_of_sound=args.speed_of_sound,
+        max_delay=args.max_delay,
+        plots=not args.no_plots,
+    )
+    print(f"soundgeom process {folder}")
+    print(format_summary(res))
+    print(f"  {'written to':<34} {args.out}/ (report.html, positions.csv, geometry.json)")
+    return 0

@@ -1,0 +1,174 @@
+"""``soundgeom process`` / ``detect`` end to end, and the command-line error contract."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+from pipeline.cli import main
+from pipeline.process import DEMO, detect, estimate_receiver_dim, process
+from solvers.synthetic import lower_dim_scene
+
+
+def run(argv, capsys):
+    rc = main(argv)
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+@pytest.fixture(scope="module")
+def demo_result(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "out"
+    return process(DEMO, out), out
+
+
+def test_demo_toa_end_to_end_is_accurate(demo_result):
+    res, _ = demo_result
+    assert res.mode == "toa" and res.receiver_dim == 2
+    s = res.summary
+    assert s["RMSE vs reference, all (cm)"] <= 1.0
+    assert s["RMSE vs reference, mics (cm)"] <= 1.0
+    assert s["inliers"] == 28
+    # in the frame of reference.csv: the microphones sit on the table (z = 0.75 m)
+    np.testing.assert_allclose(res.geometry.receivers[:, 2], 0.75, atol=0.01)
+    assert res.geometry.receiver_cov is not None
+
+
+def test_demo_outputs_are_complete(demo_result):
+    _, out = demo_result
+    for name in (
+        "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "confidence.csv",
+        "geometry.png", "residuals.png", "timeline.png", "report.html",
+    ):  # fmt: skip
+        assert (out / name).stat().st_size > 0, name
+    rows = list(csv.DictReader(open(out / "positions.csv")))
+    assert [r["name"] for r in rows[:2]] == ["mic1", "mic2"]
+    assert [r["name"] for r in rows[7:]] == ["spk1", "spk2", "spk3", "spk4"]
+    assert {"sx", "sy", "sz"} <= set(rows[0])
+    html = (out / "report.html").read_text()
+    for img in ("geometry.png", "residuals.png", "timeline.png"):
+        assert f"src='{img}'" in html
+    assert "RMSE vs reference" in html
+    # nothing was written into the input folder
+    assert not any(p.name.endswith(".png") for p in DEMO.rglob("*"))
+
+
+def test_cli_process_defaults_to_the_demo(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = run(["process", "--no-plots"], capsys)
+    assert rc == 0, err
+    assert "RMSE vs reference, all (cm)" in out
+    assert (tmp_path / "soundgeom-out" / "positions.csv").exists()
+
+
+def test_detect_then_solve_by_hand(tmp_path, capsys):
+    rc, out, err = run(["detect", str(DEMO), "--out", str(tmp_path / "det")], capsys)
+    assert rc == 0, err and "7 microphones x 4 speakers" in out
+    rc, out, err = run(
+        ["solve", "toa", str(tmp_path / "det" / "toa.csv"), "--receiver-dim", "2",
+         "--out", str(tmp_path / "sol")], capsys,
+    )  # fmt: skip
+    assert rc == 0, err
+    assert (tmp_path / "sol" / "positions.csv").exists()
+
+
+def test_estimate_receiver_dim():
+    g = lower_dim_scene(8, 5, 2, seed=0)
+    assert estimate_receiver_dim(g.distances()) == 2
+    rng = np.random.default_rng(0)
+    D = np.linalg.norm(rng.normal(size=(8, 1, 3)) - rng.normal(size=(1, 5, 3)), axis=2)
+    assert estimate_receiver_dim(D) is None
+
+
+# ------------------------------------------------------------------ bad input
+def copy_demo(tmp_path):
+    dst = tmp_path / "rec"
+    shutil.copytree(DEMO, dst)
+    return dst
+
+
+def expect_error(capsys, argv, code, message, out):
+    rc, _, err = run(argv, capsys)
+    assert rc == code, err
+    assert message in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_missing_folder(tmp_path, capsys):
+    out = tmp_path / "out"
+    expect_error(capsys, ["process", str(tmp_path / "nope"), "--out", str(out)], 2,
+                 "not found", out)  # fmt: skip
+
+
+def test_no_audio(tmp_path, capsys):
+    (tmp_path / "rec").mkdir()
+    out = tmp_path / "out"
+    expect_error(capsys, ["process", str(tmp_path / "rec"), "--out", str(out)], 2,
+                 "no audio", out)  # fmt: skip
+
+
+def test_invalid_session_key_is_named(tmp_path, capsys):
+    rec = copy_demo(tmp_path)
+    (rec / "session.toml").write_text((rec / "session.toml").read_text() + "\nbogus = 1\n")
+    out = tmp_path / "out"
+    expect_error(capsys, ["process", str(rec), "--out", str(out)], 2, "bogus", out)
+
+
+def test_mismatched_sample_rates(tmp_path, capsys):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    x = np.random.default_rng(0).normal(0, 0.1, 8000)
+    sf.write(rec / "a.wav", x, 8000)
+    sf.write(rec / "b.wav", x, 16000)
+    out = tmp_path / "out"
+    expect_error(capsys, ["process", str(rec), "--out", str(out)], 2, "sample rate", out)
+
+
+def test_too_few_microphones(tmp_path, capsys):
+    rec = copy_demo(tmp_path)
+    s = (rec / "session.toml").read_text()
+    (rec / "session.toml").write_text("microphones = [0, 1, 2]\n" + s)
+    out = tmp_path / "out"
+    expect_error(capsys, ["process", str(rec), "--out", str(out)], 2, "too few microphones", out)
+
+
+def test_no_events_detected(tmp_path, capsys):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    noise = np.random.default_rng(1).normal(0, 0.01, (8, 16000 * 3))
+    sf.write(rec / "audio.flac", noise.T, 16000)
+    out = tmp_path / "out"
+    expect_error(capsys, ["process", str(rec), "--out", str(out)], 1, "no events detected", out)
+
+
+def test_degenerate_collinear_microphones(tmp_path, capsys):
+    # microphones on a line, speakers around: the planar TOA solver must refuse clearly
+    g = lower_dim_scene(7, 4, 2, seed=3)
+    g.receivers[:, 1] = 0.3 * g.receivers[:, 0]
+    from pipeline.tables import write_matrix
+
+    write_matrix(tmp_path / "D.csv", g.distances())
+    out = tmp_path / "out"
+    expect_error(capsys, ["solve", "toa", str(tmp_path / "D.csv"), "--receiver-dim", "2",
+                          "--out", str(out)], 1, "collinear", out)  # fmt: skip
+
+
+def test_output_inside_input_is_refused(tmp_path, capsys):
+    rec = copy_demo(tmp_path)
+    expect_error(capsys, ["process", str(rec), "--out", str(rec / "out")], 2,
+                 "must not be inside", rec / "out")  # fmt: skip
+
+
+def test_clipped_audio_warns_once(tmp_path, caplog):
+    rec = copy_demo(tmp_path)
+    audio, fs = sf.read(rec / "audio.flac")
+    sf.write(rec / "audio.flac", np.clip(audio * 8, -1, 1), fs, subtype="PCM_16")
+    with caplog.at_level("WARNING", logger="soundgeom"):
+        det = detect(rec)
+    assert len(det.settings["warnings"]) == 1 and "clipped" in det.settings["warnings"][0]
+    assert sum("clipped" in r.getMessage() for r in caplog.records) == 1
