@@ -10,12 +10,14 @@
 """
 
 from .baseline_pollefeys import solve_offsets_pollefeys
+from .calibrate import calibrate
 from .offsets import solve_offsets
 from .offsets_linear import solve_offsets_linear
 from .planar import solve_tdoa_planar
 from .upgrade import positions_from_offsets, solve_tdoa
 
 __all__ = [
+    "calibrate",
     "positions_from_offsets",
     "solve_offsets",
     "solve_offsets_linear",
