@@ -34,6 +34,9 @@ __all__ = ["calibrate"]
 DEFAULT_THRESHOLD = 0.05
 #: Levenberg–Marquardt iterations of the LO-RANSAC local optimization.
 LO_ITER = 10
+#: Receivers per RANSAC sample with planar receivers (the 7r/4s solver is very noise
+#: sensitive; more receivers give a least-squares hypothesis).
+SAMPLE_ROWS_PLANAR = 9
 #: Noise estimates are floored at this fraction of the largest |Z| (exact data).
 SIGMA_FLOOR = 1e-10
 #: Final inliers: |residual| <= INLIER_K * sigma.
@@ -300,11 +303,12 @@ def calibrate(
         rows = np.nonzero(obs[:, cols].all(axis=1))[0]
         if len(rows) < mr:
             return None
-        return np.sort(g.choice(rows, mr, replace=False)), np.sort(cols)
+        k = min(len(rows), SAMPLE_ROWS_PLANAR) if planar else mr
+        return np.sort(g.choice(rows, k, replace=False)), np.sort(cols)
 
     def solve(smp):
         rows, cols = smp
-        sols = solve_tdoa(Z[np.ix_(rows, cols)], K, receiver_dim=p)
+        sols = solve_tdoa(Z[np.ix_(rows, cols)], K, receiver_dim=p, clamp_heights=True)
         return [extend((rows, cols, s), samples=0, rounds=1, iters=3) for s in sols[:1]]
 
     def extend(model, samples: int, rounds: int = 2, iters: int = 5):

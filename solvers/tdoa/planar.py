@@ -25,7 +25,9 @@ from ._common import check_complete, check_dim
 __all__ = ["solve_tdoa_planar"]
 
 
-def solve_tdoa_planar(Z: np.ndarray, receiver_dim: int = 2) -> list[Geometry]:
+def solve_tdoa_planar(
+    Z: np.ndarray, receiver_dim: int = 2, *, clamp_heights: bool = False
+) -> list[Geometry]:
     """TDOA self-calibration with receivers in a p-D affine subspace, senders in p + 1.
 
     Parameters
@@ -37,6 +39,8 @@ def solve_tdoa_planar(Z: np.ndarray, receiver_dim: int = 2) -> list[Geometry]:
         needed by the TOA step when ``p = 2``).
     receiver_dim : int
         ``p``: 2 for microphones in a plane, 1 for microphones on a line.
+    clamp_heights : bool
+        Set negative squared sender heights (noise) to 0 instead of rejecting the solution.
 
     Returns
     -------
@@ -68,7 +72,7 @@ def solve_tdoa_planar(Z: np.ndarray, receiver_dim: int = 2) -> list[Geometry]:
         )
     out = []
     for o in solve_offsets(Z, p):
-        for g in positions_from_offsets(Z, o, p + 1, receiver_dim=p):
+        for g in positions_from_offsets(Z, o, p + 1, receiver_dim=p, clamp_heights=clamp_heights):
             g.metadata["offset_solver"] = f"{p}-D rank constraints (planar receivers)"
             out.append(g)
     out.sort(key=lambda g: float(np.sqrt(np.mean(g.residuals**2))))

@@ -20,7 +20,12 @@ __all__ = ["positions_from_offsets", "solve_tdoa"]
 
 
 def positions_from_offsets(
-    Z: np.ndarray, offsets: np.ndarray, dim: int = 3, receiver_dim: int | None = None
+    Z: np.ndarray,
+    offsets: np.ndarray,
+    dim: int = 3,
+    receiver_dim: int | None = None,
+    *,
+    clamp_heights: bool = False,
 ) -> list[Geometry]:
     """Positions from a complete TDOA matrix and known sender offsets.
 
@@ -34,6 +39,9 @@ def positions_from_offsets(
         Dimension of the senders.
     receiver_dim : int, optional
         ``p < dim`` when the receivers lie in a p-D affine subspace (then ``dim = p + 1``).
+    clamp_heights : bool
+        With ``receiver_dim``: set slightly negative squared sender heights (noise) to 0
+        instead of rejecting the solution (see :func:`solvers.toa.solve_lower_dim`).
 
     Returns
     -------
@@ -51,7 +59,7 @@ def positions_from_offsets(
             raise InputError(
                 f"receiver_dim={receiver_dim} needs dim={receiver_dim + 1}, got dim={K}"
             )
-        sols = solve_lower_dim(D, receiver_dim)
+        sols = solve_lower_dim(D, receiver_dim, clamp_heights=clamp_heights)
     else:
         sols = solve_factorization(D, K)
     out = []
@@ -69,6 +77,7 @@ def solve_tdoa(
     *,
     receiver_dim: int | None = None,
     method: str = "auto",
+    clamp_heights: bool = False,
 ) -> list[Geometry]:
     """Full non-iterative TDOA self-calibration of a complete matrix: offsets, TOA, upgrade.
 
@@ -84,6 +93,8 @@ def solve_tdoa(
         dimension-difference TOA solver (see :mod:`solvers.tdoa.planar`).
     method : {"auto", "linear", "poly", "pollefeys"}
         Offset solver; "auto" chooses from (m, n, dim) as :func:`solve_offsets` does.
+    clamp_heights : bool
+        With ``receiver_dim``: clamp negative squared sender heights to 0 (noisy data).
 
     Returns
     -------
@@ -108,7 +119,7 @@ def solve_tdoa(
     if receiver_dim is not None and receiver_dim < K:
         from .planar import solve_tdoa_planar
 
-        return solve_tdoa_planar(Z, receiver_dim)
+        return solve_tdoa_planar(Z, receiver_dim, clamp_heights=clamp_heights)
     cands = solve_offsets(Z, K, method=method)
     out = []
     for o in cands:
