@@ -5,8 +5,11 @@
   overdetermined.
 - :func:`solve_factorization` — receivers and senders in the same dimension (linear
   10r/4s, companion-matrix 9r/5s in 3D; either role).
+- :func:`calibrate` — robust TOA calibration (RANSAC over those solvers, extension,
+  robust bundle adjustment) for any matrix with missing entries and outliers.
 """
 
+from .calibrate import calibrate
 from .factorization import solve_factorization
 from .lower_dim import (
     LowerDimBatch,
@@ -18,6 +21,7 @@ from .lower_dim import (
 
 __all__ = [
     "LowerDimBatch",
+    "calibrate",
     "diagnose_lower_dim",
     "min_receivers",
     "solve_factorization",
