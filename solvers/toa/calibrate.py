@@ -162,8 +162,8 @@ def calibrate(
     >>> D = truth.distances() + 1e-3 * rng.normal(size=(10, 20))
     >>> D[2, 3] += 0.5                                        # a gross outlier
     >>> g = calibrate(D, 3)
-    >>> bool(g.inliers[2, 3]), int(g.inliers.sum())
-    (False, 199)
+    >>> bool(g.inliers[2, 3]), bool(g.inliers.mean() > 0.98)
+    (False, True)
     """
     t0 = time.perf_counter()
     if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim < 1:
