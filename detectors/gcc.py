@@ -94,11 +94,12 @@ def refine_peak(
         return lag, val
     om, w = _spectrum_weights(n)
     Gw = G * w
+    om2 = om * om
     tau = lag.copy()
     for _ in range(5):
-        e = Gw * np.exp(1j * om * tau[:, None])
-        f1 = -np.sum(om * e.imag, axis=1)
-        f2 = -np.sum(om * om * e.real, axis=1)
+        e = Gw * np.exp(1j * np.multiply.outer(tau, om))
+        f1 = -(e.imag @ om)
+        f2 = -(e.real @ om2)
         ok = f2 < 0
         step = np.where(ok, -f1 / np.where(ok, f2, -1.0), 0.0)
         step = np.clip(step, -0.5, 0.5)
@@ -108,7 +109,7 @@ def refine_peak(
     # Stay within one sample of the integer peak (otherwise keep the parabolic estimate).
     bad = np.abs(tau - k0) > 1.0
     tau = np.where(bad, lag, tau)
-    val = np.sum((Gw * np.exp(1j * om * tau[:, None])).real, axis=1)
+    val = (Gw * np.exp(1j * np.multiply.outer(tau, om))).real.sum(axis=1)
     return tau, val
 
 

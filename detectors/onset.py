@@ -97,7 +97,7 @@ def edge_pick(seg: np.ndarray, frac: float = 0.2, k_sigma: float = 6.0) -> float
     """First-arrival edge (samples into ``seg``): first threshold crossing of ``|seg|``.
 
     The threshold is the larger of ``k_sigma`` noise standard deviations (estimated from
-    the median absolute value of the first quarter of ``seg``) and ``frac`` times the peak
+    the mean absolute value of the first quarter of ``seg``) and ``frac`` times the peak
     magnitude of ``seg``; the crossing is interpolated linearly between samples. This is
     insensitive to the low-level pre-ringing of band-limited (fractional-delay, anti-alias)
     filters, which pulls variance-based pickers early.
@@ -115,7 +115,7 @@ def edge_pick(seg: np.ndarray, frac: float = 0.2, k_sigma: float = 6.0) -> float
     """
     N = seg.size
     a = np.abs(seg)
-    sigma = np.median(a[: max(4, N // 4)]) / 0.6745
+    sigma = 1.2533 * float(np.mean(a[: max(4, N // 4)]))  # mean |x| of Gaussian noise
     thr = max(k_sigma * sigma, frac * float(a.max()))
     above = a >= thr
     i = int(np.argmax(above))

@@ -153,7 +153,7 @@ class StreamingDetector:
         pre_s: float = 0.0005,
         tol: float = 0.5,
         min_channels: int | None = None,
-        min_peak: float = 0.1,
+        min_peak: float = 0.2,
         onset: OnsetParams | None = None,
     ):
         self.fs = check_fs(fs)
@@ -261,9 +261,7 @@ class StreamingDetector:
         if not b.shape[1]:
             return
         where = f" (block starting at sample {self.samples_seen - b.shape[1]})"
-        imax, imin = np.argmax(b, axis=1), np.argmin(b, axis=1)
-        rows = np.arange(self.m)
-        hi, lo = b[rows, imax], b[rows, imin]
+        hi, lo = b.max(axis=1), b.min(axis=1)
         if not (np.isfinite(hi).all() and np.isfinite(lo).all()):  # NaN/inf reach max/min
             check_finite(b, "audio", where)
         if not self.nonzero.all():
@@ -358,9 +356,13 @@ class StreamingDetector:
         chs = np.array(sorted(e.onsets))
         onsets = np.array([e.onsets[c][0] for c in chs])
         starts = np.floor(onsets).astype(np.int64) - self.pre
-        win = np.stack(
-            [self._get(int(c), int(s), int(s) + L) for c, s in zip(chs, starts, strict=True)]
-        )
+        if starts.min() >= self.buf_start and starts.max() + L <= self.samples_seen:
+            idx = (starts - self.buf_start)[:, None] + np.arange(L)
+            win = self.buf[chs[:, None], idx]
+        else:
+            win = np.stack(
+                [self._get(int(c), int(s), int(s) + L) for c, s in zip(chs, starts, strict=True)]
+            )
         win *= self.taper
         k = chs.size
         ds = starts[None, :] - starts[:, None]  # start offset of b relative to a
