@@ -62,8 +62,12 @@ def test_rms_reaches_crlb_and_nees_is_consistent(model, m, n, sigma):
     seed = 7 + SIGMAS.index(sigma) + 10 * CONFIGS.index((model, m, n))
     rms, bound, nees_sum, dof = _run(model, m, n, sigma, TRIALS, seed)
     ratio = rms / bound
-    assert 0.9 <= ratio <= 1.1, f"RMS {rms:.3g} m vs CRLB {bound:.3g} m (ratio {ratio:.3f})"
     lo, hi = chi2.ppf([0.025, 0.975], dof)
+    print(
+        f"{model} {m}x{n} sigma={sigma:g}: trials={TRIALS} RMS={rms:.4g} m CRLB={bound:.4g} m "
+        f"ratio={ratio:.3f} NEES/dof={nees_sum / dof:.3f} in [{lo / dof:.3f}, {hi / dof:.3f}]"
+    )
+    assert 0.9 <= ratio <= 1.1, f"RMS {rms:.3g} m vs CRLB {bound:.3g} m (ratio {ratio:.3f})"
     assert lo <= nees_sum <= hi, (
         f"NEES/dof {nees_sum / dof:.3f} outside [{lo / dof:.3f}, {hi / dof:.3f}]"
     )
