@@ -130,6 +130,11 @@ class StreamingDetector:
         Fewest consistent channels an event needs (default ``max(2, ceil(m / 2))``).
     min_peak : float
         Pairs whose PHAT peak is below this are not used.
+    recover : bool
+        Look again for channels that have no onset in an event, or whose onset was
+        rejected: their direct sound must lie within ``max_delay`` of every consistent
+        channel, so the first-arrival edge is searched there and all channels are solved
+        once more (kept only if more channels end up consistent).
     onset : OnsetParams, optional
         Onset detector settings (``method`` overrides ``onset.method``).
 
@@ -154,6 +159,7 @@ class StreamingDetector:
         tol: float = 0.5,
         min_channels: int | None = None,
         min_peak: float = 0.2,
+        recover: bool = True,
         onset: OnsetParams | None = None,
     ):
         self.fs = check_fs(fs)
@@ -177,6 +183,7 @@ class StreamingDetector:
         self.pre = max(2, round(pre_s * self.fs))
         self.tol = float(tol)
         self.min_peak = float(min_peak)
+        self.recover = bool(recover)
         mc = max(2, -(-m // 2)) if min_channels is None else int(min_channels)
         if not 2 <= mc <= m:
             raise DetectorError(f"min_channels must be in 2..{m}, got {mc}")
@@ -324,7 +331,10 @@ class StreamingDetector:
             e = _Event(ev)
             o = np.array([t for t, _ in ev.values()])
             e.starts = np.floor(o).astype(np.int64) - self.pre
-            e.lo, e.hi = int(e.starts.min()), int(e.starts.max()) + self.L
+            # recovery may look up to D around the event: keep that much on both sides
+            pad = math.ceil(self.D) + self.pre + 1 if self.recover else 0
+            e.lo = int(e.starts.min()) - pad
+            e.hi = int(e.starts.max()) + self.L + pad
             self.ready.append(e)
         # 3. GCC-refine events whose windows are complete
         out, waiting = [], []
@@ -351,10 +361,13 @@ class StreamingDetector:
         ev = Events.concatenate(self.m, parts)
         return ev
 
-    def _refine(self, e: _Event) -> Events | None:
-        m, L, fs = self.m, self.L, self.fs
-        chs = np.array(sorted(e.onsets))
-        onsets = np.array([e.onsets[c][0] for c in chs])
+    def _solve(self, chs: np.ndarray, onsets: np.ndarray):
+        """GCC-PHAT over all pairs of onset-aligned windows, triplet check, least squares.
+
+        Returns (t, keep, peak): per-channel times in samples (mean 0, NaN if rejected),
+        kept pairs and PHAT peaks.
+        """
+        L = self.L
         starts = np.floor(onsets).astype(np.int64) - self.pre
         if starts.min() >= self.buf_start and starts.max() + L <= self.samples_seen:
             idx = (starts - self.buf_start)[:, None] + np.arange(L)
@@ -378,24 +391,62 @@ class StreamingDetector:
         valid = (peak >= self.min_peak) & (lo <= hi)
         valid &= valid.T
         np.fill_diagonal(valid, False)
-        self.n_candidates += 1
-        cid = self.n_candidates - 1
         keep = triplet_consistency(tau, valid, self.tol)
         t, keep = solve_pairwise(tau, np.where(keep, peak, 0.0), keep, self.tol)
+        return t, keep, peak
+
+    def _recover(self, c: int, t_good: np.ndarray) -> float | None:
+        """Onset of channel ``c`` searched where the consistent channels allow it.
+
+        Every arrival lies within ``D`` of every other, so channel ``c``'s direct sound is
+        in ``[max(t_good) - D, min(t_good) + D]``; its first-arrival edge there is
+        returned (global samples), or None if the segment is too short.
+        """
+        lo = math.floor(np.max(t_good) - self.D) - self.pre
+        hi = math.ceil(np.min(t_good) + self.D) + self.pre
+        if hi - lo < 16:
+            return None
+        return lo + refine_onset(self._get(c, lo, hi), "edge")
+
+    def _refine(self, e: _Event) -> Events | None:
+        m, fs = self.m, self.fs
+        self.n_candidates += 1
+        cid = self.n_candidates - 1
+        chs = np.array(sorted(e.onsets))
+        onsets = np.array([e.onsets[c][0] for c in chs])
+        raw = np.full(m, np.nan)
+        raw[chs] = onsets
+        t, keep, peak = self._solve(chs, onsets)
         ok = np.isfinite(t)
         if ok.sum() < self.min_channels:
             self.rejected += 1
             return None
+        if self.recover and ok.sum() < m:
+            # channels with no onset or a rejected one: look again where the consistent
+            # channels say the direct sound must be, then solve once more with all
+            offset = float(np.median(onsets[ok] - t[ok]))
+            t_good = t[ok] + offset
+            new = raw.copy()
+            new[chs[~ok]] = np.nan
+            for c in range(m):
+                if np.isnan(new[c]):
+                    o = self._recover(c, t_good)
+                    if o is not None:
+                        new[c] = o
+            chs2 = np.flatnonzero(np.isfinite(new))
+            t2, keep2, peak2 = self._solve(chs2, new[chs2])
+            if np.isfinite(t2).sum() > ok.sum():
+                chs, onsets, t, keep, peak = chs2, new[chs2], t2, keep2, peak2
+                ok = np.isfinite(t)
         offset = float(np.median(onsets[ok] - t[ok]))
         times = np.full((m, 1), np.nan)
         conf = np.zeros((m, 1))
-        ons = np.full((m, 1), np.nan)
         times[chs[ok], 0] = (t[ok] + offset) / fs
+        k = chs.size
         npairs = keep.sum(axis=1)
         mean_peak = np.where(npairs > 0, (peak * keep).sum(axis=1) / np.maximum(npairs, 1), 0.0)
         conf[chs, 0] = np.clip(mean_peak * npairs / max(k - 1, 1), 0.0, 1.0) * ok
-        ons[chs, 0] = onsets / fs
-        return Events(times, conf, ons, np.array([cid]), 0)
+        return Events(times, conf, raw[:, None] / fs, np.array([cid]), 0)
 
 
 def _finish(det: StreamingDetector, parts: list[Events]) -> Events:

@@ -326,6 +326,23 @@ def test_detect_events_missed_channel_is_nan(rng):
     assert np.sqrt(np.nanmean(tdoa_errors(times, truth)[keep] ** 2)) < 0.05
 
 
+def test_detect_events_recovers_a_channel_whose_onset_was_captured(rng):
+    """A weak earlier copy (40 ms before, -20 dB) captures channel 3's onset detector
+    (the true onset falls in its refractory time, the copy alone is a spurious seed and is
+    dropped by the association). Without recovery the entry is NaN;
+    recovery searches where the other channels put the direct sound and finds it."""
+    x, truth, md = clap_scene(rng, m=6, n_claps=3, snr_db=40, spacing_s=0.5)
+    j, ch = 1, 3
+    pre = 0.1 * clap(np.random.default_rng(9))
+    x[ch] += delayed(pre, (truth[ch, j] - 0.04) * FS, x.shape[1])
+    times, _ = D.detect_events(x, FS, max_delay=md, recover=False)
+    assert np.isnan(times[ch, j]) and np.isfinite(np.delete(times, ch, 0)).all()
+    ev = D.detect_events(x, FS, max_delay=md)
+    assert np.all(np.isfinite(ev.times))
+    assert np.isnan(ev.onsets[ch, j])  # the onset detector had nothing for it in the event
+    assert np.sqrt(np.mean(tdoa_errors(ev.times, truth) ** 2)) <= 0.05
+
+
 def test_detect_events_noise_only_gives_no_events(rng):
     times, conf = D.detect_events(0.01 * rng.standard_normal((4, FS)), FS)
     assert times.shape == (4, 0) == conf.shape

@@ -116,7 +116,8 @@ def test_reverberant_room_zero_phase_precursors_are_rejected(hpf):
     x, truth, md = room_claps(0.6, seed=2, **SIZE)
     ev = D.detect_events(x, FS, max_delay=md)
     t = match(ev.times, truth)
-    err = (t - truth) * FS
-    e = err - np.nanmedian(err, axis=0)
+    e = (t - truth) * FS
+    found = np.isfinite(e).any(axis=0)  # a clap whose channels were mostly captured is lost
+    e[:, found] -= np.nanmedian(e[:, found], axis=0)
     assert np.nanmax(np.abs(e)) <= 1.0
-    assert np.mean(np.abs(e) <= 0.25) >= 0.8
+    assert np.mean(np.abs(e) <= 0.25) >= 0.9
