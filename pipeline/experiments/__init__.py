@@ -12,6 +12,7 @@ from dataclasses import dataclass
 MODULES = [
     "pipeline.experiments.toa_paper",
     "pipeline.experiments.refine_table",
+    "pipeline.experiments.audio",
 ]
 
 
