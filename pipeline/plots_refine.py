@@ -72,6 +72,10 @@ def plot_residuals(geometry: Geometry, path: str | Path, *, title: str = "") -> 
     if oi.size:
         ax2.scatter(oj, oi, marker="x", color="k", s=18, label="outlier")
         ax2.legend(fontsize=8, loc="upper right")
+    from matplotlib.ticker import MaxNLocator
+
+    ax2.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax2.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax2.set_xlabel("sender")
     ax2.set_ylabel("receiver")
     ax2.set_title("residual per entry (grey: missing)")
