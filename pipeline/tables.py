@@ -22,7 +22,13 @@ from solvers import Geometry
 from .atomic import write_text
 from .errors import CLIError
 
-__all__ = ["positions_table", "read_matrix", "write_matrix", "write_positions"]
+__all__ = [
+    "markdown_table",
+    "positions_table",
+    "read_matrix",
+    "write_matrix",
+    "write_positions",
+]
 
 
 def _num(cell: str) -> float | None:
@@ -148,3 +154,10 @@ def write_positions(
     for r in rows:
         w.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in r.items()})
     write_text(Path(path), buf.getvalue())
+
+
+def markdown_table(headers: list[str] | tuple[str, ...], rows: list[list[object]]) -> str:
+    """A Markdown table (the format of the experiments' printed results)."""
+    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)

@@ -24,13 +24,8 @@ from solvers.align import compare, procrustes
 from ..atomic import staged_dir, write_text
 from ..process import Result, process
 from ..progress import progress
+from ..tables import markdown_table
 from . import experiment
-
-
-def _table(headers: list[str], rows: list[list[object]]) -> str:
-    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out)
 
 
 def _truth_errors(res: Result, folder: Path) -> dict[str, float]:
@@ -72,7 +67,7 @@ def run_table_audio(out_dir: Path, *, quick: bool = False, seed: int = 0) -> dic
             ["speakers", f"{1000 * err['sources']:.2f}"],
             ["all 11 nodes", f"{1000 * err['all']:.2f}"],
         ]
-        table = _table(["nodes", "RMSE vs truth (mm)"], rows)
+        table = markdown_table(["nodes", "RMSE vs truth (mm)"], rows)
         title = f"Table set-up from audio (RT60 0.4 s, SNR 30 dB, {fs} Hz), end to end"
         dest = Path(out_dir) / "table-audio"
         with staged_dir(dest) as st:
@@ -147,7 +142,7 @@ def run_claps(out_dir: Path, *, quick: bool = False, seed: int = 0) -> ClapsResu
     with tempfile.TemporaryDirectory() as tmp:
         res = claps(Path(tmp), takes=takes, seed=seed, fs=fs)
     rows = [[k, res.n_events[k], f"{100 * e:.2f}"] for k, e in enumerate(res.mic_rmse)]
-    table = _table(["take", "events", "mic RMSE vs truth (cm)"], rows)
+    table = markdown_table(["take", "events", "mic RMSE vs truth (cm)"], rows)
     table += (
         f"\n\nconsistency: mean distance of a microphone to its mean position across the "
         f"{takes} recordings = {100 * res.consistency:.2f} cm (paper, real data: 2.60 cm)"

@@ -22,6 +22,7 @@ from solvers.toa import min_receivers, solve_lower_dim, solve_lower_dim_batch
 
 from ..atomic import staged_dir, write_text
 from ..progress import progress
+from ..tables import markdown_table
 from . import experiment
 
 FIXTURES = Path(__file__).resolve().parents[2] / "fixtures"
@@ -40,12 +41,6 @@ def _rel_errors(est_r: np.ndarray, est_s: np.ndarray, truth: Geometry, p: int):
     er = relative_errors(c.estimate.receivers, truth.receivers)
     es = relative_errors(c.estimate.senders, truth.senders)
     return er, es
-
-
-def _markdown_table(headers: list[str] | tuple[str, ...], rows: list[list[object]]) -> str:
-    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out)
 
 
 # --------------------------------------------------------------------- Figure 1
@@ -344,7 +339,7 @@ def _finish(out_dir: Path, name: str, title: str, table: str, data: dict, plots)
 @experiment("toa-fig1", "TOA paper Fig. 1: minimal-solver error histograms, p = 2, 3, 4")
 def run_fig1(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig1Result:
     res = fig1(runs=100 if quick else 1000, seed=seed)
-    table = _markdown_table(list(Fig1Result.HEADERS), res.rows())
+    table = markdown_table(list(Fig1Result.HEADERS), res.rows())
     data = {"runs": res.runs, "rows": res.rows(), "headers": list(Fig1Result.HEADERS)}
     _finish(out_dir, "toa-fig1", "TOA paper, Fig. 1", table, data,
             [("fig1.png", lambda p: plot_fig1(res, p))])  # fmt: skip
@@ -354,7 +349,7 @@ def run_fig1(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig1Result
 @experiment("toa-fig2", "TOA paper Fig. 2: relative error vs noise, complex-solution share")
 def run_fig2(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig2Result:
     res = fig2(runs=100 if quick else 1000, seed=seed)
-    table = _markdown_table(list(Fig2Result.HEADERS), res.rows())
+    table = markdown_table(list(Fig2Result.HEADERS), res.rows())
     data = {"runs": res.runs, "rows": res.rows(), "headers": list(Fig2Result.HEADERS)}
     _finish(out_dir, "toa-fig2", "TOA paper, Fig. 2", table, data,
             [("fig2.png", lambda p: plot_fig2(res, p))])  # fmt: skip
@@ -384,7 +379,7 @@ def run_table(out_dir: Path, *, quick: bool = False, seed: int = 0) -> list[Tabl
         out_dir,
         "table-experiment",
         "Table experiments, linear solver (p = 2), similarity alignment of the reference",
-        _markdown_table(headers, rows),
+        markdown_table(headers, rows),
         data,
         [("table-experiment.png", lambda p: plot_table(results, p))],
     )
