@@ -18,6 +18,7 @@ recording (:func:`associate`).
 from __future__ import annotations
 
 import bisect
+import statistics
 
 import numpy as np
 
@@ -79,7 +80,7 @@ class Associator:
                 self.pool.pop(0)
                 self.dropped += 1
                 continue
-            t_med = float(np.median(list(first.values())))
+            t_med = statistics.median(first.values())
             hi = bisect.bisect_right(self.pool, (t_med + D, self.m, np.inf))
             best: dict[int, int] = {}
             for j in range(hi):

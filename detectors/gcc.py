@@ -96,20 +96,23 @@ def refine_peak(
     Gw = G * w
     om2 = om * om
     tau = lag.copy()
-    for _ in range(5):
+    val = lag * np.nan
+    for _ in range(6):
         e = Gw * np.exp(1j * np.multiply.outer(tau, om))
+        val = e.real.sum(axis=1)  # r(tau) before this step; the step is tiny at the end
         f1 = -(e.imag @ om)
         f2 = -(e.real @ om2)
         ok = f2 < 0
         step = np.where(ok, -f1 / np.where(ok, f2, -1.0), 0.0)
         step = np.clip(step, -0.5, 0.5)
         tau = tau + step
-        if np.max(np.abs(step)) < 1e-6:
+        if np.max(np.abs(step)) < 1e-4:  # Newton is quadratic: the error is now ~1e-8
             break
     # Stay within one sample of the integer peak (otherwise keep the parabolic estimate).
     bad = np.abs(tau - k0) > 1.0
-    tau = np.where(bad, lag, tau)
-    val = (Gw * np.exp(1j * np.multiply.outer(tau, om))).real.sum(axis=1)
+    if bad.any():
+        tau = np.where(bad, lag, tau)
+        val = (Gw * np.exp(1j * np.multiply.outer(tau, om))).real.sum(axis=1)
     return tau, val
 
 

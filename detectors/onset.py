@@ -115,7 +115,8 @@ def edge_pick(seg: np.ndarray, frac: float = 0.2, k_sigma: float = 6.0) -> float
     """
     N = seg.size
     a = np.abs(seg)
-    sigma = 1.2533 * float(np.mean(a[: max(4, N // 4)]))  # mean |x| of Gaussian noise
+    q = a[: max(4, N // 4)]
+    sigma = 1.2533 * float(np.add.reduce(q)) / q.size  # from mean |x| of Gaussian noise
     thr = max(k_sigma * sigma, frac * float(a.max()))
     above = a >= thr
     i = int(np.argmax(above))

@@ -18,6 +18,7 @@ channels' onset edges.
 from __future__ import annotations
 
 import math
+import statistics
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -275,12 +276,12 @@ class StreamingDetector:
             self.nonzero |= (hi != 0) | (lo != 0)
         # clipping: cheap screen (enough samples at the extreme values?), then the full
         # run-length check only for suspicious channels not yet reported
+        n_at = np.count_nonzero(b == hi[:, None], axis=1)
+        n_at += np.count_nonzero(b == lo[:, None], axis=1)
         sus = [
             c
-            for c in range(self.m)
+            for c in np.flatnonzero(n_at >= CLIP_RUN * CLIP_MIN_RUNS).tolist()
             if c not in self.clipped
-            and np.count_nonzero(b[c] == hi[c]) + np.count_nonzero(b[c] == lo[c])
-            >= CLIP_RUN * CLIP_MIN_RUNS
         ]
         if sus:
             with np.errstate(all="ignore"):
@@ -424,7 +425,7 @@ class StreamingDetector:
         if self.recover and ok.sum() < m:
             # channels with no onset or a rejected one: look again where the consistent
             # channels say the direct sound must be, then solve once more with all
-            offset = float(np.median(onsets[ok] - t[ok]))
+            offset = statistics.median((onsets[ok] - t[ok]).tolist())
             t_good = t[ok] + offset
             new = raw.copy()
             new[chs[~ok]] = np.nan
@@ -438,7 +439,7 @@ class StreamingDetector:
             if np.isfinite(t2).sum() > ok.sum():
                 chs, onsets, t, keep, peak = chs2, new[chs2], t2, keep2, peak2
                 ok = np.isfinite(t)
-        offset = float(np.median(onsets[ok] - t[ok]))
+        offset = statistics.median((onsets[ok] - t[ok]).tolist())
         times = np.full((m, 1), np.nan)
         conf = np.zeros((m, 1))
         times[chs[ok], 0] = (t[ok] + offset) / fs

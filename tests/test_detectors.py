@@ -61,16 +61,19 @@ def clap_scene(
     srcs = rng.uniform(0, 3, (n_claps, 3))
     t0 = 0.2 + spacing_s * np.arange(n_claps) + rng.uniform(0, 0.1, n_claps)
     N = int((dur_s or t0[-1] + 0.4) * FS)
-    x = np.zeros((m, N))
+    f = np.fft.rfftfreq(N)
+    X = np.zeros((m, f.size), complex)
     truth = np.zeros((m, n_claps))
     powers = []
     for j in range(n_claps):
         s = clap(rng)
         powers.append(np.mean(s**2))
-        for i in range(m):
-            d = t0[j] * FS + np.linalg.norm(mics[i] - srcs[j]) / C * FS
-            truth[i, j] = d / FS
-            x[i] += delayed(s, d, N)
+        b = np.zeros(N)
+        b[: s.size] = s
+        d = t0[j] * FS + np.linalg.norm(mics - srcs[j], axis=1) / C * FS
+        truth[:, j] = d / FS
+        X += np.fft.rfft(b) * np.exp(-2j * np.pi * f * d[:, None])  # exact fractional delays
+    x = np.fft.irfft(X, N)
     x += np.sqrt(np.mean(powers) / 10 ** (snr_db / 10)) * rng.standard_normal(x.shape)
     max_delay = np.max(np.linalg.norm(mics[:, None] - mics[None], axis=2)) / C
     return x, truth, 1.05 * max_delay
