@@ -136,6 +136,7 @@ def memory_child(dur_s: float, block: int) -> None:
     det = D.StreamingDetector(FS, m, max_delay=0.008)
     n_blocks = int(dur_s * FS) // block
     n_events, errs = 0, []
+    t_det = 0.0
     t0 = time.perf_counter()
     sigma = np.sqrt(np.mean(s**2) / 1000)
     for k in range(n_blocks):
@@ -147,13 +148,17 @@ def memory_child(dur_s: float, block: int) -> None:
             lo, hi = max(a, 0), min(a + 3072, block)
             if hi > lo:
                 b[:, lo:hi] += pulses[:, lo - a : hi - a]
+        t1 = time.perf_counter()
         ev = det.feed(b)
+        t_det += time.perf_counter() - t1
         n_events += ev.n
         if ev.n:
             e = ev.times * FS - (np.round(ev.times[0] * FS / period) * period)[None, :]
             e = e - (64 + delays)[:, None]
             errs.append(e - np.nanmean(e, axis=0))
+    t1 = time.perf_counter()
     ev = det.finish()
+    t_det += time.perf_counter() - t1
     n_events += ev.n
     dt = time.perf_counter() - t0
     rss1 = _vm("VmHWM")
@@ -161,7 +166,7 @@ def memory_child(dur_s: float, block: int) -> None:
     expect = (n_blocks * block - 3072) // period
     print(
         f"{rss0:.1f} {rss1:.1f} {det.peak_buffer} {n_events} {expect} "
-        f"{np.sqrt(np.nanmean(e**2)):.5f} {dt:.1f}"
+        f"{np.sqrt(np.nanmean(e**2)):.5f} {dt:.1f} {t_det:.1f}"
     )
 
 
@@ -172,7 +177,7 @@ def bench_memory(dur_s: float, block: int = 65536):
         capture_output=True,
         text=True,
     ).stdout.split()
-    rss0, rss1, buf, n_ev, expect, rms, dt = out
+    rss0, rss1, buf, n_ev, expect, rms, dt, t_det = out
     whole = dur_s * FS * 8 * 8 / 2**20
     rows = [
         [
@@ -183,7 +188,7 @@ def bench_memory(dur_s: float, block: int = 65536):
             f"{int(buf) / FS * 1e3:.0f} ms ({int(buf)} samples)",
             f"{n_ev}/{expect}",
             rms,
-            f"{dur_s / float(dt):.0f}x",
+            f"{dur_s / float(t_det):.0f}x ({dur_s / float(dt):.0f}x with synthesis)",
             f"{whole:.0f} (not allocated)",
         ]
     ]
@@ -196,7 +201,7 @@ def bench_memory(dur_s: float, block: int = 65536):
             "largest buffer",
             "events",
             "TDOA RMS (samples)",
-            "real time (incl. synthesis)",
+            "detector real time",
             "baseline: whole file as float64 (MB)",
         ],
         rows,
@@ -269,7 +274,7 @@ def bench_events_interp(rng):
 
 
 # -- 4. reverberant rooms ---------------------------------------------------------------
-def room_claps(rt60, n_claps, dur_s, max_order, seed):
+def room_claps(rt60, n_claps, dur_s, max_order, seed, hpf=False):
     """8 mics, n claps in a 6 x 5 x 3 m pyroomacoustics shoebox, 30 dB noise (as the tests).
 
     The RIR high-pass (zero-phase, non-causal) is switched off; ground truth includes the
@@ -277,7 +282,7 @@ def room_claps(rt60, n_claps, dur_s, max_order, seed):
     """
     import pyroomacoustics as pra
 
-    pra.constants.set("rir_hpf_enable", False)
+    pra.constants.set("rir_hpf_enable", hpf)
     rng = np.random.default_rng(seed)
     dim = np.array([6.0, 5.0, 3.0])
     e_abs, order = pra.inverse_sabine(rt60, dim)
@@ -312,8 +317,8 @@ def bench_rooms(full: bool):
 
     size = (30, 20.0, None) if full else (8, 6.0, 12)
     rows = []
-    for rt60, seed in ((0.3, 1), (0.45, 3), (0.6, 2)):
-        x, truth, md, order = room_claps(rt60, *size, seed)
+    for rt60, seed, hpf in ((0.3, 1, False), (0.45, 3, False), (0.6, 2, False), (0.6, 0, True)):
+        x, truth, md, order = room_claps(rt60, *size, seed, hpf)
         t0 = time.perf_counter()
         ev = D.detect_events(x, FS, max_delay=md)
         dt = time.perf_counter() - t0
@@ -353,7 +358,7 @@ def bench_rooms(full: bool):
         within_a = np.mean(np.abs(ea) <= 0.25)
         rows.append(
             [
-                rt60,
+                f"{rt60}" + (" (RIR high-pass on)" if hpf else ""),
                 order,
                 f"{ev.n}/{truth.shape[1]}",
                 f"{100 * within:.1f} %",
@@ -415,7 +420,9 @@ def main() -> None:
         "Baseline: `pyroomacoustics.experimental.localization.tdoa` (interp=16) on one window "
         "per detected event (earliest onset - 0.5 ms, 5 ms + max delay), reference channel 0; "
         "and the same function on this package's per-channel onset-aligned windows (no "
-        "triplet check, no least squares).",
+        "triplet check, no least squares). Last row: pyroomacoustics' zero-phase RIR "
+        "high-pass left on, which smears energy up to ~15 ms before the direct sound "
+        "(onsets captured by these precursors must end up NaN or recovered, not wrong).",
         bench_rooms(not a.quick),
     ]
     body = "\n".join(parts)
