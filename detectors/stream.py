@@ -185,6 +185,8 @@ class StreamingDetector:
         self.tol = float(tol)
         self.min_peak = float(min_peak)
         self.recover = bool(recover)
+        # recovery looks up to D around an event: its samples are kept that much longer
+        self.pad = math.ceil(self.D) + self.pre + 1 if self.recover else 0
         mc = max(2, -(-m // 2)) if min_channels is None else int(min_channels)
         if not 2 <= mc <= m:
             raise DetectorError(f"min_channels must be in 2..{m}, got {mc}")
@@ -332,10 +334,8 @@ class StreamingDetector:
             e = _Event(ev)
             o = np.array([t for t, _ in ev.values()])
             e.starts = np.floor(o).astype(np.int64) - self.pre
-            # recovery may look up to D around the event: keep that much on both sides
-            pad = math.ceil(self.D) + self.pre + 1 if self.recover else 0
-            e.lo = int(e.starts.min()) - pad
-            e.hi = int(e.starts.max()) + self.L + pad
+            e.lo = int(e.starts.min()) - self.pad
+            e.hi = int(e.starts.max()) + self.L + self.pad
             self.ready.append(e)
         # 3. GCC-refine events whose windows are complete
         out, waiting = [], []
@@ -346,14 +346,16 @@ class StreamingDetector:
                 waiting.append(e)
         self.ready = waiting
         # 4. drop samples nobody needs any more
+        # (an event needs pre + pad samples before its earliest onset)
+        back = self.pre + 1 + self.pad
         need = [
             self.front.need_from,
-            self.front.decided * self.front.hop + self.front.earliest_edge_offset - self.pre - 1,
+            self.front.decided * self.front.hop + self.front.earliest_edge_offset - back,
         ]
-        need += [p.lo for p in self.pending]
+        need += [p.lo - back for p in self.pending]
         need += [e.lo for e in self.ready]
         if self.assoc.pool:
-            need.append(math.floor(self.assoc.earliest) - self.pre - 1)
+            need.append(math.floor(self.assoc.earliest) - back)
         cut = min(need) - self.buf_start
         if cut > 0:
             self.buf = self.buf[:, cut:]

@@ -344,6 +344,9 @@ def test_detect_events_recovers_a_channel_whose_onset_was_captured(rng):
     assert np.all(np.isfinite(ev.times))
     assert np.isnan(ev.onsets[ch, j])  # the onset detector had nothing for it in the event
     assert np.sqrt(np.mean(tdoa_errors(ev.times, truth) ** 2)) <= 0.05
+    for bs in (500, 3000, 20000):  # recovery gives the same numbers when streamed
+        blocks = (x[:, i : i + bs] for i in range(0, x.shape[1], bs))
+        _same(D.detect_events_stream(blocks, FS, max_delay=md), ev)
 
 
 def test_detect_events_noise_only_gives_no_events(rng):
