@@ -85,7 +85,7 @@ def test_degenerate_and_bad_input(rng):
     with pytest.raises(DegenerateError, match="coplanar"):
         solve_factorization(g.distances(), 3)
     with pytest.raises(InputError, match="too few"):
-        solve_factorization(scene(8, 5, 3, rng).distances(), 3)
+        solve_factorization(scene(6, 4, 3, rng).distances(), 3)
     D = scene(10, 4, 3, rng).distances()
     D[0, 0] = np.nan
     with pytest.raises(InputError, match="missing"):

@@ -21,14 +21,17 @@ def solve_offsets(Z: np.ndarray, dim: int = 3, *, method: str = "auto") -> list[
         ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete.
     dim : int
         Dimension ``K`` of the affine span of receivers and senders.
-    method : {"auto", "linear", "pollefeys"}
+    method : {"auto", "linear", "poly", "pollefeys"}
         "auto": the linear solver when ``m >= 2K + 3`` and ``n >= K + 2`` (9r/5s in 3D,
-        7r/4s in 2D).
+        7r/4s in 2D), else the polynomial rank-constraint solver (7r/6s or 6r/8s in 3D,
+        5r/6s in 2D; with more receivers than that, on the first rows, solutions ordered by
+        the rank residual of the whole matrix).
 
     Returns
     -------
     list of ndarray, each shape (n,)
-        Offsets in metres (one solution for the linear solvers).
+        Offsets in metres: one solution for the linear solvers, every real solution of the
+        polynomial system otherwise (possibly none).
 
     Raises
     ------
@@ -45,10 +48,20 @@ def solve_offsets(Z: np.ndarray, dim: int = 3, *, method: str = "auto") -> list[
     mmin, nmin = min_size(K)
     if method == "linear" or (method == "auto" and m >= mmin and n >= nmin):
         return [solve_offsets_linear(Z, K)]
-    if method == "auto":
+    if method in ("auto", "poly"):
+        from .offsets_poly import POLY_CASES, rank_residual, solve_offsets_poly
+
+        for m0, n0, k0 in POLY_CASES:
+            if k0 == K and n == n0 and m >= m0:
+                sols = solve_offsets_poly(Z[:m0], K)
+                if m > m0:  # more receivers: best fit of the full rank condition first
+                    sols.sort(key=lambda o: rank_residual(Z, o, K))
+                return sols
+        sizes = ", ".join(f"{a}r/{b}s" for a, b, k in POLY_CASES if k == K)
         raise InputError(
             f"too few receivers or senders for the TDOA offset solvers in {K}-D: need at "
-            f"least {mmin} receivers (rows) and {nmin} senders (columns), got Z of shape "
-            f"{m} x {n}"
+            f"least {mmin} receivers (rows) and {nmin} senders (columns) for the linear "
+            f"solver, or the sizes of the polynomial ones ({sizes or 'none'}); got Z of "
+            f"shape {m} x {n}"
         )
-    raise InputError(f"unknown offset method {method!r}: use auto, linear or pollefeys")
+    raise InputError(f"unknown offset method {method!r}: use auto, linear, poly or pollefeys")

@@ -18,6 +18,9 @@ from ._common import check_complete, check_dim
 
 __all__ = ["positions_from_offsets", "solve_tdoa"]
 
+#: Relative tolerance on negative distances ``z_ij - o_j`` when screening offset solutions.
+NEG_TOL = 1e-6
+
 
 def positions_from_offsets(
     Z: np.ndarray,
@@ -121,6 +124,9 @@ def solve_tdoa(
 
         return solve_tdoa_planar(Z, receiver_dim, clamp_heights=clamp_heights)
     cands = solve_offsets(Z, K, method=method)
+    if len(cands) > 1:  # distances must be non-negative: drops most spurious solutions
+        tol = NEG_TOL * max(float(np.abs(Z).max()), 1.0)
+        cands = [o for o in cands if (Z - o[None]).min() >= -tol]
     out = []
     for o in cands:
         for g in positions_from_offsets(Z, o, K):

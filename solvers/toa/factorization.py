@@ -157,8 +157,11 @@ def _adjugate(H: np.ndarray) -> np.ndarray:
     return adj
 
 
-def _solve_receiver_side(D: np.ndarray, K: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    m, n = D.shape
+def _solve_receiver_side(
+    D: np.ndarray, K: int
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:
+    """Solutions with the receiver equations of ``D`` and the relative sender misfit."""
+    m = D.shape[0]
     N = n_unknowns(K)
     X, Y, sv = _compact(D, K)
     if sv[0] <= 0 or sv[K - 1] <= RANK_TOL * sv[0]:
@@ -182,12 +185,9 @@ def _solve_receiver_side(D: np.ndarray, K: int) -> list[tuple[np.ndarray, np.nda
         theta = Vtm.T @ ((Um[:, :N].T @ rhs) / sm)
         H, beta = _unpack(theta, K)
         out = upgrade(X, Y, H, beta)
-        return [] if out is None else [out]
+        return ([] if out is None else [out]), 0.0
     if m - 1 != N - 1:
-        raise InputError(
-            f"too few receivers and senders for the linear TOA factorization in {K}-D: need "
-            f"{N + 1} on one side (or {N} with at least {K + 2} on the other), got {m} x {n}"
-        )
+        return _solve_family(X, Y, M, rhs, D[0], K)
     if sm[-1] <= COND_TOL * sm[0]:
         raise DegenerateError(
             "the receiver equations of the TOA upgrade are rank deficient: the receivers lie "
@@ -214,7 +214,86 @@ def _solve_receiver_side(D: np.ndarray, K: int) -> list[tuple[np.ndarray, np.nda
         cost = float(np.polynomial.polynomial.polyval(t, g))
         sols.append((cost, out))
     sols.sort(key=lambda c: c[0])
-    return [s for _, s in sols[:1]]
+    return [s for _, s in sols[:1]], 0.0
+
+
+def _sender_eqs(theta: np.ndarray, Y: np.ndarray, d1: np.ndarray, K: int) -> np.ndarray:
+    """Relative residuals of the sender equations for a stack of theta (S, N) -> (S, n)."""
+    H, beta = _unpack(theta, K)
+    V = beta[:, :, None] + np.hstack([np.zeros((K, 1)), Y])[None]  # (S, K, n)
+    try:
+        W = np.linalg.solve(H, V)
+    except np.linalg.LinAlgError:
+        return np.full((theta.shape[0], V.shape[2]), np.inf)
+    return np.einsum("skj,skj->sj", V, W) / np.maximum(d1**2, 1e-300) - 1.0
+
+
+def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds: int = 4):
+    """Fewer receiver equations than unknowns: Levenberg–Marquardt over the affine family.
+
+    The receiver equations leave ``theta = theta0 + T t`` with ``k = N - (m - 1)``
+    parameters; the ``n`` sender equations (more than ``k``) are solved in the
+    least-squares sense from ``starts`` random starts (up to ``rounds`` batches of them,
+    until one fits exactly), keeping positive-definite ``H``.
+    """
+    Um, sm, Vtm = np.linalg.svd(M, full_matrices=True)
+    r = len(sm)
+    if sm[-1] <= COND_TOL * sm[0]:
+        raise DegenerateError(
+            "the receiver equations of the TOA upgrade are rank deficient: the receivers lie "
+            "on a common quadric; move one receiver or add receivers"
+        )
+    theta0 = Vtm[:r].T @ ((Um.T @ rhs) / sm)
+    T = Vtm[r:].T  # (N, k)
+    k = T.shape[1]
+    rng = np.random.default_rng(0)
+    scale = max(float(np.linalg.norm(theta0)), 1e-6)
+
+    def f(tt):
+        v = _sender_eqs(theta0[None] + tt @ T.T, Y, d1, K)
+        return np.where(np.isfinite(v), v, 1e6)
+
+    def lm(t):
+        S = t.shape[0]
+        lam = np.full(S, 1e-3)
+        cur = f(t)
+        cost = (cur**2).sum(axis=1)
+        eps = 1e-7 * scale
+        for _ in range(iters):
+            J = np.stack([(f(t + eps * np.eye(k)[a]) - cur) / eps for a in range(k)], axis=2)
+            JTJ = np.einsum("sja,sjb->sab", J, J)
+            g = np.einsum("sja,sj->sa", J, cur)
+            damp = lam[:, None, None] * np.eye(k) * (1 + np.einsum("saa->sa", JTJ)[:, :, None])
+            step = -np.linalg.solve(JTJ + damp, g[..., None])[..., 0]
+            tn = t + step
+            new = f(tn)
+            cn = (new**2).sum(axis=1)
+            better = cn < cost
+            t[better], cur[better], cost[better] = tn[better], new[better], cn[better]
+            lam = np.where(better, lam / 3, lam * 4)
+            if cost.min() < 1e-26:
+                break
+        return t, cost
+
+    ts, costs = [], []
+    for rnd in range(rounds):
+        t = scale * rng.normal(size=(starts, k)) * (0.3 + rnd)
+        if rnd == 0:
+            t[0] = 0.0
+        t, cost = lm(t)
+        ts.append(t)
+        costs.append(cost)
+        if cost.min() < 1e-20:  # an exact fit: no need for more starts
+            break
+    t, cost = np.vstack(ts), np.concatenate(costs)
+    out = []
+    for b in np.argsort(cost):
+        H, beta = _unpack(theta0 + T @ t[b], K)
+        sol = upgrade(X, Y, H, beta)
+        if sol is not None:
+            out.append(sol)
+            break
+    return out, (float(cost.min()) if out else np.inf)
 
 
 def solve_factorization(D: np.ndarray, dim: int = 3) -> list[Geometry]:
@@ -230,7 +309,11 @@ def solve_factorization(D: np.ndarray, dim: int = 3) -> list[Geometry]:
     Solvable sizes: ``m >= K + K(K+1)/2 + 1`` receivers and ``n >= K + 1`` senders (linear,
     10r/4s in 3D, 6r/3s in 2D), the same with the roles exchanged, or one fewer receiver
     (9r/5s in 3D, 5r/5s in 2D; one unknown solved by a companion matrix over the sender
-    equations). More data gives the linear least-squares solution.
+    equations). More data gives the linear least-squares solution. Smaller problems with
+    enough equations overall (7r/6s, 6r/8s in 3D) use the receiver equations and solve
+    the remaining few parameters from the sender equations by Levenberg–Marquardt from
+    several starts (the TOA problem is overdetermined there; a local method, so not
+    guaranteed to find the solution).
 
     Returns
     -------
@@ -274,13 +357,22 @@ def solve_factorization(D: np.ndarray, dim: int = 3) -> list[Geometry]:
         flip = False
     elif n - 1 == N - 1 and m >= K + 2:
         flip = True
+    elif (m - 1) + n >= N + 1 and m >= K + 2 and n >= K + 2:
+        # neither side alone: receiver equations + nonlinear least squares on the rest
+        flip = n > m
     else:
         raise InputError(
             f"too few receivers and senders for the factorization TOA solver in {K}-D: need "
-            f"{N + 1} receivers (or senders), or {N} with at least {K + 2} of the other, got "
-            f"D of shape {m} x {n}"
+            f"{N + 1} receivers (or senders), or {N} with at least {K + 2} of the other, or "
+            f"at least {K + 2} of each with (m - 1) + n > {N}; got D of shape {m} x {n}"
         )
-    sols = _solve_receiver_side(D.T if flip else D, K)
+    family = m - 1 < N - 1 and n - 1 < N - 1
+    sols, cost = _solve_receiver_side(D.T if flip else D, K)
+    if family and cost > 1e-20:
+        # the local search may have missed: try the other orientation, keep the better fit
+        other, cost2 = _solve_receiver_side(D if flip else D.T, K)
+        if other and cost2 < cost:
+            sols, flip = other, not flip
     out = []
     for a, b in sols:
         r, s = (b, a) if flip else (a, b)
