@@ -5,7 +5,7 @@
 - :func:`solve_offsets_linear`, :func:`solve_offsets_pollefeys` (baseline 10r/5s),
   :func:`solve_offsets_poly`.
 - :func:`solve_tdoa` — the full non-iterative pipeline for a complete matrix.
-- :func:`solve_tdoa_planar` — receivers in a plane (or on a line).
+- :func:`solve_tdoa_planar` — receivers in a plane (microphones on a table).
 - :func:`calibrate` — robust system for any m x n with missing entries and outliers.
 """
 

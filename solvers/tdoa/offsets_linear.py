@@ -44,11 +44,7 @@ def _degenerate_msg(K: int, what: str) -> str:
     return (
         f"the linear offset system is rank deficient ({what}): the receivers or the senders "
         f"are {plane_word(K)} (they do not span {K}-D)"
-        + (
-            "; for microphones in a plane use receiver_dim=2"
-            if K == 3
-            else (f"; for receivers on a line use receiver_dim={K - 1}" if K == 2 else "")
-        )
+        + ("; for microphones in a plane use receiver_dim=2" if K == 3 else "")
     )
 
 

@@ -38,7 +38,7 @@ def solve_tdoa_planar(
         the sizes of the p-D polynomial solver (5r/6s for a plane; then ``m >= 6`` is still
         needed by the TOA step when ``p = 2``).
     receiver_dim : int
-        ``p``: 2 for microphones in a plane, 1 for microphones on a line.
+        ``p``: 2 for microphones in a plane (the only supported value).
     clamp_heights : bool
         Set negative squared sender heights (noise) to 0 instead of rejecting the solution.
 
@@ -61,9 +61,15 @@ def solve_tdoa_planar(
     (True, True)
     """
     from .offsets import solve_offsets
-    from .upgrade import positions_from_offsets
+    from .upgrade import positions_from_offsets, screen_offsets
 
     p = check_dim(receiver_dim)
+    if p != 2:
+        raise InputError(
+            f"TDOA with receivers in a {p}-D subspace is not supported: only receivers in a "
+            "plane (receiver_dim=2, senders in 3-D) are (the 1-D linear offset system is "
+            "rank deficient)"
+        )
     Z = check_complete(Z)
     if Z.shape[0] < 1 + p + p * (p + 1) // 2:
         raise InputError(
@@ -71,7 +77,7 @@ def solve_tdoa_planar(
             f"needs at least {1 + p + p * (p + 1) // 2}, got {Z.shape[0]}"
         )
     out = []
-    for o in solve_offsets(Z, p):
+    for o in screen_offsets(Z, solve_offsets(Z, p)):
         for g in positions_from_offsets(Z, o, p + 1, receiver_dim=p, clamp_heights=clamp_heights):
             g.metadata["offset_solver"] = f"{p}-D rank constraints (planar receivers)"
             out.append(g)

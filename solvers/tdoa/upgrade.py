@@ -16,10 +16,22 @@ from ..toa.factorization import solve_factorization
 from ..toa.lower_dim import solve_lower_dim
 from ._common import check_complete, check_dim
 
-__all__ = ["positions_from_offsets", "solve_tdoa"]
+__all__ = ["positions_from_offsets", "screen_offsets", "solve_tdoa"]
 
 #: Relative tolerance on negative distances ``z_ij - o_j`` when screening offset solutions.
 NEG_TOL = 1e-6
+
+
+def screen_offsets(Z: np.ndarray, cands: list[np.ndarray]) -> list[np.ndarray]:
+    """Drop offset solutions that make some distance ``z_ij - o_j`` negative.
+
+    Only applied when there are several candidates (the polynomial solvers); it removes
+    most spurious real solutions before the more expensive TOA step.
+    """
+    if len(cands) <= 1:
+        return list(cands)
+    tol = NEG_TOL * max(float(np.abs(Z).max()), 1.0)
+    return [o for o in cands if (Z - o[None]).min() >= -tol]
 
 
 def positions_from_offsets(
@@ -91,7 +103,7 @@ def solve_tdoa(
     dim : int
         Dimension of the senders (and of the receivers unless ``receiver_dim`` is given).
     receiver_dim : int, optional
-        ``dim - 1`` when the receivers lie in a plane (3D) or on a line (2D): the offsets
+        ``2`` (with ``dim=3``) when the receivers lie in a plane: the offsets
         then come from the rank-(p+1) constraints of a p-D problem and the positions from the
         dimension-difference TOA solver (see :mod:`solvers.tdoa.planar`).
     method : {"auto", "linear", "poly", "pollefeys"}
@@ -122,11 +134,13 @@ def solve_tdoa(
     if receiver_dim is not None and receiver_dim < K:
         from .planar import solve_tdoa_planar
 
+        if receiver_dim != K - 1:
+            raise InputError(
+                f"receiver_dim={receiver_dim} needs dim={receiver_dim + 1}, got dim={K}"
+            )
+
         return solve_tdoa_planar(Z, receiver_dim, clamp_heights=clamp_heights)
-    cands = solve_offsets(Z, K, method=method)
-    if len(cands) > 1:  # distances must be non-negative: drops most spurious solutions
-        tol = NEG_TOL * max(float(np.abs(Z).max()), 1.0)
-        cands = [o for o in cands if (Z - o[None]).min() >= -tol]
+    cands = screen_offsets(Z, solve_offsets(Z, K, method=method))
     out = []
     for o in cands:
         for g in positions_from_offsets(Z, o, K):
