@@ -54,6 +54,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     toa.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
     toa.set_defaults(func=run_toa, parser=toa)
+    tdoa = kinds.add_parser(
+        "tdoa",
+        help="TDOA matrix (unknown emission times: claps, chirps)",
+        description=(
+            "TDOA: Z[i, j] = ||r_i - s_j|| + o_j in metres (arrival time x speed of sound), "
+            "rows = receivers, columns = sound events; empty cell = missing. Robust "
+            "calibration (RANSAC, bundle adjustment); positions.csv gets an offset column."
+        ),
+    )
+    tdoa.add_argument("matrix", type=Path, help="CSV TDOA matrix, rows = receivers")
+    tdoa.add_argument("--dim", type=int, default=3, choices=(2, 3), help="space dimension")
+    tdoa.add_argument(
+        "--receiver-dim",
+        type=int,
+        default=None,
+        metavar="P",
+        help="2: the receivers lie in a plane (microphones on a table), senders in 3-D",
+    )
+    tdoa.add_argument("--sigma", type=float, default=None, help="noise std (m), optional")
+    tdoa.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    tdoa.set_defaults(func=run_tdoa, parser=tdoa)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
@@ -127,4 +148,41 @@ def run_toa(args: argparse.Namespace) -> int:
         write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="speaker")
         write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
     print(_summary(g, D, f"toa.lower_dim (p={p})", args.out))
+    return 0
+
+
+def run_tdoa(args: argparse.Namespace) -> int:
+    from solvers.tdoa import calibrate
+
+    Z, row_names, col_names = read_matrix(args.matrix)
+    p = args.receiver_dim
+    if p is not None and (args.dim != 3 or p != 2):
+        raise CLIError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")
+    g = calibrate(Z, args.dim, args.sigma, receiver_dim=p)
+    if g.dim < 3:
+        g = g.transformed()  # copy
+        g.receivers = np.pad(g.receivers, ((0, 0), (0, 1)))
+        g.senders = np.pad(g.senders, ((0, 0), (0, 1)))
+    if row_names and len(row_names) == g.m:
+        g.receiver_names = row_names
+    if col_names and len(col_names) == g.n:
+        g.sender_names = col_names
+    g.metadata.update({"input": str(args.matrix), "model": "tdoa", "soundgeom": __version__})
+    with staged_dir(args.out) as tmp:
+        write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="clap")
+        write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
+    res = g.residuals[g.inliers]
+    print(
+        "\n".join(
+            [
+                f"solver        tdoa.calibrate ({g.metadata['minimal_problem']} RANSAC + "
+                "Huber bundle adjustment)",
+                f"receivers     {g.m}",
+                f"senders       {g.n} ({int(np.isnan(g.offsets).sum())} undetermined)",
+                f"inliers       {int(g.inliers.sum())} of {int(np.isfinite(Z).sum())} entries",
+                f"residual RMS  {1000 * float(np.sqrt(np.mean(res**2))):.3f} mm (inliers)",
+                f"written       {args.out / 'positions.csv'}, {args.out / 'geometry.json'}",
+            ]
+        )
+    )
     return 0
