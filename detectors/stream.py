@@ -131,6 +131,9 @@ class StreamingDetector:
         Fewest consistent channels an event needs (default ``max(2, ceil(m / 2))``).
     min_peak : float
         Pairs whose PHAT peak is below this are not used.
+    rel_peak : float
+        Channels whose mean PHAT peak is below this fraction of the event's median pair
+        peak are rejected (their window most likely misses the direct sound).
     recover : bool
         Look again for channels that have no onset in an event, or whose onset was
         rejected: their direct sound must lie within ``max_delay`` of every consistent
@@ -160,6 +163,7 @@ class StreamingDetector:
         tol: float = 0.5,
         min_channels: int | None = None,
         min_peak: float = 0.2,
+        rel_peak: float = 0.5,
         recover: bool = True,
         onset: OnsetParams | None = None,
     ):
@@ -185,6 +189,7 @@ class StreamingDetector:
         self.tol = float(tol)
         self.min_peak = float(min_peak)
         self.recover = bool(recover)
+        self.rel_peak = float(rel_peak)
         # recovery looks up to D around an event: its samples are kept that much longer
         self.pad = math.ceil(self.D) + self.pre + 1 if self.recover else 0
         mc = max(2, -(-m // 2)) if min_channels is None else int(min_channels)
@@ -395,7 +400,23 @@ class StreamingDetector:
         valid &= valid.T
         np.fill_diagonal(valid, False)
         keep = triplet_consistency(tau, valid, self.tol)
-        t, keep = solve_pairwise(tau, np.where(keep, peak, 0.0), keep, self.tol)
+        # a channel held by a single pair cannot be cross-checked: needs two (m >= 3)
+        mp = 2 if k >= 3 else 1
+        t, keep = solve_pairwise(tau, np.where(keep, peak, 0.0), keep, self.tol, min_pairs=mp)
+        if self.rel_peak > 0 and keep.any():
+            # A window without the direct sound (onset captured by a precursor) gives
+            # weak but mutually consistent peaks -- triplets cannot see a per-channel
+            # error. Channels far below the event's typical peak are dropped (and left
+            # to the recovery pass).
+            n = keep.sum(axis=1)
+            chan_peak = (peak * keep).sum(axis=1) / np.maximum(n, 1)
+            weak = (n > 0) & (chan_peak < self.rel_peak * np.median(peak[keep]))
+            if weak.any():
+                keep[weak, :] = False
+                keep[:, weak] = False
+                t, keep = solve_pairwise(
+                    tau, np.where(keep, peak, 0.0), keep, self.tol, min_pairs=mp
+                )
         return t, keep, peak
 
     def _recover(self, c: int, t_good: np.ndarray) -> float | None:
