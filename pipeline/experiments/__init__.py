@@ -13,6 +13,7 @@ MODULES = [
     "pipeline.experiments.toa_paper",
     "pipeline.experiments.refine_table",
     "pipeline.experiments.audio",
+    "pipeline.experiments.tdoa_paper",
 ]
 
 

@@ -19,7 +19,7 @@ from ._common import check_complete, check_dim
 __all__ = ["positions_from_offsets", "screen_offsets", "solve_tdoa"]
 
 #: Relative tolerance on negative distances ``z_ij - o_j`` when screening offset solutions.
-NEG_TOL = 1e-6
+NEG_TOL = 1e-3
 
 
 def screen_offsets(Z: np.ndarray, cands: list[np.ndarray]) -> list[np.ndarray]:
@@ -31,7 +31,10 @@ def screen_offsets(Z: np.ndarray, cands: list[np.ndarray]) -> list[np.ndarray]:
     if len(cands) <= 1:
         return list(cands)
     tol = NEG_TOL * max(float(np.abs(Z).max()), 1.0)
-    return [o for o in cands if (Z - o[None]).min() >= -tol]
+    kept = [o for o in cands if (Z - o[None]).min() >= -tol]
+    if not kept:  # noisy data: keep them all, least negative first
+        kept = sorted(cands, key=lambda o: -float((Z - o[None]).min()))
+    return kept
 
 
 def positions_from_offsets(

@@ -1,0 +1,13 @@
+"""Reproduce ``tdoa-fig3``: ``python scripts/tdoa_fig3.py [--quick] [--out DIR] [--seed N]``.
+
+The same as ``soundgeom reproduce tdoa-fig3`` (see :mod:`pipeline.experiments.tdoa_paper`).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from pipeline.cli import main
+
+if __name__ == "__main__":
+    raise SystemExit(main(["reproduce", "tdoa-fig3", *sys.argv[1:]]))
