@@ -511,7 +511,7 @@ def _write_outputs(res: Result, rec: Recording, mics: list[int], out: Path, plot
         write_matrix(tmp / "confidence.csv", res.confidence, fmt="%.4f")
         if plots:
             from .plots import plot_geometry, plot_timeline
-            from .plots_refine import plot_residuals
+            from .plots_refine import plot_residuals, plot_uncertainty
             from .report import write_report
 
             plot_geometry(
@@ -524,6 +524,8 @@ def _write_outputs(res: Result, rec: Recording, mics: list[int], out: Path, plot
             )
             if g.residuals is not None:
                 plot_residuals(g, tmp / "residuals.png", title="residuals (measured - model)")
+            if g.receiver_cov is not None and g.sender_cov is not None:
+                plot_uncertainty(g, tmp / "uncertainty.png", title="1-sigma uncertainty")
             arr = res.arrivals
             emis = None
             if res.mode == "toa":  # draw absolute arrival times on the recording clock

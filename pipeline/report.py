@@ -55,6 +55,7 @@ def write_report(path: Path, res: Result, rec: Recording) -> None:
     for name, title in (
         ("geometry.png", "Geometry (3-D and top view; hollow markers: reference)"),
         ("residuals.png", "Residuals"),
+        ("uncertainty.png", "Uncertainty (top view, ellipses magnified)"),
         ("timeline.png", "Detections per channel"),
     ):
         if (out / name).exists():

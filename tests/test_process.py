@@ -42,7 +42,7 @@ def test_demo_outputs_are_complete(demo_result):
     _, out = demo_result
     for name in (
         "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "confidence.csv",
-        "geometry.png", "residuals.png", "timeline.png", "report.html",
+        "geometry.png", "residuals.png", "timeline.png", "uncertainty.png", "report.html",
     ):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     rows = list(csv.DictReader(open(out / "positions.csv")))
