@@ -66,13 +66,17 @@ def solve_offsets_pollefeys(Z: np.ndarray, dim: int = 3) -> np.ndarray:
     scale = float(np.sqrt(np.mean(Z**2))) or 1.0
     Zs = Z / scale
     M = np.hstack([Zs**2, -2.0 * Zs])
-    U, sv, Vt = np.linalg.svd(M, full_matrices=False)
+    square = M.shape[0] == M.shape[1]
+    if square:  # minimal: singular values for the check, LU for the solution
+        sv = np.linalg.svd(M, compute_uv=False)
+    else:
+        U, sv, Vt = np.linalg.svd(M, full_matrices=False)
     if sv[-1] <= COND_TOL * sv[0]:
         raise DegenerateError(
             f"the Pollefeys-Nister system is rank deficient (condition {sv[-1] / sv[0]:.1e}): "
             f"the receivers or the senders are {plane_word(K)}"
         )
-    u = Vt.T @ ((U.T @ np.ones(m)) / sv)
+    u = np.linalg.solve(M, np.ones(m)) if square else Vt.T @ ((U.T @ np.ones(m)) / sv)
     w = u[:n]
     if np.min(np.abs(w)) <= 1e-12 * np.abs(u).max():
         raise DegenerateError("the Pollefeys-Nister system has a vanishing coefficient")

@@ -55,10 +55,14 @@ def _solve_group(Z: np.ndarray, K: int) -> np.ndarray:
     B = -2.0 * Z[:, 1:]
     c = 2.0 * Z[:, :1]
     M = np.hstack([A, B, c])
-    U, sv, Vt = np.linalg.svd(M, full_matrices=False)
+    square = M.shape[0] == M.shape[1]
+    if square:  # minimal: singular values for the check, LU for the solution
+        sv = np.linalg.svd(M, compute_uv=False)
+    else:
+        U, sv, Vt = np.linalg.svd(M, full_matrices=False)
     if sv[-1] <= COND_TOL * sv[0]:
         raise DegenerateError(_degenerate_msg(K, f"condition {sv[-1] / sv[0]:.1e}"))
-    u = Vt.T @ ((U.T @ np.ones(m)) / sv)
+    u = np.linalg.solve(M, np.ones(m)) if square else Vt.T @ ((U.T @ np.ones(m)) / sv)
     w = u[: n - 1]
     sw = w.sum()
     tiny = 1e-12 * np.abs(u).max()

@@ -1,0 +1,110 @@
+"""Benchmark the TDOA solvers: per-call offset solvers, TOA factorization, calibrate on data1.
+
+Usage: ``python scripts/bench_tdoa.py [--quick]``. BLAS threads pinned to 1; prints a
+Markdown table and writes it to ``docs/benchmarks.md`` (section ``tdoa``). Baselines
+measured in the same run: the Pollefeys–Nistér linear scheme (10r/5s) for the offset
+solvers, and for ``calibrate`` the same pipeline with its final robust bundle adjustment
+done by the shared :func:`solvers.refine.bundle_adjust` instead of the private
+Levenberg–Marquardt/Schur one.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _bench import best_time, machine, table, write_section  # noqa: E402
+
+from solvers import Geometry  # noqa: E402
+from solvers.align import procrustes, rmse  # noqa: E402
+from solvers.tdoa import calibrate, solve_offsets_linear, solve_offsets_pollefeys  # noqa: E402
+from solvers.tdoa.offsets_poly import solve_offsets_poly, solve_offsets_poly_batch  # noqa: E402
+from solvers.toa import solve_factorization  # noqa: E402
+
+DATA1 = Path(__file__).resolve().parents[2] / "shared" / "data" / "tdoa-chirps" / "data1.mat"
+
+
+def tdoa(m: int, n: int, K: int, rng: np.random.Generator) -> np.ndarray:
+    g = Geometry(rng.normal(size=(m, K)), rng.normal(size=(n, K)), 10 * rng.normal(size=n))
+    return g.tdoa()
+
+
+def calibrate_shared_ba(Z: np.ndarray) -> Geometry:
+    """Baseline: our RANSAC and extension, then the shared bundle_adjust (Huber)."""
+    from solvers.refine import bundle_adjust
+    from solvers.refine.bundle import ROBUST_C
+
+    cal = importlib.import_module("solvers.tdoa.calibrate")
+    g = calibrate(Z, 3)  # same start as ours (its own final BA is replaced below)
+    sigma = cal.HUBER_K * g.metadata["sigma_m"] / ROBUST_C["huber"]
+    return bundle_adjust(Z, g, model="tdoa", loss="huber", sigma=sigma).geometry
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    rep = 3 if args.quick else 7
+    rows = []
+    cases = [
+        ("Pollefeys–Nistér 10r/5s (baseline)", solve_offsets_pollefeys, (10, 5, 3), 200),
+        ("linear 9r/5s", solve_offsets_linear, (9, 5, 3), 200),
+        ("linear 7r/4s (2-D)", solve_offsets_linear, (7, 4, 2), 200),
+        ("linear 20r/20s (LS)", solve_offsets_linear, (20, 20, 3), 100),
+        ("poly 7r/6s (homotopy, 5 paths)", solve_offsets_poly, (7, 6, 3), 3),
+        ("poly 6r/8s (homotopy, 14 paths)", solve_offsets_poly, (6, 8, 3), 3),
+        ("poly 5r/6s (2-D, homotopy, 5 paths)", solve_offsets_poly, (5, 6, 2), 3),
+    ]
+    for name, fn, (m, n, K), number in cases:
+        Z = tdoa(m, n, K, rng)
+        t = best_time(lambda fn=fn, Z=Z, K=K: fn(Z, K), repeat=rep, number=number)
+        rows.append([name, f"{t * 1e6:,.0f}"])
+    for (m, n, K), N in (((7, 6, 3), 200), ((6, 8, 3), 100)):
+        Zs = np.stack([tdoa(m, n, K, rng) for _ in range(N)])
+        t = best_time(lambda Zs=Zs, K=K: solve_offsets_poly_batch(Zs, K), repeat=1) / N
+        rows.append([f"poly {m}r/{n}s batched ({N} instances)", f"{t * 1e6:,.0f}"])
+    for name, (m, n) in (("TOA 10r/4s (linear)", (10, 4)), ("TOA 9r/5s (companion)", (9, 5))):
+        g = Geometry(rng.normal(size=(m, 3)), rng.normal(size=(n, 3)))
+        D = g.distances()
+        t = best_time(lambda D=D: solve_factorization(D, 3), repeat=rep, number=200)
+        rows.append([name, f"{t * 1e6:,.0f}"])
+    body = table(["solver (single call)", "time (µs)"], rows)
+    # calibrate on data1
+    import scipy.io as sio
+
+    d = sio.loadmat(DATA1)
+    Z, rgt = d["z"], d["rgt"].T
+    calibrate(Z[:, :20], 3)  # warm-up
+    crow = []
+    for name, fn in (
+        ("solvers.tdoa.calibrate (LM + Schur final BA)", lambda: calibrate(Z, 3)),
+        (
+            "same, final BA by solvers.refine.bundle_adjust (baseline)",
+            lambda: calibrate_shared_ba(Z),
+        ),
+    ):
+        t0 = time.perf_counter()
+        g = fn()
+        t = time.perf_counter() - t0
+        T = procrustes(g.receivers, rgt, reflection=True)
+        crow.append([name, f"{t:.2f}", f"{100 * rmse(T.apply(g.receivers), rgt):.2f}"])
+    body += "\n\n" + table(["calibrate, data1 (12 x 89)", "time (s)", "mic RMS (cm)"], crow)
+    body = f"## TDOA solvers\n\n{machine()}\n\n{body}\n"
+    print(body)
+    write_section("tdoa", body)
+
+
+if __name__ == "__main__":
+    main()
