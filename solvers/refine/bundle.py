@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.optimize import least_squares
 
 from ..errors import DegenerateError, InputError
@@ -48,11 +49,17 @@ DENSE_ENTRIES = 4_000_000
 #: Extra least_squares options of the sparse (lsmr) path: Jacobian column scaling makes
 #: the inexact lsmr steps converge in ~10 iterations instead of ~100.
 SPARSE_OPTS: dict[str, Any] = {"x_scale": "jac"}
+#: Block-Jacobi preconditioning of the sender blocks on the sparse path.
+PRECONDITION = True
 #: Evaluation budget of one least-squares pass.
 MAX_NFEV = 200
 #: Robust passes with re-estimated scale (sigma unknown) and inlier polishing passes.
 MAX_SCALE_PASSES = 4
-MAX_POLISH = 3
+#: Sparse path: IRLS re-weightings per robust pass and evaluations per re-weighting.
+IRLS_MAX = 20
+IRLS_NFEV = 10
+IRLS_RTOL = 1e-6
+MAX_POLISH = 8
 
 
 @dataclass
@@ -122,6 +129,17 @@ def _rho(z: np.ndarray, loss: str) -> np.ndarray:
     if loss == "soft_l1":
         return 2 * (np.sqrt(1 + z) - 1)
     return np.log1p(z)  # cauchy
+
+
+def _rho1(z: np.ndarray, loss: str) -> np.ndarray:
+    """Derivative of :func:`_rho` (the IRLS weight)."""
+    if loss == "huber":
+        return np.where(z <= 1, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1 + z)
+    if loss == "cauchy":
+        return 1.0 / (1 + z)
+    return np.ones_like(z)
 
 
 def _cost(f: np.ndarray, loss: str, f_scale: float) -> float:
@@ -223,10 +241,16 @@ def bundle_adjust(
     loss : {"linear", "huber", "soft_l1", "cauchy"}
         Loss of :func:`scipy.optimize.least_squares`. A robust loss uses
         ``f_scale = ROBUST_C[loss] * sigma``; its estimate then classifies every entry
-        (inlier when ``|residual| <= INLIER_K * sigma``) and is polished by the
-        maximum-likelihood fit (linear loss) to the inliers, re-classifying until the
-        inlier set is stable. The polish removes the bias that the bounded but non-zero
-        influence of gross outliers leaves in a Huber-type estimate.
+        (inlier when ``|residual| <= INLIER_K * max(sigma, robust spread)``) and is
+        polished by the maximum-likelihood fit (linear loss) to the inliers,
+        re-classifying until the inlier set is stable. The polish removes the bias that
+        the bounded but non-zero influence of gross outliers leaves in a Huber-type
+        estimate. On the sparse path (large problems) the robust passes are computed by
+        iteratively reweighted least squares with the same loss's weights. ``cauchy``
+        (redescending) is the most reliable choice when senders are weakly determined
+        (TDOA far field, few receivers per sender): there the constant influence of
+        gross outliers under ``huber`` / ``soft_l1`` can drag a sender along its weak
+        direction beyond what the polish can repair.
     sigma : float, optional
         Measurement standard deviation in metres. When omitted it is estimated from the
         residuals (robust losses: 1.4826 MAD of the initial residuals for a first pass,
@@ -410,7 +434,7 @@ def _bundle_adjust(
     tdoa = model == "tdoa"
     layout = Layout(init.m, init.n, d, pr, tdoa)
     obs = np.isfinite(M)
-    I, J = np.nonzero(obs)
+    J, I = np.nonzero(obs.T)  # sender-major order: sequential memory access in the Jacobian
     z = M[I, J]
     _check_counts(obs, layout)
     if tdoa:
@@ -427,6 +451,8 @@ def _bundle_adjust(
     if nth == 0:
         raise InputError("everything is fixed: nothing to refine")
     dense = nth <= DENSE_PARAMS and len(I) * nth <= DENSE_ENTRIES
+    if not dense and PRECONDITION and free[layout.nr :].all():
+        T = T @ _sender_preconditioner(x0, layout, I, J, nth)
     Tcsc = T.tocsc()
 
     def xof(th: np.ndarray) -> np.ndarray:
@@ -480,34 +506,67 @@ def _bundle_adjust(
             {"kind": kind, "f_scale": fs, "status": int(res.status), "cost": float(res.cost)}
         )
 
+    def irls(fs: float) -> None:
+        # sparse path: iteratively reweighted least squares with the loss's weights
+        # rho'((f / fs)^2); scipy's robust-loss scaling with inexact lsmr steps does not
+        # converge within hundreds of evaluations on these problems
+        nonlocal th
+        prev = None
+        for _ in range(IRLS_MAX):
+            sw = np.sqrt(_rho1((fun_all(th) / fs) ** 2, loss))
+
+            def fun_w(t: np.ndarray, sw: np.ndarray = sw) -> np.ndarray:
+                return fun_all(t) * sw
+
+            def jac_w(t: np.ndarray, sw: np.ndarray = sw) -> Any:
+                return sp.diags(sw) @ jac_all(t)
+
+            o = dict(opts_all, max_nfev=IRLS_NFEV)
+            run(fun_w, jac_w, o, "linear", fs, f"{loss} (IRLS)")
+            cost = _cost(fun_all(th), loss, fs)
+            if prev is not None and abs(prev - cost) <= IRLS_RTOL * max(prev, 1e-300):
+                break
+            prev = cost
+
     if loss == "linear":
         f_scale = 1.0
         run(fun_all, jac_all, opts_all, "linear", 1.0, "linear")
         inl = everything.copy()
     else:
-        # robust passes: the scale comes from sigma, or is re-estimated (MAD) until stable
+        # robust passes: with sigma given, one pass at f_scale = c * sigma; otherwise the
+        # scale starts at the (MAD) spread of the starting residuals and is re-estimated
+        # after every pass until stable. On the sparse path the robust passes only need to
+        # get the classification right (the polish below gives the estimate); they use IRLS.
         s_cur = float(sigma) if sigma is not None else mad(f0)
-        for _ in range(1 if sigma is not None else MAX_SCALE_PASSES):
+        for _ in range(MAX_SCALE_PASSES):
             f_scale = ROBUST_C[loss] * s_cur
-            run(fun_all, jac_all, opts_all, loss, f_scale, loss)
+            if dense:
+                run(fun_all, jac_all, opts_all, loss, f_scale, loss)
+            else:
+                irls(f_scale)
             if sigma is not None:
                 break
-            s_new = mad(res.fun)
+            s_new = mad(fun_all(th))
             done = abs(s_new - s_cur) <= 0.3 * s_cur
             s_cur = s_new
             if done:
                 break
         # classify, then polish: maximum likelihood (linear loss) on the inliers only,
-        # re-classifying until the inlier set is stable
-        inl = np.abs(fun_all(th)) <= INLIER_K * s_cur
+        # re-classifying until the inlier set is stable. The threshold is INLIER_K times
+        # the larger of sigma (when given) and the robust (MAD) spread of the current
+        # residuals, so an imperfect robust estimate is trimmed gradually instead of
+        # discarding good entries of the nodes it has not yet fitted.
+        s_min = float(sigma) if sigma is not None else 0.0
+        f_all = fun_all(th)
+        s_cur = max(s_min, mad(f_all))
+        inl = np.abs(f_all) <= INLIER_K * s_cur
         for _ in range(MAX_POLISH):
             if inl.sum() == 0:
                 break
             fun_in, jac_in, opts_in = make(inl)
             run(fun_in, jac_in, opts_in, "linear", 1.0, "inlier polish")
             f_all = fun_all(th)
-            if sigma is None:
-                s_cur = mad(f_all[inl]) if inl.any() else s_cur
+            s_cur = max(s_min, mad(f_all[inl]))
             new = np.abs(f_all) <= INLIER_K * s_cur
             if np.array_equal(new, inl):
                 break
@@ -579,6 +638,33 @@ def _bundle_adjust(
         layout=layout,
         info={"passes": passes, "position_trace": cov["position_trace"]},
     )
+
+
+def _sender_preconditioner(
+    x0: np.ndarray, layout: Layout, I: np.ndarray, J: np.ndarray, nth: int
+) -> sp.csr_matrix:
+    """Block-Jacobi change of variables for the sender blocks (sparse path).
+
+    Each sender's parameters (position, offset) are replaced by ``B_j^-1`` times them with
+    ``B_j^T H_j B_j = I`` for its Gauss–Newton block ``H_j`` at the start, which removes the
+    strong position/offset coupling that slows the inner lsmr iterations. A constant linear
+    reparametrization: the optimum is unchanged.
+    """
+    ps, n = layout.ps, layout.n
+    _, _, gs = evaluate(x0, layout, I, J)
+    H = np.zeros((n, ps, ps))
+    np.add.at(H, J, gs[:, :, None] * gs[:, None, :])
+    ridge = 1e-9 * np.maximum(np.trace(H, axis1=1, axis2=2), 1e-300)
+    H = H + ridge[:, None, None] * np.eye(ps)
+    L = np.linalg.cholesky(H)
+    B = np.swapaxes(np.linalg.inv(L), 1, 2)  # L^-T
+    nthr = nth - n * ps
+    rows = np.concatenate([np.arange(nthr), nthr + np.repeat(np.arange(n * ps), ps)])
+    base = nthr + np.arange(n)[:, None, None] * ps
+    cols_s = np.broadcast_to(base + np.arange(ps)[None, None, :], (n, ps, ps)).ravel()
+    cols = np.concatenate([np.arange(nthr), cols_s])
+    vals = np.concatenate([np.ones(nthr), B.ravel()])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(nth, nth))
 
 
 def _check_counts(obs: np.ndarray, layout: Layout) -> None:
