@@ -13,6 +13,7 @@ from .baseline_pollefeys import solve_offsets_pollefeys
 from .calibrate import calibrate
 from .offsets import solve_offsets
 from .offsets_linear import solve_offsets_linear
+from .offsets_poly import solve_offsets_poly, solve_offsets_poly_batch
 from .planar import solve_tdoa_planar
 from .upgrade import positions_from_offsets, solve_tdoa
 
@@ -22,6 +23,8 @@ __all__ = [
     "solve_offsets",
     "solve_offsets_linear",
     "solve_offsets_pollefeys",
+    "solve_offsets_poly",
+    "solve_offsets_poly_batch",
     "solve_tdoa",
     "solve_tdoa_planar",
 ]
