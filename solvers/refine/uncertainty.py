@@ -7,6 +7,7 @@ import numpy as np
 from ..align import procrustes
 from ..errors import InputError
 from ..geometry import Geometry
+from ._threads import single_thread
 from .gauge import Layout
 
 __all__ = ["ellipsoids", "nees", "position_indices"]
@@ -85,7 +86,8 @@ def nees(
     e = np.concatenate([err[: layout.m, : layout.pr].ravel(), err[layout.m :].ravel()])
     idx = position_indices(layout)
     C = covariance[np.ix_(idx, idx)]
-    w, V = np.linalg.eigh(0.5 * (C + C.T))
+    with single_thread():
+        w, V = np.linalg.eigh(0.5 * (C + C.T))
     keep = w > 1e-9 * w.max()
     y = V[:, keep].T @ e
     return float(np.sum(y**2 / w[keep])), int(keep.sum())
