@@ -112,3 +112,16 @@ def test_bad_input():
     Zm[:, 4:] = np.nan
     with pytest.raises(InputError, match="sub-block"):
         calibrate(Zm, 3)
+
+
+def test_two_dimensional():
+    rng = np.random.default_rng(0)
+    truth = Geometry(rng.uniform(0, 4, (10, 2)), rng.uniform(0, 4, (30, 2)), rng.uniform(-1, 1, 30))
+    Z = truth.tdoa() + 0.005 * rng.normal(size=(10, 30))
+    out = rng.random(Z.shape) < 0.02
+    Z[out] += 1.0
+    g = calibrate(Z, 2)
+    assert g.metadata["minimal_problem"] == "7r/4s"
+    assert compare(g, truth).receiver_rmse < 0.03
+    assert not (g.inliers & out).any()
+    assert compare(calibrate(truth.tdoa(), 2), truth).rmse < 1e-8
