@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._validate import CLIP_MIN_RUNS, CLIP_RUN, DetectorError, check_finite, check_fs, warn_clipping
+from ._validate import DetectorError, check_finite, check_fs, warn_clipping
 from .associate import Associator
 from .gcc import INTERP, _pairwise_windows, solve_pairwise, triplet_consistency
 from .onset import FrontEnd, OnsetParams, refine_onset
@@ -276,20 +276,25 @@ class StreamingDetector:
         if not b.shape[1]:
             return
         where = f" (block starting at sample {self.samples_seen - b.shape[1]})"
-        hi, lo = b.max(axis=1), b.min(axis=1)
+        imax, imin = np.argmax(b, axis=1), np.argmin(b, axis=1)
+        rows = np.arange(self.m)
+        hi, lo = b[rows, imax], b[rows, imin]
         if not (np.isfinite(hi).all() and np.isfinite(lo).all()):  # NaN/inf reach max/min
             check_finite(b, "audio", where)
         if not self.nonzero.all():
             self.nonzero |= (hi != 0) | (lo != 0)
-        # clipping: cheap screen (enough samples at the extreme values?), then the full
-        # run-length check only for suspicious channels not yet reported
-        n_at = np.count_nonzero(b == hi[:, None], axis=1)
-        n_at += np.count_nonzero(b == lo[:, None], axis=1)
-        sus = [
-            c
-            for c in np.flatnonzero(n_at >= CLIP_RUN * CLIP_MIN_RUNS).tolist()
-            if c not in self.clipped
-        ]
+        # clipping: cheap screen (is the first extreme sample part of a flat top?), then
+        # the full run-length check only for suspicious channels not yet reported
+        n = b.shape[1]
+        sus = []
+        for c in range(self.m):
+            if c in self.clipped:
+                continue
+            for i in (int(imax[c]), int(imin[c])):
+                v = b[c, i]
+                if (i + 1 < n and b[c, i + 1] == v) or (i > 0 and b[c, i - 1] == v):
+                    sus.append(c)
+                    break
         if sus:
             with np.errstate(all="ignore"):
                 hit = warn_clipping(

@@ -14,6 +14,7 @@ delays, white noise at 30 dB SNR). Baselines measured in the same run:
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import time
@@ -73,6 +74,17 @@ def scene(rng, m, dur_s, spacing_s=0.7, snr_db=30.0):
 
 
 # -- 1. throughput -----------------------------------------------------------------------
+def best_cpu(fn, repeat: int) -> tuple[float, float]:
+    """Best wall time and best CPU time (this process, all threads) of ``fn``, seconds."""
+    wall, cpu = float("inf"), float("inf")
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    return wall, cpu
+
+
 def bench_throughput(rng, dur_s):
     import librosa
 
@@ -80,16 +92,16 @@ def bench_throughput(rng, dur_s):
     rows = []
     for method in ("energy", "flux"):
         ev = D.detect_events(x, FS, max_delay=md, method=method)
-        t = best_time(
-            lambda method=method: D.detect_events(x, FS, max_delay=md, method=method), repeat=3
+        wall, cpu = best_cpu(
+            lambda method=method: D.detect_events(x, FS, max_delay=md, method=method), 5
         )
         e = (ev.times - truth) * FS if ev.times.shape == truth.shape else None
         rms = np.sqrt(np.nanmean((e - np.nanmean(e, 0)) ** 2)) if e is not None else float("nan")
         rows.append(
             [
                 f"detect_events ({method})",
-                f"{t * 1e3:.0f}",
-                f"{dur_s / t:.0f}x",
+                f"{wall * 1e3:.0f} / {cpu * 1e3:.0f}",
+                f"{dur_s / wall:.0f}x / {dur_s / cpu:.0f}x",
                 f"{ev.n}/{truth.shape[1]}",
                 f"{rms:.4f}",
             ]
@@ -102,17 +114,26 @@ def bench_throughput(rng, dur_s):
             librosa.onset.onset_detect(y=xs[i], sr=FS, units="samples")
 
     lib()
-    t = best_time(lib, repeat=3) * dur_s / 10.0
+    wall, cpu = best_cpu(lib, 3)
+    wall, cpu = wall * dur_s / 10.0, cpu * dur_s / 10.0
     rows.append(
         [
             "baseline: librosa.onset.onset_detect, 8 channels, default hop (onsets only)",
-            f"{t * 1e3:.0f}",
-            f"{dur_s / t:.0f}x",
+            f"{wall * 1e3:.0f} / {cpu * 1e3:.0f}",
+            f"{dur_s / wall:.0f}x / {dur_s / cpu:.0f}x",
             "-",
             "-",
         ]
     )
-    return table(["method", "time (ms)", "real time", "events found", "TDOA RMS (samples)"], rows)
+    load = os.getloadavg()[0]
+    head = [
+        "method",
+        "wall / CPU time (ms)",
+        "real time (wall / CPU)",
+        "events found",
+        "TDOA RMS (samples)",
+    ]
+    return f"Load average during the run: {load:.1f} on 2 cores.\n\n" + table(head, rows)
 
 
 # -- 2. streamed memory ------------------------------------------------------------------
@@ -148,17 +169,17 @@ def memory_child(dur_s: float, block: int) -> None:
             lo, hi = max(a, 0), min(a + 3072, block)
             if hi > lo:
                 b[:, lo:hi] += pulses[:, lo - a : hi - a]
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         ev = det.feed(b)
-        t_det += time.perf_counter() - t1
+        t_det += time.process_time() - t1
         n_events += ev.n
         if ev.n:
             e = ev.times * FS - (np.round(ev.times[0] * FS / period) * period)[None, :]
             e = e - (64 + delays)[:, None]
             errs.append(e - np.nanmean(e, axis=0))
-    t1 = time.perf_counter()
+    t1 = time.process_time()
     ev = det.finish()
-    t_det += time.perf_counter() - t1
+    t_det += time.process_time() - t1
     n_events += ev.n
     dt = time.perf_counter() - t0
     rss1 = _vm("VmHWM")
@@ -188,7 +209,7 @@ def bench_memory(dur_s: float, block: int = 65536):
             f"{int(buf) / FS * 1e3:.0f} ms ({int(buf)} samples)",
             f"{n_ev}/{expect}",
             rms,
-            f"{dur_s / float(t_det):.0f}x ({dur_s / float(dt):.0f}x with synthesis)",
+            f"{dur_s / float(t_det):.0f}x CPU ({dur_s / float(dt):.0f}x wall with synthesis)",
             f"{whole:.0f} (not allocated)",
         ]
     ]
@@ -402,7 +423,9 @@ def main() -> None:
         "## Detectors (`scripts/bench_detectors.py`)",
         f"Machine: {machine()}. Synthetic 48 kHz audio, clap bursts / sweeps, 30 dB white noise.",
         "",
-        "### Throughput, 8 channels at 48 kHz (60 s of claps, one per 0.7 s; best of 3)",
+        "### Throughput, 8 channels at 48 kHz (60 s of claps, one per 0.7 s; best of 5)",
+        "CPU time is this process's (single-threaded numpy); wall time includes waiting for "
+        "the shared cores.",
         bench_throughput(rng, 60.0),
         "",
         "### Streaming memory (8 channels synthesized block by block, never on disk)",

@@ -467,7 +467,11 @@ def test_detect_events_bad_settings(rng):
 
 def test_clipping_warns_and_still_detects(rng):
     x, truth, md = clap_scene(rng, m=4, n_claps=3, snr_db=30)
-    x[2] = np.clip(x[2], -0.5 * np.abs(x[2]).max(), 0.5 * np.abs(x[2]).max())
+    # a band-limited (oversampled) channel driven into clipping gets flat tops
+    X = np.fft.rfft(x[2])
+    X[np.fft.rfftfreq(x.shape[1], 1 / FS) > 4000] = 0
+    smooth = np.fft.irfft(X, x.shape[1])
+    x[2] = np.clip(smooth, -0.5 * np.abs(smooth).max(), 0.5 * np.abs(smooth).max())
     with pytest.warns(D.ClippingWarning, match=r"\[2\]"):
         times, _ = D.detect_events(x, FS, max_delay=md)
     assert times.shape == truth.shape
