@@ -261,6 +261,20 @@ class Detection:
         return self.c * self.arrivals
 
 
+def _aperture_delay(rec: Recording, c: float) -> float | None:
+    """Largest inter-microphone delay (s) from the reference microphones, with 20 % margin.
+
+    None (the detector's default) without a reference: the aperture is then unknown.
+    """
+    if rec.reference is None:
+        return None
+    _, mic_pos = rec.reference.select("mic")
+    if len(mic_pos) < 2:
+        return None
+    span = float(np.max(np.linalg.norm(mic_pos[:, None] - mic_pos[None], axis=2)))
+    return 1.2 * span / c + 1e-3
+
+
 def _check_out(folder: Path, out: Path) -> None:
     try:
         inside = out.resolve().is_relative_to(folder.resolve())
@@ -311,6 +325,8 @@ def detect(
             if mode == "toa":
                 arrivals, conf, settings = _detect_toa(rec, mics)
             else:
+                if max_delay is None:
+                    max_delay = _aperture_delay(rec, c)
                 arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
         except detectors.DetectorError as exc:
             raise CLIError(f"detection: {exc}") from None
