@@ -75,7 +75,7 @@ def test_full_pipeline_positions(case, rng):
         g = Geometry(rng.normal(size=(m, K)), rng.normal(size=(n, K)), 10 * rng.normal(size=n))
         sols = solve_tdoa(g.tdoa(), K)
         ok += bool(sols) and compare(sols[0], g).rmse < 1e-8
-    assert ok >= 0.9 * trials  # the TOA step of 7r/6s / 6r/8s is a local search (~98.7 %)
+    assert ok >= 0.9 * trials  # the TOA step of 7r/6s / 6r/8s is a local search (~99.5 %)
 
 
 def test_dispatch_more_receivers_and_noise(rng):

@@ -93,3 +93,15 @@ def test_degenerate_and_bad_input(rng):
     with pytest.raises(InputError, match="shape"):
         solve_factorization(np.ones(5), 3)
     assert n_unknowns(3) == 9 and n_unknowns(2) == 5
+
+
+@pytest.mark.parametrize("m,n", [(7, 6), (6, 8)])
+def test_few_on_both_sides_local_search(m, n, rng):
+    # the receiver equations leave 3-4 parameters, found by Levenberg-Marquardt (local)
+    trials = 300 if FULL else 60
+    ok = 0
+    for _ in range(trials):
+        g = scene(m, n, 3, rng)
+        sols = solve_factorization(g.distances(), 3)
+        ok += bool(sols) and compare(sols[0], g).rmse < 1e-8
+    assert ok >= 0.97 * trials  # measured 99.5 % (7r/6s) and 99.7 % (6r/8s)

@@ -228,7 +228,7 @@ def _sender_eqs(theta: np.ndarray, Y: np.ndarray, d1: np.ndarray, K: int) -> np.
     return np.einsum("skj,skj->sj", V, W) / np.maximum(d1**2, 1e-300) - 1.0
 
 
-def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds: int = 4):
+def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds: int = 10):
     """Fewer receiver equations than unknowns: Levenberg–Marquardt over the affine family.
 
     The receiver equations leave ``theta = theta0 + T t`` with ``k = N - (m - 1)``
