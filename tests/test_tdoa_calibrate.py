@@ -9,7 +9,7 @@ import pytest
 import scipy.io as sio
 from conftest import FULL, shared_path
 
-from solvers import Geometry, InputError
+from solvers import DegenerateError, Geometry, InputError
 from solvers.align import compare, procrustes, rmse
 from solvers.tdoa import calibrate
 from solvers.tdoa._extend import locate
@@ -125,3 +125,9 @@ def test_two_dimensional():
     assert compare(g, truth).receiver_rmse < 0.03
     assert not (g.inliers & out).any()
     assert compare(calibrate(truth.tdoa(), 2), truth).rmse < 1e-8
+
+
+def test_coplanar_microphones_without_receiver_dim_name_the_cause():
+    truth, _, _ = synthetic(4, m=10, n=30, planar=True)
+    with pytest.raises(DegenerateError, match=r"coplanar.*receiver_dim=2"):
+        calibrate(truth.tdoa(), 3)

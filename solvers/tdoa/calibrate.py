@@ -306,9 +306,15 @@ def calibrate(
         k = min(len(rows), SAMPLE_ROWS_PLANAR) if planar else mr
         return np.sort(g.choice(rows, k, replace=False)), np.sort(cols)
 
+    last_error: list[str] = []
+
     def solve(smp):
         rows, cols = smp
-        sols = solve_tdoa(Z[np.ix_(rows, cols)], K, receiver_dim=p, clamp_heights=True)
+        try:
+            sols = solve_tdoa(Z[np.ix_(rows, cols)], K, receiver_dim=p, clamp_heights=True)
+        except DegenerateError as exc:
+            last_error[:] = [str(exc)]
+            raise
         return [extend((rows, cols, s), samples=0, rounds=1, iters=3) for s in sols[:1]]
 
     def extend(model, samples: int, rounds: int = 2, iters: int = 5):
@@ -388,17 +394,21 @@ def calibrate(
         res = np.abs(_residuals(Z, R, S, o))
         return _bundle(Z, R, S, o, obs & (res <= 3 * thr), p, "soft_l1", thr / 3, LO_ITER)
 
-    rs = ransac(
-        local=local,
-        keep=keep,
-        sample=sample,
-        solve=solve,
-        score=score,
-        sample_size=mr * ns,
-        max_iter=max_iter,
-        confidence=confidence,
-        seed=rng,
-    )
+    try:
+        rs = ransac(
+            local=local,
+            keep=keep,
+            sample=sample,
+            solve=solve,
+            score=score,
+            sample_size=mr * ns,
+            max_iter=max_iter,
+            confidence=confidence,
+            seed=rng,
+        )
+    except DegenerateError as exc:
+        cause = f"; the last sub-block failed with: {last_error[0]}" if last_error else ""
+        raise DegenerateError(f"{exc}{cause}") from exc
     t_ransac = time.perf_counter() - t0
     # local optimization of the best hypotheses; keep the one with the lowest robust cost
     best = None
