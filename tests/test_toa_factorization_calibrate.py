@@ -7,7 +7,7 @@ import pytest
 import scipy.io as sio
 from conftest import shared_path
 
-from solvers import Geometry, InputError
+from solvers import DegenerateError, Geometry, InputError
 from solvers.align import compare
 from solvers.toa import calibrate
 
@@ -79,3 +79,9 @@ def test_bad_input():
         calibrate(D, 3, receiver_dim=1)
     with pytest.raises(InputError, match="sigma"):
         calibrate(D, 3, sigma=0.0)
+
+
+def test_coplanar_receivers_without_receiver_dim_name_the_cause():
+    truth, _, _ = scene(2, True)
+    with pytest.raises(DegenerateError, match="coplanar"):
+        calibrate(truth.distances(), 3)

@@ -223,10 +223,19 @@ def calibrate(
             return None
         return np.sort(g.choice(rows, mr, replace=False)), np.sort(cols)
 
+    last_error: list[str] = []
+
     def solve(smp):
         rows, cols = smp
         B = D[np.ix_(rows, cols)]
-        sols = solve_lower_dim(B, p, clamp_heights=True) if planar else solve_factorization(B, K)
+        try:
+            if planar:
+                sols = solve_lower_dim(B, p, clamp_heights=True)
+            else:
+                sols = solve_factorization(B, K)
+        except DegenerateError as exc:
+            last_error[:] = [str(exc)]
+            raise
         out = []
         for s in sols[:1]:
             R = np.full((m, K), np.nan)
@@ -249,17 +258,21 @@ def calibrate(
         res = np.abs(_residuals(D, R, S))
         return _bundle(D, R, S, obs & (res <= 3 * thr), p, "soft_l1", thr / 3, 10)
 
-    rs = ransac(
-        sample,
-        solve,
-        score,
-        sample_size=mr * ns,
-        max_iter=max_iter,
-        confidence=confidence,
-        seed=rng,
-        keep=keep,
-        local=local,
-    )
+    try:
+        rs = ransac(
+            sample,
+            solve,
+            score,
+            sample_size=mr * ns,
+            max_iter=max_iter,
+            confidence=confidence,
+            seed=rng,
+            keep=keep,
+            local=local,
+        )
+    except DegenerateError as exc:
+        cause = f"; the last sub-block failed with: {last_error[0]}" if last_error else ""
+        raise DegenerateError(f"{exc}{cause}") from exc
     t_ransac = time.perf_counter() - t0
     best = None
     for model in [rs.model] + [c[1] for c in rs.runners_up]:
