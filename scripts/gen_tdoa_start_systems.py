@@ -5,14 +5,16 @@ For each minimal case (7r/6s and 6r/8s in 3D, 5r/6s in 2D; the linear cases 9r/5
 random complex geometry, so that one solution is known. Monodromy loops
 ``Z0 -> Za -> Zb -> Z0`` through random complex instances permute the solutions; tracking
 every known solution around such loops finds the others, until the set stops growing.
-The result is written to ``solvers/tdoa/_start_systems.py`` (seeded: rerunning this script
-reproduces the file bit for bit on the same numpy version).
+The result is written to ``solvers/tdoa/_start_systems.py`` and formatted with ``ruff
+format`` when ruff is installed (seeded: rerunning this script reproduces the committed file
+bit for bit on the same numpy version).
 
 Usage: ``python scripts/gen_tdoa_start_systems.py``
 """
 
 from __future__ import annotations
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -106,6 +108,10 @@ def main() -> None:
             parts.append(f"START[({m}, {n}, {K})].append(\n    (\n    np.array({fmt(Z0)}),")
             parts.append(f"    np.array({fmt(X0)}),\n    )\n)")
     OUT.write_text("\n".join(parts) + "\n")
+    try:  # the committed file is ruff-formatted
+        subprocess.run(["ruff", "format", "-q", str(OUT)], check=False)
+    except FileNotFoundError:
+        print("ruff not found: the file is not formatted (same numbers)")
     print(f"wrote {OUT.relative_to(ROOT)}")
 
 
