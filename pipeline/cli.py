@@ -18,6 +18,7 @@ from solvers.errors import DegenerateError, InputError
 
 from . import __version__
 from .errors import CLIError
+from .recording import RecordingError
 
 COMMANDS = [
     "pipeline.commands.process",
@@ -43,7 +44,24 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(name).register(sub)
+    _common_options(sub)
     return parser
+
+
+def _common_options(sub: argparse._SubParsersAction) -> None:
+    """Let ``-v`` and ``-q`` also follow the command (``soundgeom process -q``)."""
+    for p in sub.choices.values():
+        p.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                       help="more detail (-vv: debug)")  # fmt: skip
+        p.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                       help="no progress bars")  # fmt: skip
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                _common_options(action)
+
+
+def _internal(exc: BaseException) -> str:
+    return f"internal error: {type(exc).__name__}: {exc} (run with -v for details)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -63,22 +81,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         rc = args.func(args)
         return int(rc or 0)
     except CLIError as exc:
-        code = exc.code
-        msg = str(exc)
+        code, msg, err = exc.code, str(exc), exc
     except DegenerateError as exc:
-        code, msg = 1, f"cannot solve: {exc}"
-    except (InputError, ValueError) as exc:
-        code, msg = 2, str(exc)
+        code, msg, err = 1, f"cannot solve: {exc}", exc
+    except (InputError, RecordingError) as exc:
+        code, msg, err = 2, str(exc), exc
+    except ValueError as exc:  # detectors.DetectorError (not imported: it loads scipy.fft)
+        code, msg, err = 2, str(exc), exc
+        if not type(exc).__module__.startswith("detectors"):
+            code, msg = 1, _internal(exc)
     except FileNotFoundError as exc:
-        code, msg = 2, f"not found: {exc.filename or exc}"
+        code, msg, err = 2, f"not found: {exc.filename or exc}", exc
     except OSError as exc:
-        code, msg = 2, str(exc)
+        code, msg, err = 2, str(exc), exc
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # a bug: still one line (and the traceback with -v)
-        code, msg = 1, f"internal error: {type(exc).__name__}: {exc} (run with -v for details)"
+        code, msg, err = 1, _internal(exc), exc
     if args.verbose:
-        log.exception("details")
+        log.error("details", exc_info=err)
     msg = " ".join(str(msg).split())  # always one line
     print(f"soundgeom: error: {msg}", file=sys.stderr)
     return code

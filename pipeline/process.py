@@ -34,6 +34,7 @@ from solvers.align import compare, procrustes
 from . import __version__
 from .atomic import staged_dir, write_text
 from .errors import CLIError
+from .progress import Steps
 from .recording import Recording, RecordingError, read_folder
 from .tables import write_matrix, write_positions
 
@@ -44,6 +45,14 @@ log = logging.getLogger("soundgeom")
 DEMO = Path(__file__).resolve().parents[1] / "fixtures" / "demo"
 #: Smallest number of microphones any solver here accepts (planar TOA: 6; TDOA: 7 planar).
 MIN_MICS = {"toa": 6, "tdoa": 5}
+#: Everything ``process`` / ``detect`` may write (stale copies are removed from OUT).
+OUTPUTS = (
+    "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "tdoa.csv",
+    "confidence.csv", "detection.json", "geometry.png", "residuals.png",
+    "uncertainty.png", "timeline.png", "report.html",
+)  # fmt: skip
+#: Inlier residual RMS (m) above which the chosen model is reported as doubtful.
+RESIDUAL_WARN = 0.005
 #: Relative size of the 3rd singular value of the double-compacted squared-distance matrix
 #: below which the microphones count as coplanar.
 PLANAR_TOL = 0.02
@@ -157,42 +166,91 @@ def _planarity(points: np.ndarray) -> float:
 
 
 # ------------------------------------------------------------------------ solving
-def _solve_toa(D: np.ndarray, p: int | None, chain: list[str]) -> Geometry:
+def _toa_planar(D: np.ndarray, chain: list[str]) -> Geometry:
+    """Receivers coplanar, senders in 3-D: linear solver + robust bundle adjustment."""
     from solvers import toa
     from solvers.refine import bundle_adjust
 
-    if p is None or np.isnan(D).any():
-        g = toa.calibrate(D, dim=3, receiver_dim=p)
-        chain.append(f"toa.calibrate (RANSAC + bundle adjustment, receiver_dim={p})")
+    if np.isnan(D).any():
+        g = toa.calibrate(D, dim=3, receiver_dim=2)
+        chain.append("toa.calibrate (RANSAC over the lower-dimensional solver, p=2)")
         return g
-    sols = toa.solve_lower_dim(D, p, clamp_heights=True)
+    sols = toa.solve_lower_dim(D, 2, clamp_heights=True)
     if not sols:
-        hint = toa.diagnose_lower_dim(D, p)
+        hint = toa.diagnose_lower_dim(D, 2)
         raise DegenerateError(hint or "the linear TOA solver found no real solution")
-    chain.append(f"toa.solve_lower_dim (p={p})")
-    ref = bundle_adjust(D, sols[0], model="toa", receiver_dim=p, loss="huber")
-    chain.append(f"refine.bundle_adjust (toa, receiver_dim={p}, huber): {ref.message}")
+    chain.append("toa.solve_lower_dim (p=2)")
+    ref = bundle_adjust(D, sols[0], model="toa", receiver_dim=2, loss="huber")
+    chain.append(f"refine.bundle_adjust (toa, receiver_dim=2, huber): {ref.message}")
     g = ref.geometry
     g.metadata["sigma"] = ref.sigma
     return g
 
 
-def _solve_tdoa(Z: np.ndarray, p: int | None, chain: list[str]) -> tuple[Geometry, int | None]:
+def _swap(g: Geometry) -> Geometry:
+    """Exchange the roles of receivers and senders (TOA is symmetric in them)."""
+    t = lambda a: None if a is None else a.T  # noqa: E731
+    return Geometry(
+        receivers=g.senders, senders=g.receivers, residuals=t(g.residuals),
+        inliers=t(g.inliers), receiver_cov=g.sender_cov, sender_cov=g.receiver_cov,
+        metadata=g.metadata,
+    )  # fmt: skip
+
+
+def _solve_toa(D: np.ndarray, hint: int | None, chain: list[str]) -> tuple[Geometry, int | None]:
+    """TOA geometry; ``hint`` 2 (coplanar microphones), 3 (general) or None (choose)."""
+    from solvers import toa
+
+    if hint == 2:
+        return _toa_planar(D, chain), 2
+    if hint == 3 or estimate_receiver_dim(D) != 2:
+        g = toa.calibrate(D, dim=3)
+        chain.append("toa.calibrate (RANSAC + bundle adjustment, 3-D)")
+        return g, None
+    # The TOA matrix has the rank of a planar configuration: the microphones or the
+    # speakers are coplanar (the rank cannot tell which). Fit each model and keep the one
+    # that explains the data; a planar model is preferred when it fits as well as 3-D.
+    cands: list[tuple[float, str, Geometry, int | None, list[str]]] = []
+    for label, fit in (
+        ("microphones coplanar", lambda c: (_toa_planar(D, c), 2)),
+        ("speakers coplanar", lambda c: (_swap(_toa_planar(D.T, c)), None)),
+        ("3-D", lambda c: (toa.calibrate(D, dim=3), None)),
+    ):
+        sub: list[str] = []
+        try:
+            g, p = fit(sub)
+        except (DegenerateError, InputError) as exc:
+            log.info("TOA model '%s' not used: %s", label, exc)
+            continue
+        penalty = 1.0 if label != "3-D" else 1.5
+        cands.append((penalty * _rms(g.residuals), label, g, p, sub))
+    if not cands:
+        raise DegenerateError("no TOA model fits: the microphones or speakers are degenerate")
+    _, label, g, p, sub = min(cands, key=lambda c: c[0])
+    chain.append(f"model chosen by residual: {label} (TOA matrix has planar rank)")
+    chain.extend(sub)
+    return g, p
+
+
+def _solve_tdoa(Z: np.ndarray, hint: int | None, chain: list[str]) -> tuple[Geometry, int | None]:
+    """TDOA geometry; ``hint`` 2 (coplanar microphones), 3 (general) or None (choose)."""
     from solvers import tdoa
 
-    if p is not None:
-        g = tdoa.calibrate(Z, dim=3, receiver_dim=p)
-        chain.append(f"tdoa.calibrate (receiver_dim={p})")
-        return g, p
+    if hint == 2:
+        g = tdoa.calibrate(Z, dim=3, receiver_dim=2)
+        chain.append("tdoa.calibrate (receiver_dim=2)")
+        return g, 2
     try:
         g = tdoa.calibrate(Z, dim=3)
     except DegenerateError as exc:
+        if hint == 3:
+            raise
         log.info("3-D TDOA calibration failed (%s); trying coplanar microphones", exc)
         g = tdoa.calibrate(Z, dim=3, receiver_dim=2)
         chain.append("tdoa.calibrate (receiver_dim=2, after the 3-D solver failed)")
         return g, 2
     chain.append("tdoa.calibrate (dim=3)")
-    if _planarity(g.receivers) < PLANAR_TOL:
+    if hint is None and _planarity(g.receivers) < PLANAR_TOL:
         try:
             g2 = tdoa.calibrate(Z, dim=3, receiver_dim=2)
         except (DegenerateError, InputError):
@@ -233,9 +291,22 @@ def _reference_arrays(
     from scipy.optimize import linear_sum_assignment
 
     T = procrustes(g.receivers[ok], R[ok], reflection=True)
-    est = T.apply(g.senders)
-    cost = np.linalg.norm(est[:, None, :] - cand[None, :, :], axis=2)
-    rows, cols = linear_sum_assignment(cost)
+    best = None
+    # coplanar microphones leave the mirror image across their plane undetermined: try both
+    for flip in (False, True):
+        src = g.senders.copy()
+        if flip:
+            c0 = g.receivers[ok].mean(axis=0)
+            normal = np.linalg.svd(g.receivers[ok] - c0)[2][-1]
+            src -= 2.0 * ((src - c0) @ normal)[:, None] * normal
+        cost = np.linalg.norm(T.apply(src)[:, None, :] - cand[None, :, :], axis=2)
+        rows, cols = linear_sum_assignment(np.minimum(cost, 0.5))
+        score = float(np.minimum(cost[rows, cols], 0.5).sum())
+        if best is None or score < best[0]:
+            best = (score, rows, cols, cost)
+        if _planarity(g.receivers[ok]) > PLANAR_TOL:
+            break  # a 3-D array fixes the mirror
+    _, rows, cols, cost = best
     for i, j in zip(rows, cols):
         if cost[i, j] < 0.5:
             S[i] = cand[j]
@@ -276,6 +347,8 @@ def _aperture_delay(rec: Recording, c: float) -> float | None:
 
 
 def _check_out(folder: Path, out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"the output {out} exists and is not a folder")
     try:
         inside = out.resolve().is_relative_to(folder.resolve())
     except OSError:
@@ -343,7 +416,7 @@ def detect(
     settings["warnings"] = notes
     det = Detection(rec, mics, mode, c, arrivals, conf, settings)
     if out is not None:
-        with staged_dir(Path(out)) as tmp:
+        with staged_dir(Path(out), owned=OUTPUTS) as tmp:
             write_matrix(tmp / "arrivals.csv", arrivals)
             write_matrix(tmp / f"{mode}.csv", det.matrix)
             write_matrix(tmp / "confidence.csv", conf, fmt="%.4f")
@@ -392,35 +465,48 @@ def process(
         1 when the data cannot be solved (no events, degenerate geometry).
     """
     folder = DEMO if folder is None else Path(folder)
-    p = receiver_dim
-    if p is not None and p not in (2, 3):
-        raise CLIError(f"receiver_dim must be 2 (coplanar microphones) or 3, got {p}")
+    if receiver_dim is not None and receiver_dim not in (2, 3):
+        raise CLIError(f"receiver_dim must be 2 (coplanar microphones) or 3, got {receiver_dim}")
     if out is not None:
         _check_out(folder, Path(out))
+    steps = Steps(["read + detect", "solve + refine", "align", "write"], desc="process")
+    try:
+        return _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
+    finally:
+        steps.close()
+
+
+def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots) -> Result:
     det = detect(folder, speed_of_sound=speed_of_sound, max_delay=max_delay)
+    steps.done("read + detect")
     rec, mics, mode, c = det.recording, det.mics, det.mode, det.c
     arrivals, conf, sess = det.arrivals, det.confidence, det.recording.session
-    if p is None:
-        p = sess.receiver_dim
-    p = None if p == 3 else p
+    hint = receiver_dim
+    if hint is None and sess.receiver_dim is not None:
+        if sess.receiver_dim not in (2, 3):
+            raise CLIError(
+                f"session.toml: receiver_dim = {sess.receiver_dim} is not supported by "
+                "'process' (use 2 for coplanar microphones or 3)"
+            )
+        hint = sess.receiver_dim
     M = c * arrivals
     chain: list[str] = []
+    what = "speakers" if mode == "toa" else "events"
     try:
         if mode == "toa":
-            if p is None:
-                p = estimate_receiver_dim(M)
-                if p:
-                    chain.append("microphones estimated coplanar (rank of the TOA matrix)")
-            g = _solve_toa(M, p, chain)
+            g, p = _solve_toa(M, hint, chain)
         else:
-            g, p = _solve_tdoa(M, p, chain)
+            g, p = _solve_tdoa(M, hint, chain)
     except DegenerateError as exc:
         raise CLIError(f"cannot solve: {exc}", code=1) from None
     except InputError as exc:
-        raise CLIError(f"cannot solve: {exc}", code=1) from None
+        raise CLIError(
+            f"cannot solve {len(mics)} microphones x {M.shape[1]} {what}: {exc}"
+        ) from None
     if not np.isfinite(g.points).all():
         raise CLIError("cannot solve: the solution has non-finite coordinates", code=1)
-    g = _embed3(g)
+    steps.done("solve + refine")
+    g = g.padded(3)
     g.receiver_names = [f"mic{i + 1}" for i in range(g.m)]
     if mode == "toa":
         g.sender_names = [s.name for s in sess.speakers]
@@ -428,12 +514,29 @@ def process(
         g.sender_names = [f"event{j + 1}" for j in range(g.n)]
     ref_r, ref_s = _reference_arrays(rec, g, mode)
     cmp_ = None
-    if ref_r is not None and np.isfinite(ref_r).all(axis=1).sum() >= 3:
+    notes = list(det.settings.get("warnings", []))
+    if ref_r is not None and np.isfinite(ref_r).all(axis=1).sum() < 3:
+        notes.append(
+            "reference.csv is not used: fewer than 3 of its rows are named like the "
+            f"microphones ({', '.join(g.receiver_names[:3])}, ...)"
+        )
+        log.warning("warning: %s", notes[-1])
+        ref_r = ref_s = None
+    if ref_r is not None:
         cmp_ = compare(g, Geometry(ref_r, ref_s), reflection=True)
         meta = g.metadata
         g = cmp_.estimate
         g.metadata = meta
     summary = _summary(g, M, mode, p, cmp_, c)
+    if summary["residual RMS (mm)"] > 1000 * RESIDUAL_WARN:
+        notes.append(
+            f"residual RMS {summary['residual RMS (mm)']:.1f} mm is large for the chosen model "
+            f"({chain[0] if chain else mode}): check the detections, or the set-up "
+            "(for example coplanar speakers rather than coplanar microphones)"
+        )
+        log.warning("warning: %s", notes[-1])
+    if notes:
+        summary["warnings"] = notes
     g.metadata.update(
         {
             "solver_chain": chain,
@@ -447,21 +550,12 @@ def process(
         }
     )
     res = Result(g, mode, arrivals, M, conf, p, chain, summary, ref_r, ref_s, det.settings)
+    steps.done("align")
     if out is not None:
-        _write_outputs(res, rec, mics, out, plots)
-        res.out = out
+        _write_outputs(res, rec, mics, Path(out), plots)
+        res.out = Path(out)
+    steps.done("write")
     return res
-
-
-def _embed3(g: Geometry) -> Geometry:
-    if g.dim == 3:
-        return g
-    pad = ((0, 0), (0, 3 - g.dim))
-    h = g.copy()
-    h.receivers = np.pad(g.receivers, pad)
-    h.senders = np.pad(g.senders, pad)
-    h.receiver_cov = h.sender_cov = None
-    return h
 
 
 def _summary(g: Geometry, M: np.ndarray, mode: str, p: int | None, cmp_, c: float) -> dict:
@@ -509,6 +603,8 @@ def format_summary(res: Result) -> str:
     """The summary as an aligned two-column table."""
     lines = []
     for k, v in res.summary.items():
+        if k == "warnings":
+            continue
         if isinstance(v, float):
             v = f"{v:.2f}"
         lines.append(f"  {k:<34} {v}")
@@ -519,7 +615,7 @@ def format_summary(res: Result) -> str:
 def _write_outputs(res: Result, rec: Recording, mics: list[int], out: Path, plots: bool) -> None:
     g = res.geometry
     kind = "speaker" if res.mode == "toa" else "clap"
-    with staged_dir(out) as tmp:
+    with staged_dir(out, owned=OUTPUTS) as tmp:
         write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind=kind)
         write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
         write_matrix(tmp / "arrivals.csv", res.arrivals)

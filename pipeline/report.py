@@ -50,7 +50,11 @@ def write_report(path: Path, res: Result, rec: Recording) -> None:
         + " &rarr; ".join(html.escape(c) for c in res.chain)
         + "</p>",
         "<h2>Summary</h2>",
-        _table(["quantity", "value"], [[k, v] for k, v in res.summary.items()]),
+        _table(
+            ["quantity", "value"],
+            [[k, v] for k, v in res.summary.items() if k != "warnings"],
+        ),
+        *(f"<p><b>Warning:</b> {html.escape(w)}</p>" for w in res.summary.get("warnings", [])),
     ]
     for name, title in (
         ("geometry.png", "Geometry (3-D and top view; hollow markers: reference)"),

@@ -192,6 +192,26 @@ class Geometry:
                 out.receiver_dim = None
         return out
 
+    def padded(self, dim: int = 3) -> Geometry:
+        """A copy embedded in ``dim`` dimensions by appending zero coordinates.
+
+        A solution on a line or in a plane (e.g. receivers on a line, senders in the plane)
+        becomes 3-D for writing ``x,y,z``; covariances get zero rows and columns.
+        """
+        if dim < self.dim:
+            raise InputError(f"cannot pad {self.dim}-D geometry to {dim}-D")
+        out = self.copy()
+        k = dim - self.dim
+        if k == 0:
+            return out
+        out.receivers = np.pad(self.receivers, ((0, 0), (0, k)))
+        out.senders = np.pad(self.senders, ((0, 0), (0, k)))
+        for name in ("receiver_cov", "sender_cov"):
+            cov = getattr(self, name)
+            if cov is not None:
+                setattr(out, name, np.pad(cov, ((0, 0), (0, k), (0, k))))
+        return out
+
     def copy(self) -> Geometry:
         """Deep copy (arrays and metadata are copied)."""
         kw = {}

@@ -66,7 +66,7 @@ def test_matrix_csv_with_labels_and_missing_cells(tmp_path):
         ("1,2\n1\n", [], 2, "different numbers of columns"),
         ("1,2,3\n" * 6, ["--receiver-dim", "3"], 2, "must be 1 or 2"),
         ("1,2,3\n" * 5, [], 2, "too few receivers"),
-        ("1,,3\n" * 6, [], 2, "missing entries"),
+        ("1,,3\n" * 6, [], 2, "no complete minimal sub-block"),
     ],
 )
 def test_solve_toa_bad_input_one_line_no_output(tmp_path, capsys, content, args, code, message):
@@ -80,6 +80,23 @@ def test_solve_toa_bad_input_one_line_no_output(tmp_path, capsys, content, args,
     assert rc == code
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_solve_toa_with_missing_entries_uses_the_robust_solver(tmp_path, capsys):
+    truth = lower_dim_scene(9, 6, 2, seed=2)
+    D = truth.distances()
+    D[0, 1] = D[3, 4] = np.nan
+    write_matrix(tmp_path / "D.csv", D)
+    out = tmp_path / "out"
+    rc, stdout, err = run(
+        ["solve", "toa", str(tmp_path / "D.csv"), "--receiver-dim", "2", "--out", str(out)],
+        capsys,
+    )
+    assert rc == 0, err
+    assert "toa.calibrate" in stdout and "52 of 54" in stdout
+    rows = list(csv.DictReader(open(out / "positions.csv")))
+    pts = np.array([[float(r[k]) for k in "xyz"] for r in rows])
+    assert compare(Geometry(pts[:9], pts[9:], receiver_dim=2), truth).rmse < 1e-5
 
 
 def test_degenerate_geometry_exit_1(tmp_path, capsys):

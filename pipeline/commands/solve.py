@@ -99,38 +99,31 @@ def run_toa(args: argparse.Namespace) -> int:
     if args.transpose:
         D, row_names, col_names = D.T, col_names, row_names
     p = args.receiver_dim
-    if p is None:
-        raise CLIError(
-            "give --receiver-dim P (receivers on a line: 1, on a table: 2); the "
-            "same-dimensional TOA solver is not part of this command yet"
-        )
-    if p not in (1, 2):
+    if p is not None and p not in (1, 2):
         raise CLIError(f"--receiver-dim must be 1 or 2 for positions in 3-D space, got {p}")
-    if np.isnan(D).any():
-        raise CLIError(
-            f"{args.matrix} has {int(np.isnan(D).sum())} missing entries: the "
-            "lower-dimensional solver needs a complete matrix"
-        )
-    sols = solve_lower_dim(D, p)
-    hint = diagnose_lower_dim(D, p)
-    if not sols:
-        raise CLIError(
-            hint
-            or "no real solution: the data are too noisy or inconsistent for the linear "
-            "solver (C not positive definite or a negative squared sender height)",
-            code=1,
-        )
-    if hint:
-        log.warning("warning: %s", hint)
-    g = sols[0]
-    if g.dim < 3:  # a line and senders in a plane: embed in 3-D
-        g = Geometry(
-            receivers=np.pad(g.receivers, ((0, 0), (0, 3 - g.dim))),
-            senders=np.pad(g.senders, ((0, 0), (0, 3 - g.dim))),
-            receiver_dim=p,
-            residuals=g.residuals,
-            metadata=g.metadata,
-        )
+    if p is None or np.isnan(D).any():
+        # missing entries, or receivers and senders in the same space: robust solver
+        from solvers.toa import calibrate
+
+        if p == 1:
+            raise CLIError("--receiver-dim 1 needs a complete matrix (no empty cells)")
+        g = calibrate(D, dim=3, receiver_dim=p)
+        solver = f"toa.calibrate (RANSAC + bundle adjustment{', p=2' if p else ''})"
+    else:
+        sols = solve_lower_dim(D, p)
+        hint = diagnose_lower_dim(D, p)
+        if not sols:
+            raise CLIError(
+                hint
+                or "no real solution: the data are too noisy or inconsistent for the linear "
+                "solver (C not positive definite or a negative squared sender height)",
+                code=1,
+            )
+        if hint:
+            log.warning("warning: %s", hint)
+        g = sols[0]
+        solver = f"toa.lower_dim (p={p})"
+    g = g.padded(3)
     if row_names and len(row_names) == g.m:
         g.receiver_names = row_names
     if col_names and len(col_names) == g.n:
@@ -147,7 +140,7 @@ def run_toa(args: argparse.Namespace) -> int:
     with staged_dir(args.out) as tmp:
         write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="speaker")
         write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
-    print(_summary(g, D, f"toa.lower_dim (p={p})", args.out))
+    print(_summary(g, D, solver, args.out))
     return 0
 
 
@@ -158,11 +151,7 @@ def run_tdoa(args: argparse.Namespace) -> int:
     p = args.receiver_dim
     if p is not None and (args.dim != 3 or p != 2):
         raise CLIError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")
-    g = calibrate(Z, args.dim, args.sigma, receiver_dim=p)
-    if g.dim < 3:
-        g = g.transformed()  # copy
-        g.receivers = np.pad(g.receivers, ((0, 0), (0, 1)))
-        g.senders = np.pad(g.senders, ((0, 0), (0, 1)))
+    g = calibrate(Z, args.dim, args.sigma, receiver_dim=p).padded(3)
     if row_names and len(row_names) == g.m:
         g.receiver_names = row_names
     if col_names and len(col_names) == g.n:
