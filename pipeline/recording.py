@@ -528,7 +528,7 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
 
 def _read_text(f: Path) -> str:
     try:
-        return f.read_text(encoding="utf-8")
+        return f.read_text(encoding="utf-8-sig")  # a BOM (spreadsheet export) is fine
     except UnicodeDecodeError:
         raise RecordingError(f"{f.name} is not UTF-8 text") from None
 

@@ -37,7 +37,7 @@ class Geometry:
         Sender (speaker, clap, sound event) positions, metres.
     offsets : ndarray, shape (n,), optional
         Per-sender offset in metres for the TDOA model ``z_ij = ||r_i - s_j|| + o_j``
-        (emission time times the speed of sound, up to a common constant).
+        (the emission time times the speed of sound, on the recording's clock).
     receiver_dim : int, optional
         ``p`` when the receivers are known to span a ``p``-dimensional affine subspace and the
         coordinates are expressed so that their last ``d - p`` coordinates are zero. Senders

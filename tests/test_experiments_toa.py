@@ -68,7 +68,8 @@ def test_fig2_error_grows_with_noise(tmp_path):
         assert np.all(np.diff(np.log10(med)) > 0)
         # about a decade of error per decade of noise while the noise is small
         assert np.all(np.diff(np.log10(med[:3])) > 0.7)
-        assert np.all(np.diff(res.complex_pct[a]) >= -10)  # complex share grows with noise
+        # the share of complex solutions grows with the noise (from a few % to most)
+        assert res.complex_pct[a][-1] > res.complex_pct[a][0] + 20
     # more receivers and senders: smaller errors at the same noise
     assert np.all(res.receiver_median[1] < res.receiver_median[0])
     toa_paper.plot_fig2(res, tmp_path / "f2.png")

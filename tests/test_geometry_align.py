@@ -138,9 +138,10 @@ def test_compare_resolves_per_sender_mirror_in_rigid_and_similarity(rng):
         assert np.array_equal(got, flip) or np.array_equal(got, ~flip)
         c2 = compare(est, ref, scale=True)
         assert c2.rmse < 1e-9 and c2.transform.scale == pytest.approx(3.0)
-        # without mirror resolution the error is visible (unless nothing was flipped)
+        # without mirror resolution the error is visible
+        assert flip.any() and not flip.all()  # (the seed flips some senders, not all)
         c3 = compare(est, ref, scale=True, mirror_senders=False)
-        assert c3.rmse > 1e-3 or not flip.any() or flip.all()
+        assert c3.rmse > 1e-3
 
 
 def test_compare_rejects_mismatched_geometries():

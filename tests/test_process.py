@@ -20,6 +20,14 @@ def run(argv, capsys):
     return rc, cap.out, cap.err
 
 
+def tree(folder):
+    return sorted((str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns)
+                  for p in folder.rglob("*"))  # fmt: skip
+
+
+DEMO_TREE = tree(DEMO)
+
+
 @pytest.fixture(scope="module")
 def demo_result(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "out"
@@ -54,7 +62,7 @@ def test_demo_outputs_are_complete(demo_result):
         assert f"src='{img}'" in html
     assert "RMSE vs reference" in html
     # nothing was written into the input folder
-    assert not any(p.name.endswith(".png") for p in DEMO.rglob("*"))
+    assert tree(DEMO) == DEMO_TREE
 
 
 def test_cli_process_defaults_to_the_demo(tmp_path, capsys, monkeypatch):
@@ -67,7 +75,8 @@ def test_cli_process_defaults_to_the_demo(tmp_path, capsys, monkeypatch):
 
 def test_detect_then_solve_by_hand(tmp_path, capsys):
     rc, out, err = run(["detect", str(DEMO), "--out", str(tmp_path / "det")], capsys)
-    assert rc == 0, err and "7 microphones x 4 speakers" in out
+    assert rc == 0, err
+    assert "7 microphones x 4 speakers" in out
     rc, out, err = run(
         ["solve", "toa", str(tmp_path / "det" / "toa.csv"), "--receiver-dim", "2",
          "--out", str(tmp_path / "sol")], capsys,
@@ -172,3 +181,67 @@ def test_clipped_audio_warns_once(tmp_path, caplog):
         det = detect(rec)
     assert len(det.settings["warnings"]) == 1 and "clipped" in det.settings["warnings"][0]
     assert sum("clipped" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_reference_with_other_names_is_reported(tmp_path, caplog):
+    rec = copy_demo(tmp_path)
+    text = (rec / "reference.csv").read_text().replace("mic", "M").replace(",M,", ",mic,")
+    (rec / "reference.csv").write_text(text)
+    with caplog.at_level("WARNING", logger="soundgeom"):
+        res = process(rec, plots=False)
+    assert "RMSE vs reference, mics (cm)" not in res.summary
+    assert any("reference.csv is not used" in w for w in res.summary["warnings"])
+
+
+def test_stale_outputs_of_an_earlier_run_are_removed(tmp_path):
+    out = tmp_path / "out"
+    process(DEMO, out)
+    assert (out / "report.html").exists()
+    (out / "notes.txt").write_text("mine")
+    process(DEMO, out, plots=False)
+    assert not (out / "report.html").exists() and not (out / "geometry.png").exists()
+    assert (out / "positions.csv").exists() and (out / "notes.txt").read_text() == "mine"
+
+
+def test_receiver_dim_hint_3_is_honoured(tmp_path, capsys):
+    # 7 x 4 is too small for the 3-D solver: the hint must not be replaced by a guess
+    rc, _, err = run(["process", "--receiver-dim", "3", "--out", str(tmp_path / "o")], capsys)
+    assert rc == 2 and "cannot solve 7 microphones x 4 speakers" in err
+
+
+def test_toa_model_choice_coplanar_speakers_vs_microphones(rng):
+    from pipeline.process import _solve_toa
+
+    # microphones in 3-D, speakers on one plane: the roles of the planar solver swap
+    mics = rng.uniform(-1, 1, (7, 3))
+    spk = np.column_stack([rng.uniform(-1.5, 1.5, (8, 2)), np.full(8, 1.7)])
+    D = np.linalg.norm(mics[:, None] - spk[None], axis=2)
+    chain = []
+    g, p = _solve_toa(D, None, chain)
+    assert p is None and "speakers coplanar" in chain[0]
+    from solvers import Geometry
+    from solvers.align import compare
+
+    assert compare(g, Geometry(mics, spk), reflection=True).rmse < 1e-6
+
+
+def test_quiet_and_verbose_after_the_command(tmp_path, capsys, caplog):
+    rc, _, err = run(["process", "-q", "--no-plots", "--out", str(tmp_path / "o")], capsys)
+    assert rc == 0, err
+    with caplog.at_level("ERROR", logger="soundgeom"):
+        rc, _, err = run(["process", str(tmp_path / "nope"), "-v"], capsys)
+    assert rc == 2 and any(r.exc_info for r in caplog.records)  # -v: the traceback
+    assert err.strip().endswith(f"recording folder not found: {tmp_path / 'nope'}")
+
+
+def test_output_that_is_a_file_is_refused_before_work(tmp_path, capsys):
+    (tmp_path / "o").write_text("x")
+    rc, _, err = run(["process", "--out", str(tmp_path / "o")], capsys)
+    assert rc == 2 and "not a folder" in err
+
+
+def test_reference_csv_with_a_bom_is_read(tmp_path):
+    rec = copy_demo(tmp_path)
+    (rec / "reference.csv").write_bytes(b"\xef\xbb\xbf" + (rec / "reference.csv").read_bytes())
+    res = process(rec, plots=False)
+    assert res.summary["RMSE vs reference, all (cm)"] < 1.0

@@ -73,7 +73,9 @@ def test_noise_grows_smoothly_without_blowups():
         # height under noise (a complex solution, counted in the paper's Fig. 2)
         assert len(errs) >= (40 if sigma < 1e-4 else 28)
         med.append(np.median(errs))
-        assert np.max(errs) < 1e4 * max(sigma, 1e-12) + 1e-8  # no blow-ups
+        if sigma:  # no blow-ups: error proportional to the noise, also in the tail
+            assert np.median(errs) < 30 * sigma and np.percentile(errs, 95) < 300 * sigma
+            assert np.max(errs) < 3000 * sigma
     assert med[0] < 1e-10
     # monotone growth, roughly linear in sigma
     assert np.all(np.diff(med) > 0)
@@ -83,33 +85,40 @@ def test_noise_grows_smoothly_without_blowups():
 
 
 def test_complex_solution_is_not_returned_as_real():
-    # sender heights pushed into the complex regime: a sender "inside" the plane with a
-    # first-row distance that is too short for its projection
-    truth = lower_dim_scene(6, 3, 2, seed=3)
-    D = toa_matrix(truth)
-    D[0, :] *= 0.3  # the first receiver sees every sender far too close
-    sols = solve_lower_dim(D, 2)
-    for g in sols:  # if anything is returned it must be a real, finite solution
-        assert np.isfinite(g.points).all()
-    # find an instance that is complex and check the list is empty
-    found = False
-    for seed in range(200):
-        truth = lower_dim_scene(6, 3, 2, seed=seed)
-        D = toa_matrix(truth, 0.05, seed=seed)
-        b = solve_lower_dim_batch(D[None], 2)
-        if not b.real[0]:
-            assert solve_lower_dim(D, 2) == []
-            found = True
-            break
-    assert found
+    # noisy instances whose only failure is a negative squared sender height (step 8)
+    found = 0
+    for seed in range(300):
+        D = np.abs(toa_matrix(lower_dim_scene(8, 4, 2, seed=seed), 0.02, seed=seed))
+        strict = solve_lower_dim(D, 2)
+        clamped = solve_lower_dim(D, 2, clamp_heights=True)
+        if strict or not clamped:
+            continue
+        found += 1
+        assert not solve_lower_dim_batch(D[None], 2).real[0]
+        assert solve_lower_dim_batch(D[None], 2, clamp_heights=True).real[0]
+        assert (clamped[0].senders[:, 2] == 0.0).any()  # the clamped height
+        assert np.isfinite(clamped[0].points).all()
+    assert found >= 3
 
 
-def test_batch_agrees_with_single_form():
+def test_c_not_positive_definite_is_complex():
+    found = 0
+    for seed in range(300):
+        D = np.abs(toa_matrix(lower_dim_scene(6, 3, 2, seed=seed), 0.05, seed=seed))
+        if solve_lower_dim_batch(D[None], 2, clamp_heights=True).real[0]:
+            continue  # C was positive definite
+        found += 1
+        assert solve_lower_dim(D, 2) == [] and solve_lower_dim(D, 2, clamp_heights=True) == []
+    assert found > 0
+
+
+@pytest.mark.parametrize(("extra_m", "extra_n"), [(0, 0), (1, 1), (0, 2), (3, 0)])
+def test_batch_agrees_with_single_form(extra_m, extra_n):
     rng = np.random.default_rng(7)
     for p in (1, 2, 3):
         Ds, truths = [], []
         for seed in range(50):
-            t = scene(p, 1, 1, 100 * p + seed)
+            t = scene(p, extra_m, extra_n, 100 * p + seed)
             truths.append(t)
             Ds.append(toa_matrix(t, 1e-3 * (seed % 3), seed=rng))
         Ds = np.stack(Ds)
@@ -120,8 +129,11 @@ def test_batch_agrees_with_single_form():
             single = solve_lower_dim(Ds[k], p)
             assert b.real[k] == bool(single)
             if single:
-                np.testing.assert_allclose(b.receivers[k], single[0].receivers, atol=1e-10)
-                np.testing.assert_allclose(b.senders[k], single[0].senders, atol=1e-10)
+                # the same solution up to the free rotation in the receiver subspace
+                bg = Geometry(b.receivers[k], b.senders[k], receiver_dim=p)
+                assert compare(bg, single[0], reflection=True).rmse < 1e-9
+                np.testing.assert_allclose(bg.distances(), single[0].distances(), atol=1e-9)
+                assert np.all(b.receivers[k][:, -1] == 0) and np.all(b.senders[k][:, -1] >= 0)
             else:
                 assert np.isnan(b.receivers[k]).all()
 
@@ -218,6 +230,17 @@ def test_rank_deficiency_cause_for_every_p(p, extra):
     t.senders[:, p - 1] = 0.1 + t.senders[:, : p - 1] @ rng.normal(size=p - 1)
     with pytest.raises(DegenerateError, match="senders' projections"):
         solve_lower_dim(toa_matrix(t), p)
+
+
+def test_diagnose_flags_data_that_span_more_dimensions():
+    from solvers.toa import diagnose_lower_dim
+
+    rng = np.random.default_rng(4)
+    D = np.linalg.norm(rng.uniform(-1, 1, (10, 1, 3)) - rng.uniform(-2, 2, (1, 6, 3)), axis=2)
+    msg = diagnose_lower_dim(D, 2)  # receivers in 3-D, not on a plane
+    assert msg is not None and "try p=3" in msg
+    planar = lower_dim_scene(10, 6, 2, seed=4)
+    assert diagnose_lower_dim(toa_matrix(planar, 1e-3, seed=1), 2) is None
 
 
 def test_diagnose_flags_nearly_degenerate_noisy_data():

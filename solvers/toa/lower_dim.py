@@ -39,6 +39,10 @@ _gesv = lapack.dgesv
 
 #: Relative size of the (p+1)-th singular value of S below which S counts as rank deficient.
 RANK_TOL = 1e-9
+#: Relative size of the (p+2)-th singular value of S above which :func:`diagnose_lower_dim`
+#: reports that the receivers span more than p dimensions (noise of 1 mm on a 1 m scene
+#: stays well below it).
+WRONG_DIM_TOL = 0.01
 #: Reciprocal condition number of the step-5 system below which it counts as rank deficient.
 COND_TOL = 1e-10
 
@@ -377,6 +381,12 @@ def diagnose_lower_dim(D: np.ndarray, p: int, *, tol: float = 1e-4) -> str | Non
     Ms = np.linalg.svd(_quadratic_design(U[:, :p]), compute_uv=False)
     if Ms[-1] <= tol * Ms[0]:
         return f"nearly degenerate: {_step5_cause(p)}"
+    if len(sv) > p + 1 and sv[p + 1] > WRONG_DIM_TOL * sv[0]:
+        return (
+            f"S has a large {p + 2}-th singular value (sigma_{p + 2}/sigma_1 = "
+            f"{sv[p + 1] / sv[0]:.1e}): the data do not look like receivers in a {p}-D "
+            f"subspace; try p={p + 1} (or a solver for receivers and senders in the same space)"
+        )
     return None
 
 
