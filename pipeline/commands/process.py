@@ -48,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
         max_delay=args.max_delay,
         plots=not args.no_plots,
     )
-    print(f"soundgeom process {folder}")
+    shown = "bundled demo recording (fixtures/demo)" if args.folder is None else folder
+    print(f"soundgeom process {shown}")
     print(format_summary(res))
     print(f"  {'written to':<34} {args.out}/ (report.html, positions.csv, geometry.json)")
     return 0
