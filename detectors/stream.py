@@ -3,7 +3,7 @@
 :class:`StreamingDetector` is the one implementation; :func:`detect_events` feeds it a
 whole array at once and :func:`detect_events_stream` feeds it blocks, so both give the
 same numbers. Memory is bounded by the block size plus a few windows (about
-``2 * max_delay + window`` seconds of samples), not by the recording length.
+``2 * max_delay + max_window_s`` seconds of samples), not by the recording length.
 
 Per event the arrival times are refined by GCC-PHAT between all pairs of channels, each on
 a short window that starts just before that channel's own onset (so that every window
@@ -11,6 +11,8 @@ holds the direct sound and as little reverberation as possible). The pairwise de
 checked over microphone triplets (``tau_ab + tau_bc = tau_ac`` within ``tol`` samples),
 pairs that fail are dropped, and the per-channel times are the weighted least-squares
 solution of the remaining pairs; a channel whose pairs are all rejected is NaN.
+Band-limited events (chirps: low PHAT peaks, cycle-slip side peaks in a 5 ms window) get a
+relative peak threshold and a longer window (up to ``max_window_s``).
 The common offset of an event (its unknown emission time cancels in TDOA) is set from the
 channels' onset edges.
 """
@@ -130,7 +132,19 @@ class StreamingDetector:
     min_channels : int, optional
         Fewest consistent channels an event needs (default ``max(2, ceil(m / 2))``).
     min_peak : float
-        Pairs whose PHAT peak is below this are not used.
+        Pairs whose PHAT peak is below this are not used -- unless the event is
+        band-limited: the threshold is then ``min(min_peak, peak_rel * median)`` of the
+        event's pair peaks (a clean delay of a signal occupying a fraction f of the band
+        peaks at about f, so a chirp's peaks are ~0.05 however clean it is). The triplet
+        check is the guard against wrong peaks.
+    peak_rel : float
+        See ``min_peak``.
+    max_window_s : float
+        Longest GCC window (seconds). When the event's median pair peak is below
+        ``min_peak`` (a band-limited sound: a 5 ms slice of a chirp is nearly a sinusoid,
+        whose correlation has cycle-slip side peaks one period away), the window is
+        doubled up to this length and the length with the highest median pair peak (the
+        most occupied band) is used. Broadband claps keep ``window_s``.
     rel_peak : float
         Channels whose mean PHAT peak is below this fraction of the event's median pair
         peak are rejected (their window most likely misses the direct sound).
@@ -163,7 +177,9 @@ class StreamingDetector:
         tol: float = 0.5,
         min_channels: int | None = None,
         min_peak: float = 0.2,
+        peak_rel: float = 0.3,
         rel_peak: float = 0.5,
+        max_window_s: float = 0.08,
         recover: bool = True,
         onset: OnsetParams | None = None,
     ):
@@ -185,6 +201,10 @@ class StreamingDetector:
         self.D = md * self.fs  # samples
         self.interp = interp
         self.L = max(16, round(window_s * self.fs))
+        if not (max_window_s > 0 and math.isfinite(max_window_s)):
+            raise DetectorError(f"max_window_s must be a positive number, got {max_window_s!r}")
+        self.Lmax = max(self.L, round(max_window_s * self.fs))
+        self.peak_rel = float(peak_rel)
         self.pre = max(2, round(pre_s * self.fs))
         self.tol = float(tol)
         self.min_peak = float(min_peak)
@@ -197,7 +217,7 @@ class StreamingDetector:
             raise DetectorError(f"min_channels must be in 2..{m}, got {mc}")
         self.min_channels = mc
         self.assoc = Associator(m, self.D, mc)
-        self.taper = self._taper()
+        self._tapers: dict[int, np.ndarray] = {}
         self.buf = np.zeros((m, 0))
         self.buf_start = 0
         self.pending: list[_Pending] = []
@@ -302,12 +322,15 @@ class StreamingDetector:
                 )
             self.clipped.update(hit)
 
-    def _taper(self) -> np.ndarray:
-        L, pre = self.L, self.pre
+    def _taper(self, L: int) -> np.ndarray:
+        if L in self._tapers:
+            return self._tapers[L]
+        pre = self.pre
         w = np.ones(L)
         w[:pre] = 0.5 - 0.5 * np.cos(np.pi * (np.arange(pre) + 0.5) / pre)
         q = L // 4
         w[L - q :] = 0.5 + 0.5 * np.cos(np.pi * (np.arange(q) + 0.5) / q)
+        self._tapers[L] = w
         return w
 
     def _get(self, ch: int | np.ndarray, lo: int, hi: int) -> np.ndarray:
@@ -345,7 +368,7 @@ class StreamingDetector:
             o = np.array([t for t, _ in ev.values()])
             e.starts = np.floor(o).astype(np.int64) - self.pre
             e.lo = int(e.starts.min()) - self.pad
-            e.hi = int(e.starts.max()) + self.L + self.pad
+            e.hi = int(e.starts.max()) + self.Lmax + self.pad
             self.ready.append(e)
         # 3. GCC-refine events whose windows are complete
         out, waiting = [], []
@@ -374,13 +397,30 @@ class StreamingDetector:
         ev = Events.concatenate(self.m, parts)
         return ev
 
-    def _solve(self, chs: np.ndarray, onsets: np.ndarray):
+    def _solve_adaptive(self, chs: np.ndarray, onsets: np.ndarray):
+        """:meth:`_solve` with the window grown for band-limited events.
+
+        Returns (t, keep, peak, L) with L the window length used (samples).
+        """
+        L = self.L
+        best = (*self._solve(chs, onsets, L), L)
+        med = _median_pair_peak(best[2])
+        if med >= self.min_peak:
+            return best
+        while 2 * L <= self.Lmax:
+            L *= 2
+            cand = (*self._solve(chs, onsets, L), L)
+            m2 = _median_pair_peak(cand[2])
+            if m2 > med:
+                best, med = cand, m2
+        return best
+
+    def _solve(self, chs: np.ndarray, onsets: np.ndarray, L: int):
         """GCC-PHAT over all pairs of onset-aligned windows, triplet check, least squares.
 
         Returns (t, keep, peak): per-channel times in samples (mean 0, NaN if rejected),
         kept pairs and PHAT peaks.
         """
-        L = self.L
         starts = np.floor(onsets).astype(np.int64) - self.pre
         if starts.min() >= self.buf_start and starts.max() + L <= self.samples_seen:
             idx = (starts - self.buf_start)[:, None] + np.arange(L)
@@ -389,7 +429,7 @@ class StreamingDetector:
             win = np.stack(
                 [self._get(int(c), int(s), int(s) + L) for c, s in zip(chs, starts, strict=True)]
             )
-        win *= self.taper
+        win *= self._taper(L)
         k = chs.size
         ds = starts[None, :] - starts[:, None]  # start offset of b relative to a
         Dm = math.ceil(self.D) + 2
@@ -401,7 +441,9 @@ class StreamingDetector:
         tau[ia, ib] = ds[ia, ib] + lag
         tau[ib, ia] = -tau[ia, ib]
         peak[ia, ib] = peak[ib, ia] = val
-        valid = (peak >= self.min_peak) & (lo <= hi)
+        # band-limited sounds peak low however clean they are: relative threshold
+        floor = min(self.min_peak, self.peak_rel * _median_pair_peak(peak))
+        valid = (peak >= floor) & (lo <= hi)
         valid &= valid.T
         np.fill_diagonal(valid, False)
         keep = triplet_consistency(tau, valid, self.tol)
@@ -445,7 +487,7 @@ class StreamingDetector:
         onsets = np.array([e.onsets[c][0] for c in chs])
         raw = np.full(m, np.nan)
         raw[chs] = onsets
-        t, keep, peak = self._solve(chs, onsets)
+        t, keep, peak, L = self._solve_adaptive(chs, onsets)
         ok = np.isfinite(t)
         if ok.sum() < self.min_channels:
             self.rejected += 1
@@ -463,7 +505,7 @@ class StreamingDetector:
                     if o is not None:
                         new[c] = o
             chs2 = np.flatnonzero(np.isfinite(new))
-            t2, keep2, peak2 = self._solve(chs2, new[chs2])
+            t2, keep2, peak2 = self._solve(chs2, new[chs2], L)
             if np.isfinite(t2).sum() > ok.sum():
                 chs, onsets, t, keep, peak = chs2, new[chs2], t2, keep2, peak2
                 ok = np.isfinite(t)
@@ -476,6 +518,14 @@ class StreamingDetector:
         mean_peak = np.where(npairs > 0, (peak * keep).sum(axis=1) / np.maximum(npairs, 1), 0.0)
         conf[chs, 0] = np.clip(mean_peak * npairs / max(k - 1, 1), 0.0, 1.0) * ok
         return Events(times, conf, raw[:, None] / fs, np.array([cid]), 0)
+
+
+def _median_pair_peak(peak: np.ndarray) -> float:
+    """Median of the upper-triangle PHAT peaks of a (k, k) matrix (0 when k < 2)."""
+    k = peak.shape[0]
+    if k < 2:
+        return 0.0
+    return float(np.median(peak[np.triu_indices(k, 1)]))
 
 
 def _finish(det: StreamingDetector, parts: list[Events]) -> Events:
@@ -539,7 +589,7 @@ def detect_events_stream(
 ) -> Events:
     """:func:`detect_events` on audio given as an iterable of (channels, samples) blocks.
 
-    Memory is bounded by the block size (plus about ``2 * max_delay + window_s`` seconds),
+    Memory is bounded by the block size (plus about ``2 * max_delay + max_window_s`` seconds),
     not by the total length. With ``soundfile``:
     ``detect_events_stream((b.T for b in sf.blocks(path, blocksize=65536)), fs)``.
 
