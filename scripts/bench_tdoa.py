@@ -26,13 +26,12 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _bench import best_time, machine, table, write_section  # noqa: E402
 
+from pipeline.experiments.tdoa_paper import DATA1  # noqa: E402  (bundled data1.npz)
 from solvers import Geometry  # noqa: E402
 from solvers.align import procrustes, rmse  # noqa: E402
 from solvers.tdoa import calibrate, solve_offsets_linear, solve_offsets_pollefeys  # noqa: E402
 from solvers.tdoa.offsets_poly import solve_offsets_poly, solve_offsets_poly_batch  # noqa: E402
 from solvers.toa import solve_factorization  # noqa: E402
-
-DATA1 = Path(__file__).resolve().parents[2] / "shared" / "data" / "tdoa-chirps" / "data1.mat"
 
 
 def tdoa(m: int, n: int, K: int, rng: np.random.Generator) -> np.ndarray:
@@ -82,10 +81,8 @@ def main() -> None:
         rows.append([name, f"{t * 1e6:,.0f}"])
     body = table(["solver (single call)", "time (µs)"], rows)
     # calibrate on data1
-    import scipy.io as sio
-
-    d = sio.loadmat(DATA1)
-    Z, rgt = d["z"], d["rgt"].T
+    with np.load(DATA1) as d:
+        Z, rgt = d["z"], d["rgt"].T
     calibrate(Z[:, :20], 3)  # warm-up
     crow = []
     for name, fn in (

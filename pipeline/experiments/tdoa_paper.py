@@ -6,7 +6,7 @@
 - ``tdoa-fig3``: bundle adjustment started from random offsets vs from our 6r/8s solver,
   8–20 receivers, 8 senders, noise 1e-4.
 - ``tdoa-chirps``: :func:`solvers.tdoa.calibrate` on the real 12 x 89 chirp data
-  (``../shared/data/tdoa-chirps/data1.mat``), microphones against motion capture.
+  (bundled in ``fixtures/tdoa-chirps/``), microphones against motion capture.
 
 Protocol details that the paper leaves open are stated in each table's notes.
 """
@@ -41,7 +41,9 @@ SOLVERS = {  # name: (receivers, senders, offset solver kind)
     "6r/8s": (6, 8, "poly"),
 }
 NOISE = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
-DATA1 = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "tdoa-chirps" / "data1.mat"
+#: The real chirp recording's TDOA matrix and motion-capture microphones (bundled copy of
+#: ``../shared/data/tdoa-chirps/data1.mat``, see fixtures/tdoa-chirps/ATTRIBUTION.md).
+DATA1 = Path(__file__).resolve().parents[2] / "fixtures" / "tdoa-chirps" / "data1.npz"
 
 
 def _scene(rng: np.random.Generator, m: int, n: int) -> Geometry:
@@ -276,10 +278,8 @@ def chirps(seed: int = 0, ablation: bool = True) -> ChirpsResult:
     """calibrate() on data1: microphone RMS error after a rigid alignment to rgt."""
     import importlib
 
-    import scipy.io as sio
-
-    d = sio.loadmat(DATA1)
-    Z, rgt = d["z"], d["rgt"].T
+    with np.load(DATA1) as d:
+        Z, rgt = d["z"], d["rgt"].T
     calibrate(Z[:, :20], 3)  # warm-up: imports and caches
     t0 = time.perf_counter()
     g = calibrate(Z, 3, seed=seed)
