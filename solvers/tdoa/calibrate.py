@@ -4,7 +4,11 @@ The system of the stratified paper §3.3, made robust:
 
 1. **RANSAC** (:func:`solvers.ransac.ransac`) over minimal sub-blocks: ``K + 2`` senders and
    ``2K + 3`` receivers that observe all of them (9r/5s in 3D; 7r/4s with the receivers in
-   a plane), solved by the linear offset solver and the TOA factorization / upgrade.
+   a plane), solved by the linear offset solver and the TOA factorization / upgrade. With
+   7 or 8 receivers in 3-D the sample is a 7r/6s block solved by the polynomial offset
+   solver; each real solution is extended linearly to the other senders the 7 receivers
+   observe and the positions come from the linear TOA factorization
+   (:mod:`solvers.tdoa._small`).
 2. **Extension** of each hypothesis to all senders (TDOA trilateration from the block's
    receivers: offset and position by linear least squares, then Gauss–Newton) and then to
    the remaining receivers (TOA trilateration with the offsets removed); the hypothesis is
@@ -25,6 +29,7 @@ from ..geometry import Geometry
 from ..ransac import ransac
 from ._common import check_dim
 from ._extend import locate
+from ._small import SMALL_SIZE, small_hypotheses
 from .offsets_linear import min_size
 from .upgrade import solve_tdoa
 
@@ -37,6 +42,9 @@ LO_ITER = 10
 #: Receivers per RANSAC sample with planar receivers (the 7r/4s solver is very noise
 #: sensitive; more receivers give a least-squares hypothesis).
 SAMPLE_ROWS_PLANAR = 9
+#: Per-node RANSAC samples when extending a 7r/6s hypothesis (7 or 8 receivers: a single
+#: outlier among a sender's few entries would otherwise spoil it).
+SMALL_SAMPLES = 10
 #: Noise estimates are floored at this fraction of the largest |Z| (exact data).
 SIGMA_FLOOR = 1e-10
 #: Final inliers: |residual| <= INLIER_K * sigma.
@@ -280,12 +288,18 @@ def calibrate(
         raise InputError(f"sigma must be a positive number of metres, got {sigma!r}")
     Koff = p if p is not None else K
     mr, ns = min_size(Koff)
+    small = p is None and K == 3 and SMALL_SIZE[0] <= m < mr
+    if small:  # 7 or 8 receivers in 3-D: the polynomial 7r/6s minimal problem
+        mr, ns = SMALL_SIZE
     if m < mr or n < ns:
+        big, sm = min_size(Koff), SMALL_SIZE
+        need = f"{big[0]} receivers (rows) and {big[1]} senders (columns)"
+        if p is None and K == 3:
+            need += f", or {sm[0]} receivers and {sm[1]} senders"
         raise InputError(
             f"too few receivers or senders for robust TDOA calibration in {K}-D"
             + (f" with receivers in a {p}-D subspace" if p else "")
-            + f": need at least {mr} receivers (rows) and {ns} senders (columns), got "
-            f"{m} x {n}"
+            + f": need at least {need}; got {m} x {n}"
         )
     thr = float(threshold) if threshold is not None else (3 * sigma if sigma else DEFAULT_THRESHOLD)
     obs = np.isfinite(Z)
@@ -311,6 +325,9 @@ def calibrate(
     def solve(smp):
         rows, cols = smp
         try:
+            if small:
+                hyps = small_hypotheses(Z, obs, rows, cols, K)
+                return [extend(h, samples=SMALL_SAMPLES, rounds=2, iters=3) for h in hyps]
             sols = solve_tdoa(Z[np.ix_(rows, cols)], K, receiver_dim=p, clamp_heights=True)
         except DegenerateError as exc:
             last_error[:] = [str(exc)]

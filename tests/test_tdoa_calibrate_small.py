@@ -1,0 +1,104 @@
+"""Robust TDOA calibration with 7 or 8 receivers in 3-D (7r/6s polynomial minimal problem)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from conftest import FULL
+
+from solvers import Geometry, InputError
+from solvers.align import compare
+from solvers.tdoa import calibrate
+from solvers.tdoa._small import _extend_offsets, small_hypotheses
+
+
+def small_case(seed: int, m=8, n=30, noise=1e-3, outl=0.0):
+    """Receivers 0.3-1.5 m apart in a 1.2 m cube, senders 1-2 m from its centre."""
+    rng = np.random.default_rng(seed)
+    while True:
+        r = rng.uniform(-0.6, 0.6, (m, 3))
+        dd = np.linalg.norm(r[:, None] - r[None], axis=2)[np.triu_indices(m, 1)]
+        if dd.min() >= 0.3 and dd.max() <= 1.5:
+            break
+    u = rng.normal(size=(n, 3))
+    s = u / np.linalg.norm(u, axis=1)[:, None] * rng.uniform(1, 2, (n, 1))
+    g = Geometry(r, s, rng.uniform(-3, 3, n))
+    Z = g.tdoa() + noise * rng.normal(size=(m, n))
+    out = np.zeros((m, n), bool)
+    no = round(outl * m * n)
+    out.ravel()[rng.permutation(m * n)[:no]] = True
+    Z[out] += rng.choice([-1, 1], no) * rng.uniform(0.2, 2, no)
+    return g, Z, out
+
+
+def mic_rmse(est: Geometry, truth: Geometry) -> float:
+    """Microphone RMS error (metres) after a rigid alignment (mirror allowed) of the mics."""
+    none = np.zeros((0, 3))
+    return compare(
+        Geometry(est.receivers, none), Geometry(truth.receivers, none), reflection=True
+    ).receiver_rmse
+
+
+def test_offset_extension_is_exact():
+    g, Z, _ = small_case(0, m=7, n=12, noise=0.0)
+    oj, res = _extend_offsets(Z[:, :6], g.offsets[:6], Z[:, 6:], 3)
+    assert np.abs(oj - g.offsets[6:]).max() < 1e-9
+    assert res.max() < 1e-9
+    hyps = small_hypotheses(Z, np.isfinite(Z), np.arange(7), np.arange(6), 3)
+    assert hyps, "no hypothesis from an exact block"
+    best = min(np.abs(h[2].offsets - g.offsets[h[1]]).max() for h in hyps)
+    assert best < 1e-8
+
+
+@pytest.mark.parametrize("m", [8, 7])
+def test_exact(m):
+    g, Z, _ = small_case(1, m=m, noise=0.0)
+    e = calibrate(Z, 3)
+    assert e.metadata["minimal_problem"] == "7r/6s"
+    assert mic_rmse(e, g) <= 1e-6
+    assert np.abs(e.residuals).max() < 1e-6
+
+
+@pytest.mark.parametrize("seed", range(4 if FULL else 2))
+def test_noise_8x30(seed):
+    g, Z, _ = small_case(seed, noise=1e-3)
+    t0 = time.perf_counter()
+    e = calibrate(Z, 3)
+    elapsed = time.perf_counter() - t0
+    err = mic_rmse(e, g)
+    assert err <= 0.01, err  # measured 1.5-6 mm
+    assert elapsed < 10, elapsed  # measured ~0.7 s
+    # error grows with the noise, no blow-up
+    _, Z2, _ = small_case(seed, noise=1e-4)
+    assert mic_rmse(calibrate(Z2, 3), g) < err
+
+
+@pytest.mark.parametrize("seed", range(4 if FULL else 2))
+def test_outliers_8x30(seed):
+    g, Z, out = small_case(seed, noise=1e-3, outl=0.03)
+    e = calibrate(Z, 3)
+    err = mic_rmse(e, g)
+    assert err <= 0.02, err
+    assert not (e.inliers & out).any()
+    assert e.inliers.sum() >= 0.85 * (~out).sum()
+
+
+def test_too_few_receivers_or_senders():
+    _, Z, _ = small_case(0, m=8, n=30, noise=0.0)
+    with pytest.raises(InputError, match="7 receivers and 6 senders"):
+        calibrate(Z[:6], 3)
+    with pytest.raises(InputError, match="need at least"):
+        calibrate(Z[:, :5], 3)
+
+
+@pytest.mark.slow
+def test_claps_end_to_end(tmp_path):
+    from pipeline.process import process
+    from pipeline.synth import make_scenario
+
+    make_scenario("claps", tmp_path / "claps", seed=0, fs=16000)
+    res = process(tmp_path / "claps", plots=False)
+    err = res.summary["RMSE vs reference, mics (cm)"]
+    assert err <= 2.0, err  # measured 0.10 cm
