@@ -43,8 +43,8 @@ __all__ = ["DEMO", "Result", "estimate_receiver_dim", "process"]
 log = logging.getLogger("soundgeom")
 
 DEMO = Path(__file__).resolve().parents[1] / "fixtures" / "demo"
-#: Smallest number of microphones any solver here accepts (planar TOA: 6; TDOA: 7 planar).
-MIN_MICS = {"toa": 6, "tdoa": 5}
+#: Smallest number of microphones any solver accepts (TOA: 4 with >= 10 speakers; TDOA: 7).
+MIN_MICS = {"toa": 4, "tdoa": 7}
 #: Everything ``process`` / ``detect`` may write (stale copies are removed from OUT).
 OUTPUTS = (
     "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "tdoa.csv",

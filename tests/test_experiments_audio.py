@@ -26,3 +26,16 @@ def test_consistency_is_zero_for_rigidly_moved_copies(rng):
     noisy = [X + 0.01 * rng.normal(size=X.shape) for _ in range(5)]
     c2, _ = audio.consistency(noisy)
     assert 0.005 < c2 < 0.02  # about sigma * sqrt(3) * (1 - 1/5) for 1 cm noise
+
+
+@pytest.mark.slow
+def test_claps_protocol_accuracy_and_consistency(tmp_path):
+    from conftest import FULL
+
+    # the TDOA paper's protocol: recordings with the same 8 microphones, each solved alone
+    takes, fs = (5, 48000) if FULL else (3, 16000)
+    res = audio.claps(tmp_path, takes=takes, seed=0, fs=fs)
+    assert len(res.mic_rmse) == takes
+    assert max(res.mic_rmse) <= 0.02  # microphone RMSE vs truth <= 2 cm per recording
+    assert res.consistency <= 0.01  # consistency across recordings <= 1 cm
+    assert min(res.n_events) >= 25  # of the ~30 claps per recording
