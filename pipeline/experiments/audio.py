@@ -141,11 +141,11 @@ def run_claps(out_dir: Path, *, quick: bool = False, seed: int = 0) -> ClapsResu
     fs = 16000 if quick else 48000
     with tempfile.TemporaryDirectory() as tmp:
         res = claps(Path(tmp), takes=takes, seed=seed, fs=fs)
-    rows = [[k, res.n_events[k], f"{100 * e:.2f}"] for k, e in enumerate(res.mic_rmse)]
-    table = markdown_table(["take", "events", "mic RMSE vs truth (cm)"], rows)
+    rows = [[k, res.n_events[k], f"{1000 * e:.2f}"] for k, e in enumerate(res.mic_rmse)]
+    table = markdown_table(["take", "events", "mic RMSE vs truth (mm)"], rows)
     table += (
         f"\n\nconsistency: mean distance of a microphone to its mean position across the "
-        f"{takes} recordings = {100 * res.consistency:.2f} cm (paper, real data: 2.60 cm)"
+        f"{takes} recordings = {1000 * res.consistency:.3f} mm (paper, real data: 2.60 cm)"
     )
     title = f"Clap recordings ({takes} takes, 8 microphones, {fs} Hz), each processed alone"
     dest = Path(out_dir) / "claps"
