@@ -13,6 +13,7 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from solvers.errors import DegenerateError, InputError
 
@@ -60,6 +61,22 @@ def _common_options(sub: argparse._SubParsersAction) -> None:
                 _common_options(action)
 
 
+_OURS = tuple(
+    str(Path(__file__).resolve().parents[1] / pkg) for pkg in ("pipeline", "detectors", "solvers")
+)
+
+
+def _raised_by_us(exc: BaseException) -> bool:
+    """True when the innermost frame that raised ``exc`` is soundgeom code (input checks),
+    False when it comes from a library (numpy, scipy, ...): that is a bug, not bad input."""
+    tb = exc.__traceback__
+    last = None
+    while tb is not None:
+        last = tb.tb_frame.f_code.co_filename
+        tb = tb.tb_next
+    return last is not None and str(Path(last).resolve()).startswith(_OURS)
+
+
 def _internal(exc: BaseException) -> str:
     return f"internal error: {type(exc).__name__}: {exc} (run with -v for details)"
 
@@ -86,9 +103,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         code, msg, err = 1, f"cannot solve: {exc}", exc
     except (InputError, RecordingError) as exc:
         code, msg, err = 2, str(exc), exc
-    except ValueError as exc:  # detectors.DetectorError (not imported: it loads scipy.fft)
+    except ValueError as exc:  # our validation (e.g. detectors.DetectorError), or a bug
         code, msg, err = 2, str(exc), exc
-        if not type(exc).__module__.startswith("detectors"):
+        if not _raised_by_us(exc):
             code, msg = 1, _internal(exc)
     except FileNotFoundError as exc:
         code, msg, err = 2, f"not found: {exc.filename or exc}", exc

@@ -110,3 +110,18 @@ def test_degenerate_geometry_exit_1(tmp_path, capsys):
     )
     assert rc == 1 and "receivers are collinear" in err and "use p=1" in err
     assert not out.exists()
+
+
+def test_a_library_error_is_an_internal_error_not_bad_input(monkeypatch, tmp_path, capsys):
+    import numpy as np
+
+    import pipeline.commands.solve as solve_cmd
+
+    def broken(*a, **k):
+        return np.linalg.cholesky(-np.eye(2))  # raises inside numpy: a bug of ours
+
+    monkeypatch.setattr(solve_cmd, "solve_lower_dim", broken)
+    write_matrix(tmp_path / "D.csv", lower_dim_scene(6, 3, 2, seed=0).distances())
+    rc, _, err = run(["solve", "toa", str(tmp_path / "D.csv"), "--receiver-dim", "2",
+                      "--out", str(tmp_path / "o")], capsys)  # fmt: skip
+    assert rc == 1 and "internal error" in err and err.count("\n") == 1
