@@ -6,8 +6,10 @@ Each module registers its experiments with :func:`experiment`; ``MODULES`` lists
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+import json
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 MODULES = [
     "pipeline.experiments.toa_paper",
@@ -41,3 +43,25 @@ def load_all() -> dict[str, Experiment]:
     for mod in MODULES:
         importlib.import_module(mod)
     return REGISTRY
+
+
+def finish(
+    out_dir: Path,
+    name: str,
+    title: str,
+    table: str,
+    data: dict,
+    plots: Iterable[tuple[str, Callable[[Path], None]]] = (),
+) -> Path:
+    """Write an experiment's figures, ``table.md`` and ``results.json`` to OUT/NAME
+    (atomically) and print its table."""
+    from ..atomic import staged_dir, write_text
+
+    dest = Path(out_dir) / name
+    with staged_dir(dest) as tmp:
+        for fname, plot in plots:
+            plot(tmp / fname)
+        write_text(tmp / "table.md", f"# {title}\n\n{table}\n")
+        write_text(tmp / "results.json", json.dumps(data, indent=2) + "\n")
+    print(f"{title}\n\n{table}\n\nwritten to {dest}/")
+    return dest

@@ -13,7 +13,6 @@ Protocol details that the paper leaves open are stated in each table's notes.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,10 +28,9 @@ from solvers.tdoa.offsets_poly import solve_offsets_poly_batch
 from solvers.tdoa.upgrade import positions_from_offsets, screen_offsets
 from solvers.toa import solve_factorization
 
-from ..atomic import staged_dir, write_text
 from ..progress import progress
 from ..tables import markdown_table
-from . import experiment
+from . import experiment, finish
 
 SOLVERS = {  # name: (receivers, senders, offset solver kind)
     "10r/5s [PN08]": (10, 5, "pollefeys"),
@@ -330,17 +328,6 @@ def plot_chirps(res: ChirpsResult, path: Path) -> None:
     plt.close(fig)
 
 
-def _finish(out_dir: Path, name: str, title: str, table: str, data: dict, plots) -> Path:
-    dest = Path(out_dir) / name
-    with staged_dir(dest) as tmp:
-        for fname, plot in plots:
-            plot(tmp / fname)
-        write_text(tmp / "table.md", f"# {title}\n\n{table}\n")
-        write_text(tmp / "results.json", json.dumps(data, indent=2) + "\n")
-    print(f"{title}\n\n{table}\n\nwritten to {dest}/")
-    return dest
-
-
 @experiment("tdoa-fig2", "TDOA paper Fig. 2: offset/position errors vs noise, 4 solvers")
 def run_fig2(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig2Result:
     res = fig2(runs=10 if quick else 100, seed=seed)
@@ -354,7 +341,7 @@ def run_fig2(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig2Result
     )
     table = markdown_table(list(Fig2Result.HEADERS), res.rows) + notes
     data = {"runs": res.runs, "headers": list(Fig2Result.HEADERS), "rows": res.rows}
-    _finish(out_dir, "tdoa-fig2", "TDOA paper, Fig. 2", table, data,
+    finish(out_dir, "tdoa-fig2", "TDOA paper, Fig. 2", table, data,
             [("fig2.png", lambda p: plot_fig2(res, p))])  # fmt: skip
     return res
 
@@ -372,7 +359,7 @@ def run_fig3(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig3Result
     )
     table = markdown_table(headers, res.rows) + notes
     data = {"runs": res.runs, "headers": headers, "rows": res.rows, "curves": res.curves}
-    _finish(out_dir, "tdoa-fig3", "TDOA paper, Fig. 3", table, data,
+    finish(out_dir, "tdoa-fig3", "TDOA paper, Fig. 3", table, data,
             [("fig3.png", lambda p: plot_fig3(res, p))])  # fmt: skip
     return res
 
@@ -398,6 +385,6 @@ def run_chirps(out_dir: Path, *, quick: bool = False, seed: int = 0) -> ChirpsRe
         table += markdown_table(["HUBER_K", "mic RMS (cm)"], res.ablation)
     data = {"headers": headers, "rows": rows, "ablation": res.ablation,
             "geometry": g.to_dict()}  # fmt: skip
-    _finish(out_dir, "tdoa-chirps", "Real chirp data (data1)", table, data,
+    finish(out_dir, "tdoa-chirps", "Real chirp data (data1)", table, data,
             [("chirps.png", lambda p: plot_chirps(res, p))])  # fmt: skip
     return res

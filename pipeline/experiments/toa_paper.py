@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,10 +19,9 @@ from solvers.align import compare, relative_errors
 from solvers.synthetic import lower_dim_scene, rng_from
 from solvers.toa import min_receivers, solve_lower_dim, solve_lower_dim_batch
 
-from ..atomic import staged_dir, write_text
 from ..progress import progress
 from ..tables import markdown_table
-from . import experiment
+from . import experiment, finish
 
 FIXTURES = Path(__file__).resolve().parents[2] / "fixtures"
 PUBLISHED_RMSE_M = {1: 0.0235, 2: 0.0395}
@@ -325,23 +323,12 @@ def plot_table(results: list[TableResult], path: Path) -> None:
 
 
 # ------------------------------------------------------------ registered commands
-def _finish(out_dir: Path, name: str, title: str, table: str, data: dict, plots) -> Path:
-    dest = Path(out_dir) / name
-    with staged_dir(dest) as tmp:
-        for fname, plot in plots:
-            plot(tmp / fname)
-        write_text(tmp / "table.md", f"# {title}\n\n{table}\n")
-        write_text(tmp / "results.json", json.dumps(data, indent=2) + "\n")
-    print(f"{title}\n\n{table}\n\nwritten to {dest}/")
-    return dest
-
-
 @experiment("toa-fig1", "TOA paper Fig. 1: minimal-solver error histograms, p = 2, 3, 4")
 def run_fig1(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig1Result:
     res = fig1(runs=100 if quick else 1000, seed=seed)
     table = markdown_table(list(Fig1Result.HEADERS), res.rows())
     data = {"runs": res.runs, "rows": res.rows(), "headers": list(Fig1Result.HEADERS)}
-    _finish(out_dir, "toa-fig1", "TOA paper, Fig. 1", table, data,
+    finish(out_dir, "toa-fig1", "TOA paper, Fig. 1", table, data,
             [("fig1.png", lambda p: plot_fig1(res, p))])  # fmt: skip
     return res
 
@@ -351,7 +338,7 @@ def run_fig2(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig2Result
     res = fig2(runs=100 if quick else 1000, seed=seed)
     table = markdown_table(list(Fig2Result.HEADERS), res.rows())
     data = {"runs": res.runs, "rows": res.rows(), "headers": list(Fig2Result.HEADERS)}
-    _finish(out_dir, "toa-fig2", "TOA paper, Fig. 2", table, data,
+    finish(out_dir, "toa-fig2", "TOA paper, Fig. 2", table, data,
             [("fig2.png", lambda p: plot_fig2(res, p))])  # fmt: skip
     return res
 
@@ -375,7 +362,7 @@ def run_table(out_dir: Path, *, quick: bool = False, seed: int = 0) -> list[Tabl
         "rows": rows,
         "solutions": {r.experiment: r.estimate.to_dict() for r in results},
     }
-    _finish(
+    finish(
         out_dir,
         "table-experiment",
         "Table experiments, linear solver (p = 2), similarity alignment of the reference",
