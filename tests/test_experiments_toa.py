@@ -41,6 +41,7 @@ def test_reproduce_table_experiment_cli(tmp_path, capsys):
     assert main(["reproduce", "table-experiment", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| 1 | 2.35 |" in out and "| 2 | 3.95 |" in out
+    assert "| 1.01 |" in out and "| 3.93 |" in out  # after bundle adjustment
     d = tmp_path / "table-experiment"
     assert (d / "table-experiment.png").stat().st_size > 10_000
     assert (d / "table.md").exists() and (d / "results.json").exists()

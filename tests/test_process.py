@@ -138,6 +138,30 @@ def test_mismatched_sample_rates(tmp_path, capsys):
     expect_error(capsys, ["process", str(rec), "--out", str(out)], 2, "sample rate", out)
 
 
+def test_mismatched_lengths(tmp_path, capsys):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    x = np.random.default_rng(0).normal(0, 0.1, 8000)
+    sf.write(rec / "a.wav", x, 8000)
+    sf.write(rec / "b.wav", x[:7000], 8000)
+    out = tmp_path / "out"
+    expect_error(capsys, ["process", str(rec), "--out", str(out)], 2, "length", out)
+
+
+def test_degenerate_geometry_through_process(tmp_path, capsys, monkeypatch):
+    # the detections of a set-up whose 7 microphones lie on one line: exit 1, nothing written
+    import pipeline.process as proc
+
+    real = proc.detect(DEMO)
+    g = lower_dim_scene(7, 4, 2, seed=5)
+    g.receivers[:, 1] = 0.5 * g.receivers[:, 0]
+    fake = proc.Detection(real.recording, real.mics, "toa", real.c, g.distances() / real.c,
+                          real.confidence, dict(real.settings))  # fmt: skip
+    monkeypatch.setattr(proc, "detect", lambda *a, **k: fake)
+    out = tmp_path / "out"
+    expect_error(capsys, ["process", "--out", str(out)], 1, "collinear", out)
+
+
 def test_too_few_microphones(tmp_path, capsys):
     rec = copy_demo(tmp_path)
     s = (rec / "session.toml").read_text()

@@ -33,10 +33,9 @@ TARGET_BA_M = {1: 0.0105, 2: 0.0395}
 
 def load(k: int) -> tuple[np.ndarray, Geometry]:
     """Table experiment ``k``: D (7, 4) in metres (rows = microphones), reference geometry."""
-    path = FIXTURES / f"experiment{k}.npz"
-    with np.load(path) as z:
-        D, ref = np.array(z["D"], dtype=float), np.array(z["reference"], dtype=float)
-    return D, Geometry(receivers=ref[:7], senders=ref[7:])
+    from .toa_paper import load_table_experiment
+
+    return load_table_experiment(k)
 
 
 @dataclass

@@ -343,10 +343,20 @@ def run_fig2(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig2Result
     return res
 
 
-@experiment("table-experiment", "real table experiments (7 mics x 4 speakers), linear solver")
+@experiment("table-experiment", "real table experiments (7 mics x 4 speakers): linear + BA")
 def run_table(out_dir: Path, *, quick: bool = False, seed: int = 0) -> list[TableResult]:
+    from .refine_table import refine_table
+
     results = [table_experiment(k) for k in (1, 2)]
-    headers = ["experiment", "RMSE all 11 (cm)", "published (cm)", "mics (cm)", "speakers (cm)"]
+    refined = {r.experiment: refine_table(r.experiment).refined for r in results}
+    headers = [
+        "experiment",
+        "RMSE all 11 (cm)",
+        "published (cm)",
+        "mics (cm)",
+        "speakers (cm)",
+        "after bundle adjustment (cm)",
+    ]
     rows = [
         [
             r.experiment,
@@ -354,6 +364,7 @@ def run_table(out_dir: Path, *, quick: bool = False, seed: int = 0) -> list[Tabl
             f"{100 * PUBLISHED_RMSE_M[r.experiment]:.2f}",
             f"{100 * r.receiver_rmse:.2f}",
             f"{100 * r.sender_rmse:.2f}",
+            f"{100 * refined[r.experiment].rmse:.2f}",
         ]
         for r in results
     ]
@@ -365,7 +376,8 @@ def run_table(out_dir: Path, *, quick: bool = False, seed: int = 0) -> list[Tabl
     finish(
         out_dir,
         "table-experiment",
-        "Table experiments, linear solver (p = 2), similarity alignment of the reference",
+        "Table experiments: linear solver (p = 2), then bundle adjustment with coplanar "
+        "microphones; similarity alignment of the reference",
         markdown_table(headers, rows),
         data,
         [("table-experiment.png", lambda p: plot_table(results, p))],
