@@ -136,11 +136,12 @@ def _detect_tdoa(
 
 # ------------------------------------------------------------------- model choice
 def estimate_receiver_dim(D: np.ndarray) -> int | None:
-    """2 when a TOA matrix looks like coplanar receivers with senders in 3-D, else None.
+    """2 when a TOA matrix has the rank of a planar configuration, else None.
 
     Uses the double-compacted matrix ``T[i, j] = d_ij^2 - d_i0^2 - d_0j^2 + d_00^2`` (rows
-    and columns with missing entries dropped), whose rank is the dimension spanned by both
-    receivers and senders: 3 in general, 2 when the receivers are coplanar.
+    and columns with missing entries dropped), whose rank is the smaller of the dimensions
+    spanned by the receivers and by the senders: 3 in general, 2 when either side is
+    coplanar. Which side it is cannot be told from the rank; :func:`process` fits both.
 
     Parameters
     ----------

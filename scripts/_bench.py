@@ -36,10 +36,10 @@ def best_time(fn: Callable[[], object], *, repeat: int = 5, number: int = 1) -> 
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
-    """A Markdown table."""
-    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out)
+    """A Markdown table (the one formatter of :mod:`pipeline.tables`)."""
+    from pipeline.tables import markdown_table
+
+    return markdown_table(list(headers), [list(r) for r in rows])
 
 
 def machine() -> str:
