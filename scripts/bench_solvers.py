@@ -1,9 +1,10 @@
-"""Benchmark the TOA solvers: single-call latency and batched throughput.
+"""Benchmark the solvers: TOA single-call latency and batched throughput, then TDOA.
 
-Usage: ``python scripts/bench_solvers.py [--quick]``. Runs on one core (BLAS threads
-pinned to 1), prints a Markdown table and writes it to ``docs/benchmarks.md``
-(section ``solvers``). The baseline is a straightforward per-instance loop of the same
-algorithm, measured in the same run.
+Usage: ``python scripts/bench_solvers.py [--quick] [--toa-only]``. Runs on one core (BLAS
+threads pinned to 1), prints Markdown tables and writes them to ``docs/benchmarks.md``
+(section ``solvers``; the TDOA offset solvers and ``calibrate`` on data1 go to section
+``tdoa`` via ``scripts/bench_tdoa.py``). The baseline is a straightforward per-instance
+loop of the same algorithm, measured in the same run.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ def instances(N: int, m: int, n: int, p: int, seed: int = 0) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--toa-only", action="store_true", help="skip the TDOA section")
     args = ap.parse_args()
     rows = []
     N = 20_000 if not args.quick else 2_000
@@ -70,6 +72,10 @@ def main() -> None:
     )
     print(body)
     write_section("solvers", body)
+    if not args.toa_only:  # the TDOA offset solvers and calibrate on data1 (section tdoa)
+        import bench_tdoa
+
+        bench_tdoa.run(args.quick)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,11 @@
 """Benchmark the TDOA solvers: per-call offset solvers, TOA factorization, calibrate on data1.
 
-Usage: ``python scripts/bench_tdoa.py [--quick]``. BLAS threads pinned to 1; prints a
-Markdown table and writes it to ``docs/benchmarks.md`` (section ``tdoa``). Baselines
-measured in the same run: the Pollefeys–Nistér linear scheme (10r/5s) for the offset
-solvers, and for ``calibrate`` the same pipeline with its final robust bundle adjustment
-done by the shared :func:`solvers.refine.bundle_adjust` instead of the private
-Levenberg–Marquardt/Schur one.
+Usage: ``python scripts/bench_tdoa.py [--quick]`` (also run by ``scripts/bench_solvers.py``).
+BLAS threads pinned to 1; prints a Markdown table and writes it to ``docs/benchmarks.md``
+(section ``tdoa``). Baselines measured in the same run: the Pollefeys–Nistér linear scheme
+(10r/5s) and the homotopy-continuation solvers for the offset solvers, and for
+``calibrate`` the same pipeline with its final robust bundle adjustment done by the shared
+:func:`solvers.refine.bundle_adjust` instead of the private Levenberg–Marquardt/Schur one.
 """
 
 from __future__ import annotations
@@ -39,6 +39,11 @@ def tdoa(m: int, n: int, K: int, rng: np.random.Generator) -> np.ndarray:
     return g.tdoa()
 
 
+def homotopy(Z: np.ndarray, K: int) -> list[np.ndarray]:
+    """The homotopy-continuation polynomial solver (baseline of the hidden-variable ones)."""
+    return solve_offsets_poly(Z, K, method="homotopy")
+
+
 def calibrate_shared_ba(Z: np.ndarray) -> Geometry:
     """Baseline: our RANSAC and extension, then the shared bundle_adjust (Huber)."""
     from solvers.refine import bundle_adjust
@@ -50,36 +55,36 @@ def calibrate_shared_ba(Z: np.ndarray) -> Geometry:
     return bundle_adjust(Z, g, model="tdoa", loss="huber", sigma=sigma).geometry
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
-    args = ap.parse_args()
+def run(quick: bool = False) -> str:
+    """Measure, print and write the ``tdoa`` section; returns its Markdown body."""
     rng = np.random.default_rng(0)
-    rep = 3 if args.quick else 7
+    rep = 3 if quick else 7
     rows = []
     cases = [
         ("Pollefeys–Nistér 10r/5s (baseline)", solve_offsets_pollefeys, (10, 5, 3), 200),
         ("linear 9r/5s", solve_offsets_linear, (9, 5, 3), 200),
         ("linear 7r/4s (2-D)", solve_offsets_linear, (7, 4, 2), 200),
         ("linear 20r/20s (LS)", solve_offsets_linear, (20, 20, 3), 100),
-        ("poly 7r/6s (homotopy, 5 paths)", solve_offsets_poly, (7, 6, 3), 3),
-        ("poly 6r/8s (homotopy, 14 paths)", solve_offsets_poly, (6, 8, 3), 3),
-        ("poly 5r/6s (2-D, homotopy, 5 paths)", solve_offsets_poly, (5, 6, 2), 3),
+        ("poly 7r/6s (hidden variable, default)", solve_offsets_poly, (7, 6, 3), 200),
+        ("poly 7r/6s (homotopy, 5 paths; baseline)", homotopy, (7, 6, 3), 3),
+        ("poly 6r/8s (homotopy, 14 paths)", homotopy, (6, 8, 3), 3),
+        ("poly 5r/6s (2-D, hidden variable, default)", solve_offsets_poly, (5, 6, 2), 200),
+        ("poly 5r/6s (2-D, homotopy, 5 paths; baseline)", homotopy, (5, 6, 2), 3),
     ]
     for name, fn, (m, n, K), number in cases:
         Z = tdoa(m, n, K, rng)
         t = best_time(lambda fn=fn, Z=Z, K=K: fn(Z, K), repeat=rep, number=number)
         rows.append([name, f"{t * 1e6:,.0f}"])
-    for (m, n, K), N in (((7, 6, 3), 200), ((6, 8, 3), 100)):
+    for (m, n, K), N in (((7, 6, 3), 1000), ((5, 6, 2), 1000), ((6, 8, 3), 100)):
         Zs = np.stack([tdoa(m, n, K, rng) for _ in range(N)])
-        t = best_time(lambda Zs=Zs, K=K: solve_offsets_poly_batch(Zs, K), repeat=1) / N
-        rows.append([f"poly {m}r/{n}s batched ({N} instances)", f"{t * 1e6:,.0f}"])
+        t = best_time(lambda Zs=Zs, K=K: solve_offsets_poly_batch(Zs, K), repeat=3) / N
+        rows.append([f"poly {m}r/{n}s batched ({N} instances, per instance)", f"{t * 1e6:,.0f}"])
     for name, (m, n) in (("TOA 10r/4s (linear)", (10, 4)), ("TOA 9r/5s (companion)", (9, 5))):
         g = Geometry(rng.normal(size=(m, 3)), rng.normal(size=(n, 3)))
         D = g.distances()
         t = best_time(lambda D=D: solve_factorization(D, 3), repeat=rep, number=200)
         rows.append([name, f"{t * 1e6:,.0f}"])
-    body = table(["solver (single call)", "time (µs)"], rows)
+    body = table([f"solver (single call, best of {rep})", "time (µs)"], rows)
     # calibrate on data1
     with np.load(DATA1) as d:
         Z, rgt = d["z"], d["rgt"].T
@@ -101,6 +106,13 @@ def main() -> None:
     body = f"## TDOA solvers\n\n{machine()}\n\n{body}\n"
     print(body)
     write_section("tdoa", body)
+    return body
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    run(ap.parse_args().quick)
 
 
 if __name__ == "__main__":

@@ -21,11 +21,13 @@ def solve_offsets(Z: np.ndarray, dim: int = 3, *, method: str = "auto") -> list[
         ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete.
     dim : int
         Dimension ``K`` of the affine span of receivers and senders.
-    method : {"auto", "linear", "poly", "pollefeys"}
+    method : {"auto", "linear", "poly", "homotopy", "pollefeys"}
         "auto": the linear solver when ``m >= 2K + 3`` and ``n >= K + 2`` (9r/5s in 3D,
         7r/4s in 2D), else the polynomial rank-constraint solver (7r/6s or 6r/8s in 3D,
         5r/6s in 2D; with more receivers than that, on the first rows, solutions ordered by
-        the rank residual of the whole matrix).
+        the rank residual of the whole matrix). "poly" is the fastest polynomial solver,
+        "homotopy" the polynomial one by homotopy continuation (see
+        :mod:`solvers.tdoa.offsets_poly`).
 
     Returns
     -------
@@ -48,12 +50,13 @@ def solve_offsets(Z: np.ndarray, dim: int = 3, *, method: str = "auto") -> list[
     mmin, nmin = min_size(K)
     if method == "linear" or (method == "auto" and m >= mmin and n >= nmin):
         return [solve_offsets_linear(Z, K)]
-    if method in ("auto", "poly"):
+    if method in ("auto", "poly", "homotopy"):
         from .offsets_poly import POLY_CASES, rank_residual, solve_offsets_poly
 
         for m0, n0, k0 in POLY_CASES:
             if k0 == K and n == n0 and m >= m0:
-                sols = solve_offsets_poly(Z[:m0], K)
+                how = "homotopy" if method == "homotopy" else "auto"
+                sols = solve_offsets_poly(Z[:m0], K, method=how)
                 if m > m0:  # more receivers: best fit of the full rank condition first
                     sols.sort(key=lambda o: rank_residual(Z, o, K))
                 return sols
@@ -64,4 +67,6 @@ def solve_offsets(Z: np.ndarray, dim: int = 3, *, method: str = "auto") -> list[
             f"solver, or the sizes of the polynomial ones ({sizes or 'none'}); got Z of "
             f"shape {m} x {n}"
         )
-    raise InputError(f"unknown offset method {method!r}: use auto, linear, poly or pollefeys")
+    raise InputError(
+        f"unknown offset method {method!r}: use auto, linear, poly, homotopy or pollefeys"
+    )

@@ -89,6 +89,14 @@ def positions_from_offsets(
     return out
 
 
+def _poly_case(shape: tuple[int, int], K: int) -> bool:
+    """Whether ``solve_offsets(method="auto")`` uses a polynomial solver for this size."""
+    from .offsets_linear import min_size
+
+    mmin, nmin = min_size(K)
+    return not (shape[0] >= mmin and shape[1] >= nmin)
+
+
 def solve_tdoa(
     Z: np.ndarray,
     dim: int = 3,
@@ -109,8 +117,9 @@ def solve_tdoa(
         ``2`` (with ``dim=3``) when the receivers lie in a plane: the offsets
         then come from the rank-(p+1) constraints of a p-D problem and the positions from the
         dimension-difference TOA solver (see :mod:`solvers.tdoa.planar`).
-    method : {"auto", "linear", "poly", "pollefeys"}
-        Offset solver; "auto" chooses from (m, n, dim) as :func:`solve_offsets` does.
+    method : {"auto", "linear", "poly", "homotopy", "pollefeys"}
+        Offset solver; "auto" chooses from (m, n, dim) as :func:`solve_offsets` does (when
+        the fast polynomial solver finds nothing, the homotopy one is tried).
     clamp_heights : bool
         With ``receiver_dim``: clamp negative squared sender heights to 0 (noisy data).
 
@@ -143,11 +152,16 @@ def solve_tdoa(
             )
 
         return solve_tdoa_planar(Z, receiver_dim, clamp_heights=clamp_heights)
-    cands = screen_offsets(Z, solve_offsets(Z, K, method=method))
     out = []
-    for o in cands:
-        for g in positions_from_offsets(Z, o, K):
-            g.metadata["offset_solver"] = method
-            out.append(g)
+    for how in (method, "homotopy"):
+        for o in screen_offsets(Z, solve_offsets(Z, K, method=how)):
+            for g in positions_from_offsets(Z, o, K):
+                g.metadata["offset_solver"] = how
+                out.append(g)
+        # nothing from the fast polynomial solvers (a degenerate configuration has a
+        # positive-dimensional solution set): the homotopy's points let the TOA step name
+        # the cause, e.g. coplanar receivers
+        if out or method not in ("auto", "poly") or not _poly_case(Z.shape, K):
+            break
     out.sort(key=lambda g: float(np.sqrt(np.mean(g.residuals**2))))
     return out

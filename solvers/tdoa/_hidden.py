@@ -1,0 +1,308 @@
+"""Hidden-variable eigenvalue machinery of the fast polynomial offset solvers.
+
+Shared by :mod:`solvers.tdoa.offsets_7r6s` and :mod:`solvers.tdoa.offsets_5r6s`, one file
+per minimal problem as in PoseLib. The derivation (checked in ``tests/test_tdoa_fast.py``):
+
+With the gauge of the doubly compacted matrix (``A, B, c = abc(Z)``, see
+:mod:`solvers.tdoa.homotopy`), column ``k`` of ``Ft`` is ``c_k = w_k(t) + B_k o_{k+1}`` with
+``w_k(t) = A_k + c t`` and ``t = o_0``, and ``rank Ft <= K`` at the true offsets. Take the
+first ``K`` columns as a basis of the column space. Column ``j >= K`` lies in it for *some*
+``o_{j+1}`` exactly when
+
+    rank [c_1 - w_j, ..., c_K - w_j, B_j, w_j(t)] <= K + 1,
+
+which eliminates ``o_{j+1}``. Because ``c_k - w_j = A_k - A_j + B_k o_{k+1}`` does not depend
+on ``t``, every ``(K + 2)``-minor of that matrix is *multilinear* in ``(o_1, ..., o_K, t)``;
+its coefficients follow exactly from its values on the ``{0, 1}`` grid (Möbius transform).
+Hiding ``t``, the minors (times a few monomials where they are too few) form a pencil
+``(M0 + t M1) v = 0`` over monomials ``v`` of ``(o_1, ..., o_K)``: the true ``t`` are among
+its eigenvalues and ``v`` its eigenvector. Extraneous eigenvalues (where the basis columns
+are themselves dependent, or from the projection of a rectangular pencil) are removed by
+checking the rank of the complete ``Ft``.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from ..errors import InputError
+from .homotopy import abc
+
+__all__ = ["minor_coefficients", "solve_hidden"]
+
+#: Relative imaginary part below which an eigenvalue counts as real.
+REAL_TOL = 1e-6
+#: Largest relative singular value beyond K of Ft accepted for a solution.
+RANK_TOL = 1e-9
+#: Relative distance below which two solutions are one.
+DUP_TOL = 1e-5
+
+
+def _normalize(Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Z (N, m, n) -> (Z - mu) / s per instance: the offsets map the same way."""
+    mu = Z.mean(axis=(1, 2))
+    s = np.sqrt(((Z - mu[:, None, None]) ** 2).mean(axis=(1, 2)))
+    s = np.where(s > 0, s, 1.0)
+    return (Z - mu[:, None, None]) / s[:, None, None], mu, s
+
+
+def _mobius(C: np.ndarray, axes: range) -> np.ndarray:
+    """Values of a multilinear polynomial on {0,1}^k (axes) -> its coefficients."""
+    for ax in axes:
+        C = np.moveaxis(C, ax, 0)
+        C = np.stack([C[0], C[1] - C[0]])
+        C = np.moveaxis(C, 0, ax)
+    return C
+
+
+def minor_coefficients(A: np.ndarray, B: np.ndarray, c: np.ndarray, K: int) -> np.ndarray:
+    """Coefficients of the eliminating minors, multilinear in ``(o_1..o_K, t)``.
+
+    Parameters
+    ----------
+    A, B : ndarray, shape (N, r, q)
+        Coefficients of ``Ft`` (``r = m - 1`` rows, ``q = n - 1`` columns).
+    c : ndarray, shape (N, r)
+    K : int
+        Rank (dimension).
+
+    Returns
+    -------
+    ndarray, shape (N, E, 2, ..., 2) with K + 1 axes of size 2
+        ``C[..., a_1, ..., a_K, b]`` is the coefficient of ``o_1^a_1 ... o_K^a_K t^b`` of each
+        of the ``E = (q - K) * C(r, K + 2)`` minors.
+    """
+    N, r, q = A.shape
+    rowsets = np.array(list(itertools.combinations(range(r), K + 2)))  # (R, K + 2)
+    g = np.array(list(itertools.product((0.0, 1.0), repeat=K + 1)))  # (G, K + 1)
+    Aj = np.swapaxes(A[:, :, K:], 1, 2)[:, :, None, :, None]  # (N, J, 1, r, 1)
+    Bj = np.swapaxes(B[:, :, K:], 1, 2)[:, :, None, :, None]
+    basis = A[:, None, None, :, :K] - Aj + B[:, None, None, :, :K] * g[None, None, :, None, :K]
+    last = Aj + c[:, None, None, :, None] * g[None, None, :, None, K:]
+    J = q - K
+    Mt = np.concatenate(
+        [basis, np.broadcast_to(Bj, (N, J, len(g), r, 1)), last], axis=4
+    )  # (N, J, G, r, K + 2)
+    vals = np.linalg.det(Mt[:, :, :, rowsets, :])  # (N, J, G, R)
+    vals = np.moveaxis(vals, 3, 2).reshape((N, J * len(rowsets)) + (2,) * (K + 1))
+    return _mobius(vals, range(2, 3 + K))
+
+
+def _pencil(C: np.ndarray, K: int, shifts: tuple[tuple[int, ...], ...]):
+    """Pencil (M0, M1) over monomials of o_1..o_K from coefficients C (N, E, 2.., 2).
+
+    Every equation is multiplied by each exponent vector of ``shifts``; columns are the
+    monomials that occur, in a fixed order. Returns M0, M1 (N, rows, cols) and the
+    column index of the monomials 1, o_1, ..., o_K.
+    """
+    N, E = C.shape[:2]
+    terms = list(itertools.product((0, 1), repeat=K))
+    mons = sorted({tuple(a + b for a, b in zip(e, s)) for e in terms for s in shifts})
+    mons.sort(key=lambda e: (sum(e), e))
+    col = {e: i for i, e in enumerate(mons)}
+    Cf = C.reshape(N, E, len(terms), 2)  # term index = row-major order of the exponents
+    blocks0, blocks1 = [], []
+    for s in shifts:
+        S = np.zeros((len(terms), len(mons)))
+        for ti, e in enumerate(terms):
+            S[ti, col[tuple(a + b for a, b in zip(e, s))]] = 1.0
+        blocks0.append(Cf[..., 0] @ S)
+        blocks1.append(Cf[..., 1] @ S)
+    unit = [col[(0,) * K]] + [col[tuple(int(i == k) for i in range(K))] for k in range(K)]
+    return np.concatenate(blocks0, axis=1), np.concatenate(blocks1, axis=1), unit
+
+
+def _eig_pencil(M0: np.ndarray, M1: np.ndarray, rng: np.random.Generator):
+    """Finite eigenpairs of the (possibly rectangular) pencils M0 + t M1 (N, r, c)."""
+    _N, r, cdim = M0.shape
+    if r > cdim:  # project onto the dominant left subspace of [M0 M1]
+        U = np.linalg.svd(np.concatenate([M0, M1], axis=2))[0][:, :, :cdim]
+        Ut = np.swapaxes(U, 1, 2)
+        M0, M1 = Ut @ M0, Ut @ M1
+    # (M0 + a M1)^-1 M1 v = -1 / (t - a) v with a random shift a (no infinite eigenvalues)
+    a = rng.normal() * 0.5 + 0.3
+    lam, V = np.linalg.eig(np.linalg.solve(M0 + a * M1, M1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = a - 1.0 / lam
+    return t, V
+
+
+def _lsq(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched least squares ``argmin |L x - b|`` for L (P, r, k), b (P, r) -> (P, k)."""
+    Lt = np.swapaxes(L, 1, 2)
+    try:
+        return np.linalg.solve(Lt @ L, Lt @ b[..., None])[..., 0]
+    except np.linalg.LinAlgError:  # a degenerate (extraneous) candidate somewhere
+        return (np.linalg.pinv(L) @ b[..., None])[..., 0]
+
+
+def _finish(A, B, c, t, x, K):
+    """All offsets (N, n) from t = o_0 and the basis offsets x (N, K) by least squares."""
+    N, _r, q = A.shape
+    o = np.zeros((N, q + 1), dtype=t.dtype)
+    o[:, 0] = t
+    o[:, 1 : K + 1] = x
+    Cb = A[:, :, :K] + B[:, :, :K] * x[:, None, :] + c[:, :, None] * t[:, None, None]
+    for j in range(K, q):
+        wj = A[:, :, j] + c * t[:, None]
+        L = np.concatenate([Cb, B[:, :, j : j + 1]], axis=2)  # (N, r, K + 1)
+        o[:, j + 1] = -_lsq(L, wj)[:, K]
+    return o
+
+
+def _contract(C: np.ndarray, vecs: list[np.ndarray]) -> np.ndarray:
+    """Evaluate multilinear coefficients C (P, E, 2, ..., 2) at vectors [1, x_k] (P, 2)."""
+    for v in reversed(vecs):
+        C = np.einsum("pe...i,pi->pe...", C, v)
+    return C
+
+
+def _newton(C: np.ndarray, x: np.ndarray, iters: int = 2) -> np.ndarray:
+    """Gauss–Newton polish of x = (o_1..o_K, t) (P, K + 1) on the minors C (P, E, 2, ...)."""
+    P = C.shape[0]
+    nv = C.ndim - 2
+    e1 = np.tile(np.array([0.0, 1.0]), (P, 1))
+    for _ in range(iters):
+        vecs = [np.stack([np.ones(P), x[:, k]], axis=1) for k in range(nv)]
+        f = _contract(C, vecs)
+        J = np.stack([_contract(C, [*vecs[:d], e1, *vecs[d + 1 :]]) for d in range(nv)], axis=2)
+        dx = _lsq(J, f)
+        x = x - np.where(np.isfinite(dx), dx, 0.0)
+    return x
+
+
+def _polish(Zn: np.ndarray, o: np.ndarray, K: int, iters: int = 3):
+    """Newton on the square bilinear system ``Ft_bot(o) - U Ft_top(o) = 0`` (o and U).
+
+    The system of :mod:`solvers.tdoa.homotopy`, in real arithmetic. Returns the polished
+    offsets (P, n) and the relative rank residual of ``Ft`` beyond ``K`` (P,).
+    """
+    P, m, n = Zn.shape
+    r = m - 1 - K
+    A, B, c = abc(Zn)
+
+    def ft(o):
+        return A + B * o[:, None, 1:] + c[:, :, None] * o[:, None, :1]
+
+    F = ft(o)
+    Tt = np.swapaxes(F[:, :K], 1, 2)  # (P, n-1, K); U = Ft_bot Ft_top^+
+    try:
+        U = np.swapaxes(
+            np.linalg.solve(F[:, :K] @ Tt, F[:, :K] @ np.swapaxes(F[:, K:], 1, 2)), 1, 2
+        )
+    except np.linalg.LinAlgError:
+        U = F[:, K:] @ np.linalg.pinv(F[:, :K])
+    jj = np.arange(n - 1)
+    for _ in range(iters):
+        E = (F[:, K:] - U @ F[:, :K]).reshape(P, -1)
+        J = np.zeros((P, r, n - 1, n + r * K))
+        J[:, :, :, 0] = (c[:, K:] - (U @ c[:, :K, None])[:, :, 0])[:, :, None]
+        J[:, :, jj, 1 + jj] = B[:, K:] - U @ B[:, :K]
+        for a in range(r):
+            J[:, a, :, n + a * K : n + (a + 1) * K] = -Tt
+        J = J.reshape(P, r * (n - 1), -1)
+        try:
+            dx = np.linalg.solve(J, E[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            dx = (np.linalg.pinv(J) @ E[..., None])[..., 0]
+        dx = np.where(np.isfinite(dx), dx, 0.0)
+        o = o - dx[:, :n]
+        U = U - dx[:, n:].reshape(P, r, K)
+        F = ft(o)
+        Tt = np.swapaxes(F[:, :K], 1, 2)
+    # Ft_bot = U Ft_top exactly <=> rank Ft <= K (given a full-rank Ft_top)
+    E = F[:, K:] - U @ F[:, :K]
+    res = np.abs(E).max(axis=(1, 2)) / np.maximum(np.abs(F).max(axis=(1, 2)), 1e-300)
+    return o, res
+
+
+def solve_hidden(
+    Z: np.ndarray, K: int, shifts: tuple[tuple[int, ...], ...]
+) -> list[list[np.ndarray]]:
+    """All real offsets of each complete minimal matrix Z (N, m, n) by the hidden pencil.
+
+    Parameters
+    ----------
+    Z : ndarray, shape (N, m, n)
+        TDOA matrices, metres, complete.
+    K : int
+        Dimension.
+    shifts : tuple of exponent tuples
+        Monomials that multiply every minor (``((0,)*K,)`` when the minors alone determine
+        the pencil).
+
+    Returns
+    -------
+    list (length N) of lists of ndarray (n,)
+        Every real solution of each instance, metres, without duplicates.
+    """
+    Z = np.asarray(Z, dtype=float)
+    if not np.isfinite(Z).all():
+        raise InputError("Z has missing or infinite entries: the solver needs a complete matrix")
+    Nb, _m, _n = Z.shape
+    Zn, mu, s = _normalize(Z)
+    A, B, c = abc(Zn)
+    C = minor_coefficients(A, B, c, K)
+    scale = np.abs(C).reshape(Nb, C.shape[1], -1).max(axis=2)
+    C = C / np.maximum(scale, 1e-300).reshape((Nb, C.shape[1]) + (1,) * (K + 1))
+    M0, M1, unit = _pencil(C, K, shifts)
+    rng = np.random.default_rng(12345)
+    t, V = _eig_pencil(M0, M1, rng)  # (N, d), (N, d, d)
+    v0 = V[:, unit[0], :]  # (N, d)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = V[:, unit[1:], :] / v0[:, None, :]  # (N, K, d)
+    real = np.isfinite(t) & np.isfinite(x).all(axis=1)
+    real &= np.abs(t.imag) <= REAL_TOL * (1 + np.abs(t.real))
+    inst, k = np.nonzero(real)
+    out: list[list[np.ndarray]] = [[] for _ in range(Nb)]
+    if len(inst) == 0:
+        return out
+    xt = np.concatenate([x[inst, :, k].real, t[inst, k].real[:, None]], axis=1)
+    xt = _newton(C[inst], xt, iters=1)
+    o = _finish(A[inst], B[inst], c[inst], xt[:, K], xt[:, :K], K)
+    o, res = _polish(Zn[inst], o, K)
+    good = np.isfinite(o).all(axis=1) & (res <= RANK_TOL)
+    # best-fitting first; an extraneous eigenvalue near a true one polishes onto it
+    for i in np.lexsort((res, inst)):
+        if not good[i]:
+            continue
+        b = inst[i]
+        w = o[i].real * s[b] + mu[b]
+        if all(np.abs(w - u).max() > DUP_TOL * (1 + np.abs(w).max()) for u in out[b]):
+            out[b].append(w)
+    return out
+
+
+def solve_hidden_retry(
+    Z: np.ndarray, size: tuple[int, int], K: int, shifts: tuple[tuple[int, ...], ...]
+) -> list[list[np.ndarray]]:
+    """:func:`solve_hidden` with shape checks; instances without a solution are solved
+    again with the senders 1.. rotated (another basis of the column space).
+
+    Parameters
+    ----------
+    Z : ndarray, shape (N, m, n)
+        TDOA matrices, metres.
+    size : (m, n)
+        The minimal size the solver is for.
+    K, shifts
+        As in :func:`solve_hidden`.
+    """
+    Z = np.asarray(Z, dtype=float)
+    if Z.ndim != 3 or Z.shape[1:] != tuple(size):
+        raise InputError(
+            f"Z must have shape (N, {size[0]}, {size[1]}) "
+            f"({size[0]} receivers x {size[1]} senders), got {Z.shape}"
+        )
+    out = solve_hidden(Z, K, shifts)
+    n = size[1]
+    redo = [b for b, sols in enumerate(out) if not sols]
+    if redo:
+        perm = np.concatenate([[0], np.roll(np.arange(1, n), -K)])
+        inv = np.argsort(perm)
+        again = solve_hidden(Z[redo][:, :, perm], K, shifts)
+        for b, sols in zip(redo, again):
+            out[b] = [w[inv] for w in sols]
+    return out
