@@ -21,9 +21,9 @@ import numpy as np
 
 from solvers import Geometry, InputError
 from solvers.align import compare, procrustes, rmse
+from solvers.refine.schur import refine_nodes
 from solvers.tdoa import calibrate, solve_offsets, solve_offsets_pollefeys
 from solvers.tdoa._extend import locate
-from solvers.tdoa._refine import refine
 from solvers.tdoa.offsets_poly import solve_offsets_poly_batch
 from solvers.tdoa.upgrade import positions_from_offsets, screen_offsets
 from solvers.toa import solve_factorization
@@ -174,8 +174,8 @@ class Fig3Result:
 
 
 def _ba(Z: np.ndarray, g: Geometry) -> Geometry:
-    R, S, o = refine(Z, g.receivers, g.senders, g.offsets, np.isfinite(Z), max_iter=200)
-    return Geometry(R, S, o)
+    fit = refine_nodes(Z, g.receivers, g.senders, g.offsets, max_iter=200)
+    return Geometry(fit.receivers, fit.senders, fit.offsets)
 
 
 def fig3(

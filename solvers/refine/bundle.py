@@ -34,6 +34,7 @@ from ._threads import single_thread
 from .crlb import covariance
 from .gauge import Layout, gauge_basis
 from .model import evaluate, jacobian, sparsity
+from .schur import rho1, robust_cost, schur_lm
 
 __all__ = ["LOSSES", "Refinement", "bundle_adjust"]
 
@@ -41,6 +42,10 @@ __all__ = ["LOSSES", "Refinement", "bundle_adjust"]
 #: efficiency at Gaussian noise for huber and cauchy; soft_l1 uses huber's transition).
 ROBUST_C = {"huber": 1.345, "soft_l1": 1.345, "cauchy": 2.385}
 LOSSES = ("linear", *ROBUST_C)
+#: Optimizers of :func:`bundle_adjust` (see its ``method``).
+METHODS = ("trf", "schur")
+#: ``method="schur"``: stop when the relative cost decrease of a step falls below it.
+SCHUR_TOL = 1e-12
 #: With a robust loss, entries with ``|residual| > INLIER_K * sigma`` are outliers.
 INLIER_K = 3.0
 #: Problems up to this many free parameters use a dense Jacobian and the exact TR solver.
@@ -121,31 +126,6 @@ class Refinement:
         return self.status > 0
 
 
-def _rho(z: np.ndarray, loss: str) -> np.ndarray:
-    if loss == "linear":
-        return z
-    if loss == "huber":
-        return np.where(z <= 1, z, 2 * np.sqrt(z) - 1)
-    if loss == "soft_l1":
-        return 2 * (np.sqrt(1 + z) - 1)
-    return np.log1p(z)  # cauchy
-
-
-def _rho1(z: np.ndarray, loss: str) -> np.ndarray:
-    """Derivative of :func:`_rho` (the IRLS weight)."""
-    if loss == "huber":
-        return np.where(z <= 1, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
-    if loss == "soft_l1":
-        return 1.0 / np.sqrt(1 + z)
-    if loss == "cauchy":
-        return 1.0 / (1 + z)
-    return np.ones_like(z)
-
-
-def _cost(f: np.ndarray, loss: str, f_scale: float) -> float:
-    return float(0.5 * f_scale**2 * np.sum(_rho((f / f_scale) ** 2, loss)))
-
-
 def _index_set(name: str, v: Any, size: int) -> np.ndarray:
     a = np.asarray(v)
     if a.dtype == bool:
@@ -217,6 +197,8 @@ def bundle_adjust(
     loss: str = "linear",
     sigma: float | None = None,
     fixed: Mapping[str, Iterable[int] | np.ndarray] | None = None,
+    method: str = "trf",
+    polish: bool = True,
 ) -> Refinement:
     """Refine a TOA or TDOA geometry to the (robust) maximum-likelihood estimate.
 
@@ -261,6 +243,20 @@ def bundle_adjust(
         "offsets": idx}``, each an index list or a boolean mask. Fixing any receiver or
         sender makes those nodes define the frame (no automatic gauge constraints;
         covariances relative to them); ``"offsets"`` alone keeps the automatic gauge.
+    method : {"trf", "schur"}
+        ``"trf"`` (default): :func:`scipy.optimize.least_squares` as described above.
+        ``"schur"``: the Levenberg–Marquardt with the Schur complement on the senders of
+        :mod:`solvers.refine.schur` (robust losses by re-weighting, gauge left free under
+        the damping, same passes, covariances and result). It reaches the same optimum;
+        for small and medium problems with a robust loss it is 20–100 times faster than
+        the dense ``"trf"`` path (each ``"trf"`` iteration is an SVD of the whole
+        Jacobian; see ``docs/refine.md``). The robust calibrations use it.
+    polish : bool
+        With a robust loss, finish with the maximum-likelihood fit to the inliers (default).
+        ``False`` returns the robust (M-) estimate itself, inliers classified once. On data
+        whose errors are not Gaussian (real recordings: reflections, systematic timing
+        errors) the robust estimate can be the better one: on the chirp data set data1 the
+        Huber estimate has 3.8 cm microphone error, the polished one 5.3–5.8 cm.
 
     Returns
     -------
@@ -269,7 +265,7 @@ def bundle_adjust(
     Raises
     ------
     InputError
-        Bad shapes, non-finite values, unknown model or loss, bad ``fixed``.
+        Bad shapes, non-finite values, unknown model, loss or method, bad ``fixed``.
     DegenerateError
         A node without enough measurements, or receivers too degenerate to fix the gauge.
 
@@ -286,6 +282,7 @@ def bundle_adjust(
     (True, True)
     """
     kw = {"model": model, "receiver_dim": receiver_dim, "loss": loss, "sigma": sigma}
+    kw.update(method=method, polish=polish)
     with single_thread():
         if not isinstance(init, Geometry):
             raise InputError("init must be a solvers.Geometry")
@@ -397,11 +394,15 @@ def _bundle_adjust(
     loss: str = "linear",
     sigma: float | None = None,
     fixed: Mapping[str, Iterable[int] | np.ndarray] | None = None,
+    method: str = "trf",
+    polish: bool = True,
 ) -> Refinement:
     if model not in ("toa", "tdoa"):
         raise InputError(f"model must be 'toa' or 'tdoa', got {model!r}")
     if loss not in LOSSES:
         raise InputError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if method not in METHODS:
+        raise InputError(f"method must be one of {METHODS}, got {method!r}")
     if not isinstance(init, Geometry):
         raise InputError("init must be a solvers.Geometry")
     M = np.asarray(M, dtype=float)
@@ -446,11 +447,21 @@ def _bundle_adjust(
         off = None
     x0 = layout.pack(g0.receivers, g0.senders, off)
     free, anchored = _parse_fixed(fixed, layout)
-    T, gauge_nodes = gauge_basis(x0, layout, free, fix_gauge=not anchored)
+    schur = method == "schur"
+    if schur:  # x = x0 + theta; fixed parameters by the mask, gauge free (damped)
+        if not free.any():
+            raise InputError("everything is fixed: nothing to refine")
+        T = sp.identity(layout.size, format="csr")
+        gauge_nodes: list[int] = []
+        k = layout.pr
+        npar = int(free.sum()) - (0 if anchored else k * (k + 1) // 2)
+    else:
+        T, gauge_nodes = gauge_basis(x0, layout, free, fix_gauge=not anchored)
+        npar = T.shape[1]
     nth = T.shape[1]
     if nth == 0:
         raise InputError("everything is fixed: nothing to refine")
-    dense = nth <= DENSE_PARAMS and len(I) * nth <= DENSE_ENTRIES
+    dense = schur or (nth <= DENSE_PARAMS and len(I) * nth <= DENSE_ENTRIES)
     if not dense and PRECONDITION and free[layout.nr :].all():
         T = T @ _sender_preconditioner(x0, layout, I, J, nth)
     Tcsc = T.tocsc()
@@ -481,14 +492,21 @@ def _bundle_adjust(
         return fun, jac, opts
 
     everything = np.ones(len(z), dtype=bool)
-    fun_all, jac_all, opts_all = make(everything)
+    if schur:
+
+        def fun_all(th: np.ndarray) -> np.ndarray:
+            return evaluate(xof(th), layout, I, J)[0] - z
+
+        jac_all, opts_all = None, {}
+    else:
+        fun_all, jac_all, opts_all = make(everything)
     f0 = fun_all(np.zeros(nth))
     scale_ref = max(float(np.median(np.abs(z))), 1e-300) if z.size else 1.0
     floor = 1e-12 * scale_ref
 
     def mad(f: np.ndarray) -> float:
         # 1.4826 MAD, corrected for the degrees of freedom the fit absorbs
-        dof = np.sqrt(len(f) / max(len(f) - nth, 1)) if len(f) > nth else 1.0
+        dof = np.sqrt(len(f) / max(len(f) - npar, 1)) if len(f) > npar else 1.0
         return max(1.4826 * float(np.median(np.abs(f))) * dof, floor)
 
     th = np.zeros(nth)
@@ -506,6 +524,25 @@ def _bundle_adjust(
             {"kind": kind, "f_scale": fs, "status": int(res.status), "cost": float(res.cost)}
         )
 
+    def run_schur(rows: np.ndarray, lo: str, fs: float, kind: str) -> None:
+        nonlocal th, iterations, nfev, res
+        res = schur_lm(
+            xof(th),
+            layout,
+            I[rows],
+            J[rows],
+            z[rows],
+            loss=lo,
+            f_scale=fs,
+            free=free,
+            max_iter=MAX_NFEV,
+            tol=SCHUR_TOL,
+        )
+        th = res.x - x0
+        iterations += res.iterations
+        nfev += res.nfev
+        passes.append({"kind": kind, "f_scale": fs, "status": res.status, "cost": res.cost})
+
     def irls(fs: float) -> None:
         # sparse path: iteratively reweighted least squares with the loss's weights
         # rho'((f / fs)^2); scipy's robust-loss scaling with inexact lsmr steps does not
@@ -513,7 +550,7 @@ def _bundle_adjust(
         nonlocal th
         prev = None
         for _ in range(IRLS_MAX):
-            sw = np.sqrt(_rho1((fun_all(th) / fs) ** 2, loss))
+            sw = np.sqrt(rho1((fun_all(th) / fs) ** 2, loss))
 
             def fun_w(t: np.ndarray, sw: np.ndarray = sw) -> np.ndarray:
                 return fun_all(t) * sw
@@ -523,14 +560,17 @@ def _bundle_adjust(
 
             o = dict(opts_all, max_nfev=IRLS_NFEV)
             run(fun_w, jac_w, o, "linear", fs, f"{loss} (IRLS)")
-            cost = _cost(fun_all(th), loss, fs)
+            cost = robust_cost(fun_all(th), loss, fs)
             if prev is not None and abs(prev - cost) <= IRLS_RTOL * max(prev, 1e-300):
                 break
             prev = cost
 
     if loss == "linear":
         f_scale = 1.0
-        run(fun_all, jac_all, opts_all, "linear", 1.0, "linear")
+        if schur:
+            run_schur(everything, "linear", 1.0, "linear")
+        else:
+            run(fun_all, jac_all, opts_all, "linear", 1.0, "linear")
         inl = everything.copy()
     else:
         # robust passes: with sigma given, one pass at f_scale = c * sigma; otherwise the
@@ -540,7 +580,9 @@ def _bundle_adjust(
         s_cur = float(sigma) if sigma is not None else mad(f0)
         for _ in range(MAX_SCALE_PASSES):
             f_scale = ROBUST_C[loss] * s_cur
-            if dense:
+            if schur:
+                run_schur(everything, loss, f_scale, loss)
+            elif dense:
                 run(fun_all, jac_all, opts_all, loss, f_scale, loss)
             else:
                 irls(f_scale)
@@ -560,11 +602,14 @@ def _bundle_adjust(
         f_all = fun_all(th)
         s_cur = max(s_min, mad(f_all))
         inl = np.abs(f_all) <= INLIER_K * s_cur
-        for _ in range(MAX_POLISH):
+        for _ in range(MAX_POLISH if polish else 0):
             if inl.sum() == 0:
                 break
-            fun_in, jac_in, opts_in = make(inl)
-            run(fun_in, jac_in, opts_in, "linear", 1.0, "inlier polish")
+            if schur:
+                run_schur(inl, "linear", 1.0, "inlier polish")
+            else:
+                fun_in, jac_in, opts_in = make(inl)
+                run(fun_in, jac_in, opts_in, "linear", 1.0, "inlier polish")
             f_all = fun_all(th)
             s_cur = max(s_min, mad(f_all[inl]))
             new = np.abs(f_all) <= INLIER_K * s_cur
@@ -573,7 +618,7 @@ def _bundle_adjust(
             inl = new
     f = fun_all(th)
     x = xof(th)
-    sig_est = float(np.sqrt(np.sum(f[inl] ** 2) / max(int(inl.sum()) - nth, 1)))
+    sig_est = float(np.sqrt(np.sum(f[inl] ** 2) / max(int(inl.sum()) - npar, 1)))
     sig_used = float(sigma) if sigma is not None else sig_est
     cov = covariance(
         x,
@@ -600,7 +645,9 @@ def _bundle_adjust(
         "status": int(res.status),
         "message": str(res.message),
         "iterations": iterations,
-        "jacobian": "dense" if dense else "sparse",
+        "method": method,
+        "polish": polish,
+        "jacobian": "schur" if schur else ("dense" if dense else "sparse"),
         "gauge": "fixed nodes" if anchored else f"receivers {gauge_nodes}",
         "frame_rotation": frame_R.tolist(),
         "frame_translation": frame_t.tolist(),
@@ -626,8 +673,8 @@ def _bundle_adjust(
         geometry=geom,
         residuals=residuals,
         inliers=inliers,
-        cost_before=_cost(f0, loss, f_scale),
-        cost_after=_cost(f, loss, f_scale),
+        cost_before=robust_cost(f0, loss, f_scale),
+        cost_after=robust_cost(f, loss, f_scale),
         iterations=iterations,
         nfev=nfev,
         status=int(res.status),

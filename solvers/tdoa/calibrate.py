@@ -27,6 +27,7 @@ import numpy as np
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 from ..ransac import ransac
+from ..refine.schur import refine_nodes
 from ._common import check_dim
 from ._extend import locate
 from ._small import SMALL_SIZE, small_hypotheses
@@ -153,22 +154,15 @@ def _check_Z(Z: np.ndarray) -> np.ndarray:
 
 
 def _bundle(Z, R, S, o, mask, p, loss, f_scale, max_iter=100):
-    """Robust bundle adjustment of the determined nodes (NaN nodes stay out)."""
-    from ._refine import refine
+    """Robust bundle adjustment of the determined nodes (NaN nodes stay out).
 
-    valid_r = np.isfinite(R).all(axis=1)
-    valid_s = np.isfinite(S).all(axis=1) & np.isfinite(o)
-    mask = mask & valid_r[:, None] & valid_s[None, :]
-    R0 = np.where(valid_r[:, None], R, 0.0)
-    S0 = np.where(valid_s[:, None], S, 0.0)
-    o0 = np.where(valid_s, o, 0.0)
-    R1, S1, o1 = refine(
-        Z, R0, S0, o0, mask, receiver_dim=p, loss=loss, f_scale=f_scale, max_iter=max_iter
+    The shared Schur-complement Levenberg–Marquardt of :mod:`solvers.refine.schur` (the
+    ``method="schur"`` of :func:`solvers.refine.bundle_adjust`).
+    """
+    fit = refine_nodes(
+        Z, R, S, o, mask, receiver_dim=p, loss=loss, f_scale=f_scale, max_iter=max_iter
     )
-    R1[~valid_r] = np.nan
-    S1[~valid_s] = np.nan
-    o1 = np.where(valid_s, o1, np.nan)
-    return R1, S1, o1
+    return fit.receivers, fit.senders, fit.offsets
 
 
 def _polish(Z, obs, start, thr, sigma, threshold, K, p, rng):

@@ -20,8 +20,8 @@ import numpy as np
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 from ..ransac import ransac
+from ..refine.schur import refine_nodes
 from ..tdoa._extend import locate
-from ..tdoa._refine import refine
 from .factorization import n_unknowns, solve_factorization
 from .lower_dim import min_receivers, solve_lower_dim
 
@@ -50,22 +50,11 @@ def _sigma(res: np.ndarray, D: np.ndarray) -> float:
 
 
 def _bundle(D, R, S, mask, p, loss, f_scale, max_iter=100):
-    vr = np.isfinite(R).all(axis=1)
-    vs = np.isfinite(S).all(axis=1)
-    mask = mask & vr[:, None] & vs[None, :]
-    R1, S1, _ = refine(
-        D,
-        np.where(vr[:, None], R, 0.0),
-        np.where(vs[:, None], S, 0.0),
-        None,
-        mask,
-        receiver_dim=p,
-        loss=loss,
-        f_scale=f_scale,
-        max_iter=max_iter,
+    """Robust bundle adjustment (:func:`solvers.refine.schur.refine_nodes`; NaN nodes stay out)."""
+    fit = refine_nodes(
+        D, R, S, None, mask, receiver_dim=p, loss=loss, f_scale=f_scale, max_iter=max_iter
     )
-    R1[~vr], S1[~vs] = np.nan, np.nan
-    return R1, S1
+    return fit.receivers, fit.senders
 
 
 def _place(D, obs, R, S, thr, planar, rng, which=None):

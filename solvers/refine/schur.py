@@ -1,0 +1,329 @@
+"""Levenberg–Marquardt with the Schur complement on the senders (``method="schur"``).
+
+Each TOA / TDOA measurement couples one receiver and one sender, so the Gauss–Newton
+matrix has the classical bundle-adjustment arrow structure: block-diagonal sender blocks
+(``ps = d`` or ``d + 1`` parameters each), block-diagonal receiver blocks and the
+receiver–sender couplings. Eliminating the senders leaves a dense ``(m pr) x (m pr)``
+system per iteration (36 x 36 for 12 receivers in 3-D) plus ``n`` tiny inverses, i.e.
+work linear in the number of senders.
+
+Why this exists next to ``scipy.optimize.least_squares`` (measured on the real chirp data
+``fixtures/tdoa-chirps/data1.npz``, 12 x 89, 386 parameters, see ``docs/refine.md``):
+
+* ``least_squares(method="trf", tr_solver="exact")`` reaches the **same** robust optimum
+  (Huber and soft-L1 costs equal to 6 digits, status 2 = genuine ``ftol`` convergence),
+  but every iteration is an SVD of the dense 1068 x 386 Jacobian: 0.5–3.8 s per call
+  where this solver takes 25–37 ms, and ``tdoa.calibrate`` calls it 9 times.
+* ``tr_solver="lsmr"`` (sparse) is cheap per iteration but its inexact steps need 20–80
+  evaluations for soft-L1 and do not reach the Huber optimum within 200 evaluations
+  (scipy's loss rescaling of the Jacobian with Huber's kink), with or without
+  ``x_scale="jac"``, tighter ``lsmr`` tolerances or block-Jacobi preconditioning.
+
+Robust losses are handled by iteratively re-weighted least squares: at every iteration the
+rows are weighted by ``rho'((e / f_scale)^2)`` (the same ``rho`` as ``least_squares``,
+so the cost ``0.5 f_scale^2 sum rho`` is scipy's). The gauge (translation, rotation) is
+left free: the Marquardt damping keeps the steps defined along it, and distances do not
+depend on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import InputError
+from .gauge import Layout
+from .model import evaluate
+
+__all__ = ["LMResult", "NodeFit", "refine_nodes", "rho", "rho1", "robust_cost", "schur_lm"]
+
+#: Initial Marquardt damping (relative to the diagonal) and its bounds.
+LAMBDA0 = 1e-3
+LAMBDA_MIN = 1e-9
+#: Damping increases tried before an iteration gives up (no decrease found).
+MAX_TRIES = 10
+
+
+def rho(z: np.ndarray, loss: str) -> np.ndarray:
+    """Robust loss of the squared scaled residual ``z = (e / f_scale)^2`` (scipy's rho)."""
+    if loss == "linear":
+        return z
+    if loss == "huber":
+        return np.where(z <= 1, z, 2 * np.sqrt(np.maximum(z, 1.0)) - 1)
+    if loss == "soft_l1":
+        return 2 * (np.sqrt(1 + z) - 1)
+    if loss == "cauchy":
+        return np.log1p(z)
+    raise ValueError(f"unknown loss {loss!r}")
+
+
+def rho1(z: np.ndarray, loss: str) -> np.ndarray:
+    """Derivative of :func:`rho` with respect to ``z`` (the IRLS weight)."""
+    if loss == "huber":
+        return np.where(z <= 1, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1 + z)
+    if loss == "cauchy":
+        return 1.0 / (1 + z)
+    if loss == "linear":
+        return np.ones_like(z)
+    raise ValueError(f"unknown loss {loss!r}")
+
+
+def robust_cost(e: np.ndarray, loss: str, f_scale: float) -> float:
+    """``0.5 f_scale^2 sum rho((e / f_scale)^2)`` (m^2), the cost of ``least_squares``."""
+    return float(0.5 * f_scale**2 * np.sum(rho((e / f_scale) ** 2, loss)))
+
+
+@dataclass
+class LMResult:
+    """Result of :func:`schur_lm`.
+
+    Attributes
+    ----------
+    x : ndarray, shape (layout.size,)
+        Refined packed parameters.
+    fun : ndarray, shape (K,)
+        Model minus measurement at ``x``, metres.
+    cost : float
+        Robust cost at ``x`` (:func:`robust_cost`), m^2.
+    iterations : int
+        Accepted Levenberg–Marquardt steps.
+    nfev : int
+        Model evaluations.
+    status : int
+        1: relative cost decrease below ``tol``; 2: no damped step decreases the cost any
+        more (converged to working precision); 3: zero cost; 0: ``max_iter`` reached.
+    message : str
+        Its stopping reason.
+    """
+
+    x: np.ndarray
+    fun: np.ndarray
+    cost: float
+    iterations: int
+    nfev: int
+    status: int
+    message: str
+
+
+_MESSAGES = {
+    0: "the maximum number of iterations is reached",
+    1: "the relative decrease of the cost is below tol",
+    2: "no damped step decreases the cost (converged to working precision)",
+    3: "the cost is zero",
+}
+
+
+def schur_lm(
+    x0: np.ndarray,
+    layout: Layout,
+    I: np.ndarray,
+    J: np.ndarray,
+    z: np.ndarray,
+    *,
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    free: np.ndarray | None = None,
+    max_iter: int = 100,
+    tol: float = 1e-10,
+) -> LMResult:
+    """Minimize ``0.5 f_scale^2 sum_k rho(((model_k(x) - z_k) / f_scale)^2)``.
+
+    Parameters
+    ----------
+    x0 : ndarray, shape (layout.size,)
+        Start (packed, see :mod:`solvers.refine.gauge`), metres.
+    layout : Layout
+    I, J : ndarray of int, shape (K,)
+        Receiver and sender of each measurement.
+    z : ndarray, shape (K,)
+        Measurements, metres (finite).
+    loss : str
+        "linear", "huber", "soft_l1" or "cauchy".
+    f_scale : float
+        Scale of the robust loss, metres.
+    free : ndarray of bool, shape (layout.size,), optional
+        False for parameters held fixed.
+    max_iter : int
+        Maximum accepted steps.
+    tol : float
+        Stop when the relative decrease of the cost falls below it.
+
+    Returns
+    -------
+    LMResult
+    """
+    m, n, pr, ps = layout.m, layout.n, layout.pr, layout.ps
+    nr = layout.nr
+    x = np.array(x0, dtype=float)
+    fr = np.ones((m, pr)) if free is None else free[:nr].reshape(m, pr).astype(float)
+    fs = np.ones((n, ps)) if free is None else free[nr:].reshape(n, ps).astype(float)
+    fixed_r, fixed_s = fr == 0, fs == 0
+
+    def residual(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        v, gr, gs = evaluate(x, layout, I, J)
+        e = v - z
+        w = rho1((e / f_scale) ** 2, loss)
+        return e, gr * fr[I], gs * fs[J], w
+
+    e, gr, gs, w = residual(x)
+    cost = robust_cost(e, loss, f_scale)
+    K = len(z)
+    ones = np.ones(K)
+    Pr = sp.csr_matrix((ones, (I, np.arange(K))), shape=(m, K))  # sums per receiver
+    Ps = sp.csr_matrix((ones, (J, np.arange(K))), shape=(n, K))  # sums per sender
+    nfev, it, status = 1, 0, 0
+    lam = LAMBDA0
+    eye_r, eye_s = np.eye(pr), np.eye(ps)
+    if not len(z):
+        return LMResult(x, e, cost, 0, nfev, 3, _MESSAGES[3])
+    while it < max_iter:
+        if cost == 0.0:
+            status = 3
+            break
+        wr, ws = w[:, None] * gr, w[:, None] * gs
+        Hrr = (Pr @ (wr[:, :, None] * gr[:, None, :]).reshape(K, -1)).reshape(m, pr, pr)
+        Hss = (Ps @ (ws[:, :, None] * gs[:, None, :]).reshape(K, -1)).reshape(n, ps, ps)
+        g_r = Pr @ (wr * e[:, None])
+        g_s = Ps @ (ws * e[:, None])
+        A = np.zeros((n, m, pr, ps))  # couplings, sender-major
+        A[J, I] = wr[:, :, None] * gs[:, None, :]
+        A = A.reshape(n, m * pr, ps)
+        Af = A.transpose(1, 0, 2).reshape(m * pr, n * ps)
+        # fixed parameters (zero Jacobian columns): unit diagonal, zero step
+        Hrr[:, np.arange(pr), np.arange(pr)] += fixed_r
+        Hss[:, np.arange(ps), np.arange(ps)] += fixed_s
+        d_r = np.einsum("kaa->ka", Hrr)
+        d_s = np.einsum("kaa->ka", Hss)
+        accepted = False
+        for _try in range(MAX_TRIES):
+            Hss_inv = np.linalg.inv(Hss + (lam * d_s + 1e-12)[:, :, None] * eye_s)
+            HW = A @ Hss_inv  # (n, m pr, ps)
+            HWf = HW.transpose(1, 0, 2).reshape(m * pr, n * ps)
+            Sch = -(HWf @ Af.T)
+            Hd = Hrr + (lam * d_r + 1e-12)[:, :, None] * eye_r
+            for i in range(m):
+                Sch[i * pr : (i + 1) * pr, i * pr : (i + 1) * pr] += Hd[i]
+            rhs = -g_r.reshape(-1) + HWf @ g_s.reshape(-1)
+            try:
+                dr = np.linalg.solve(Sch, rhs)
+            except np.linalg.LinAlgError:
+                dr = np.linalg.lstsq(Sch, rhs, rcond=None)[0]
+            t = -g_s - (Af.T @ dr).reshape(n, ps)
+            dsx = np.einsum("jcb,jb->jc", Hss_inv, t)
+            x1 = x + np.concatenate([dr, dsx.reshape(-1)])
+            e1, gr1, gs1, w1 = residual(x1)
+            nfev += 1
+            cost1 = robust_cost(e1, loss, f_scale)
+            if cost1 < cost:
+                rel = (cost - cost1) / max(cost, 1e-300)
+                x, e, gr, gs, w, cost = x1, e1, gr1, gs1, w1, cost1
+                lam = max(lam / 3, LAMBDA_MIN)
+                accepted = True
+                break
+            lam *= 4
+        if not accepted:
+            status = 2
+            break
+        it += 1
+        if rel < tol:
+            status = 1
+            break
+    return LMResult(x, e, cost, it, nfev, status, _MESSAGES[status])
+
+
+@dataclass
+class NodeFit:
+    """Result of :func:`refine_nodes`: refined copies and the optimizer's report."""
+
+    receivers: np.ndarray
+    senders: np.ndarray
+    offsets: np.ndarray | None
+    result: LMResult | None
+
+
+def refine_nodes(
+    M: np.ndarray,
+    receivers: np.ndarray,
+    senders: np.ndarray,
+    offsets: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    *,
+    receiver_dim: int | None = None,
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    max_iter: int = 100,
+    tol: float = 1e-10,
+) -> NodeFit:
+    """Refine positions (and offsets) on the entries ``mask`` of ``M`` (lean, no covariances).
+
+    The building block of the robust calibrations (:func:`solvers.tdoa.calibrate`,
+    :func:`solvers.toa.calibrate`): :func:`schur_lm` on raw arrays. Nodes with a NaN
+    position (or offset) and nodes without a masked entry keep their values; the gauge is
+    not fixed (the result stays near the start's frame).
+
+    Parameters
+    ----------
+    M : ndarray, shape (m, n)
+        Distances (``offsets is None``) or TDOA values, metres; NaN entries are ignored.
+    receivers : ndarray, shape (m, d)
+        Start, metres.
+    senders : ndarray, shape (n, d)
+        Start, metres.
+    offsets : ndarray, shape (n,), optional
+        TDOA offsets, metres; None for TOA.
+    mask : ndarray of bool, shape (m, n), optional
+        Entries to fit (default: all finite ones).
+    receiver_dim : int, optional
+        ``d - 1`` moves only the receivers' first ``d - 1`` coordinates; they must share
+        their last coordinate and stay in that plane ``x_d = const``.
+    loss, f_scale : str, float
+        Robust loss and its scale (metres), as in :func:`scipy.optimize.least_squares`.
+    max_iter, tol : int, float
+        See :func:`schur_lm`.
+
+    Returns
+    -------
+    NodeFit
+        ``receivers`` (m, d), ``senders`` (n, d), ``offsets`` (n,) or None, and the
+        :class:`LMResult` (None when no entry was fitted).
+    """
+    M = np.asarray(M, dtype=float)
+    R = np.array(receivers, dtype=float)
+    S = np.array(senders, dtype=float)
+    tdoa = offsets is not None
+    o = np.array(offsets, dtype=float) if tdoa else None
+    d = R.shape[1]
+    vr = np.isfinite(R).all(axis=1)
+    vs = np.isfinite(S).all(axis=1) & (np.isfinite(o) if tdoa else True)
+    use = np.isfinite(M) & vr[:, None] & vs[None, :]
+    if mask is not None:
+        use &= np.asarray(mask, dtype=bool)
+    rows, cols = use.any(axis=1), use.any(axis=0)
+    if not use.any():
+        return NodeFit(R, S, o, None)
+    pr = receiver_dim if receiver_dim is not None and receiver_dim < d else d
+    layout = Layout(int(rows.sum()), int(cols.sum()), d, pr, tdoa)
+    sub = use[np.ix_(rows, cols)]
+    Jk, Ik = np.nonzero(sub.T)
+    z = M[np.ix_(rows, cols)][Ik, Jk]
+    shift = np.zeros(d)
+    if pr < d:  # the packed layout has the receivers' plane at x_d = 0
+        h = R[rows][:, pr:]
+        scale = max(float(np.abs(R[rows]).max()), 1.0)
+        if np.ptp(h, axis=0).max() > 1e-9 * scale:
+            raise InputError(
+                f"receiver_dim={pr}: the receivers must share their last coordinate "
+                "(lie in a plane x_d = const)"
+            )
+        shift[pr:] = h.mean(axis=0)
+    x0 = layout.pack(R[rows] - shift, S[cols] - shift, o[cols] if tdoa else None)
+    res = schur_lm(x0, layout, Ik, Jk, z, loss=loss, f_scale=f_scale, max_iter=max_iter, tol=tol)
+    R1, S1, o1 = layout.unpack(res.x)
+    R[rows], S[cols] = R1 + shift, S1 + shift
+    if tdoa:
+        o[cols] = o1
+    return NodeFit(R, S, o, res)

@@ -1,0 +1,221 @@
+"""The Schur-complement Levenberg–Marquardt of solvers.refine (method="schur", refine_nodes).
+
+It is the one bundle adjustment of the robust calibrations: tests that it reaches the
+same optimum as least_squares, handles fixed / NaN / planar nodes, and that tdoa.calibrate
+and toa.calibrate go through it (the real chirp data as a regression bound).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import solvers.refine.schur as schur_mod
+from solvers import Geometry, InputError
+from solvers.align import compare, procrustes, rmse
+from solvers.refine import bundle_adjust
+from solvers.refine.bundle import ROBUST_C
+from solvers.refine.schur import refine_nodes, robust_cost
+
+DATA1 = Path(__file__).resolve().parents[1] / "fixtures" / "tdoa-chirps" / "data1.npz"
+
+
+def _scene(rng, m, n, tdoa):
+    o = rng.uniform(-1, 1, n) if tdoa else None
+    return Geometry(rng.uniform(-1, 1, (m, 3)), rng.uniform(-2, 2, (n, 3)), offsets=o)
+
+
+def _start(rng, g, eps=0.03):
+    o = None if g.offsets is None else g.offsets + eps * rng.normal(size=g.n)
+    return Geometry(
+        g.receivers + eps * rng.normal(size=g.receivers.shape),
+        g.senders + eps * rng.normal(size=g.senders.shape),
+        offsets=o,
+    )
+
+
+def _measure(g, model):
+    return g.distances() if model == "toa" else g.tdoa()
+
+
+@pytest.mark.parametrize("model", ["toa", "tdoa"])
+def test_exact_data_recovers_ground_truth(rng, model):
+    g = _scene(rng, 9, 20, model == "tdoa")
+    M = _measure(g, model)
+    M[rng.random(M.shape) < 0.1] = np.nan
+    ref = bundle_adjust(M, _start(rng, g), model=model, method="schur")
+    assert ref.success and ref.geometry.metadata["refine"]["jacobian"] == "schur"
+    assert compare(ref.geometry, g).rmse < 1e-9
+    assert np.nanmax(np.abs(ref.residuals)) < 1e-10
+    st = _start(rng, g)
+    fit = refine_nodes(M, st.receivers, st.senders, st.offsets)
+    assert compare(Geometry(fit.receivers, fit.senders, offsets=fit.offsets), g).rmse < 1e-9
+    assert fit.result.status > 0 and fit.result.message
+
+
+@pytest.mark.parametrize(
+    ("model", "loss"), [("toa", "linear"), ("tdoa", "linear"), ("tdoa", "huber")]
+)
+def test_same_optimum_as_least_squares(rng, model, loss):
+    g = _scene(rng, 10, 30, model == "tdoa")
+    M = _measure(g, model) + 1e-3 * rng.normal(size=(g.m, g.n))
+    if loss != "linear":
+        M[rng.random(M.shape) < 0.03] += 0.5
+    start = _start(rng, g)
+    a = bundle_adjust(M, start, model=model, loss=loss, method="trf")
+    b = bundle_adjust(M, start, model=model, loss=loss, method="schur")
+    assert b.success
+    # the final pass reaches the same cost; robust scale re-estimates between the robust
+    # passes agree to ~1e-5 (the MAD is sensitive to weakly determined directions)
+    assert np.isclose(a.info["passes"][-1]["cost"], b.info["passes"][-1]["cost"], rtol=1e-8)
+    assert np.isclose(a.cost_after, b.cost_after, rtol=1e-3)
+    assert np.array_equal(a.inliers, b.inliers)
+    # same geometry up to the gauge (schur leaves it free)
+    T = procrustes(b.geometry.points, a.geometry.points)
+    assert np.abs(T.apply(b.geometry.points) - a.geometry.points).max() < 1e-7
+    assert np.isclose(a.sigma, b.sigma, rtol=1e-6)
+    # covariances in the pseudo-inverse gauge: equal up to the rotation between the frames
+    ta = np.trace(a.geometry.receiver_cov, axis1=1, axis2=2)
+    tb = np.trace(b.geometry.receiver_cov, axis1=1, axis2=2)
+    assert np.allclose(ta, tb, rtol=1e-5)
+
+
+def test_error_grows_with_noise(rng):
+    g = _scene(rng, 10, 25, True)
+    errs = []
+    for sigma in (1e-4, 1e-3, 1e-2):
+        M = g.tdoa() + sigma * rng.normal(size=(g.m, g.n))
+        ref = bundle_adjust(M, _start(rng, g), model="tdoa", method="schur")
+        errs.append(compare(ref.geometry, g).rmse)
+        assert 0.7 * sigma < ref.sigma < 1.3 * sigma
+    assert errs[0] < errs[1] < errs[2] < 0.1
+
+
+def test_robust_loss_without_polish_is_the_m_estimate(rng):
+    g = _scene(rng, 10, 30, True)
+    M = g.tdoa() + 1e-3 * rng.normal(size=(g.m, g.n))
+    out = rng.random(M.shape) < 0.05
+    M[out] += rng.uniform(0.2, 2, out.sum())
+    start = _start(rng, g)
+    kw = {"model": "tdoa", "loss": "huber", "sigma": 1e-3, "polish": False}
+    ref = bundle_adjust(M, start, method="schur", **kw)
+    assert [p["kind"] for p in ref.info["passes"]] == ["huber"]
+    assert (~ref.inliers[out]).mean() >= 0.95
+    # the same M-estimate as least_squares' Huber loss, far better than plain least squares
+    trf = bundle_adjust(M, start, method="trf", **kw)
+    T = procrustes(ref.geometry.points, trf.geometry.points)
+    assert np.abs(T.apply(ref.geometry.points) - trf.geometry.points).max() < 1e-5
+    plain = bundle_adjust(M, start, model="tdoa", method="schur")
+    assert compare(ref.geometry, g).rmse < 0.2 * compare(plain.geometry, g).rmse
+    # its cost is the Huber cost of the returned residuals
+    f = -ref.residuals[np.isfinite(M)]
+    assert np.isclose(ref.cost_after, robust_cost(f, "huber", ROBUST_C["huber"] * 1e-3))
+
+
+def test_fixed_nodes_and_plane(rng):
+    g = _scene(rng, 8, 15, False)
+    M = g.distances() + 1e-4 * rng.normal(size=(8, 15))
+    start = _start(rng, g)
+    start.receivers[:4] = g.receivers[:4]
+    ref = bundle_adjust(M, start, model="toa", fixed={"receivers": [0, 1, 2, 3]}, method="schur")
+    assert np.array_equal(ref.geometry.receivers[:4], g.receivers[:4])
+    assert np.linalg.norm(ref.geometry.senders - g.senders, axis=1).max() < 5e-3
+    # receivers in the plane z = 1.5 (not 0): refine_nodes keeps that coordinate exactly
+    r = np.column_stack([rng.uniform(-1, 1, (7, 2)), np.full(7, 1.5)])
+    s = rng.uniform(-1, 1, (12, 3))
+    s[:, 2] += 2.5
+    D = Geometry(r, s).distances()
+    fit = refine_nodes(D, r + np.array([0.02, -0.01, 0]), s + 0.02, receiver_dim=2)
+    assert np.all(fit.receivers[:, 2] == 1.5)
+    assert compare(Geometry(fit.receivers, fit.senders), Geometry(r, s)).rmse < 1e-9
+    bent = r.copy()
+    bent[0, 2] = 1.6
+    with pytest.raises(InputError, match="share their last coordinate"):
+        refine_nodes(D, bent, s, receiver_dim=2)
+    with pytest.raises(InputError, match="method must be one of"):
+        bundle_adjust(M, start, model="toa", method="lm")
+
+
+def test_nan_nodes_and_mask_are_left_alone(rng):
+    g = _scene(rng, 10, 20, True)
+    Z = g.tdoa()
+    R, S, o = g.receivers + 0.01, g.senders.copy(), g.offsets.copy()
+    R[3], S[5], o[7] = np.nan, np.nan, np.nan
+    mask = np.ones(Z.shape, bool)
+    mask[:, 9] = False  # sender 9 takes no part
+    S[9] += 0.3
+    fit = refine_nodes(Z, R, S, o, mask)
+    assert np.isnan(fit.receivers[3]).all() and np.isnan(fit.senders[5]).all()
+    assert np.isnan(fit.offsets[7]) and np.array_equal(fit.senders[7], S[7])
+    assert np.array_equal(fit.senders[9], S[9])
+    keep_r = np.setdiff1d(np.arange(10), [3])
+    keep_s = np.setdiff1d(np.arange(20), [5, 7, 9])
+    sub = Geometry(fit.receivers[keep_r], fit.senders[keep_s], offsets=fit.offsets[keep_s])
+    truth = Geometry(g.receivers[keep_r], g.senders[keep_s], offsets=g.offsets[keep_s])
+    assert compare(sub, truth).rmse < 1e-9
+    empty = refine_nodes(Z, R, S, o, np.zeros(Z.shape, bool))
+    assert empty.result is None and np.array_equal(empty.senders, S, equal_nan=True)
+
+
+def _counting(monkeypatch):
+    calls = []
+    orig = schur_mod.schur_lm
+
+    def wrapped(*a, **k):
+        calls.append(k.get("loss"))
+        return orig(*a, **k)
+
+    monkeypatch.setattr(schur_mod, "schur_lm", wrapped)
+    return calls
+
+
+def test_calibrations_refine_through_solvers_refine(rng, monkeypatch):
+    assert importlib.util.find_spec("solvers.tdoa._refine") is None  # no private BA left
+    tdoa_cal = importlib.import_module("solvers.tdoa.calibrate")
+    toa_cal = importlib.import_module("solvers.toa.calibrate")
+    assert tdoa_cal.refine_nodes is refine_nodes and toa_cal.refine_nodes is refine_nodes
+    calls = _counting(monkeypatch)
+    g = _scene(rng, 12, 30, True)
+    out = tdoa_cal.calibrate(g.tdoa() + 1e-3 * rng.normal(size=(12, 30)), 3)
+    assert compare(out, g).receiver_rmse < 1e-2  # measured 5.2 mm
+    assert {"soft_l1", "huber"} <= set(calls)
+    calls.clear()
+    h = _scene(rng, 12, 20, False)
+    out = toa_cal.calibrate(h.distances() + 1e-3 * rng.normal(size=(12, 20)), 3)
+    assert compare(out, h).receiver_rmse < 5e-3
+    assert {"soft_l1", "huber"} <= set(calls)
+
+
+def test_real_chirps_data1_regression():
+    """data1 (12 x 89): the shared refinement keeps calibrate at 3.65 cm (seed 0)."""
+    from solvers.tdoa import calibrate
+
+    with np.load(DATA1) as d:
+        Z, rgt = d["z"], d["rgt"].T
+    calibrate(Z[:, :20], 3)  # warm-up
+    t0 = time.perf_counter()
+    g = calibrate(Z, 3, seed=0)
+    elapsed = time.perf_counter() - t0
+    T = procrustes(g.receivers, rgt, reflection=True)
+    err = rmse(T.apply(g.receivers), rgt)
+    assert err <= 0.0385, err  # measured 3.649 cm before and after the merge
+    assert elapsed <= 3.0, elapsed  # measured 0.5 s (shared CI machine: margin)
+    # the public bundle_adjust from calibrate's output: the robust (unpolished) Huber
+    # estimate stays close; the Gaussian inlier polish is worse on this data
+    cal = importlib.import_module("solvers.tdoa.calibrate")
+    sigma = cal.HUBER_K * g.metadata["sigma_m"] / ROBUST_C["huber"]
+    errs = {}
+    for polish in (False, True):
+        r = bundle_adjust(
+            Z, g, model="tdoa", loss="huber", sigma=sigma, method="schur", polish=polish
+        )
+        assert r.success
+        T = procrustes(r.geometry.receivers, rgt, reflection=True)
+        errs[polish] = rmse(T.apply(r.geometry.receivers), rgt)
+    assert errs[False] <= 0.040, errs  # measured 3.80 cm
+    assert errs[True] > errs[False]  # measured 5.32 cm
