@@ -27,7 +27,7 @@ CONFIGS = [("toa", 10, 20), ("tdoa", 12, 40)]
 SIGMAS = [1e-4, 1e-3, 1e-2]
 
 
-def _run(model: str, m: int, n: int, sigma: float, trials: int, seed: int):
+def _run(model: str, m: int, n: int, sigma: float, trials: int, seed: int, method: str = "trf"):
     rng = np.random.default_rng(seed)
     r = rng.uniform(-1, 1, (m, 3))
     s = rng.uniform(-2, 2, (n, 3))
@@ -43,7 +43,7 @@ def _run(model: str, m: int, n: int, sigma: float, trials: int, seed: int):
             s + 0.02 * rng.normal(size=s.shape),
             offsets=None if o is None else o + 0.02 * rng.normal(size=n),
         )
-        ref = bundle_adjust(M, start, model=model, sigma=sigma)
+        ref = bundle_adjust(M, start, model=model, sigma=sigma, method=method)
         assert ref.success
         est = ref.geometry
         T = procrustes(est.points, truth.points, reflection=True)
@@ -71,3 +71,15 @@ def test_rms_reaches_crlb_and_nees_is_consistent(model, m, n, sigma):
     assert lo <= nees_sum <= hi, (
         f"NEES/dof {nees_sum / dof:.3f} outside [{lo / dof:.3f}, {hi / dof:.3f}]"
     )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model,m,n", CONFIGS)
+def test_schur_method_reaches_crlb_and_nees_is_consistent(model, m, n):
+    """method="schur" (the optimizer of the robust calibrations), sigma = 1 mm."""
+    seed = 8 + 10 * CONFIGS.index((model, m, n))
+    rms, bound, nees_sum, dof = _run(model, m, n, 1e-3, TRIALS, seed, method="schur")
+    lo, hi = chi2.ppf([0.025, 0.975], dof)
+    print(f"schur {model} {m}x{n}: RMS/CRLB={rms / bound:.3f} NEES/dof={nees_sum / dof:.3f}")
+    assert 0.9 <= rms / bound <= 1.1
+    assert lo <= nees_sum <= hi

@@ -247,10 +247,10 @@ def bundle_adjust(
         ``"trf"`` (default): :func:`scipy.optimize.least_squares` as described above.
         ``"schur"``: the Levenberg–Marquardt with the Schur complement on the senders of
         :mod:`solvers.refine.schur` (robust losses by re-weighting, gauge left free under
-        the damping, same passes, covariances and result). It reaches the same optimum;
-        for small and medium problems with a robust loss it is 20–100 times faster than
-        the dense ``"trf"`` path (each ``"trf"`` iteration is an SVD of the whole
-        Jacobian; see ``docs/refine.md``). The robust calibrations use it.
+        the damping, same passes, covariances and result). It reaches the same optimum
+        3–10 times faster on small and medium problems (each dense ``"trf"`` iteration is
+        an SVD of the whole Jacobian; measured 10 x 30 synthetic 3x, the 12 x 89 chirp
+        data 10x; see ``docs/refine.md``). The robust calibrations use it.
     polish : bool
         With a robust loss, finish with the maximum-likelihood fit to the inliers (default).
         ``False`` returns the robust (M-) estimate itself, inliers classified once. On data
