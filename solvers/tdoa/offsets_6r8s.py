@@ -54,6 +54,10 @@ RANK_TOL = 1e-11
 MAX_OFFSET = 1e6
 #: Relative smallest singular value of the pencil below which an instance is degenerate.
 SINGULAR_TOL = 1e-13
+#: Newton steps on every real candidate.
+NEWTON_STEPS = 3
+#: Relative distance (normalised units) below which two solutions are one.
+DEDUP_TOL = 1e-7
 
 _PAIRS = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
 _TRIPLES = [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)]
@@ -180,7 +184,7 @@ def _rank_residual(A, B, c, o):
     return np.sqrt(sv[:, 3] ** 2 + sv[:, 4] ** 2) / np.maximum(sv[:, 0], 1e-300)
 
 
-def _polish(A, B, c, o, iters: int = 3):
+def _polish(A, B, c, o, iters: int = NEWTON_STEPS):
     """Newton on E(o, U) = Ft[3:] - U Ft[:3] (14 x 14, real) from the candidates o (C, 8)."""
     C = len(o)
     x = o.copy()
@@ -213,11 +217,7 @@ def _solve_normalised(A, B, c):
     if len(inst) == 0:
         return inst, o
     Ai, Bi, ci = A[inst], B[inst], c[inst]
-    try:
-        x = _polish(Ai, Bi, ci, o)
-    except np.linalg.LinAlgError:  # a singular Jacobian: polish one by one
-        x = np.array([_polish_one(Ai[i], Bi[i], ci[i], o[i]) for i in range(len(o))])
-    res = _rank_residual(Ai, Bi, ci, np.where(np.isfinite(x), x, 0.0))
+    x, res = _newton(Ai, Bi, ci, o, NEWTON_STEPS)
     keep = np.isfinite(x).all(axis=1) & (res <= RANK_TOL)
     keep &= np.abs(x).max(axis=1) <= MAX_OFFSET
     inst, x, res = inst[keep], x[keep], res[keep]
@@ -225,9 +225,19 @@ def _solve_normalised(A, B, c):
     return inst[order], x[order]
 
 
-def _polish_one(A, B, c, o):
+def _newton(A, B, c, o, iters):
+    """Polished candidates (C, 8) and their rank residuals (C,)."""
     try:
-        return _polish(A[None], B[None], c[None], o[None])[0]
+        x = _polish(A, B, c, o, iters)
+    except np.linalg.LinAlgError:  # a singular Jacobian: polish one by one
+        x = np.array([_polish_one(A[i], B[i], c[i], o[i], iters) for i in range(len(o))])
+    x = np.where(np.isfinite(x), x, o)
+    return x, _rank_residual(A, B, c, np.where(np.isfinite(x), x, 0.0))
+
+
+def _polish_one(A, B, c, o, iters):
+    try:
+        return _polish(A[None], B[None], c[None], o[None], iters)[0]
     except np.linalg.LinAlgError:
         return o
 
@@ -236,15 +246,13 @@ def _unique(w: np.ndarray) -> list[np.ndarray]:
     """Rows of w (k, 8), best first, without near-duplicates."""
     if len(w) <= 1:
         return list(w)
-    d = np.abs(w[:, None] - w[None]).max(axis=2)
-    tol = 1e-8 * (1.0 + np.abs(w).max(axis=1))
-    dup = np.triu(d <= tol[None, :], 1)  # dup[i, j]: j duplicates an earlier i
-    out, drop = [], np.zeros(len(w), bool)
+    tol = DEDUP_TOL * (1.0 + np.abs(w).max(axis=1))
+    dup = (np.abs(w[:, None] - w[None]).max(axis=2) <= tol[None, :]).tolist()
+    kept: list[int] = []
     for j in range(len(w)):
-        if not drop[j]:
-            out.append(w[j])
-            drop |= dup[j]
-    return out
+        if not any(dup[i][j] for i in kept):
+            kept.append(j)
+    return list(w[kept])
 
 
 def solve_offsets_6r8s_batch(Z: np.ndarray) -> list[list[np.ndarray]]:
@@ -297,11 +305,10 @@ def solve_offsets_6r8s_batch(Z: np.ndarray) -> list[list[np.ndarray]]:
             return [solve_offsets_6r8s_batch(Z[b : b + 1])[0] for b in range(Nb)]
     if len(inst) == 0:
         return out
-    w = x * s[idx[inst], None] + mu[idx[inst], None]
     bounds = np.searchsorted(inst, np.arange(len(idx) + 1))
     for i, b in enumerate(idx):
         if bounds[i + 1] > bounds[i]:
-            out[b] = _unique(w[bounds[i] : bounds[i + 1]])
+            out[b] = [u * s[b] + mu[b] for u in _unique(x[bounds[i] : bounds[i + 1]])]
     return out
 
 
