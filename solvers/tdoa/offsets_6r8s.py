@@ -117,10 +117,11 @@ def _pencil(A, B, c):
     v = c.copy()
     v[:, 0] -= alpha
     vv = np.einsum("ni,ni->n", v, v)
-    vv = np.where(vv > 0, vv, 1.0)
-    TA = A - (2.0 / vv)[:, None, None] * v[:, :, None] * np.einsum("ni,nik->nk", v, A)[:, None]
-    TB = B - (2.0 / vv)[:, None, None] * v[:, :, None] * np.einsum("ni,nik->nk", v, B)[:, None]
-    a1, b1, a, b = TA[:, 0], TB[:, 0], TA[:, 1:], TB[:, 1:]
+    w = v * (2.0 / np.where(vv > 0, vv, 1.0))[:, None]
+    AB = np.concatenate([A, B], axis=2)  # (N, 5, 14)
+    TAB = AB - w[:, :, None] * (v[:, None, :] @ AB)
+    a1, b1 = TAB[:, 0, :7], TAB[:, 0, 7:]
+    a, b = TAB[:, 1:, :7], TAB[:, 1:, 7:]
     # 3. the seven equations g_k . y + t' b_k . y + sigma_k . pi = 0
     g = a1[:, None, :] * b - b1[:, None, :] * a  # (N, 4, 7)
     sig = a[:, _PI] * b[:, _PJ] - a[:, _PJ] * b[:, _PI]  # (N, 6, 7)
@@ -131,11 +132,11 @@ def _pencil(A, B, c):
     lin1 = np.einsum("nik,nk->ni", b, q)
     rhs = np.einsum("nki,njk->nij", Q[:, :, :6], np.concatenate([g, b], axis=1))  # (N,6,8)
     P = -np.linalg.solve(R[:, :6], rhs)
-    p0 = np.concatenate([lin0, P[:, :, :4].reshape(N, 24)], axis=1)
-    p1 = np.concatenate([lin1, P[:, :, 4:].reshape(N, 24)], axis=1)
-    M0 = (p0 @ _MAP).reshape(N, 26, 20)
-    M1 = (p1 @ _MAP).reshape(N, 26, 20)
-    return M0, M1, alpha, a, b
+    p = np.empty((N, 2, 28))
+    p[:, 0, :4], p[:, 1, :4] = lin0, lin1
+    p[:, :, 4:] = np.swapaxes(P.reshape(N, 6, 2, 4), 1, 2).reshape(N, 2, 24)
+    M = (p @ _MAP).reshape(N, 2, 26, 20)
+    return M[:, 0], M[:, 1], alpha, a, b
 
 
 def _candidates(A, B, c):
