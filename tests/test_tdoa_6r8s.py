@@ -8,6 +8,8 @@ from conftest import FULL
 
 from solvers import DegenerateError, InputError
 from solvers.tdoa.offsets_6r8s import (
+    _CUBE,
+    _RATIO,
     _coefficients,
     _pencil,
     solve_offsets_6r8s,
@@ -47,6 +49,29 @@ def test_pencil_drops_rank_exactly_at_the_true_offset(rng):
         sv_off = np.linalg.svd(M0[b] + (t + 0.05) * M1[b], compute_uv=False)
         assert sv[-1] / sv[0] < 1e-13
         assert sv_off[-1] / sv_off[0] > 1e-11
+
+
+def test_eigenproblem_holds_all_14_complex_solutions(rng):
+    """14 of the 20 eigenpairs give offsets (complex) that satisfy the rank condition."""
+    _, Z = scenes(5, rng)
+    mu, sd = Z.mean(axis=(1, 2)), Z.std(axis=(1, 2))
+    A, B, c = _coefficients((Z - mu[:, None, None]) / sd[:, None, None])
+    M0, M1, alpha, a, b = _pencil(A, B, c)
+    for n in range(5):
+        ev, V = np.linalg.eig(-np.linalg.pinv(M1[n]) @ M0[n])
+        good = []
+        for k in range(20):
+            v = V[:, k]
+            y = v[_RATIO[np.argmax(np.abs(v[_CUBE]))]]
+            o = np.concatenate([[ev[k] / alpha[n]], -(y @ a[n]) / (y @ b[n])])
+            sv = np.linalg.svd(
+                A[n] + B[n] * o[1:] + np.outer(c[n], np.full(7, o[0])), compute_uv=False
+            )
+            if np.hypot(sv[3], sv[4]) / sv[0] < 1e-6:
+                good.append(o)
+        assert len(good) == 14  # the count of the homotopy monodromy (paper: 14)
+        d = np.abs(np.array(good)[:, None] - np.array(good)[None]).max(axis=2) + np.eye(14)
+        assert d.min() > 1e-6  # distinct
 
 
 def test_true_offsets_among_solutions(rng):
