@@ -1,4 +1,7 @@
-"""Robust TDOA calibration with 7 or 8 receivers in 3-D (7r/6s polynomial minimal problem)."""
+"""Robust TDOA calibration with few receivers: polynomial minimal problems in RANSAC.
+
+7 or 8 receivers in 3-D (7r/6s), 6 in 3-D (6r/8s), 5 or 6 in 2-D (5r/6s).
+"""
 
 from __future__ import annotations
 
@@ -35,7 +38,7 @@ def small_case(seed: int, m=8, n=30, noise=1e-3, outl=0.0):
 
 def mic_rmse(est: Geometry, truth: Geometry) -> float:
     """Microphone RMS error (metres) after a rigid alignment (mirror allowed) of the mics."""
-    none = np.zeros((0, 3))
+    none = np.zeros((0, truth.receivers.shape[1]))
     return compare(
         Geometry(est.receivers, none), Geometry(truth.receivers, none), reflection=True
     ).receiver_rmse
@@ -87,10 +90,55 @@ def test_outliers_8x30(seed):
 
 def test_too_few_receivers_or_senders():
     _, Z, _ = small_case(0, m=8, n=30, noise=0.0)
-    with pytest.raises(InputError, match="7 receivers and 6 senders"):
-        calibrate(Z[:6], 3)
+    with pytest.raises(InputError, match="7 receivers and 6 senders, or 6 receivers and 8"):
+        calibrate(Z[:5], 3)
     with pytest.raises(InputError, match="need at least"):
         calibrate(Z[:, :5], 3)
+    with pytest.raises(InputError, match="need at least"):
+        calibrate(Z[:6, :7], 3)  # 6 receivers need 8 senders
+    with pytest.raises(InputError, match="5 receivers and 6 senders"):
+        calibrate(
+            Z[
+                :4,
+                :10,
+            ],
+            2,
+        )
+
+
+@pytest.mark.parametrize("noise", [0.0, 1e-3])
+def test_six_receivers_6r8s(noise):
+    g, Z, _ = small_case(1, m=6, n=24, noise=noise)
+    e = calibrate(Z, 3)
+    assert e.metadata["minimal_problem"] == "6r/8s"
+    err = mic_rmse(e, g)
+    if noise == 0:
+        assert err <= 1e-6 and np.abs(e.residuals).max() < 1e-6
+    else:
+        assert err <= 0.01, err  # measured 0.8-1.1 mm at 1 mm noise
+        assert e.inliers.mean() >= 0.95
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(2 if FULL else 1))
+def test_six_receivers_outliers(seed):
+    g, Z, out = small_case(seed, m=6, n=30, noise=1e-3, outl=0.03)
+    e = calibrate(Z, 3)
+    assert mic_rmse(e, g) <= 0.02  # measured 2.4-4.8 mm
+    assert not (e.inliers & out).any()
+
+
+@pytest.mark.parametrize("m", [5, 6])
+def test_plane_5r6s(m, rng):
+    r = rng.uniform(-1, 1, (m, 2))
+    g = Geometry(r, rng.uniform(-3, 3, (30, 2)), rng.uniform(-2, 2, 30))
+    errs = []
+    for noise in (0.0, 1e-4, 1e-3):
+        e = calibrate(g.tdoa() + noise * rng.normal(size=(m, 30)), 2)
+        assert e.metadata["minimal_problem"] == "5r/6s"
+        errs.append(mic_rmse(e, g))
+    assert errs[0] < 1e-6
+    assert errs[1] < errs[2] < 0.01
 
 
 @pytest.mark.slow

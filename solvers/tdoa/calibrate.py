@@ -5,10 +5,10 @@ The system of the stratified paper §3.3, made robust:
 1. **RANSAC** (:func:`solvers.ransac.ransac`) over minimal sub-blocks: ``K + 2`` senders and
    ``2K + 3`` receivers that observe all of them (9r/5s in 3D; 7r/4s with the receivers in
    a plane), solved by the linear offset solver and the TOA factorization / upgrade. With
-   7 or 8 receivers in 3-D the sample is a 7r/6s block solved by the polynomial offset
-   solver; each real solution is extended linearly to the other senders the 7 receivers
-   observe and the positions come from the linear TOA factorization
-   (:mod:`solvers.tdoa._small`).
+   fewer receivers the sample is a polynomial minimal block (:mod:`solvers.tdoa._small`):
+   7r/6s with 7 or 8 receivers and 6r/8s with 6 in 3-D, 5r/6s with 5 or 6 in 2-D; every
+   real offset solution gives a hypothesis (with 7 receivers extended linearly to the other
+   senders they observe, the positions from the linear TOA factorization).
 2. **Extension** of each hypothesis to all senders (TDOA trilateration from the block's
    receivers: offset and position by linear least squares, then Gauss–Newton) and then to
    the remaining receivers (TOA trilateration with the offsets removed); the hypothesis is
@@ -30,7 +30,7 @@ from ..ransac import ransac
 from ..refine.schur import refine_nodes
 from ._common import check_dim
 from ._extend import locate
-from ._small import SMALL_SIZE, small_hypotheses
+from ._small import SMALL_SIZES, small_hypotheses, small_size
 from .offsets_linear import min_size
 from .upgrade import solve_tdoa
 
@@ -282,14 +282,16 @@ def calibrate(
         raise InputError(f"sigma must be a positive number of metres, got {sigma!r}")
     Koff = p if p is not None else K
     mr, ns = min_size(Koff)
-    small = p is None and K == 3 and SMALL_SIZE[0] <= m < mr
-    if small:  # 7 or 8 receivers in 3-D: the polynomial 7r/6s minimal problem
-        mr, ns = SMALL_SIZE
+    sm = small_size(m, K) if p is None and m < mr else None
+    small = sm is not None
+    if small:  # too few receivers for the linear solver: a polynomial minimal problem
+        mr, ns = sm
     if m < mr or n < ns:
-        big, sm = min_size(Koff), SMALL_SIZE
+        big = min_size(Koff)
         need = f"{big[0]} receivers (rows) and {big[1]} senders (columns)"
-        if p is None and K == 3:
-            need += f", or {sm[0]} receivers and {sm[1]} senders"
+        if p is None:
+            alts = sorted({v for (k, _), v in SMALL_SIZES.items() if k == K}, reverse=True)
+            need += "".join(f", or {a} receivers and {b} senders" for a, b in alts)
         raise InputError(
             f"too few receivers or senders for robust TDOA calibration in {K}-D"
             + (f" with receivers in a {p}-D subspace" if p else "")
