@@ -68,9 +68,11 @@ def run(quick: bool = False) -> str:
     n_fast, n_hom, rep = (300, 10, 3) if quick else (1000, 40, 5)
     o, Z = scenes(n_fast, rng)
     t_fast = per_call(solve_offsets_6r8s, Z, rep)
-    t0 = time.perf_counter()
-    sols = solve_offsets_6r8s_batch(Z)
-    t_batch = (time.perf_counter() - t0) / n_fast
+    t_batch = np.inf
+    for _ in range(rep):
+        t0 = time.perf_counter()
+        sols = solve_offsets_6r8s_batch(Z)
+        t_batch = min(t_batch, (time.perf_counter() - t0) / n_fast)
     rate, med = recovery(sols, o)
     t_hom = per_call(lambda z: solve_offsets_poly(z, 3), Z[:n_hom], 1)
     t0 = time.perf_counter()

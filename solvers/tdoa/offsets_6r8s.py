@@ -243,17 +243,17 @@ def _polish_one(A, B, c, o, iters):
         return o
 
 
-def _unique(w: np.ndarray) -> list[np.ndarray]:
-    """Rows of w (k, 8), best first, without near-duplicates."""
-    if len(w) <= 1:
-        return list(w)
+_LATER = np.triu(np.ones((20, 20), bool), 1)
+
+
+def _unique(w: np.ndarray) -> np.ndarray:
+    """Indices of the rows of w (k, 8), best first, that do not repeat an earlier row."""
+    k = len(w)
+    if k <= 1:
+        return np.arange(k)
     tol = DEDUP_TOL * (1.0 + np.abs(w).max(axis=1))
-    dup = (np.abs(w[:, None] - w[None]).max(axis=2) <= tol[None, :]).tolist()
-    kept: list[int] = []
-    for j in range(len(w)):
-        if not any(dup[i][j] for i in kept):
-            kept.append(j)
-    return list(w[kept])
+    near = np.abs(w[:, None] - w[None]).max(axis=2) <= tol[None, :]
+    return np.nonzero(~(near & _LATER[:k, :k]).any(axis=0))[0]
 
 
 def solve_offsets_6r8s_batch(Z: np.ndarray) -> list[list[np.ndarray]]:
@@ -278,24 +278,24 @@ def solve_offsets_6r8s_batch(Z: np.ndarray) -> list[list[np.ndarray]]:
     Z = np.asarray(Z, dtype=float)
     if Z.ndim != 3 or Z.shape[1:] != (M_RX, N_TX):
         raise InputError(f"Z must have shape (N, 6, 8) (6 receivers x 8 senders), got {Z.shape}")
-    if np.isnan(Z).any():
-        raise InputError(
-            "Z has missing entries (NaN): the 6r/8s solver needs a complete matrix; "
-            "use solvers.tdoa.calibrate for missing data"
-        )
     if not np.isfinite(Z).all():
+        if np.isnan(Z).any():
+            raise InputError(
+                "Z has missing entries (NaN): the 6r/8s solver needs a complete matrix; "
+                "use solvers.tdoa.calibrate for missing data"
+            )
         raise InputError("Z has infinite entries")
     Nb = Z.shape[0]
     out: list[list[np.ndarray]] = [[] for _ in range(Nb)]
     if Nb == 0:
         return out
     mu = Z.mean(axis=(1, 2))
-    s = Z.std(axis=(1, 2))
-    good = s > 1e-12 * (1.0 + np.abs(mu))
-    idx = np.nonzero(good)[0]
+    D = Z - mu[:, None, None]
+    s = np.sqrt(np.einsum("nij,nij->n", D, D) / (M_RX * N_TX))
+    idx = np.nonzero(s > 1e-12 * (1.0 + np.abs(mu)))[0]
     if len(idx) == 0:
         return out
-    Zn = (Z[idx] - mu[idx, None, None]) / s[idx, None, None]
+    Zn = D[idx] / s[idx, None, None]
     A, B, c = _coefficients(Zn)
     with np.errstate(all="ignore"):
         try:
@@ -306,10 +306,12 @@ def solve_offsets_6r8s_batch(Z: np.ndarray) -> list[list[np.ndarray]]:
             return [solve_offsets_6r8s_batch(Z[b : b + 1])[0] for b in range(Nb)]
     if len(inst) == 0:
         return out
-    bounds = np.searchsorted(inst, np.arange(len(idx) + 1))
-    for i, b in enumerate(idx):
-        if bounds[i + 1] > bounds[i]:
-            out[b] = [u * s[b] + mu[b] for u in _unique(x[bounds[i] : bounds[i + 1]])]
+    w = x * s[idx[inst], None] + mu[idx[inst], None]  # metres
+    bounds = np.searchsorted(inst, np.arange(len(idx) + 1)).tolist()
+    for i, b in enumerate(idx.tolist()):
+        lo, hi = bounds[i], bounds[i + 1]
+        if hi > lo:
+            out[b] = list(w[lo:hi][_unique(x[lo:hi])])
     return out
 
 
