@@ -144,10 +144,16 @@ def _candidates(A, B, c):
     M0, M1, alpha, a, b = _pencil(A, B, c)
     # 5. eigenvalues of -M1^+ M0
     Q1, R1 = np.linalg.qr(M1)
+    # A singular pencil (coplanar receivers or senders) has M(t) v(t) = 0 for a polynomial
+    # v(t), so M1 (its leading coefficient) is singular: the diagonal of R1 shows it.
+    d = np.abs(np.diagonal(R1, axis1=1, axis2=2))
+    singular = d.min(axis=1) < SINGULAR_TOL * d.max(axis=1)
+    if singular.any():
+        R1[singular] = np.eye(20)
     X = -np.linalg.solve(R1, np.swapaxes(Q1, 1, 2) @ M0)
     ev, V = np.linalg.eig(X)  # (N, 20), (N, 20, 20)
     real = np.abs(ev.imag) <= IMAG_TOL * (1.0 + np.abs(ev.real))
-    real &= ~_singular(M0, M1)[:, None]
+    real &= ~singular[:, None]
     inst, k = np.nonzero(real)
     vec = V[inst, :, k]  # (C, 20)
     j = np.argmax(np.abs(vec[:, _CUBE]), axis=1)
