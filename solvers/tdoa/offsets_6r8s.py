@@ -30,7 +30,8 @@ is reduced to one 20 x 20 eigenvalue problem in the hidden variable ``t = o_0``:
    the square bilinear system of :mod:`solvers.tdoa.homotopy` and kept only when the rank
    condition holds to working precision.
 
-Everything is computed on the normalised matrix ``(Z - mean) / std`` and mapped back.
+Everything is computed on the normalised matrix ``(Z - column means) / std`` (an exact
+per-sender shift of the offsets, then a scale) and mapped back.
 """
 
 from __future__ import annotations
@@ -295,10 +296,12 @@ def solve_offsets_6r8s_batch(Z: np.ndarray) -> list[list[np.ndarray]]:
     out: list[list[np.ndarray]] = [[] for _ in range(Nb)]
     if Nb == 0:
         return out
-    mu = Z.mean(axis=(1, 2))
-    D = Z - mu[:, None, None]
+    # z_ij - mu_j = ||r_i - s_j|| + (o_j - mu_j): a per-sender shift is exact, and it keeps
+    # the normalised offsets at the scale of the geometry however large the true ones are
+    mu = Z.mean(axis=1)  # (N, 8)
+    D = Z - mu[:, None, :]
     s = np.sqrt(np.einsum("nij,nij->n", D, D) / (M_RX * N_TX))
-    idx = np.nonzero(s > 1e-12 * (1.0 + np.abs(mu)))[0]
+    idx = np.nonzero(s > 1e-12 * (1.0 + np.abs(mu).max(axis=1)))[0]
     if len(idx) == 0:
         return out
     Zn = D[idx] / s[idx, None, None]
@@ -312,7 +315,7 @@ def solve_offsets_6r8s_batch(Z: np.ndarray) -> list[list[np.ndarray]]:
             return [solve_offsets_6r8s_batch(Z[b : b + 1])[0] for b in range(Nb)]
     if len(inst) == 0:
         return out
-    w = x * s[idx[inst], None] + mu[idx[inst], None]  # metres
+    w = x * s[idx[inst], None] + mu[idx[inst]]  # metres
     bounds = np.searchsorted(inst, np.arange(len(idx) + 1)).tolist()
     for i, b in enumerate(idx.tolist()):
         lo, hi = bounds[i], bounds[i + 1]
@@ -363,10 +366,13 @@ def solve_offsets_6r8s(Z: np.ndarray) -> list[np.ndarray]:
 
 def _check_degenerate(Z: np.ndarray) -> None:
     """Raise DegenerateError when the 6 x 8 problem is not minimal (checked after a failure)."""
-    s = Z.std()
-    if not s > 1e-12 * (1.0 + abs(Z.mean())):
-        raise DegenerateError("Z is constant: all receiver-sender distances are equal")
-    Zn = ((Z - Z.mean()) / s)[None]
+    mu = Z.mean(axis=0)
+    s = (Z - mu).std()
+    if not s > 1e-12 * (1.0 + np.abs(mu).max()):
+        raise DegenerateError(
+            "every column of Z is constant: each sender is equally far from all receivers"
+        )
+    Zn = ((Z - mu) / s)[None]
     with np.errstate(all="ignore"):
         M0, M1, *_ = _pencil(*_coefficients(Zn))
     if _singular(M0, M1)[0]:
