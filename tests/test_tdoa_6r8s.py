@@ -20,13 +20,13 @@ from solvers.tdoa.offsets_poly import rank_residual, solve_offsets_poly_batch
 TRIALS = 1000 if FULL else 200
 
 
-def scenes(N, rng, plane=None):
+def scenes(N, rng, plane=None, offset_sd=10.0):
     r, s = rng.normal(size=(N, 6, 3)), rng.normal(size=(N, 8, 3))
     if plane == "receivers":
         r[..., 2] = 0.0
     elif plane == "senders":
         s[..., 2] = 0.0
-    o = 10 * rng.normal(size=(N, 8))
+    o = offset_sd * rng.normal(size=(N, 8))
     Z = np.linalg.norm(r[:, :, None] - s[:, None], axis=3) + o[:, None, :]
     return o, Z
 
@@ -91,6 +91,14 @@ def test_true_offsets_among_solutions(rng):
     one = solve_offsets_6r8s(Z[0])
     assert len(one) == len(sols[0])
     assert min(np.abs(x - o[0]).max() for x in one) < 1e-8
+
+
+def test_offsets_much_larger_than_the_geometry(rng):
+    """Offsets ~1 km, positions ~1 m: the per-sender centring keeps the problem conditioned."""
+    o, Z = scenes(100, rng, offset_sd=1000.0)
+    err = nearest(solve_offsets_6r8s_batch(Z), o)
+    assert np.mean(err < 1e-7) >= 0.98
+    assert np.median(err) < 1e-9
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1e-3])
