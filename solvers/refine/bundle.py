@@ -2,8 +2,10 @@
 
 ``bundle_adjust`` minimizes ``sum_ij rho((model_ij - M_ij) / f_scale)`` over all receiver and
 sender positions (and TDOA offsets) with :func:`scipy.optimize.least_squares` (method
-``trf``), an analytic Jacobian and its sparsity pattern. With ``loss="linear"`` and i.i.d.
-Gaussian noise this is the maximum-likelihood estimate.
+``trf``), an analytic Jacobian and its sparsity pattern, or (``method="schur"``) with the
+Schur-complement Levenberg–Marquardt of :mod:`solvers.refine.schur`, which reaches the same
+optimum faster on small problems and is what the robust calibrations use. With
+``loss="linear"`` and i.i.d. Gaussian noise this is the maximum-likelihood estimate.
 
 Gauge
 -----
@@ -87,11 +89,13 @@ class Refinement:
         ``0.5 * sum rho`` at the initial and the refined geometry (the loss of the final
         pass, same scale), m^2.
     iterations : int
-        Jacobian evaluations (trust-region iterations), all passes.
+        Jacobian evaluations (trust-region iterations; ``method="schur"``: accepted
+        Levenberg–Marquardt steps), all passes.
     nfev : int
         Function evaluations, all passes.
     status : int
-        :func:`scipy.optimize.least_squares` status of the final pass (> 0: converged).
+        :func:`scipy.optimize.least_squares` status of the final pass (> 0: converged;
+        ``method="schur"``: :class:`solvers.refine.schur.LMResult` status, same sign rule).
     message : str
         Its stopping reason.
     sigma : float

@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import InputError
+from ._threads import single_thread
 from .gauge import Layout
 from .model import evaluate
 
@@ -175,6 +176,7 @@ def schur_lm(
     ones = np.ones(K)
     Pr = sp.csr_matrix((ones, (I, np.arange(K))), shape=(m, K))  # sums per receiver
     Ps = sp.csr_matrix((ones, (J, np.arange(K))), shape=(n, K))  # sums per sender
+    flat = J * m + I
     nfev, it, status = 1, 0, 0
     lam = LAMBDA0
     eye_r, eye_s = np.eye(pr), np.eye(ps)
@@ -189,8 +191,8 @@ def schur_lm(
         Hss = (Ps @ (ws[:, :, None] * gs[:, None, :]).reshape(K, -1)).reshape(n, ps, ps)
         g_r = Pr @ (wr * e[:, None])
         g_s = Ps @ (ws * e[:, None])
-        A = np.zeros((n, m, pr, ps))  # couplings, sender-major
-        A[J, I] = wr[:, :, None] * gs[:, None, :]
+        A = np.zeros((n * m, pr, ps))  # couplings, sender-major
+        A[flat] = wr[:, :, None] * gs[:, None, :]
         A = A.reshape(n, m * pr, ps)
         Af = A.transpose(1, 0, 2).reshape(m * pr, n * ps)
         # fixed parameters (zero Jacobian columns): unit diagonal, zero step
@@ -321,7 +323,10 @@ def refine_nodes(
             )
         shift[pr:] = h.mean(axis=0)
     x0 = layout.pack(R[rows] - shift, S[cols] - shift, o[cols] if tdoa else None)
-    res = schur_lm(x0, layout, Ik, Jk, z, loss=loss, f_scale=f_scale, max_iter=max_iter, tol=tol)
+    with single_thread():  # small dense algebra: threads only contend on a loaded machine
+        res = schur_lm(
+            x0, layout, Ik, Jk, z, loss=loss, f_scale=f_scale, max_iter=max_iter, tol=tol
+        )
     R1, S1, o1 = layout.unpack(res.x)
     R[rows], S[cols] = R1 + shift, S1 + shift
     if tdoa:
