@@ -103,6 +103,26 @@ def test_noise_error_grows_without_blowup(case, rng):
     assert med[0] < med[1] < med[2] < 50
 
 
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_offsets_much_larger_than_the_geometry_and_units(case, rng):
+    # offsets are emission times times c: hundreds of metres against a 1 m array
+    m, n, K = case
+    batch = CASES[case][1]
+    for sd, tol in ((1e3, 1e-8), (1e5, 1e-6)):
+        r, s = rng.normal(size=(100, m, K)), rng.normal(size=(100, n, K))
+        o = sd * rng.normal(size=(100, n))
+        Z = np.linalg.norm(r[:, :, None] - s[:, None], axis=3) + o[:, None, :]
+        sols = batch(Z)
+        err = [min((np.abs(x - o[b]).max() for x in sols[b]), default=np.inf) for b in range(100)]
+        assert np.mean(np.array(err) < tol) >= 0.99, sd
+    # millimetres instead of metres: the same solutions, scaled
+    o, Z = scenes(5, m, n, K, rng)
+    for b in range(5):
+        a = sorted(x[0] for x in CASES[case][0](Z[b]))
+        mm = sorted(x[0] / 1000 for x in CASES[case][0](1000 * Z[b]))
+        assert np.allclose(a, mm, atol=1e-9)
+
+
 def test_bad_input(rng):
     with pytest.raises(InputError, match=r"shape \(N, 7, 6\)"):
         solve_offsets_7r6s(np.ones((7, 5)))
@@ -112,7 +132,5 @@ def test_bad_input(rng):
     Z[0, 0] = np.nan
     with pytest.raises(InputError, match="missing"):
         solve_offsets_5r6s(Z)
-    with pytest.raises(InputError, match="hidden-variable"):
-        solve_offsets_poly(np.ones((6, 8)), 3, method="hidden")
     with pytest.raises(InputError, match="unknown method"):
         solve_offsets_poly(np.ones((7, 6)), 3, method="magic")

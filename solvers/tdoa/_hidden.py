@@ -41,11 +41,17 @@ DUP_TOL = 1e-5
 
 
 def _normalize(Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Z (N, m, n) -> (Z - mu) / s per instance: the offsets map the same way."""
-    mu = Z.mean(axis=(1, 2))
-    s = np.sqrt(((Z - mu[:, None, None]) ** 2).mean(axis=(1, 2)))
+    """Z (N, m, n) -> (Z - mu_j) / s: each sender's column centred (an exact shift of its
+    offset, which keeps the pencil well conditioned when the offsets dwarf the geometry),
+    then one scale per instance. The offsets map as ``o = s o' + mu``.
+
+    Returns Zn (N, m, n), mu (N, n) and s (N,).
+    """
+    mu = Z.mean(axis=1)
+    Zc = Z - mu[:, None, :]
+    s = np.sqrt((Zc**2).mean(axis=(1, 2)))
     s = np.where(s > 0, s, 1.0)
-    return (Z - mu[:, None, None]) / s[:, None, None], mu, s
+    return Zc / s[:, None, None], mu, s
 
 
 def _mobius(C: np.ndarray, axes: range) -> np.ndarray:
@@ -123,7 +129,21 @@ def _eig_pencil(M0: np.ndarray, M1: np.ndarray, rng: np.random.Generator):
         M0, M1 = Ut @ M0, Ut @ M1
     # (M0 + a M1)^-1 M1 v = -1 / (t - a) v with a random shift a (no infinite eigenvalues)
     a = rng.normal() * 0.5 + 0.3
-    lam, V = np.linalg.eig(np.linalg.solve(M0 + a * M1, M1))
+    Ma = M0 + a * M1
+    try:
+        X = np.linalg.solve(Ma, M1)
+    except np.linalg.LinAlgError:  # a singular instance: solve one by one, NaN for it
+        X = np.full(M1.shape, np.nan)
+        for i in range(len(M1)):
+            try:
+                X[i] = np.linalg.solve(Ma[i], M1[i])
+            except np.linalg.LinAlgError:
+                pass
+    ok = np.isfinite(X).all(axis=(1, 2))
+    lam = np.full(X.shape[:2], np.nan, dtype=complex)
+    V = np.full(X.shape, np.nan, dtype=complex)
+    if ok.any():
+        lam[ok], V[ok] = np.linalg.eig(X[ok])
     with np.errstate(divide="ignore", invalid="ignore"):
         t = a - 1.0 / lam
     return t, V
@@ -265,13 +285,14 @@ def solve_hidden(
     o, res = _polish(Zn[inst], o, K)
     good = np.isfinite(o).all(axis=1) & (res <= RANK_TOL)
     # best-fitting first; an extraneous eigenvalue near a true one polishes onto it
+    kept: list[list[np.ndarray]] = [[] for _ in range(Nb)]  # normalised units
     for i in np.lexsort((res, inst)):
         if not good[i]:
             continue
-        b = inst[i]
-        w = o[i].real * s[b] + mu[b]
-        if all(np.abs(w - u).max() > DUP_TOL * (1 + np.abs(w).max()) for u in out[b]):
-            out[b].append(w)
+        b, on = inst[i], o[i].real
+        if all(np.abs(on - u).max() > DUP_TOL * (1 + np.abs(on).max()) for u in kept[b]):
+            kept[b].append(on)
+            out[b].append(on * s[b] + mu[b])
     return out
 
 

@@ -3,9 +3,9 @@
 Minimal cases 7r/6s (5 solutions) and 6r/8s (14 solutions) in 3D and 5r/6s (5 solutions)
 in 2D. Two independent methods:
 
-- ``method="hidden"`` (default where available: 7r/6s, 5r/6s): the hidden-variable
-  eigenvalue solvers of :mod:`solvers.tdoa.offsets_7r6s` and :mod:`solvers.tdoa.offsets_5r6s`
-  (well under a millisecond per call).
+- ``method="hidden"`` (the default): the hidden-variable eigenvalue solvers of
+  :mod:`solvers.tdoa.offsets_7r6s`, :mod:`solvers.tdoa.offsets_6r8s` and
+  :mod:`solvers.tdoa.offsets_5r6s` (under a millisecond per call).
 - ``method="homotopy"``: the rank-``K`` condition on the doubly compacted matrix written as
   the square bilinear system of :mod:`solvers.tdoa.homotopy`, solved by parameter homotopy
   from a stored generic complex start instance with all its solutions
@@ -43,7 +43,7 @@ def _normalize(Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _fast(case: tuple[int, int, int]):
-    """The hidden-variable batch solver of a case, or None."""
+    """The hidden-variable batch solver of a case of :data:`POLY_CASES`."""
     if case == (7, 6, 3):
         from .offsets_7r6s import solve_offsets_7r6s_batch
 
@@ -52,7 +52,11 @@ def _fast(case: tuple[int, int, int]):
         from .offsets_5r6s import solve_offsets_5r6s_batch
 
         return solve_offsets_5r6s_batch
-    return None
+    if case == (6, 8, 3):
+        from .offsets_6r8s import solve_offsets_6r8s_batch
+
+        return solve_offsets_6r8s_batch
+    raise AssertionError(case)
 
 
 def solve_offsets_poly_batch(
@@ -60,8 +64,7 @@ def solve_offsets_poly_batch(
 ) -> list[list[np.ndarray]]:
     """:func:`solve_offsets_poly` for a stack of instances Z (N, m, n), vectorized.
 
-    ``method``: "auto" (hidden-variable solver where one exists, else homotopy), "hidden"
-    or "homotopy".
+    ``method``: "auto" or "hidden" (the hidden-variable eigenvalue solvers) or "homotopy".
 
     Returns
     -------
@@ -83,11 +86,8 @@ def solve_offsets_poly_batch(
         raise InputError("Z has missing or infinite entries: the solver needs a complete matrix")
     if method not in ("auto", "hidden", "homotopy"):
         raise InputError(f"unknown method {method!r}: use auto, hidden or homotopy")
-    fast = _fast((m, n, K))
-    if method == "hidden" and fast is None:
-        raise InputError(f"no hidden-variable solver for {m}r/{n}s in {K}-D: use homotopy")
-    if method != "homotopy" and fast is not None:
-        return fast(Z)
+    if method != "homotopy":
+        return _fast((m, n, K))(Z)
     Zn, mu, s = _normalize(Z)
     starts = START[(m, n, K)]
     Z0, X0 = starts[0]
@@ -143,7 +143,7 @@ def solve_offsets_poly(Z: np.ndarray, dim: int, *, method: str = "auto") -> list
     dim : int
         Dimension ``K``.
     method : {"auto", "hidden", "homotopy"}
-        Solver (see the module docstring); "auto" takes the fastest one available.
+        Solver (see the module docstring); "auto" is "hidden", the fast one.
 
     Returns
     -------
