@@ -44,7 +44,7 @@ log = logging.getLogger("soundgeom")
 
 DEMO = Path(__file__).resolve().parents[1] / "fixtures" / "demo"
 #: Smallest number of microphones any solver accepts (TOA: 4 with >= 10 speakers; TDOA: 7).
-MIN_MICS = {"toa": 4, "tdoa": 7}
+MIN_MICS = {"toa": 4, "tdoa": 6}
 #: Everything ``process`` / ``detect`` may write (stale copies are removed from OUT).
 OUTPUTS = (
     "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "tdoa.csv",

@@ -150,3 +150,18 @@ def test_claps_end_to_end(tmp_path):
     res = process(tmp_path / "claps", plots=False)
     err = res.summary["RMSE vs reference, mics (cm)"]
     assert err <= 2.0, err  # measured 0.10 cm
+
+
+@pytest.mark.slow
+def test_claps_six_microphones_end_to_end(tmp_path):
+    from pipeline.process import process
+    from pipeline.synth import make_scenario
+
+    rec = make_scenario("claps", tmp_path / "claps", seed=0, fs=16000)
+    s = (rec / "session.toml").read_text()
+    (rec / "session.toml").write_text("microphones = [0, 1, 2, 3, 4, 5]\n" + s)
+    res = process(rec, plots=False)
+    assert res.geometry.metadata["minimal_problem"] == "6r/8s"
+    assert res.geometry.receivers.shape[0] == 6
+    err = res.summary["RMSE vs reference, mics (cm)"]
+    assert err <= 2.0, err
