@@ -168,6 +168,8 @@ def schur_lm(
         v, gr, gs = evaluate(x, layout, I, J)
         e = v - z
         w = rho1((e / f_scale) ** 2, loss)
+        if free is None:
+            return e, gr, gs, w
         return e, gr * fr[I], gs * fs[J], w
 
     e, gr, gs, w = residual(x)
