@@ -3,9 +3,9 @@
 Usage: ``python scripts/bench_tdoa.py [--quick]`` (also run by ``scripts/bench_solvers.py``).
 BLAS threads pinned to 1; prints a Markdown table and writes it to ``docs/benchmarks.md``
 (section ``tdoa``). Baselines measured in the same run: the Pollefeys–Nistér linear scheme
-(10r/5s) and the homotopy-continuation solvers for the offset solvers, and for
-``calibrate`` the same pipeline with its final robust bundle adjustment done by the shared
-:func:`solvers.refine.bundle_adjust` instead of the private Levenberg–Marquardt/Schur one.
+(10r/5s) and the homotopy-continuation solvers for the offset solvers; for ``calibrate``
+its result refined again by :func:`solvers.refine.bundle_adjust` with the Schur LM and with
+scipy's ``least_squares`` (times of that extra refinement alone).
 """
 
 from __future__ import annotations
@@ -44,15 +44,16 @@ def homotopy(Z: np.ndarray, K: int) -> list[np.ndarray]:
     return solve_offsets_poly(Z, K, method="homotopy")
 
 
-def calibrate_shared_ba(Z: np.ndarray) -> Geometry:
-    """Baseline: our RANSAC and extension, then the shared bundle_adjust (Huber)."""
+def refine_again(Z: np.ndarray, g: Geometry, method: str, polish: bool) -> Geometry:
+    """Refine calibrate's result once more with :func:`solvers.refine.bundle_adjust` (Huber)."""
     from solvers.refine import bundle_adjust
     from solvers.refine.bundle import ROBUST_C
 
     cal = importlib.import_module("solvers.tdoa.calibrate")
-    g = calibrate(Z, 3)  # same start as ours (its own final BA is replaced below)
     sigma = cal.HUBER_K * g.metadata["sigma_m"] / ROBUST_C["huber"]
-    return bundle_adjust(Z, g, model="tdoa", loss="huber", sigma=sigma).geometry
+    return bundle_adjust(
+        Z, g, model="tdoa", loss="huber", sigma=sigma, method=method, polish=polish
+    ).geometry
 
 
 def run(quick: bool = False) -> str:
@@ -67,7 +68,8 @@ def run(quick: bool = False) -> str:
         ("linear 20r/20s (LS)", solve_offsets_linear, (20, 20, 3), 100),
         ("poly 7r/6s (hidden variable, default)", solve_offsets_poly, (7, 6, 3), 200),
         ("poly 7r/6s (homotopy, 5 paths; baseline)", homotopy, (7, 6, 3), 3),
-        ("poly 6r/8s (homotopy, 14 paths)", homotopy, (6, 8, 3), 3),
+        ("poly 6r/8s (hidden variable, default)", solve_offsets_poly, (6, 8, 3), 200),
+        ("poly 6r/8s (homotopy, 14 paths; baseline)", homotopy, (6, 8, 3), 3),
         ("poly 5r/6s (2-D, hidden variable, default)", solve_offsets_poly, (5, 6, 2), 200),
         ("poly 5r/6s (2-D, homotopy, 5 paths; baseline)", homotopy, (5, 6, 2), 3),
     ]
@@ -75,7 +77,7 @@ def run(quick: bool = False) -> str:
         Z = tdoa(m, n, K, rng)
         t = best_time(lambda fn=fn, Z=Z, K=K: fn(Z, K), repeat=rep, number=number)
         rows.append([name, f"{t * 1e6:,.0f}"])
-    for (m, n, K), N in (((7, 6, 3), 1000), ((5, 6, 2), 1000), ((6, 8, 3), 100)):
+    for (m, n, K), N in (((7, 6, 3), 1000), ((6, 8, 3), 1000), ((5, 6, 2), 1000)):
         Zs = np.stack([tdoa(m, n, K, rng) for _ in range(N)])
         t = best_time(lambda Zs=Zs, K=K: solve_offsets_poly_batch(Zs, K), repeat=3) / N
         rows.append([f"poly {m}r/{n}s batched ({N} instances, per instance)", f"{t * 1e6:,.0f}"])
@@ -89,19 +91,24 @@ def run(quick: bool = False) -> str:
     with np.load(DATA1) as d:
         Z, rgt = d["z"], d["rgt"].T
     calibrate(Z[:, :20], 3)  # warm-up
+    t0 = time.perf_counter()
+    g0 = calibrate(Z, 3)
+    t_cal = time.perf_counter() - t0
     crow = []
-    for name, fn in (
-        ("solvers.tdoa.calibrate (LM + Schur final BA)", lambda: calibrate(Z, 3)),
-        (
-            "same, final BA by solvers.refine.bundle_adjust (baseline)",
-            lambda: calibrate_shared_ba(Z),
-        ),
-    ):
-        t0 = time.perf_counter()
-        g = fn()
-        t = time.perf_counter() - t0
+
+    def row(name, g, t):
         T = procrustes(g.receivers, rgt, reflection=True)
         crow.append([name, f"{t:.2f}", f"{100 * rmse(T.apply(g.receivers), rgt):.2f}"])
+
+    row("solvers.tdoa.calibrate (its BAs: Schur LM of solvers.refine)", g0, t_cal)
+    for method, polish, what in (
+        ("schur", False, "Schur LM, robust estimate"),
+        ("trf", False, "least_squares trf, robust estimate (baseline optimizer)"),
+        ("trf", True, "least_squares trf + least-squares polish of the inliers"),
+    ):
+        t0 = time.perf_counter()
+        g = refine_again(Z, g0, method, polish)
+        row(f"... then bundle_adjust Huber, {what}", g, time.perf_counter() - t0)
     body += "\n\n" + table(["calibrate, data1 (12 x 89)", "time (s)", "mic RMS (cm)"], crow)
     body = f"## TDOA solvers\n\n{machine()}\n\n{body}\n"
     print(body)

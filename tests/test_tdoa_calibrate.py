@@ -101,7 +101,7 @@ def test_planar_receivers():
 def test_bad_input():
     _, Z, _ = synthetic(0)
     with pytest.raises(InputError, match="too few"):
-        calibrate(Z[:6], 3)
+        calibrate(Z[:5], 3)
     with pytest.raises(InputError, match="sigma"):
         calibrate(Z, 3, sigma=-1.0)
     with pytest.raises(InputError, match="shape"):

@@ -23,6 +23,7 @@ checking the rank of the complete ``Ft``.
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -36,6 +37,8 @@ __all__ = ["minor_coefficients", "solve_hidden"]
 REAL_TOL = 1e-6
 #: Largest relative singular value beyond K of Ft accepted for a solution.
 RANK_TOL = 1e-9
+#: Shift of the hidden variable in the eigenvalue problem (any generic value, normalised units).
+SHIFT = 0.4142
 #: Relative distance below which two solutions are one.
 DUP_TOL = 1e-5
 
@@ -54,13 +57,25 @@ def _normalize(Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return Zc / s[:, None, None], mu, s
 
 
-def _mobius(C: np.ndarray, axes: range) -> np.ndarray:
-    """Values of a multilinear polynomial on {0,1}^k (axes) -> its coefficients."""
-    for ax in axes:
-        C = np.moveaxis(C, ax, 0)
-        C = np.stack([C[0], C[1] - C[0]])
-        C = np.moveaxis(C, 0, ax)
-    return C
+@functools.lru_cache(maxsize=8)
+def _mobius_matrix(k: int) -> np.ndarray:
+    """Inverse of the evaluation matrix of multilinear polynomials on {0,1}^k (transposed)."""
+    W = np.array([[1.0]])
+    for _ in range(k):
+        W = np.kron(W, np.array([[1.0, 0.0], [-1.0, 1.0]]))
+    return W.T
+
+
+@functools.lru_cache(maxsize=8)
+def _bits(k: int) -> np.ndarray:
+    """Exponent vectors of the 2^k multilinear monomials, row-major order (2^k, k) bool."""
+    return np.array(list(itertools.product((0, 1), repeat=k)), dtype=bool)
+
+
+def _mobius(C: np.ndarray, k: int) -> np.ndarray:
+    """Values of multilinear polynomials on {0,1}^k (the last k axes) -> their coefficients."""
+    shape = C.shape
+    return (C.reshape(*shape[:-k], 2**k) @ _mobius_matrix(k)).reshape(shape)
 
 
 def minor_coefficients(A: np.ndarray, B: np.ndarray, c: np.ndarray, K: int) -> np.ndarray:
@@ -93,7 +108,23 @@ def minor_coefficients(A: np.ndarray, B: np.ndarray, c: np.ndarray, K: int) -> n
     )  # (N, J, G, r, K + 2)
     vals = np.linalg.det(Mt[:, :, :, rowsets, :])  # (N, J, G, R)
     vals = np.moveaxis(vals, 3, 2).reshape((N, J * len(rowsets)) + (2,) * (K + 1))
-    return _mobius(vals, range(2, 3 + K))
+    return _mobius(vals, K + 1)
+
+
+@functools.lru_cache(maxsize=8)
+def _pencil_layout(K: int, shifts: tuple[tuple[int, ...], ...]):
+    """Scatter matrix (2^K, len(shifts) * cols) from the multilinear terms of a minor to the
+    pencil columns (one block per shift), and the columns of 1, o_1, ..., o_K."""
+    terms = list(itertools.product((0, 1), repeat=K))
+    mons = sorted({tuple(a + b for a, b in zip(e, s)) for e in terms for s in shifts})
+    mons.sort(key=lambda e: (sum(e), e))
+    col = {e: i for i, e in enumerate(mons)}
+    S = np.zeros((len(shifts), len(terms), len(mons)))
+    for si, s in enumerate(shifts):
+        for ti, e in enumerate(terms):
+            S[si, ti, col[tuple(a + b for a, b in zip(e, s))]] = 1.0
+    unit = [col[(0,) * K]] + [col[tuple(int(i == k) for i in range(K))] for k in range(K)]
+    return S, unit
 
 
 def _pencil(C: np.ndarray, K: int, shifts: tuple[tuple[int, ...], ...]):
@@ -104,31 +135,30 @@ def _pencil(C: np.ndarray, K: int, shifts: tuple[tuple[int, ...], ...]):
     column index of the monomials 1, o_1, ..., o_K.
     """
     N, E = C.shape[:2]
-    terms = list(itertools.product((0, 1), repeat=K))
-    mons = sorted({tuple(a + b for a, b in zip(e, s)) for e in terms for s in shifts})
-    mons.sort(key=lambda e: (sum(e), e))
-    col = {e: i for i, e in enumerate(mons)}
-    Cf = C.reshape(N, E, len(terms), 2)  # term index = row-major order of the exponents
-    blocks0, blocks1 = [], []
-    for s in shifts:
-        S = np.zeros((len(terms), len(mons)))
-        for ti, e in enumerate(terms):
-            S[ti, col[tuple(a + b for a, b in zip(e, s))]] = 1.0
-        blocks0.append(Cf[..., 0] @ S)
-        blocks1.append(Cf[..., 1] @ S)
-    unit = [col[(0,) * K]] + [col[tuple(int(i == k) for i in range(K))] for k in range(K)]
-    return np.concatenate(blocks0, axis=1), np.concatenate(blocks1, axis=1), unit
+    S, unit = _pencil_layout(K, tuple(shifts))
+    Cf = C.reshape(N, 1, E, 2**K, 2)  # term index = row-major order of the exponents
+    M = np.einsum("nset,stc->nsec", np.broadcast_to(Cf[..., 0], (N, len(S), E, 2**K)), S)
+    M1 = np.einsum("nset,stc->nsec", np.broadcast_to(Cf[..., 1], (N, len(S), E, 2**K)), S)
+    cols = S.shape[2]
+    return M.reshape(N, -1, cols), M1.reshape(N, -1, cols), unit
 
 
-def _eig_pencil(M0: np.ndarray, M1: np.ndarray, rng: np.random.Generator):
+@functools.lru_cache(maxsize=8)
+def _projection(rows: int, cols: int) -> np.ndarray:
+    """A fixed Gaussian (rows, cols) matrix (reproducible)."""
+    return np.random.default_rng(1000 * rows + cols).normal(size=(rows, cols))
+
+
+def _eig_pencil(M0: np.ndarray, M1: np.ndarray):
     """Finite eigenpairs of the (possibly rectangular) pencils M0 + t M1 (N, r, c)."""
     _N, r, cdim = M0.shape
-    if r > cdim:  # project onto the dominant left subspace of [M0 M1]
-        U = np.linalg.svd(np.concatenate([M0, M1], axis=2))[0][:, :, :cdim]
-        Ut = np.swapaxes(U, 1, 2)
-        M0, M1 = Ut @ M0, Ut @ M1
-    # (M0 + a M1)^-1 M1 v = -1 / (t - a) v with a random shift a (no infinite eigenvalues)
-    a = rng.normal() * 0.5 + 0.3
+    if r > cdim:  # a fixed random projection to a square pencil (extra eigenvalues are
+        # filtered later by the rank check)
+        Q = _projection(cdim, r)
+        M0, M1 = Q @ M0, Q @ M1
+    # (M0 + a M1)^-1 M1 v = -1 / (t - a) v with an arbitrary fixed shift a (generic for
+    # random data; no infinite eigenvalues; a singular instance is handled below)
+    a = SHIFT
     Ma = M0 + a * M1
     try:
         X = np.linalg.solve(Ma, M1)
@@ -172,22 +202,27 @@ def _finish(A, B, c, t, x, K):
     return o
 
 
-def _contract(C: np.ndarray, vecs: list[np.ndarray]) -> np.ndarray:
-    """Evaluate multilinear coefficients C (P, E, 2, ..., 2) at vectors [1, x_k] (P, 2)."""
-    for v in reversed(vecs):
-        C = np.einsum("pe...i,pi->pe...", C, v)
-    return C
+def _monomials(x: np.ndarray) -> np.ndarray:
+    """Multilinear monomials of x (P, k) (row-major exponent order) and their partial
+    derivatives: array (k + 1, P, 2^k), values first."""
+    k = x.shape[1]
+    E = _bits(k)
+    X = np.where(E[None], x[:, None, :], 1.0)  # (P, 2^k, k)
+    out = [X.prod(axis=2)]
+    for d in range(k):
+        Xd = X.copy()
+        Xd[:, :, d] = E[:, d]
+        out.append(Xd.prod(axis=2))
+    return np.stack(out)
 
 
 def _newton(C: np.ndarray, x: np.ndarray, iters: int = 2) -> np.ndarray:
     """Gauss–Newton polish of x = (o_1..o_K, t) (P, K + 1) on the minors C (P, E, 2, ...)."""
-    P = C.shape[0]
-    nv = C.ndim - 2
-    e1 = np.tile(np.array([0.0, 1.0]), (P, 1))
+    P, E = C.shape[:2]
+    Cf = C.reshape(P, E, -1)
     for _ in range(iters):
-        vecs = [np.stack([np.ones(P), x[:, k]], axis=1) for k in range(nv)]
-        f = _contract(C, vecs)
-        J = np.stack([_contract(C, [*vecs[:d], e1, *vecs[d + 1 :]]) for d in range(nv)], axis=2)
+        FJ = np.einsum("peg,kpg->pek", Cf, _monomials(x))  # values, then the Jacobian
+        f, J = FJ[:, :, 0], FJ[:, :, 1:]
         dx = _lsq(J, f)
         x = x - np.where(np.isfinite(dx), dx, 0.0)
     return x
@@ -268,8 +303,7 @@ def solve_hidden(
     scale = np.abs(C).reshape(Nb, C.shape[1], -1).max(axis=2)
     C = C / np.maximum(scale, 1e-300).reshape((Nb, C.shape[1]) + (1,) * (K + 1))
     M0, M1, unit = _pencil(C, K, shifts)
-    rng = np.random.default_rng(12345)
-    t, V = _eig_pencil(M0, M1, rng)  # (N, d), (N, d, d)
+    t, V = _eig_pencil(M0, M1)  # (N, d), (N, d, d)
     v0 = V[:, unit[0], :]  # (N, d)
     with np.errstate(divide="ignore", invalid="ignore"):
         x = V[:, unit[1:], :] / v0[:, None, :]  # (N, K, d)
