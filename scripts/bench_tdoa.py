@@ -110,7 +110,13 @@ def run(quick: bool = False) -> str:
         g = refine_again(Z, g0, method, polish)
         row(f"... then bundle_adjust Huber, {what}", g, time.perf_counter() - t0)
     body += "\n\n" + table(["calibrate, data1 (12 x 89)", "time (s)", "mic RMS (cm)"], crow)
-    body = f"## TDOA solvers\n\n{machine()}\n\n{body}\n"
+    body = (
+        f"## TDOA solvers\n\n{machine()}; one core (BLAS threads = 1).\n"
+        "Targets (issue 3): linear offset solvers <= 50 µs, polynomial <= 1 ms per call, "
+        "`calibrate` on data1 <= 1 s. Baselines in the same run: Pollefeys–Nistér (linear), "
+        "homotopy continuation (polynomial), `least_squares` (the extra refinement).\n\n"
+        f"{body}\n"
+    )
     print(body)
     write_section("tdoa", body)
     return body
