@@ -29,7 +29,7 @@ import itertools
 import numpy as np
 
 from ..errors import InputError
-from .homotopy import abc
+from .homotopy import abc, newton_bilinear
 
 __all__ = ["minor_coefficients", "solve_hidden"]
 
@@ -228,51 +228,6 @@ def _newton(C: np.ndarray, x: np.ndarray, iters: int = 2) -> np.ndarray:
     return x
 
 
-def _polish(Zn: np.ndarray, o: np.ndarray, K: int, iters: int = 3):
-    """Newton on the square bilinear system ``Ft_bot(o) - U Ft_top(o) = 0`` (o and U).
-
-    The system of :mod:`solvers.tdoa.homotopy`, in real arithmetic. Returns the polished
-    offsets (P, n) and the relative rank residual of ``Ft`` beyond ``K`` (P,).
-    """
-    P, m, n = Zn.shape
-    r = m - 1 - K
-    A, B, c = abc(Zn)
-
-    def ft(o):
-        return A + B * o[:, None, 1:] + c[:, :, None] * o[:, None, :1]
-
-    F = ft(o)
-    Tt = np.swapaxes(F[:, :K], 1, 2)  # (P, n-1, K); U = Ft_bot Ft_top^+
-    try:
-        U = np.swapaxes(
-            np.linalg.solve(F[:, :K] @ Tt, F[:, :K] @ np.swapaxes(F[:, K:], 1, 2)), 1, 2
-        )
-    except np.linalg.LinAlgError:
-        U = F[:, K:] @ np.linalg.pinv(F[:, :K])
-    jj = np.arange(n - 1)
-    for _ in range(iters):
-        E = (F[:, K:] - U @ F[:, :K]).reshape(P, -1)
-        J = np.zeros((P, r, n - 1, n + r * K))
-        J[:, :, :, 0] = (c[:, K:] - (U @ c[:, :K, None])[:, :, 0])[:, :, None]
-        J[:, :, jj, 1 + jj] = B[:, K:] - U @ B[:, :K]
-        for a in range(r):
-            J[:, a, :, n + a * K : n + (a + 1) * K] = -Tt
-        J = J.reshape(P, r * (n - 1), -1)
-        try:
-            dx = np.linalg.solve(J, E[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            dx = (np.linalg.pinv(J) @ E[..., None])[..., 0]
-        dx = np.where(np.isfinite(dx), dx, 0.0)
-        o = o - dx[:, :n]
-        U = U - dx[:, n:].reshape(P, r, K)
-        F = ft(o)
-        Tt = np.swapaxes(F[:, :K], 1, 2)
-    # Ft_bot = U Ft_top exactly <=> rank Ft <= K (given a full-rank Ft_top)
-    E = F[:, K:] - U @ F[:, :K]
-    res = np.abs(E).max(axis=(1, 2)) / np.maximum(np.abs(F).max(axis=(1, 2)), 1e-300)
-    return o, res
-
-
 def solve_hidden(
     Z: np.ndarray, K: int, shifts: tuple[tuple[int, ...], ...]
 ) -> list[list[np.ndarray]]:
@@ -316,7 +271,7 @@ def solve_hidden(
     xt = np.concatenate([x[inst, :, k].real, t[inst, k].real[:, None]], axis=1)
     xt = _newton(C[inst], xt, iters=1)
     o = _finish(A[inst], B[inst], c[inst], xt[:, K], xt[:, :K], K)
-    o, res = _polish(Zn[inst], o, K)
+    o, res = newton_bilinear(A[inst], B[inst], c[inst], o, K)
     good = np.isfinite(o).all(axis=1) & (res <= RANK_TOL)
     # best-fitting first; an extraneous eigenvalue near a true one polishes onto it
     kept: list[list[np.ndarray]] = [[] for _ in range(Nb)]  # normalised units

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["abc", "residual", "track"]
+__all__ = ["abc", "newton_bilinear", "residual", "track"]
 
 
 def abc(Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -81,6 +81,68 @@ def _system(x, Z0, dZ, t, K):
     for a in range(r):
         J[:, a, :, n + a * K : n + (a + 1) * K] = -np.swapaxes(F[:, :K], 1, 2)
     return E, J.reshape(P, r * (n - 1), N), Et
+
+
+def newton_bilinear(
+    A: np.ndarray, B: np.ndarray, c: np.ndarray, o: np.ndarray, K: int, iters: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """Newton on the square bilinear system ``Ft_bot(o) - U Ft_top(o) = 0``, real arithmetic.
+
+    The polish of the polynomial offset solvers (:mod:`solvers.tdoa._hidden`,
+    :mod:`solvers.tdoa.offsets_6r8s`); ``U`` starts at ``Ft_bot Ft_top^+``.
+
+    Parameters
+    ----------
+    A, B : ndarray, shape (P, m - 1, n - 1)
+        Coefficients of ``Ft`` (:func:`abc`), one instance per candidate.
+    c : ndarray, shape (P, m - 1)
+    o : ndarray, shape (P, n)
+        Candidate offsets (same units as the coefficients' Z).
+    K : int
+        Rank.
+    iters : int
+        Newton steps.
+
+    Returns
+    -------
+    o : ndarray, shape (P, n)
+        Polished offsets (a candidate whose Jacobian is singular keeps its last value).
+    res : ndarray, shape (P,)
+        ``max |Ft_bot - U Ft_top| / max |Ft|``: zero exactly when ``rank Ft <= K`` (for a
+        full-rank ``Ft_top``).
+    """
+    P, r1, q = A.shape
+    n, r = q + 1, r1 - K
+
+    def ft(o):
+        return A + B * o[:, None, 1:] + c[:, :, None] * o[:, None, :1]
+
+    def lstsq(M, b):
+        try:
+            return np.linalg.solve(M, b)
+        except np.linalg.LinAlgError:  # one singular instance: least squares for all
+            return np.linalg.pinv(M) @ b
+
+    F = ft(o)
+    Tt = np.swapaxes(F[:, :K], 1, 2)  # (P, n-1, K); U = Ft_bot Ft_top^+
+    U = np.swapaxes(lstsq(F[:, :K] @ Tt, F[:, :K] @ np.swapaxes(F[:, K:], 1, 2)), 1, 2)
+    jj = np.arange(q)
+    J = np.zeros((P, r, q, n + r * K))
+    for _ in range(iters):
+        E = (F[:, K:] - U @ F[:, :K]).reshape(P, -1, 1)
+        J[:, :, :, 0] = (c[:, K:] - (U @ c[:, :K, None])[:, :, 0])[:, :, None]
+        J[:, :, jj, 1 + jj] = B[:, K:] - U @ B[:, :K]
+        for a in range(r):
+            J[:, a, :, n + a * K : n + (a + 1) * K] = -Tt
+        dx = lstsq(J.reshape(P, r * q, -1), E)[..., 0]
+        dx = np.where(np.isfinite(dx), dx, 0.0)
+        o = o - dx[:, :n]
+        U = U - dx[:, n:].reshape(P, r, K)
+        F = ft(o)
+        Tt = np.swapaxes(F[:, :K], 1, 2)
+    E = F[:, K:] - U @ F[:, :K]
+    res = np.abs(E).max(axis=(1, 2)) / np.maximum(np.abs(F).max(axis=(1, 2)), 1e-300)
+    return o, res
 
 
 def track(

@@ -41,6 +41,7 @@ import itertools
 import numpy as np
 
 from ..errors import DegenerateError, InputError
+from .homotopy import newton_bilinear
 
 __all__ = ["solve_offsets_6r8s", "solve_offsets_6r8s_batch"]
 
@@ -194,27 +195,7 @@ def _rank_residual(A, B, c, o):
 
 def _polish(A, B, c, o, iters: int = NEWTON_STEPS):
     """Newton on E(o, U) = Ft[3:] - U Ft[:3] (14 x 14, real) from the candidates o (C, 8)."""
-    C = len(o)
-    x = o.copy()
-    F = A + B * x[:, None, 1:] + c[:, :, None] * x[:, None, :1]
-    top = F[:, :3]
-    topT = np.swapaxes(top, 1, 2)
-    U = np.swapaxes(np.linalg.solve(top @ topT, top @ np.swapaxes(F[:, 3:], 1, 2)), 1, 2)
-    J = np.zeros((C, 2, 7, 14))
-    jj = np.arange(7)
-    for it in range(iters):
-        if it:
-            F = A + B * x[:, None, 1:] + c[:, :, None] * x[:, None, :1]
-            topT = np.swapaxes(F[:, :3], 1, 2)
-        E = (F[:, 3:] - U @ F[:, :3]).reshape(C, 14, 1)
-        J[:, :, :, 0] = c[:, 3:, None] - U @ c[:, :3, None]
-        J[:, :, jj, 1 + jj] = B[:, 3:] - U @ B[:, :3]
-        J[:, 0, :, 8:11] = -topT
-        J[:, 1, :, 11:14] = -topT
-        dx = np.linalg.solve(J.reshape(C, 14, 14), E)[:, :, 0]
-        x = x - dx[:, :8]
-        U = U - dx[:, 8:].reshape(C, 2, 3)
-    return x
+    return newton_bilinear(A, B, c, o, 3, iters)[0]
 
 
 def _solve_normalised(A, B, c):
