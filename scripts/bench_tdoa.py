@@ -16,7 +16,6 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import argparse  # noqa: E402
-import importlib  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -49,8 +48,7 @@ def refine_again(Z: np.ndarray, g: Geometry, method: str, polish: bool) -> Geome
     from solvers.refine import bundle_adjust
     from solvers.refine.bundle import ROBUST_C
 
-    cal = importlib.import_module("solvers.tdoa.calibrate")
-    sigma = cal.HUBER_K * g.metadata["sigma_m"] / ROBUST_C["huber"]
+    sigma = g.metadata["huber_scale_m"] / ROBUST_C["huber"]  # calibrate's own Huber scale
     return bundle_adjust(
         Z, g, model="tdoa", loss="huber", sigma=sigma, method=method, polish=polish
     ).geometry

@@ -192,7 +192,7 @@ def test_calibrations_refine_through_solvers_refine(rng, monkeypatch):
 
 
 def test_real_chirps_data1_regression():
-    """data1 (12 x 89): the shared refinement keeps calibrate at 3.65 cm (seed 0)."""
+    """data1 (12 x 89): the shared refinement keeps calibrate at 3.65-3.68 cm (seed 0)."""
     from solvers.tdoa import calibrate
 
     with np.load(DATA1) as d:
@@ -203,12 +203,11 @@ def test_real_chirps_data1_regression():
     elapsed = time.perf_counter() - t0
     T = procrustes(g.receivers, rgt, reflection=True)
     err = rmse(T.apply(g.receivers), rgt)
-    assert err <= 0.0385, err  # measured 3.649 cm before and after the merge
+    assert err <= 0.0385, err  # measured 3.649 cm before and after the merge, now 3.680
     assert elapsed <= 3.0, elapsed  # measured 0.5 s (shared CI machine: margin)
     # the public bundle_adjust from calibrate's output: the robust (unpolished) Huber
     # estimate stays close; the Gaussian inlier polish is worse on this data
-    cal = importlib.import_module("solvers.tdoa.calibrate")
-    sigma = cal.HUBER_K * g.metadata["sigma_m"] / ROBUST_C["huber"]
+    sigma = g.metadata["huber_scale_m"] / ROBUST_C["huber"]  # calibrate's own Huber scale
     errs = {}
     for polish in (False, True):
         r = bundle_adjust(
@@ -217,5 +216,5 @@ def test_real_chirps_data1_regression():
         assert r.success
         T = procrustes(r.geometry.receivers, rgt, reflection=True)
         errs[polish] = rmse(T.apply(r.geometry.receivers), rgt)
-    assert errs[False] <= 0.040, errs  # measured 3.80 cm
+    assert errs[False] <= 0.040, errs  # measured 3.68-3.80 cm
     assert errs[True] > errs[False]  # measured 5.32 cm

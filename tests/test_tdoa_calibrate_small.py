@@ -119,6 +119,18 @@ def test_six_receivers_6r8s(noise):
         assert e.inliers.mean() >= 0.95
 
 
+@pytest.mark.parametrize("m", [6, 8])
+def test_noise_estimate_counts_the_spare_equations(m):
+    # 6 x 24: 144 entries, 108 parameters; the residuals are half the noise, so a raw
+    # robust sigma (0.38 mm here) flagged 9 % of clean entries and dropped two senders
+    g, Z, _ = small_case(0, m=m, n=24, noise=1e-3)
+    e = calibrate(Z, 3)
+    assert mic_rmse(e, g) <= 0.005
+    assert 0.6e-3 <= e.metadata["sigma_m"] <= 1.5e-3, e.metadata["sigma_m"]
+    assert e.inliers.mean() >= 0.98
+    assert np.isfinite(e.senders).all()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(2 if FULL else 1))
 def test_six_receivers_outliers(seed):

@@ -60,11 +60,26 @@ STRONG_FRACTION = 0.9
 DROP_K = 8.0
 
 
-def _robust_sigma(res: np.ndarray, Z: np.ndarray) -> float:
-    """1.4826 x the median absolute residual (metres), floored at SIGMA_FLOOR x |Z|."""
+def _robust_sigma(res: np.ndarray, Z: np.ndarray, n_params: int = 0) -> float:
+    """Robust noise estimate (metres): 1.4826 x the median absolute residual, scaled by
+    ``sqrt(N / (N - n_params))`` for the ``N`` finite residuals (a fit with few spare
+    equations per node, e.g. 6 receivers, leaves residuals much smaller than the noise),
+    floored at SIGMA_FLOOR x |Z|."""
     a = np.abs(res[np.isfinite(res)])
     floor = SIGMA_FLOOR * max(float(np.nanmax(np.abs(Z))), 1.0)
-    return max(float(1.4826 * np.median(a)), floor) if a.size else floor
+    if not a.size:
+        return floor
+    dof = max(a.size - n_params, 1)
+    return max(float(1.4826 * np.median(a) * np.sqrt(a.size / dof)), floor)
+
+
+def _n_params(R: np.ndarray, S: np.ndarray, o: np.ndarray, K: int, p: int | None) -> int:
+    """Free parameters of a fit: determined nodes minus the rigid gauge."""
+    pr = p if p is not None else K
+    nr = int(np.isfinite(R).all(axis=1).sum())
+    ns = int((np.isfinite(S).all(axis=1) & np.isfinite(o)).sum())
+    gauge = pr + pr * (pr - 1) // 2
+    return max(nr * pr + ns * (K + 1) - gauge, 0)
 
 
 def _replace_weak(Z, obs, R, S, o, thr, K, planar, rng, accept=None):
@@ -166,19 +181,24 @@ def _bundle(Z, R, S, o, mask, p, loss, f_scale, max_iter=100):
 
 
 def _polish(Z, obs, start, thr, sigma, threshold, K, p, rng):
-    """Robust bundle adjustment of one hypothesis; returns (cost, (R, S, o), sigma, thr)."""
+    """Robust bundle adjustment of one hypothesis.
+
+    Returns (cost, (R, S, o), sigma, inlier threshold, dropped entries, Huber scale).
+    """
     R, S, o = start
     # 1. soft-L1 bundle adjustment at the RANSAC scale
     R, S, o = _bundle(Z, R, S, o, obs, p, "soft_l1", thr / 3)
     res = _residuals(Z, R, S, o)
-    noise = float(sigma) if sigma else _robust_sigma(res, Z)
+    noise = float(sigma) if sigma else _robust_sigma(res, Z, _n_params(R, S, o, K, p))
+    # the Huber scale stays with the raw residual spread (HUBER_K was chosen that way)
+    raw = float(sigma) if sigma else _robust_sigma(res, Z)
     # 2. nodes that too few entries explain are placed again from the others
     thr_in = float(threshold) if (threshold is not None and sigma) else INLIER_K * noise
     R, S, o, _, _ = _replace_weak(Z, obs, R, S, o, thr_in, K, p is not None, rng)
     drop = np.zeros(obs.shape, dtype=bool)
     # 3. Huber bundle adjustment on every entry (gross outliers get bounded influence),
     #    again after placing nodes that it left in a wrong branch
-    c = HUBER_K * noise
+    c = HUBER_K * raw
     R, S, o = _bundle(Z, R, S, o, obs & ~drop, p, "huber", c)
     for _ in range(2):
         R, S, o, changed, d2 = _replace_weak(
@@ -193,7 +213,7 @@ def _polish(Z, obs, start, thr, sigma, threshold, K, p, rng):
     cost = float(np.sum(np.where(a[fin] <= c, a[fin] ** 2, 2 * c * a[fin] - c**2)))
     # entries of dropped nodes and dropped entries count as gross outliers
     cost += 9 * c**2 * float(np.sum(obs & ~fin))
-    return cost, (R, S, o), noise, thr_in, drop
+    return cost, (R, S, o), noise, thr_in, drop, c
 
 
 def _residuals(Z: np.ndarray, R: np.ndarray, S: np.ndarray, o: np.ndarray) -> np.ndarray:
@@ -429,10 +449,10 @@ def calibrate(
         cand = _polish(Z, obs, reextend(model), thr, sigma, threshold, K, p, rng)
         if best is None or cand[0] < best[0]:
             best = cand
-    _, (R, S, o), noise, thr_in, _ = best
+    _, (R, S, o), noise, thr_in, _, huber_c = best
     res = _residuals(Z, R, S, o)
     if not sigma:
-        noise = _robust_sigma(res, Z)
+        noise = _robust_sigma(res, Z, _n_params(R, S, o, K, p))
         thr_in = INLIER_K * noise
     inl = obs & np.isfinite(res) & (np.abs(res) <= thr_in)
     # nodes that the inliers do not determine are reported as NaN (and leave the fit)
@@ -462,6 +482,7 @@ def calibrate(
             "ransac_threshold_m": thr,
             "inlier_threshold_m": thr_in,
             "sigma_m": noise,
+            "huber_scale_m": huber_c,
             "sigma_estimated": not sigma,
             "rms_inlier_residual_m": sig_final,
             "inlier_fraction": float(inl.sum() / max(obs.sum(), 1)),
