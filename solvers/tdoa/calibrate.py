@@ -24,6 +24,7 @@ import time
 
 import numpy as np
 
+from .._noise import free_parameters, robust_sigma
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 from ..ransac import ransac
@@ -61,25 +62,12 @@ DROP_K = 8.0
 
 
 def _robust_sigma(res: np.ndarray, Z: np.ndarray, n_params: int = 0) -> float:
-    """Robust noise estimate (metres): 1.4826 x the median absolute residual, scaled by
-    ``sqrt(N / (N - n_params))`` for the ``N`` finite residuals (a fit with few spare
-    equations per node, e.g. 6 receivers, leaves residuals much smaller than the noise),
-    floored at SIGMA_FLOOR x |Z|."""
-    a = np.abs(res[np.isfinite(res)])
-    floor = SIGMA_FLOOR * max(float(np.nanmax(np.abs(Z))), 1.0)
-    if not a.size:
-        return floor
-    dof = max(a.size - n_params, 1)
-    return max(float(1.4826 * np.median(a) * np.sqrt(a.size / dof)), floor)
+    """:func:`solvers._noise.robust_sigma` with this module's floor."""
+    return robust_sigma(res, Z, n_params, SIGMA_FLOOR)
 
 
 def _n_params(R: np.ndarray, S: np.ndarray, o: np.ndarray, K: int, p: int | None) -> int:
-    """Free parameters of a fit: determined nodes minus the rigid gauge."""
-    pr = p if p is not None else K
-    nr = int(np.isfinite(R).all(axis=1).sum())
-    ns = int((np.isfinite(S).all(axis=1) & np.isfinite(o)).sum())
-    gauge = pr + pr * (pr - 1) // 2
-    return max(nr * pr + ns * (K + 1) - gauge, 0)
+    return free_parameters(R, S, o, K, p)
 
 
 def _replace_weak(Z, obs, R, S, o, thr, K, planar, rng, accept=None):

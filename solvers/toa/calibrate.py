@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from .._noise import free_parameters, robust_sigma
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 from ..ransac import ransac
@@ -43,10 +44,9 @@ def _residuals(D: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
     return D - np.linalg.norm(R[:, None] - S[None], axis=2)
 
 
-def _sigma(res: np.ndarray, D: np.ndarray) -> float:
-    a = np.abs(res[np.isfinite(res)])
-    floor = SIGMA_FLOOR * max(float(np.nanmax(np.abs(D))), 1.0)
-    return max(float(1.4826 * np.median(a)), floor) if a.size else floor
+def _sigma(res: np.ndarray, D: np.ndarray, n_params: int = 0) -> float:
+    """:func:`solvers._noise.robust_sigma` with this module's floor."""
+    return robust_sigma(res, D, n_params, SIGMA_FLOOR)
 
 
 def _bundle(D, R, S, mask, p, loss, f_scale, max_iter=100):
@@ -287,8 +287,8 @@ def calibrate(
             best = (cost, R, S, noise, thr_in)
     _, R, S, noise, thr_in = best
     res = _residuals(D, R, S)
-    if not sigma:
-        noise = _sigma(res, D)
+    if not sigma:  # the final classification counts the fit's parameters
+        noise = _sigma(res, D, free_parameters(R, S, None, K, p))
         thr_in = INLIER_K * noise
     inl = obs & np.isfinite(res) & (np.abs(res) <= thr_in)
     bad_s = np.isfinite(S).all(axis=1) & (inl.sum(axis=0) < K + 1)
