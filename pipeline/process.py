@@ -45,6 +45,15 @@ log = logging.getLogger("soundgeom")
 DEMO = Path(__file__).resolve().parents[1] / "fixtures" / "demo"
 #: Smallest number of microphones any solver accepts (TOA: 4 with >= 10 speakers; TDOA: 7).
 MIN_MICS = {"toa": 4, "tdoa": 6}
+#: Recordings with more samples than this (channels x samples used) are processed without
+#: reading them whole: events block by block, speaker arrivals from windows (~0.5 GB float64).
+STREAM_SAMPLES = 1 << 26
+#: Block length (samples) of the streamed event detection.
+STREAM_BLOCK = 1 << 16
+#: Largest time of flight searched for a known signal, seconds (17 m at 343 m/s).
+KNOWN_MAX_TOF = 0.05
+#: Samples read before and after a known signal's window (streamed TOA detection).
+KNOWN_PAD = 64
 #: Everything ``process`` / ``detect`` may write (stale copies are removed from OUT).
 OUTPUTS = (
     "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "tdoa.csv",
@@ -100,20 +109,37 @@ class Result:
 
 
 # ------------------------------------------------------------------------ detection
+def _streamed(rec: Recording, channels: int) -> bool:
+    """Whether the recording is too long to hold ``channels`` channels in memory at once."""
+    return rec._audio is None and channels * rec.n_samples > STREAM_SAMPLES
+
+
 def _detect_toa(rec: Recording, mics: list[int]) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Times of flight (m, n) in seconds and a confidence, per listed speaker."""
+    """Times of flight (m, n) in seconds and a confidence, per listed speaker.
+
+    A long recording is read only around each emission (the detector looks at most
+    ``len(signal) + max_tof`` past the start), so it never has to fit in memory.
+    """
     sess = rec.session
-    audio = rec.audio
     cols, conf = [], []
     loop = sess.loopback
+    chans = mics if loop is None else [*mics, loop]
+    streamed = _streamed(rec, len(chans))
     settings = {"method": "known-signal matched filter", "loopback": loop}
     for spk in sess.speakers:
-        chans = mics if loop is None else [*mics, loop]
+        if streamed:
+            s0 = int(np.floor(spk.start_s * rec.fs))
+            w0 = max(s0 - KNOWN_PAD, 0)
+            w1 = s0 + len(spk.audio) + int(np.ceil(KNOWN_MAX_TOF * rec.fs)) + KNOWN_PAD
+            audio, start = rec.read(w0, w1, chans), spk.start_s - w0 / rec.fs
+        else:
+            audio, start = rec.audio[chans], spk.start_s
         k = detectors.detect_known(
-            audio[chans],
+            audio,
             rec.fs,
             spk.audio,
-            np.array([spk.start_s]),
+            np.array([start]),
+            max_tof=KNOWN_MAX_TOF,
             loopback=None if loop is None else len(mics),
             full_output=True,
         )
@@ -125,13 +151,32 @@ def _detect_toa(rec: Recording, mics: list[int]) -> tuple[np.ndarray, np.ndarray
 def _detect_tdoa(
     rec: Recording, mics: list[int], max_delay: float | None
 ) -> tuple[np.ndarray, np.ndarray, dict]:
-    ev = detectors.detect_events(rec.audio[mics], rec.fs, max_delay=max_delay)
+    if _streamed(rec, len(mics)):  # block by block: memory bounded by the block size
+        ev = detectors.detect_events_stream(
+            rec.blocks(mics, STREAM_BLOCK), rec.fs, channels=len(mics), max_delay=max_delay
+        )
+    else:
+        ev = detectors.detect_events(rec.audio[mics], rec.fs, max_delay=max_delay)
     settings = {
         "method": "onsets + association + GCC-PHAT",
         "max_delay_s": max_delay,
         "rejected_candidates": int(ev.rejected),
     }
     return ev.times, ev.confidence, settings
+
+
+def _envelope(rec: Recording, mics: list[int], max_points: int = 4000):
+    """Peak envelope of the microphone channels and its rate: (m, k) array, Hz."""
+    hop = max(1, rec.n_samples // max_points)
+    if not _streamed(rec, len(mics)):
+        return rec.audio[mics], float(rec.fs)
+    parts = []
+    block = max(STREAM_BLOCK // hop, 1) * hop
+    for b in rec.blocks(mics, block):
+        k = b.shape[1] // hop
+        if k:
+            parts.append(np.abs(b[:, : k * hop]).reshape(len(mics), k, hop).max(axis=2))
+    return np.concatenate(parts, axis=1), rec.fs / hop
 
 
 # ------------------------------------------------------------------- model choice
@@ -404,6 +449,8 @@ def detect(
                 arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
         except detectors.DetectorError as exc:
             raise CLIError(f"detection: {exc}") from None
+        except RecordingError as exc:  # an audio file that fails mid-way
+            raise CLIError(str(exc)) from None
     notes = []
     for w in caught:
         msg = str(w.message)
@@ -645,10 +692,11 @@ def _write_outputs(res: Result, rec: Recording, mics: list[int], out: Path, plot
                 starts = np.array([s.start_s for s in rec.session.speakers])
                 arr = arr + starts[None, :]
                 emis = starts
+            env, env_fs = _envelope(rec, mics)
             plot_timeline(
                 tmp / "timeline.png",
-                rec.audio[mics],
-                rec.fs,
+                env,
+                env_fs,
                 arr,
                 channel_names=g.receiver_names,
                 emissions=emis,

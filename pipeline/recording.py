@@ -363,13 +363,15 @@ def parse_reference(text: str) -> Reference:
 # ------------------------------------------------------------------------- recording
 @dataclass
 class Recording:
-    """A recording folder in memory.
+    """A recording folder: its session, reference and (lazily read) audio.
+
+    The audio files are checked when the folder is read (headers: channels, rate, length);
+    the samples are read on first use of :attr:`audio`, or in pieces with :meth:`blocks`
+    and :meth:`read`, so a long recording never has to fit in memory.
 
     Attributes
     ----------
     path : Path
-    audio : ndarray, shape (channels, samples)
-        float64 samples in [-1, 1].
     fs : int
         Sample rate, Hz.
     channel_names : list of str
@@ -379,28 +381,63 @@ class Recording:
     reference : Reference or None
     truth : dict or None
         The parsed ``truth.json`` of a synthetic recording.
+    files : list of Path
+        The audio files, in channel order (one multichannel file or one mono file each).
+    frames : int
+        Samples per channel.
     """
 
     path: Path
-    audio: np.ndarray
     fs: int
     channel_names: list[str]
     session: Session
     reference: Reference | None = None
     truth: dict[str, Any] | None = None
+    files: list[Path] = field(default_factory=list)
+    frames: int = 0
+    _audio: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def audio(self) -> np.ndarray:
+        """All samples, float64 in [-1, 1], shape (channels, samples) (read on first use)."""
+        if self._audio is None:
+            self._audio = self.read(0, self.frames)
+        return self._audio
 
     @property
     def n_channels(self) -> int:
-        return int(self.audio.shape[0])
+        return len(self.channel_names)
 
     @property
     def n_samples(self) -> int:
-        return int(self.audio.shape[1])
+        return int(self.frames)
 
     @property
     def duration(self) -> float:
         """Seconds."""
         return self.n_samples / self.fs
+
+    def read(self, start: int, stop: int, channels: list[int] | None = None) -> np.ndarray:
+        """Samples ``start:stop`` (clipped to the recording) of ``channels`` (default all).
+
+        Returns
+        -------
+        ndarray, shape (len(channels), stop - start), float64
+        """
+        start, stop = max(int(start), 0), min(int(stop), self.frames)
+        stop = max(stop, start)
+        chans = list(range(self.n_channels)) if channels is None else list(channels)
+        if self._audio is not None:
+            return self._audio[chans, start:stop]
+        if len(self.files) == 1:
+            data = _read_audio(self.files[0], start, stop)
+            return data[chans]
+        return np.vstack([_read_audio(self.files[c], start, stop) for c in chans])
+
+    def blocks(self, channels: list[int] | None = None, blocksize: int = 1 << 16):
+        """Iterate over the audio in consecutive blocks (len(channels), <= blocksize)."""
+        for b0 in range(0, self.frames, blocksize):
+            yield self.read(b0, b0 + blocksize, channels)
 
     @property
     def mic_channels(self) -> list[int]:
@@ -432,12 +469,22 @@ def audio_files(folder: Path) -> list[Path]:
     return sorted(files, key=lambda f: _natural_key(f.name))
 
 
-def _read_audio(f: Path) -> tuple[np.ndarray, int]:
+def _read_audio(f: Path, start: int = 0, stop: int | None = None) -> np.ndarray:
+    """Samples ``start:stop`` of an audio file, float64, shape (channels, samples)."""
     try:
-        data, fs = sf.read(str(f), dtype="float64", always_2d=True)
+        data, _ = sf.read(str(f), start=start, stop=stop, dtype="float64", always_2d=True)
     except (sf.LibsndfileError, RuntimeError, OSError) as exc:
         raise RecordingError(f"cannot read audio file {f.name}: {exc}") from None
-    return data.T, int(fs)
+    return data.T
+
+
+def _audio_info(f: Path) -> tuple[int, int, int]:
+    """(channels, sample rate, frames) from an audio file's header."""
+    try:
+        info = sf.info(str(f))
+    except (sf.LibsndfileError, RuntimeError, OSError) as exc:
+        raise RecordingError(f"cannot read audio file {f.name}: {exc}") from None
+    return int(info.channels), int(info.samplerate), int(info.frames)
 
 
 def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
@@ -470,20 +517,18 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
     if not files:
         raise RecordingError(f"no audio (*.wav or *.flac) in {folder}")
     if len(files) == 1:
-        audio, fs = _read_audio(files[0])
-        names = [f"ch{k}" for k in range(audio.shape[0])]
+        n_ch, fs, frames = _audio_info(files[0])
+        names = [f"ch{k}" for k in range(n_ch)]
     else:
-        chans, rates, lengths = [], [], []
-        for f in files:
-            a, r = _read_audio(f)
-            if a.shape[0] != 1:
+        infos = [_audio_info(f) for f in files]
+        for f, (c, _, _) in zip(files, infos, strict=True):
+            if c != 1:
                 raise RecordingError(
-                    f"{f.name} has {a.shape[0]} channels; with several audio files each "
+                    f"{f.name} has {c} channels; with several audio files each "
                     "must be mono (one file per channel)"
                 )
-            chans.append(a[0])
-            rates.append(r)
-            lengths.append(a.shape[1])
+        rates = [r for _, r, _ in infos]
+        lengths = [n for _, _, n in infos]
         if len(set(rates)) > 1:
             k = next(i for i, r in enumerate(rates) if r != rates[0])
             raise RecordingError(
@@ -496,15 +541,15 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
                 f"lengths differ: {files[0].name} has {lengths[0]} samples, "
                 f"{files[k].name} has {lengths[k]}"
             )
-        audio, fs = np.vstack(chans), rates[0]
+        fs, frames, n_ch = rates[0], lengths[0], len(files)
         names = [f.stem for f in files]
-    if audio.shape[1] == 0:
+    if frames == 0:
         raise RecordingError(f"the audio in {folder} is empty (0 samples)")
 
     session = Session()
     st = folder / "session.toml"
     if st.exists():
-        session = parse_session(_read_text(st), n_channels=audio.shape[0])
+        session = parse_session(_read_text(st), n_channels=n_ch)
         if load_signals:
             for j, spk in enumerate(session.speakers):
                 spk.audio = _speaker_signal(folder, j, spk, fs)
@@ -523,7 +568,7 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
             raise RecordingError(f"truth.json: invalid JSON: {exc}") from None
         if not isinstance(truth, dict):
             raise RecordingError("truth.json must hold a JSON object")
-    return Recording(folder, audio, fs, names, session, reference, truth)
+    return Recording(folder, fs, names, session, reference, truth, files=files, frames=frames)
 
 
 def _read_text(f: Path) -> str:
@@ -538,7 +583,8 @@ def _speaker_signal(folder: Path, j: int, spk: Speaker, fs: int) -> np.ndarray:
     f = folder / spk.signal
     if not f.is_file():
         raise RecordingError(f"{w}: file not found: {spk.signal}")
-    a, r = _read_audio(f)
+    _, r, _ = _audio_info(f)
+    a = _read_audio(f)
     if a.shape[0] != 1:
         raise RecordingError(f"{w}: {spk.signal} must be mono, has {a.shape[0]} channels")
     if r != fs:

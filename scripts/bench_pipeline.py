@@ -28,6 +28,13 @@ from pipeline.process import DEMO, detect, process  # noqa: E402
 from pipeline.recording import read_folder  # noqa: E402
 
 
+def _read_all(folder):
+    """Read a recording folder and all its samples (the folder reader itself is lazy)."""
+    rec = read_folder(folder)
+    rec.audio  # noqa: B018  (decodes every sample)
+    return rec
+
+
 def timed(fn):
     t0 = time.perf_counter()
     out = fn()
@@ -48,7 +55,7 @@ def main() -> None:
             cases.append(("claps (TDOA, 8 ch, 48 kHz)", f))
         for name, folder in cases:
             process(folder, plots=False)  # warm-up (imports, caches)
-            rec, t_read = timed(lambda folder=folder: read_folder(folder))
+            rec, t_read = timed(lambda folder=folder: _read_all(folder))
             _, t_detect = timed(lambda folder=folder: detect(folder))
             res, t_all = timed(lambda folder=folder: process(folder, plots=False))
             rows.append(

@@ -1,0 +1,135 @@
+"""Benchmark ``soundgeom process`` on a long recording: memory and time, streamed vs whole.
+
+Usage: ``python scripts/bench_long.py [--quick] [--minutes M]``. Renders the ``claps``
+scenario (8 microphones, 48 kHz) for a few takes with the same microphones, writes them
+one after the other (each followed by as much near-silence) into one long 8-channel FLAC
+recording, and processes it twice, each in a fresh Python process:
+
+- **streamed** (forced here; the default beyond ``pipeline.process.STREAM_SAMPLES``):
+  events detected block by block from the file, the timeline envelope likewise;
+- **whole file in memory** (baseline, the behaviour before): the recording read at once.
+
+Prints peak resident memory (``VmHWM`` of the child, Linux), wall time and the microphone RMSE
+against the rendered truth (rigid alignment), and writes the ``pipeline-long`` section of
+``docs/benchmarks.md``. Target: memory bounded independently of the length.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import soundfile as sf  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _bench import machine, table, write_section  # noqa: E402
+
+CHILD = r"""
+import json, re, sys, time
+import numpy as np
+import pipeline.process as P
+from solvers.align import procrustes, rmse
+P.STREAM_SAMPLES = 1 << 62 if sys.argv[2] == "whole" else 0
+t0 = time.perf_counter()
+res = P.process(sys.argv[1], out=sys.argv[3], plots=True)
+t = time.perf_counter() - t0
+truth = np.array(json.loads(sys.argv[4]))
+R = res.geometry.receivers
+T = procrustes(R, truth, reflection=True)
+# VmHWM: peak RSS of this program (ru_maxrss would include the parent's before exec)
+hwm = int(re.search(r"VmHWM:\s+(\d+)", open("/proc/self/status").read()).group(1))
+print(json.dumps({"time_s": t, "maxrss_mb": hwm / 1024,
+                  "mic_rmse_cm": 100 * rmse(T.apply(R), truth), "events": int(res.geometry.n)}))
+"""
+
+
+def build(tmp: Path, minutes: float, takes: int) -> tuple[Path, np.ndarray, float]:
+    """The long recording folder, the true microphone positions (m, 3) and its length (s)."""
+    from pipeline.synth import make_takes
+
+    folders = make_takes("claps", tmp / "takes", takes=takes, seed=0, fs=48000)
+    truth = json.loads((folders[0] / "truth.json").read_text())
+    mics = np.array(truth["geometry"]["receivers"], dtype=float)
+    out = tmp / "long"
+    out.mkdir()
+    shutil.copy(folders[0] / "session.toml", out / "session.toml")
+    rng = np.random.default_rng(0)
+    info = sf.info(str(folders[0] / "audio.flac"))
+    fs, ch = int(info.samplerate), int(info.channels)
+    total = int(minutes * 60 * fs)
+    written = 0
+    with sf.SoundFile(str(out / "audio.flac"), "w", fs, ch, subtype="PCM_24") as dst:
+        k = 0
+        while written < total:
+            x = sf.read(str(folders[k % takes] / "audio.flac"), always_2d=True)[0]
+            quiet = 1e-4 * rng.standard_normal(x.shape)  # a pause as long as the take
+            for part in (x, quiet):
+                part = part[: total - written]
+                dst.write(part)
+                written += len(part)
+            k += 1
+    return out, mics, written / fs
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="2 minutes, 2 takes")
+    ap.add_argument("--minutes", type=float, default=None, help="length (default 10)")
+    args = ap.parse_args()
+    minutes = args.minutes or (2.0 if args.quick else 10.0)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        folder, mics, seconds = build(Path(tmp), minutes, 2 if args.quick else 5)
+        for mode, name in (("whole", "whole file in memory (baseline)"), ("stream", "streamed")):
+            out = Path(tmp) / f"out-{mode}"
+            p = subprocess.run(
+                [sys.executable, "-c", CHILD, str(folder), mode, str(out),
+                 json.dumps(mics.tolist())],
+                capture_output=True, text=True, check=True,
+            )  # fmt: skip
+            r = json.loads(p.stdout.strip().splitlines()[-1])
+            rows.append(
+                [
+                    name,
+                    f"{seconds / 60:.1f}",
+                    f"{r['maxrss_mb']:,.0f}",
+                    f"{r['time_s']:.1f}",
+                    f"{seconds / r['time_s']:.0f}x",
+                    r["events"],
+                    f"{r['mic_rmse_cm']:.3f}",
+                ]
+            )
+    headers = [
+        "process (with plots and report)",
+        "audio (min)",
+        "peak RSS (MB)",
+        "time (s)",
+        "real-time factor",
+        "events",
+        "mic RMSE (cm)",
+    ]
+    body = (
+        "## Long recordings (`scripts/bench_long.py`)\n\n"
+        f"{machine()}; one core (BLAS threads = 1); 8 channels, 48 kHz, claps takes with\n"
+        "pauses, one FLAC file; each mode in a fresh process (peak RSS includes Python and\n"
+        "the libraries). The 8-channel float64 audio alone is 184 MB per minute; `process`\n"
+        "streams by itself beyond `STREAM_SAMPLES` (2^26 samples, ~2.9 min of 8 x 48 kHz).\n\n"
+        + table(headers, rows)
+    )
+    print(body)
+    write_section("pipeline-long", body)
+
+
+if __name__ == "__main__":
+    main()
