@@ -43,7 +43,8 @@ __all__ = ["DEMO", "Result", "estimate_receiver_dim", "process"]
 log = logging.getLogger("soundgeom")
 
 DEMO = Path(__file__).resolve().parents[1] / "fixtures" / "demo"
-#: Smallest number of microphones any solver accepts (TOA: 4 with >= 10 speakers; TDOA: 7).
+#: Smallest number of microphones any solver accepts (TOA: 4 with >= 10 speakers; TDOA: 6
+#: with >= 8 events in 3-D).
 MIN_MICS = {"toa": 4, "tdoa": 6}
 #: Recordings with more samples than this (channels x samples used) are processed without
 #: reading them whole: events block by block, speaker arrivals from windows (~0.5 GB float64).

@@ -116,7 +116,8 @@ def run(quick: bool = False) -> str:
         f"{body}\n"
     )
     print(body)
-    write_section("tdoa", body)
+    if not quick:  # quick numbers (fewer repetitions) do not replace the published ones
+        write_section("tdoa", body)
     return body
 
 

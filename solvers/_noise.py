@@ -11,8 +11,9 @@ def robust_sigma(res: np.ndarray, M: np.ndarray, n_params: int = 0, floor: float
     """Noise standard deviation (metres) from the residuals of a fit.
 
     ``1.4826 * median |res|`` over the finite residuals, times ``sqrt(N / (N - n_params))``
-    for ``N`` residuals: a fit with few spare equations per node (e.g. 6 receivers in a TDOA
-    problem) leaves residuals much smaller than the noise. Floored at ``floor * max |M|``.
+    (at most 2) for ``N`` residuals: a fit with few spare equations per node (e.g. 6
+    receivers in a TDOA problem) leaves residuals much smaller than the noise. Floored at
+    ``floor * max |M|``.
 
     Parameters
     ----------
@@ -34,7 +35,9 @@ def robust_sigma(res: np.ndarray, M: np.ndarray, n_params: int = 0, floor: float
     low = floor * max(float(np.nanmax(np.abs(M))), 1.0)
     if not a.size:
         return low
-    dof = max(a.size - n_params, 1)
+    # at most a factor 2 (a quarter of the entries spare): beyond, the fit has too few
+    # spare equations for its residuals to say much about the noise
+    dof = max(a.size - n_params, a.size / 4)
     return max(float(1.4826 * np.median(a) * np.sqrt(a.size / dof)), low)
 
 

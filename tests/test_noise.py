@@ -21,6 +21,11 @@ def test_correction_recovers_the_noise_of_a_least_squares_fit(rng):
     assert 0.9 * sigma < np.median(fixed) < 1.1 * sigma
 
 
+def test_correction_is_capped():
+    res = np.array([1.0, -1.0, 1.0, -1.0])
+    assert robust_sigma(res, res, 100) == robust_sigma(res, res) * 2
+
+
 def test_floor_nan_and_parameter_count():
     M = np.full((3, 4), 100.0)
     assert robust_sigma(np.zeros((3, 4)), M) == 1e-10 * 100

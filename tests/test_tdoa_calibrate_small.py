@@ -119,6 +119,18 @@ def test_six_receivers_6r8s(noise):
         assert e.inliers.mean() >= 0.95
 
 
+@pytest.mark.parametrize("size", [(7, 6), (6, 8), (8, 8)])
+def test_few_senders_finish_quickly(size):
+    # with the minimal number of senders every RANSAC sample is one of a few blocks: each
+    # is solved once (it took 20-70 s when every draw was solved again)
+    m, n = size
+    g, Z, _ = small_case(2, m=m, n=n, noise=1e-3)
+    t0 = time.perf_counter()
+    e = calibrate(Z, 3)
+    assert time.perf_counter() - t0 < 15  # measured 0.4-3 s
+    assert mic_rmse(e, g) < 0.03
+
+
 @pytest.mark.parametrize("m", [6, 8])
 def test_noise_estimate_counts_the_spare_equations(m):
     # 6 x 24: 144 entries, 108 parameters; the residuals are half the noise, so a raw

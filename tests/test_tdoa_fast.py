@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from conftest import FULL
 
-from solvers import InputError
+from solvers import DegenerateError, InputError
+from solvers.tdoa import solve_offsets, solve_tdoa
 from solvers.tdoa._hidden import minor_coefficients
 from solvers.tdoa.homotopy import abc
 from solvers.tdoa.offsets_5r6s import solve_offsets_5r6s, solve_offsets_5r6s_batch
@@ -121,6 +122,40 @@ def test_offsets_much_larger_than_the_geometry_and_units(case, rng):
         a = sorted(x[0] for x in CASES[case][0](Z[b]))
         mm = sorted(x[0] / 1000 for x in CASES[case][0](1000 * Z[b]))
         assert np.allclose(a, mm, atol=1e-9)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("kind", ["flat receivers", "flat senders", "two senders at one place"])
+def test_degenerate_input_names_the_cause(case, kind, rng):
+    m, n, K = case
+    one, batch = CASES[case]
+    r, s = rng.normal(size=(m, K)), rng.normal(size=(n, K))
+    if kind == "flat receivers":
+        r[:, -1] = 0.3
+    elif kind == "flat senders":
+        s[:, -1] = -0.2
+    else:
+        s[3] = s[1]
+    Z = np.linalg.norm(r[:, None] - s[None], axis=2) + 10 * rng.normal(size=n)
+    flat = "coplanar" if K == 3 else "collinear"
+    flat = "senders 2 and 4 are at one place" if kind.startswith("two") else flat
+    for fn in (one, lambda Z: solve_offsets(Z, K), lambda Z: solve_tdoa(Z, K)):
+        with pytest.raises(DegenerateError, match=flat):
+            fn(Z)
+    assert batch(Z[None]) == [[]]  # the batch form (RANSAC) returns no solution
+
+
+def test_homotopy_agrees_at_offsets_far_larger_than_the_array(rng):
+    for m, n, K in sorted(CASES):
+        r, s = rng.normal(size=(8, m, K)), rng.normal(size=(8, n, K))
+        o = 1e4 * rng.normal(size=(8, n))
+        Z = np.linalg.norm(r[:, :, None] - s[:, None], axis=3) + o[:, None, :]
+        for b in range(8):
+            slow = solve_offsets_poly(Z[b], K, method="homotopy")
+            assert min(np.abs(x - o[b]).max() for x in slow) < 1e-6
+            fast = CASES[(m, n, K)][0](Z[b])
+            a, h = sorted(x[0] for x in fast), sorted(x[0] for x in slow)
+            assert len(a) >= len(h)
 
 
 def test_bad_input(rng):

@@ -28,15 +28,19 @@ import itertools
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import DegenerateError, InputError
 from .homotopy import abc, newton_bilinear
 
-__all__ = ["minor_coefficients", "solve_hidden"]
+__all__ = ["minor_coefficients", "solve_hidden", "solve_hidden_retry"]
 
 #: Relative imaginary part below which an eigenvalue counts as real.
 REAL_TOL = 1e-6
 #: Largest relative singular value beyond K of Ft accepted for a solution.
 RANK_TOL = 1e-9
+#: Relative smallest singular value of the pencil below which an instance is degenerate.
+SINGULAR_TOL = 1e-9
+#: Spread (normalised units) below which two columns / rows differ only by a constant.
+SAME_TOL = 1e-9
 #: Shift of the hidden variable in the eigenvalue problem (any generic value, normalised units).
 SHIFT = 0.4142
 #: Relative distance below which two solutions are one.
@@ -228,9 +232,47 @@ def _newton(C: np.ndarray, x: np.ndarray, iters: int = 2) -> np.ndarray:
     return x
 
 
+def _singular(M0: np.ndarray, M1: np.ndarray) -> np.ndarray:
+    """Instances (N,) bool whose pencil M0 + t M1 is rank deficient at every t.
+
+    Then the rank condition holds on a whole family of offsets (coplanar receivers or
+    senders, two senders at one place, ...): the minimal problem is degenerate. Generic
+    instances have a relative smallest singular value above ~1e-4, degenerate ones below
+    ~1e-11 (measured in ``tests/test_tdoa_fast.py``); two values of t are tried.
+    """
+    sing = np.ones(len(M0), dtype=bool)
+    for t in (0.37, -1.3):
+        idx = np.nonzero(sing)[0]
+        if len(idx) == 0:
+            break
+        sv = np.linalg.svd(M0[idx] + t * M1[idx], compute_uv=False)
+        sing[idx] = sv[:, -1] <= SINGULAR_TOL * np.maximum(sv[:, 0], 1e-300)
+    return sing
+
+
+def _coincident(Zn: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """Instances (N,) with two senders (columns differing by a constant) or two receivers
+    (rows differing by a constant) at one place, and a description of each."""
+    N = len(Zn)
+    found = np.zeros(N, dtype=bool)
+    what = [""] * N
+    for axis, name in ((1, "senders"), (2, "receivers")):
+        X = Zn if axis == 1 else np.swapaxes(Zn, 1, 2)  # (N, k, p): pairs along the last axis
+        D = X[:, :, :, None] - X[:, :, None, :]
+        spread = D.max(axis=1) - D.min(axis=1)  # (N, p, p)
+        p = spread.shape[1]
+        iu = np.triu_indices(p, 1)
+        close = spread[:, iu[0], iu[1]] <= SAME_TOL
+        for b in np.nonzero(close.any(axis=1) & ~found)[0]:
+            k = int(np.argmax(close[b]))
+            found[b] = True
+            what[b] = f"{name} {iu[0][k] + 1} and {iu[1][k] + 1} are at one place"
+    return found, what
+
+
 def solve_hidden(
     Z: np.ndarray, K: int, shifts: tuple[tuple[int, ...], ...]
-) -> list[list[np.ndarray]]:
+) -> tuple[list[list[np.ndarray]], np.ndarray]:
     """All real offsets of each complete minimal matrix Z (N, m, n) by the hidden pencil.
 
     Parameters
@@ -246,7 +288,10 @@ def solve_hidden(
     Returns
     -------
     list (length N) of lists of ndarray (n,)
-        Every real solution of each instance, metres, without duplicates.
+        Every real solution of each instance, metres, without duplicates (none for a
+        degenerate instance).
+    degenerate : ndarray of bool, shape (N,)
+        Instances whose rank condition does not determine the offsets.
     """
     Z = np.asarray(Z, dtype=float)
     if not np.isfinite(Z).all():
@@ -258,16 +303,18 @@ def solve_hidden(
     scale = np.abs(C).reshape(Nb, C.shape[1], -1).max(axis=2)
     C = C / np.maximum(scale, 1e-300).reshape((Nb, C.shape[1]) + (1,) * (K + 1))
     M0, M1, unit = _pencil(C, K, shifts)
+    degenerate = _singular(M0, M1) | _coincident(Zn)[0]
     t, V = _eig_pencil(M0, M1)  # (N, d), (N, d, d)
     v0 = V[:, unit[0], :]  # (N, d)
     with np.errstate(divide="ignore", invalid="ignore"):
         x = V[:, unit[1:], :] / v0[:, None, :]  # (N, K, d)
     real = np.isfinite(t) & np.isfinite(x).all(axis=1)
     real &= np.abs(t.imag) <= REAL_TOL * (1 + np.abs(t.real))
+    real &= ~degenerate[:, None]
     inst, k = np.nonzero(real)
     out: list[list[np.ndarray]] = [[] for _ in range(Nb)]
     if len(inst) == 0:
-        return out
+        return out, degenerate
     xt = np.concatenate([x[inst, :, k].real, t[inst, k].real[:, None]], axis=1)
     xt = _newton(C[inst], xt, iters=1)
     o = _finish(A[inst], B[inst], c[inst], xt[:, K], xt[:, :K], K)
@@ -282,11 +329,16 @@ def solve_hidden(
         if all(np.abs(on - u).max() > DUP_TOL * (1 + np.abs(on).max()) for u in kept[b]):
             kept[b].append(on)
             out[b].append(on * s[b] + mu[b])
-    return out
+    return out, degenerate
 
 
 def solve_hidden_retry(
-    Z: np.ndarray, size: tuple[int, int], K: int, shifts: tuple[tuple[int, ...], ...]
+    Z: np.ndarray,
+    size: tuple[int, int],
+    K: int,
+    shifts: tuple[tuple[int, ...], ...],
+    *,
+    strict: bool = False,
 ) -> list[list[np.ndarray]]:
     """:func:`solve_hidden` with shape checks; instances without a solution are solved
     again with the senders 1.. rotated (another basis of the column space).
@@ -299,6 +351,9 @@ def solve_hidden_retry(
         The minimal size the solver is for.
     K, shifts
         As in :func:`solve_hidden`.
+    strict : bool
+        Raise :class:`~solvers.errors.DegenerateError` for a degenerate instance (the
+        single-instance entry points) instead of returning no solution for it.
     """
     Z = np.asarray(Z, dtype=float)
     if Z.ndim != 3 or Z.shape[1:] != tuple(size):
@@ -306,13 +361,27 @@ def solve_hidden_retry(
             f"Z must have shape (N, {size[0]}, {size[1]}) "
             f"({size[0]} receivers x {size[1]} senders), got {Z.shape}"
         )
-    out = solve_hidden(Z, K, shifts)
+    out, degenerate = solve_hidden(Z, K, shifts)
+    if strict and degenerate.any():
+        same, what = _coincident(_normalize(Z)[0])
+        if same.any():
+            raise DegenerateError(
+                f"degenerate {size[0]}r/{size[1]}s TDOA matrix: {what[int(np.argmax(same))]} "
+                "(their columns or rows differ by a constant)"
+            )
+        flat = "coplanar" if K == 3 else "collinear"
+        raise DegenerateError(
+            f"degenerate {size[0]}r/{size[1]}s TDOA matrix: the rank-{K} condition holds for a "
+            f"whole family of offsets, so it cannot determine them — the receivers or the "
+            f"senders are {flat} (or two senders coincide)"
+            + ("; for microphones in a plane use receiver_dim=2" if K == 3 else "")
+        )
     n = size[1]
-    redo = [b for b, sols in enumerate(out) if not sols]
+    redo = [b for b, sols in enumerate(out) if not sols and not degenerate[b]]
     if redo:
         perm = np.concatenate([[0], np.roll(np.arange(1, n), -K)])
         inv = np.argsort(perm)
-        again = solve_hidden(Z[redo][:, :, perm], K, shifts)
-        for b, sols in zip(redo, again):
+        again, _ = solve_hidden(Z[redo][:, :, perm], K, shifts)
+        for b, sols in zip(redo, again, strict=True):
             out[b] = [w[inv] for w in sols]
     return out

@@ -29,12 +29,10 @@ from ..toa.factorization import solve_factorization
 from .offsets_poly import solve_offsets_poly
 from .upgrade import positions_from_offsets, screen_offsets
 
-__all__ = ["SMALL_SIZE", "SMALL_SIZES", "small_hypotheses", "small_size"]
+__all__ = ["SMALL_SIZES", "small_hypotheses", "small_size"]
 
 #: (dim, receivers) -> (receivers, senders) of the minimal sub-block of a RANSAC sample.
 SMALL_SIZES = {(3, 7): (7, 6), (3, 8): (7, 6), (3, 6): (6, 8), (2, 5): (5, 6), (2, 6): (5, 6)}
-#: The 3-D sub-block with 7 or 8 receivers (kept for callers of the first version).
-SMALL_SIZE = (7, 6)
 #: Columns whose rank residual is at most this many times the median one join the TOA step.
 COL_CUT = 3.0
 #: Fewest columns of the linear TOA step: its sender side needs 10 in 3-D, 6 in 2-D.

@@ -326,8 +326,21 @@ def calibrate(
 
     last_error: list[str] = []
 
+    solved: dict[tuple, list] = {}  # block -> hypotheses: few senders repeat the blocks
+
     def solve(smp):
         rows, cols = smp
+        key = (tuple(rows), tuple(cols))
+        if key not in solved:
+            try:
+                solved[key] = solve_block(rows, cols)
+            except DegenerateError as exc:
+                solved[key] = exc
+        if isinstance(solved[key], DegenerateError):
+            raise solved[key]
+        return solved[key]
+
+    def solve_block(rows, cols):
         try:
             if small:
                 hyps = small_hypotheses(Z, obs, rows, cols, K)

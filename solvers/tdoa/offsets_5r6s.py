@@ -41,6 +41,9 @@ def solve_offsets_5r6s(Z: np.ndarray) -> list[np.ndarray]:
     ------
     InputError
         Wrong shape or NaN/inf entries.
+    DegenerateError
+        The rank condition does not determine the offsets (coplanar / collinear receivers
+        or senders, coincident senders). The batch form returns no solution instead.
 
     Examples
     --------
@@ -52,4 +55,5 @@ def solve_offsets_5r6s(Z: np.ndarray) -> list[np.ndarray]:
     >>> 1 <= len(sols) <= 5, min(float(np.abs(x - o).max()) for x in sols) < 1e-8
     (True, True)
     """
-    return solve_offsets_5r6s_batch(np.asarray(Z, dtype=float)[None])[0]
+    Z = np.asarray(Z, dtype=float)[None]
+    return solve_hidden_retry(Z, (5, 6), 2, _SHIFTS, strict=True)[0]

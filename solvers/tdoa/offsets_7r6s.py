@@ -4,8 +4,11 @@ The 6 x 5 doubly compacted matrix has rank 3. With the first three columns as a 
 other two columns give 2 x 6 minors of size 5 that are multilinear in ``(o_1, o_2, o_3)``
 and ``t = o_0`` (:mod:`solvers.tdoa._hidden`); they form a 12 x 8 pencil over the
 multilinear monomials of ``(o_1, o_2, o_3)``, whose eigenvalues contain the five solutions
-for ``t``. Each real one is polished by two Gauss–Newton steps, completed by least squares
-and kept if the full matrix has rank 3.
+for ``t``. Each real one gets a Gauss–Newton step on the minors, the other offsets by least
+squares, three Newton steps on the bilinear system
+(:func:`solvers.tdoa.homotopy.newton_bilinear`), and is kept if the full matrix has rank 3.
+A degenerate matrix (coplanar receivers or senders, coincident senders) is detected from a
+singular pencil and reported.
 """
 
 from __future__ import annotations
@@ -41,6 +44,9 @@ def solve_offsets_7r6s(Z: np.ndarray) -> list[np.ndarray]:
     ------
     InputError
         Wrong shape or NaN/inf entries.
+    DegenerateError
+        The rank condition does not determine the offsets (coplanar / collinear receivers
+        or senders, coincident senders). The batch form returns no solution instead.
 
     Examples
     --------
@@ -52,4 +58,5 @@ def solve_offsets_7r6s(Z: np.ndarray) -> list[np.ndarray]:
     >>> 1 <= len(sols) <= 5, min(float(np.abs(x - o).max()) for x in sols) < 1e-8
     (True, True)
     """
-    return solve_offsets_7r6s_batch(np.asarray(Z, dtype=float)[None])[0]
+    Z = np.asarray(Z, dtype=float)[None]
+    return solve_hidden_retry(Z, (7, 6), 3, _SHIFTS, strict=True)[0]

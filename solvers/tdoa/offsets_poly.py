@@ -13,7 +13,8 @@ in 2D. Two independent methods:
   the monodromy there confirms the solution counts of the paper). Every path is tracked, so
   all complex solutions are found; the real ones are returned. Tens of milliseconds.
 
-Both return every real solution; the tests check that they agree.
+Both return every real solution (each sender's column centred first, an exact shift of its
+offset, so offsets far larger than the array are fine); the tests check that they agree.
 """
 
 from __future__ import annotations
@@ -35,11 +36,10 @@ REAL_TOL = 1e-6
 
 
 def _normalize(Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Z -> (Z - mu) / s per instance: the offsets shift by mu and scale by s."""
-    mu = Z.mean(axis=(1, 2))
-    s = np.sqrt(((Z - mu[:, None, None]) ** 2).mean(axis=(1, 2)))
-    s = np.where(s > 0, s, 1.0)
-    return (Z - mu[:, None, None]) / s[:, None, None], mu, s
+    """Per-sender column centring and one scale (see :func:`solvers.tdoa._hidden._normalize`)."""
+    from ._hidden import _normalize as normalize
+
+    return normalize(Z)
 
 
 def _fast(case: tuple[int, int, int]):
@@ -57,6 +57,16 @@ def _fast(case: tuple[int, int, int]):
 
         return solve_offsets_6r8s_batch
     raise AssertionError(case)
+
+
+def _fast_one(case: tuple[int, int, int]):
+    """The single-instance hidden-variable solver of a case of :data:`POLY_CASES`."""
+    from .offsets_5r6s import solve_offsets_5r6s
+    from .offsets_6r8s import solve_offsets_6r8s
+    from .offsets_7r6s import solve_offsets_7r6s
+
+    return {(7, 6, 3): solve_offsets_7r6s, (6, 8, 3): solve_offsets_6r8s,
+            (5, 6, 2): solve_offsets_5r6s}[case]  # fmt: skip
 
 
 def solve_offsets_poly_batch(
@@ -155,6 +165,9 @@ def solve_offsets_poly(Z: np.ndarray, dim: int, *, method: str = "auto") -> list
     ------
     InputError
         Unsupported size, NaN/inf.
+    DegenerateError
+        (``method="auto"``) the rank condition does not determine the offsets: coplanar
+        (2-D: collinear) receivers or senders, coincident senders.
 
     Examples
     --------
@@ -167,8 +180,10 @@ def solve_offsets_poly(Z: np.ndarray, dim: int, *, method: str = "auto") -> list
     (True, True)
     """
     Z = check_complete(Z)
-    sols = solve_offsets_poly_batch(Z[None], dim, method=method)[0]
-    return sols
+    K = check_dim(dim)
+    if method in ("auto", "hidden") and (*Z.shape, K) in POLY_CASES:
+        return _fast_one((*Z.shape, K))(Z)  # raises DegenerateError for a degenerate matrix
+    return solve_offsets_poly_batch(Z[None], dim, method=method)[0]
 
 
 def rank_residual(Z: np.ndarray, offsets: np.ndarray, dim: int) -> float:

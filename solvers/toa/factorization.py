@@ -234,7 +234,8 @@ def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds
     The receiver equations leave ``theta = theta0 + T t`` with ``k = N - (m - 1)``
     parameters; the ``n`` sender equations (more than ``k``) are solved in the
     least-squares sense from ``starts`` random starts (up to ``rounds`` batches of them,
-    until one fits exactly), keeping positive-definite ``H``.
+    until one fits exactly or, with noise, until a batch finds no better minimum than the
+    batches before), keeping positive-definite ``H``.
     """
     Um, sm, Vtm = np.linalg.svd(M, full_matrices=True)
     r = len(sm)
@@ -276,6 +277,7 @@ def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds
         return t, cost
 
     ts, costs = [], []
+    best = np.inf
     for rnd in range(rounds):
         t = scale * rng.normal(size=(starts, k)) * (0.3 + rnd)
         if rnd == 0:
@@ -285,6 +287,11 @@ def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds
         costs.append(cost)
         if cost.min() < 1e-20:  # an exact fit: no need for more starts
             break
+        # noisy data: stop once a batch finds no better minimum than the earlier ones
+        # (the best one has then been reached from independent starts twice)
+        if rnd and cost.min() >= best * (1 - 1e-6):
+            break
+        best = min(best, float(cost.min()))
     t, cost = np.vstack(ts), np.concatenate(costs)
     out = []
     for b in np.argsort(cost):
