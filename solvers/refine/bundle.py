@@ -260,7 +260,7 @@ def bundle_adjust(
         ``False`` returns the robust (M-) estimate itself, inliers classified once. On data
         whose errors are not Gaussian (real recordings: reflections, systematic timing
         errors) the robust estimate can be the better one: on the chirp data set data1 the
-        Huber estimate has 3.8 cm microphone error, the polished one 5.3–5.8 cm.
+        Huber estimate has 3.7–3.8 cm microphone error, the polished one 5.1–5.8 cm.
 
     Returns
     -------

@@ -41,7 +41,7 @@ import itertools
 import numpy as np
 
 from ..errors import DegenerateError, InputError
-from .homotopy import newton_bilinear
+from .homotopy import abc, newton_bilinear
 
 __all__ = ["solve_offsets_6r8s", "solve_offsets_6r8s_batch"]
 
@@ -101,12 +101,8 @@ _PI, _PJ = np.array(_PAIRS).T
 
 
 def _coefficients(Z: np.ndarray):
-    """A (N,5,7), B (N,5,7), c (N,5) of the compacted matrix."""
-    Z2 = Z * Z
-    A = Z2[:, 1:, 1:] - Z2[:, :1, 1:] - Z2[:, 1:, :1] + Z2[:, :1, :1]
-    B = -2.0 * (Z[:, 1:, 1:] - Z[:, :1, 1:])
-    c = 2.0 * (Z[:, 1:, 0] - Z[:, :1, 0])
-    return A, B, c
+    """A (N,5,7), B (N,5,7), c (N,5) of the compacted matrix (:func:`homotopy.abc`)."""
+    return abc(Z)
 
 
 def _pencil(A, B, c):
