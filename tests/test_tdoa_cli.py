@@ -43,3 +43,18 @@ def test_solve_tdoa_errors_are_one_line(tmp_path, capsys):
     assert main(["solve", "tdoa", str(tmp_path / "small.csv"), "--receiver-dim", "1"]) == 2
     assert main(["solve", "tdoa", str(tmp_path / "missing.csv")]) == 2
     assert not (tmp_path / "soundgeom-out").exists()
+
+
+def test_warns_when_few_entries_fit(tmp_path, caplog):
+    # 3-D microphones and claps solved as a 2-D problem: most entries do not fit
+    rng = np.random.default_rng(3)
+    r, s = rng.uniform(-1, 1, (9, 3)), rng.uniform(-3, 3, (30, 3))
+    Z = np.linalg.norm(r[:, None] - s[None], axis=2) + rng.uniform(0, 2, 30)
+    _write(tmp_path / "Z.csv", Z + 1e-3 * rng.normal(size=Z.shape))
+    assert main(["solve", "tdoa", str(tmp_path / "Z.csv"), "--dim", "2",
+                 "--out", str(tmp_path / "o")]) == 0  # fmt: skip
+    assert "entries fit the model" in caplog.text
+    caplog.clear()
+    assert main(["solve", "tdoa", str(tmp_path / "Z.csv"), "--dim", "3",
+                 "--out", str(tmp_path / "o3")]) == 0  # fmt: skip
+    assert "entries fit the model" not in caplog.text

@@ -23,6 +23,8 @@ from ..errors import CLIError
 from ..tables import read_matrix, write_positions
 
 log = logging.getLogger("soundgeom")
+#: Inlier fraction below which ``solve tdoa`` warns that the model may not fit the data.
+LOW_INLIERS = 0.7
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -152,6 +154,14 @@ def run_tdoa(args: argparse.Namespace) -> int:
     if p is not None and (args.dim != 3 or p != 2):
         raise CLIError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")
     g = calibrate(Z, args.dim, args.sigma, receiver_dim=p).padded(3)
+    frac = g.metadata.get("inlier_fraction", 1.0)
+    if frac < LOW_INLIERS:
+        log.warning(
+            "warning: only %.0f %% of the entries fit the model: the data may span more "
+            "dimensions than --dim %d, be very noisy, or hold many outliers",
+            100 * frac,
+            args.dim,
+        )
     if row_names and len(row_names) == g.m:
         g.receiver_names = row_names
     if col_names and len(col_names) == g.n:
