@@ -112,7 +112,7 @@ class Result:
 # ------------------------------------------------------------------------ detection
 def _streamed(rec: Recording, channels: int) -> bool:
     """Whether the recording is too long to hold ``channels`` channels in memory at once."""
-    return rec._audio is None and channels * rec.n_samples > STREAM_SAMPLES
+    return not rec.loaded and channels * rec.n_samples > STREAM_SAMPLES
 
 
 def _detect_toa(rec: Recording, mics: list[int]) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -168,9 +168,9 @@ def _detect_tdoa(
 
 def _envelope(rec: Recording, mics: list[int], max_points: int = 4000):
     """Peak envelope of the microphone channels and its rate: (m, k) array, Hz."""
-    hop = max(1, rec.n_samples // max_points)
     if not _streamed(rec, len(mics)):
         return rec.audio[mics], float(rec.fs)
+    hop = max(1, rec.n_samples // max_points)
     parts = []
     block = max(STREAM_BLOCK // hop, 1) * hop
     for b in rec.blocks(mics, block):

@@ -405,6 +405,11 @@ class Recording:
         return self._audio
 
     @property
+    def loaded(self) -> bool:
+        """Whether all samples are in memory (after a first use of :attr:`audio`)."""
+        return self._audio is not None
+
+    @property
     def n_channels(self) -> int:
         return len(self.channel_names)
 

@@ -38,11 +38,11 @@ def test_recording_reads_pieces_lazily(tmp_path, rng, per_channel):
     audio = 0.1 * rng.standard_normal((3, 5000))
     write_folder(tmp_path / "r", audio, 8000, per_channel=per_channel)
     r = read_folder(tmp_path / "r")
-    assert r._audio is None and r.n_channels == 3 and r.n_samples == 5000
+    assert not r.loaded and r.n_channels == 3 and r.n_samples == 5000
     whole = read_folder(tmp_path / "r").audio
     assert np.array_equal(r.read(100, 300, [2, 0]), whole[[2, 0], 100:300])
     assert r.read(4990, 6000).shape == (3, 10)  # clipped to the recording
     blocks = list(r.blocks([1], 1024))
     assert [b.shape[1] for b in blocks] == [1024] * 4 + [904]
     assert np.array_equal(np.concatenate(blocks, axis=1), whole[[1]])
-    assert r._audio is None  # pieces never load the whole file
+    assert not r.loaded  # pieces never load the whole file

@@ -120,14 +120,25 @@ def test_six_receivers_6r8s(noise):
 
 
 @pytest.mark.parametrize("size", [(7, 6), (6, 8), (8, 8)])
-def test_few_senders_finish_quickly(size):
-    # with the minimal number of senders every RANSAC sample is one of a few blocks: each
-    # is solved once (it took 20-70 s when every draw was solved again)
+def test_few_senders_solve_each_block_once(size, monkeypatch):
+    # with the minimal number of senders the RANSAC draws repeat a few blocks: each is
+    # solved once (solving every draw again took 20-70 s)
+    import importlib
+    import math
+
+    cal = importlib.import_module("solvers.tdoa.calibrate")  # the module, not the function
+
+    calls = []
+    real = cal.small_hypotheses
+    monkeypatch.setattr(cal, "small_hypotheses", lambda *a: calls.append(1) or real(*a))
     m, n = size
     g, Z, _ = small_case(2, m=m, n=n, noise=1e-3)
-    t0 = time.perf_counter()
     e = calibrate(Z, 3)
-    assert time.perf_counter() - t0 < 15  # measured 0.4-3 s
+    mr, ns = cal.small_size(m, 3)
+    blocks = math.comb(m, mr) * math.comb(n, ns)
+    assert 0 < len(calls) <= min(blocks, e.metadata["ransac_iterations"])
+    if blocks == 1:  # 7 x 6, 6 x 8: one block, drawn every iteration, solved once
+        assert len(calls) == 1 < e.metadata["ransac_iterations"]
     assert mic_rmse(e, g) < 0.03
 
 

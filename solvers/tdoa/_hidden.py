@@ -220,7 +220,7 @@ def _monomials(x: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
-def _newton(C: np.ndarray, x: np.ndarray, iters: int = 2) -> np.ndarray:
+def _newton(C: np.ndarray, x: np.ndarray, iters: int = 1) -> np.ndarray:
     """Gauss–Newton polish of x = (o_1..o_K, t) (P, K + 1) on the minors C (P, E, 2, ...)."""
     P, E = C.shape[:2]
     Cf = C.reshape(P, E, -1)
@@ -316,7 +316,7 @@ def solve_hidden(
     if len(inst) == 0:
         return out, degenerate
     xt = np.concatenate([x[inst, :, k].real, t[inst, k].real[:, None]], axis=1)
-    xt = _newton(C[inst], xt, iters=1)
+    xt = _newton(C[inst], xt)
     o = _finish(A[inst], B[inst], c[inst], xt[:, K], xt[:, :K], K)
     o, res = newton_bilinear(A[inst], B[inst], c[inst], o, K)
     good = np.isfinite(o).all(axis=1) & (res <= RANK_TOL)

@@ -35,6 +35,9 @@ __all__ = ["SMALL_SIZES", "small_hypotheses", "small_size"]
 SMALL_SIZES = {(3, 7): (7, 6), (3, 8): (7, 6), (3, 6): (6, 8), (2, 5): (5, 6), (2, 6): (5, 6)}
 #: Columns whose rank residual is at most this many times the median one join the TOA step.
 COL_CUT = 3.0
+#: Local-search batches of the minimal TOA step inside RANSAC (many blocks are tried, so
+#: a miss costs one hypothesis; the default 10 of solve_tdoa takes ~5x longer).
+SEARCH_ROUNDS = 2
 #: Fewest columns of the linear TOA step: its sender side needs 10 in 3-D, 6 in 2-D.
 MIN_COLS = {3: 10, 2: 6}
 
@@ -112,7 +115,7 @@ def small_hypotheses(
             if len(use) >= min_cols:
                 gs = solve_factorization(D, K)
             else:  # too few columns: the local search of the minimal TOA problem
-                gs = positions_from_offsets(Zb, o, K)
+                gs = positions_from_offsets(Zb, o, K, search_rounds=SEARCH_ROUNDS)
                 use = cols
         except DegenerateError:
             continue

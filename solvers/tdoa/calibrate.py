@@ -66,10 +66,6 @@ def _robust_sigma(res: np.ndarray, Z: np.ndarray, n_params: int = 0) -> float:
     return robust_sigma(res, Z, n_params, SIGMA_FLOOR)
 
 
-def _n_params(R: np.ndarray, S: np.ndarray, o: np.ndarray, K: int, p: int | None) -> int:
-    return free_parameters(R, S, o, K, p)
-
-
 def _replace_weak(Z, obs, R, S, o, thr, K, planar, rng, accept=None):
     """Place again the senders / receivers whose entries are poorly explained.
 
@@ -177,7 +173,7 @@ def _polish(Z, obs, start, thr, sigma, threshold, K, p, rng):
     # 1. soft-L1 bundle adjustment at the RANSAC scale
     R, S, o = _bundle(Z, R, S, o, obs, p, "soft_l1", thr / 3)
     res = _residuals(Z, R, S, o)
-    noise = float(sigma) if sigma else _robust_sigma(res, Z, _n_params(R, S, o, K, p))
+    noise = float(sigma) if sigma else _robust_sigma(res, Z, free_parameters(R, S, o, K, p))
     # the Huber scale stays with the raw residual spread (HUBER_K was chosen that way)
     raw = float(sigma) if sigma else _robust_sigma(res, Z)
     # 2. nodes that too few entries explain are placed again from the others
@@ -453,7 +449,7 @@ def calibrate(
     _, (R, S, o), noise, thr_in, _, huber_c = best
     res = _residuals(Z, R, S, o)
     if not sigma:
-        noise = _robust_sigma(res, Z, _n_params(R, S, o, K, p))
+        noise = _robust_sigma(res, Z, free_parameters(R, S, o, K, p))
         thr_in = INLIER_K * noise
     inl = obs & np.isfinite(res) & (np.abs(res) <= thr_in)
     # nodes that the inliers do not determine are reported as NaN (and leave the fit)

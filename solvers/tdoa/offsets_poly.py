@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import InputError
 from ._common import check_complete, check_dim
+from ._hidden import _normalize
 from ._start_systems import START
 from .homotopy import track
 
@@ -33,13 +34,6 @@ POLY_CASES = {(7, 6, 3): 5, (6, 8, 3): 14, (5, 6, 2): 5}
 
 #: Relative imaginary part below which a solution counts as real.
 REAL_TOL = 1e-6
-
-
-def _normalize(Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-sender column centring and one scale (see :func:`solvers.tdoa._hidden._normalize`)."""
-    from ._hidden import _normalize as normalize
-
-    return normalize(Z)
 
 
 def _fast(case: tuple[int, int, int]):

@@ -44,6 +44,7 @@ def positions_from_offsets(
     receiver_dim: int | None = None,
     *,
     clamp_heights: bool = False,
+    search_rounds: int = 10,
 ) -> list[Geometry]:
     """Positions from a complete TDOA matrix and known sender offsets.
 
@@ -60,6 +61,9 @@ def positions_from_offsets(
     clamp_heights : bool
         With ``receiver_dim``: set slightly negative squared sender heights (noise) to 0
         instead of rejecting the solution (see :func:`solvers.toa.solve_lower_dim`).
+    search_rounds : int
+        Local-search effort of the small TOA cases (see
+        :func:`solvers.toa.solve_factorization`).
 
     Returns
     -------
@@ -79,7 +83,7 @@ def positions_from_offsets(
             )
         sols = solve_lower_dim(D, receiver_dim, clamp_heights=clamp_heights)
     else:
-        sols = solve_factorization(D, K)
+        sols = solve_factorization(D, K, search_rounds=search_rounds)
     out = []
     for g in sols:
         g.offsets = o.copy()

@@ -158,7 +158,7 @@ def _adjugate(H: np.ndarray) -> np.ndarray:
 
 
 def _solve_receiver_side(
-    D: np.ndarray, K: int
+    D: np.ndarray, K: int, rounds: int = 10
 ) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:
     """Solutions with the receiver equations of ``D`` and the relative sender misfit."""
     m = D.shape[0]
@@ -187,7 +187,7 @@ def _solve_receiver_side(
         out = upgrade(X, Y, H, beta)
         return ([] if out is None else [out]), 0.0
     if m - 1 != N - 1:
-        return _solve_family(X, Y, M, rhs, D[0], K)
+        return _solve_family(X, Y, M, rhs, D[0], K, rounds=rounds)
     if sm[-1] <= COND_TOL * sm[0]:
         raise DegenerateError(
             "the receiver equations of the TOA upgrade are rank deficient: the receivers lie "
@@ -234,8 +234,7 @@ def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds
     The receiver equations leave ``theta = theta0 + T t`` with ``k = N - (m - 1)``
     parameters; the ``n`` sender equations (more than ``k``) are solved in the
     least-squares sense from ``starts`` random starts (up to ``rounds`` batches of them,
-    until one fits exactly or, with noise, until a batch finds no better minimum than the
-    batches before), keeping positive-definite ``H``.
+    until one fits exactly), keeping positive-definite ``H``.
     """
     Um, sm, Vtm = np.linalg.svd(M, full_matrices=True)
     r = len(sm)
@@ -277,7 +276,6 @@ def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds
         return t, cost
 
     ts, costs = [], []
-    best = np.inf
     for rnd in range(rounds):
         t = scale * rng.normal(size=(starts, k)) * (0.3 + rnd)
         if rnd == 0:
@@ -287,11 +285,6 @@ def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds
         costs.append(cost)
         if cost.min() < 1e-20:  # an exact fit: no need for more starts
             break
-        # noisy data: stop once a batch finds no better minimum than the earlier ones
-        # (the best one has then been reached from independent starts twice)
-        if rnd and cost.min() >= best * (1 - 1e-6):
-            break
-        best = min(best, float(cost.min()))
     t, cost = np.vstack(ts), np.concatenate(costs)
     out = []
     for b in np.argsort(cost):
@@ -303,7 +296,7 @@ def _solve_family(X, Y, M, rhs, d1, K, starts: int = 48, iters: int = 80, rounds
     return out, (float(cost.min()) if out else np.inf)
 
 
-def solve_factorization(D: np.ndarray, dim: int = 3) -> list[Geometry]:
+def solve_factorization(D: np.ndarray, dim: int = 3, *, search_rounds: int = 10) -> list[Geometry]:
     """TOA self-calibration, receivers and senders both in ``dim`` dimensions.
 
     Parameters
@@ -312,6 +305,11 @@ def solve_factorization(D: np.ndarray, dim: int = 3) -> list[Geometry]:
         Distances ``||r_i - s_j||`` in metres, rows = receivers, complete (no NaN).
     dim : int
         Dimension ``K`` of both point sets (3: space, 2: plane).
+    search_rounds : int
+        Batches of 48 random starts of the local search of the small cases (7r/6s, 6r/8s),
+        tried until one fits exactly: 10 finds the solution of exact data in 99.75 % /
+        100 % of random 7r/6s / 6r/8s instances; RANSAC, which tries many sub-blocks, uses
+        fewer (faster; a miss only loses one hypothesis).
 
     Solvable sizes: ``m >= K + K(K+1)/2 + 1`` receivers and ``n >= K + 1`` senders (linear,
     10r/4s in 3D, 6r/3s in 2D), the same with the roles exchanged, or one fewer receiver
@@ -374,10 +372,10 @@ def solve_factorization(D: np.ndarray, dim: int = 3) -> list[Geometry]:
             f"at least {K + 2} of each with (m - 1) + n > {N}; got D of shape {m} x {n}"
         )
     family = m - 1 < N - 1 and n - 1 < N - 1
-    sols, cost = _solve_receiver_side(D.T if flip else D, K)
+    sols, cost = _solve_receiver_side(D.T if flip else D, K, search_rounds)
     if family and cost > 1e-20:
         # the local search may have missed: try the other orientation, keep the better fit
-        other, cost2 = _solve_receiver_side(D if flip else D.T, K)
+        other, cost2 = _solve_receiver_side(D if flip else D.T, K, search_rounds)
         if other and cost2 < cost:
             sols, flip = other, not flip
     out = []
