@@ -15,18 +15,18 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from solvers.errors import DegenerateError, InputError
+from soundgeom.solvers.errors import DegenerateError, InputError
 
 from . import __version__
 from .errors import CLIError
 from .recording import RecordingError
 
 COMMANDS = [
-    "pipeline.commands.process",
-    "pipeline.commands.detect",
-    "pipeline.commands.solve",
-    "pipeline.commands.reproduce",
-    "pipeline.commands.synth",
+    "soundgeom.pipeline.commands.process",
+    "soundgeom.pipeline.commands.detect",
+    "soundgeom.pipeline.commands.solve",
+    "soundgeom.pipeline.commands.reproduce",
+    "soundgeom.pipeline.commands.synth",
 ]
 
 __all__ = ["CLIError", "build_parser", "main"]

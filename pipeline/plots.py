@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from solvers import Geometry
+from soundgeom.solvers import Geometry
 
 __all__ = ["plot_geometry", "plot_timeline"]
 

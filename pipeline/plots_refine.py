@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from solvers import Geometry, InputError
-from solvers.refine import ellipsoids
+from soundgeom.solvers import Geometry, InputError
+from soundgeom.solvers.refine import ellipsoids
 
 __all__ = ["plot_residuals", "plot_uncertainty"]
 

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-import detectors
-from solvers import DegenerateError, Geometry, InputError
-from solvers.align import compare, procrustes
+from soundgeom import detectors
+from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.align import compare, procrustes
 
 from . import __version__
 from .atomic import staged_dir, write_text
@@ -215,8 +215,8 @@ def _planarity(points: np.ndarray) -> float:
 # ------------------------------------------------------------------------ solving
 def _toa_planar(D: np.ndarray, chain: list[str]) -> Geometry:
     """Receivers coplanar, senders in 3-D: linear solver + robust bundle adjustment."""
-    from solvers import toa
-    from solvers.refine import bundle_adjust
+    from soundgeom.solvers import toa
+    from soundgeom.solvers.refine import bundle_adjust
 
     if np.isnan(D).any():
         g = toa.calibrate(D, dim=3, receiver_dim=2)
@@ -246,7 +246,7 @@ def _swap(g: Geometry) -> Geometry:
 
 def _solve_toa(D: np.ndarray, hint: int | None, chain: list[str]) -> tuple[Geometry, int | None]:
     """TOA geometry; ``hint`` 2 (coplanar microphones), 3 (general) or None (choose)."""
-    from solvers import toa
+    from soundgeom.solvers import toa
 
     if hint == 2:
         return _toa_planar(D, chain), 2
@@ -281,7 +281,7 @@ def _solve_toa(D: np.ndarray, hint: int | None, chain: list[str]) -> tuple[Geome
 
 def _solve_tdoa(Z: np.ndarray, hint: int | None, chain: list[str]) -> tuple[Geometry, int | None]:
     """TDOA geometry; ``hint`` 2 (coplanar microphones), 3 (general) or None (choose)."""
-    from solvers import tdoa
+    from soundgeom.solvers import tdoa
 
     if hint == 2:
         g = tdoa.calibrate(Z, dim=3, receiver_dim=2)

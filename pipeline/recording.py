@@ -455,7 +455,7 @@ class Recording:
         """The ground truth as a :class:`solvers.Geometry` (None without ``truth.json``)."""
         if self.truth is None or "geometry" not in self.truth:
             return None
-        from solvers import Geometry
+        from soundgeom.solvers import Geometry
 
         return Geometry.from_dict(self.truth["geometry"])
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from solvers import Geometry
+from soundgeom.solvers import Geometry
 
 from .atomic import write_text
 from .errors import CLIError

@@ -37,7 +37,7 @@ def best_time(fn: Callable[[], object], *, repeat: int = 5, number: int = 1) -> 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     """A Markdown table (the one formatter of :mod:`pipeline.tables`)."""
-    from pipeline.tables import markdown_table
+    from soundgeom.pipeline.tables import markdown_table
 
     return markdown_table(list(headers), [list(r) for r in rows])
 

@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _bench import best_time, machine, table, write_section
 
-import detectors as D
+import soundgeom.detectors as D
 
 FS = 48000
 C = 343.0

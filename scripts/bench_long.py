@@ -38,8 +38,8 @@ from _bench import machine, table, write_section  # noqa: E402
 CHILD = r"""
 import json, re, sys, time
 import numpy as np
-import pipeline.process as P
-from solvers.align import procrustes, rmse
+import soundgeom.pipeline.process as P
+from soundgeom.solvers.align import procrustes, rmse
 P.STREAM_SAMPLES = 1 << 62 if sys.argv[2] == "whole" else 0
 t0 = time.perf_counter()
 res = P.process(sys.argv[1], out=sys.argv[3], plots=True)
@@ -56,7 +56,7 @@ print(json.dumps({"time_s": t, "maxrss_mb": hwm / 1024,
 
 def build(tmp: Path, minutes: float, takes: int) -> tuple[Path, np.ndarray, float]:
     """The long recording folder, the true microphone positions (m, 3) and its length (s)."""
-    from pipeline.synth import make_takes
+    from soundgeom.pipeline.synth import make_takes
 
     folders = make_takes("claps", tmp / "takes", takes=takes, seed=0, fs=48000)
     truth = json.loads((folders[0] / "truth.json").read_text())

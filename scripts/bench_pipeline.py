@@ -24,8 +24,8 @@ from pathlib import Path  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _bench import machine, table, write_section  # noqa: E402
 
-from pipeline.process import DEMO, detect, process  # noqa: E402
-from pipeline.recording import read_folder  # noqa: E402
+from soundgeom.pipeline.process import DEMO, detect, process  # noqa: E402
+from soundgeom.pipeline.recording import read_folder  # noqa: E402
 
 
 def _read_all(folder):
@@ -49,7 +49,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cases = [("demo (table, TOA, 7 ch, 16 kHz, 6.8 s)", DEMO)]
         if not args.quick:
-            from pipeline.synth import make_scenario
+            from soundgeom.pipeline.synth import make_scenario
 
             f = make_scenario("claps", Path(tmp) / "claps", seed=0, fs=48000)
             cases.append(("claps (TDOA, 8 ch, 48 kHz)", f))

@@ -36,7 +36,7 @@ PERTURB = 0.05
 def _problem(n: int, seed: int = 0):
     import numpy as np
 
-    from solvers import Geometry
+    from soundgeom.solvers import Geometry
 
     rng = np.random.default_rng(seed)
     room = np.array([6.0, 5.0, 3.0])
@@ -60,9 +60,9 @@ def _one(n: int, dense: bool) -> dict:
 
     import numpy as np
 
-    import solvers.refine.bundle as bundle
-    from solvers.align import compare
-    from solvers.refine import bundle_adjust
+    import soundgeom.solvers.refine.bundle as bundle
+    from soundgeom.solvers.align import compare
+    from soundgeom.solvers.refine import bundle_adjust
 
     truth, Z, start = _problem(n)
     if dense:

@@ -23,8 +23,8 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _bench import best_time, machine, table, write_section  # noqa: E402
 
-from solvers.synthetic import lower_dim_scene  # noqa: E402
-from solvers.toa import solve_lower_dim, solve_lower_dim_batch  # noqa: E402
+from soundgeom.solvers.synthetic import lower_dim_scene  # noqa: E402
+from soundgeom.solvers.toa import solve_lower_dim, solve_lower_dim_batch  # noqa: E402
 
 
 def instances(N: int, m: int, n: int, p: int, seed: int = 0) -> np.ndarray:

@@ -21,9 +21,9 @@ import pyroomacoustics as pra
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _bench import machine, table, write_section
 
-from pipeline.recording import write_folder
-from pipeline.synth import build_scene, synthesize
-from pipeline.synth.rooms import acoustics
+from soundgeom.pipeline.recording import write_folder
+from soundgeom.pipeline.synth import build_scene, synthesize
+from soundgeom.pipeline.synth.rooms import acoustics
 
 
 def baseline(scene) -> float:

@@ -25,12 +25,12 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _bench import best_time, machine, table, write_section  # noqa: E402
 
-from pipeline.experiments.tdoa_paper import DATA1  # noqa: E402  (bundled data1.npz)
-from solvers import Geometry  # noqa: E402
-from solvers.align import procrustes, rmse  # noqa: E402
-from solvers.tdoa import calibrate, solve_offsets_linear, solve_offsets_pollefeys  # noqa: E402
-from solvers.tdoa.offsets_poly import solve_offsets_poly, solve_offsets_poly_batch  # noqa: E402
-from solvers.toa import solve_factorization  # noqa: E402
+from soundgeom.pipeline.experiments.tdoa_paper import DATA1  # noqa: E402  (bundled data1.npz)
+from soundgeom.solvers import Geometry  # noqa: E402
+from soundgeom.solvers.align import procrustes, rmse  # noqa: E402
+from soundgeom.solvers.tdoa import calibrate, solve_offsets_linear, solve_offsets_pollefeys  # noqa: E402
+from soundgeom.solvers.tdoa.offsets_poly import solve_offsets_poly, solve_offsets_poly_batch  # noqa: E402
+from soundgeom.solvers.toa import solve_factorization  # noqa: E402
 
 
 def tdoa(m: int, n: int, K: int, rng: np.random.Generator) -> np.ndarray:
@@ -45,8 +45,8 @@ def homotopy(Z: np.ndarray, K: int) -> list[np.ndarray]:
 
 def refine_again(Z: np.ndarray, g: Geometry, method: str, polish: bool) -> Geometry:
     """Refine calibrate's result once more with :func:`solvers.refine.bundle_adjust` (Huber)."""
-    from solvers.refine import bundle_adjust
-    from solvers.refine.bundle import ROBUST_C
+    from soundgeom.solvers.refine import bundle_adjust
+    from soundgeom.solvers.refine.bundle import ROBUST_C
 
     sigma = g.metadata["huber_scale_m"] / ROBUST_C["huber"]  # calibrate's own Huber scale
     return bundle_adjust(
@@ -98,7 +98,7 @@ def run(quick: bool = False) -> str:
         T = procrustes(g.receivers, rgt, reflection=True)
         crow.append([name, f"{t:.2f}", f"{100 * rmse(T.apply(g.receivers), rgt):.2f}"])
 
-    row("solvers.tdoa.calibrate (its BAs: Schur LM of solvers.refine)", g0, t_cal)
+    row("soundgeom.solvers.tdoa.calibrate (its BAs: Schur LM of solvers.refine)", g0, t_cal)
     for method, polish, what in (
         ("schur", False, "Schur LM, robust estimate"),
         ("trf", False, "least_squares trf, robust estimate (baseline optimizer)"),

@@ -26,8 +26,8 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _bench import machine, table, write_section  # noqa: E402
 
-from solvers.tdoa.offsets_6r8s import solve_offsets_6r8s, solve_offsets_6r8s_batch  # noqa: E402
-from solvers.tdoa.offsets_poly import solve_offsets_poly, solve_offsets_poly_batch  # noqa: E402
+from soundgeom.solvers.tdoa.offsets_6r8s import solve_offsets_6r8s, solve_offsets_6r8s_batch  # noqa: E402
+from soundgeom.solvers.tdoa.offsets_poly import solve_offsets_poly, solve_offsets_poly_batch  # noqa: E402
 
 
 def scenes(N: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

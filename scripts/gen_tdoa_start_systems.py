@@ -23,7 +23,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from solvers.tdoa.homotopy import abc, residual, track  # noqa: E402
+from soundgeom.solvers.tdoa.homotopy import abc, residual, track  # noqa: E402
 
 CASES = {  # (m, n, K): expected number of solutions (paper, Fig. 1)
     (7, 6, 3): 5,

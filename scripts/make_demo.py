@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.synth import make_scenario
+from soundgeom.pipeline.synth import make_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS = {"seed": 0, "fs": 16000, "rt60": 0.3, "snr_db": 30.0, "subtype": "PCM_16"}

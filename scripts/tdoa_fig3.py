@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import sys
 
-from pipeline.cli import main
+from soundgeom.pipeline.cli import main
 
 if __name__ == "__main__":
     raise SystemExit(main(["reproduce", "tdoa-fig3", *sys.argv[1:]]))

@@ -230,7 +230,7 @@ def compare(
     Examples
     --------
     >>> import numpy as np
-    >>> from solvers import Geometry
+    >>> from soundgeom.solvers import Geometry
     >>> r = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]])
     >>> s = np.array([[0.2, 0.3, 1.0], [0.5, 0.1, -0.7]])
     >>> est = Geometry(r, s * [1, 1, -1], receiver_dim=2)   # both senders mirrored

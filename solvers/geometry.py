@@ -61,7 +61,7 @@ class Geometry:
     Examples
     --------
     >>> import numpy as np
-    >>> from solvers import Geometry
+    >>> from soundgeom.solvers import Geometry
     >>> g = Geometry(receivers=np.zeros((3, 3)), senders=np.ones((2, 3)))
     >>> g.m, g.n, g.dim
     (3, 2, 3)

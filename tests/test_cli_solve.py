@@ -7,11 +7,11 @@ import csv
 import numpy as np
 import pytest
 
-from pipeline.cli import main
-from pipeline.tables import read_matrix, write_matrix
-from solvers import Geometry
-from solvers.align import compare
-from solvers.synthetic import lower_dim_scene
+from soundgeom.pipeline.cli import main
+from soundgeom.pipeline.tables import read_matrix, write_matrix
+from soundgeom.solvers import Geometry
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.synthetic import lower_dim_scene
 
 
 def run(argv, capsys):
@@ -115,7 +115,7 @@ def test_degenerate_geometry_exit_1(tmp_path, capsys):
 def test_a_library_error_is_an_internal_error_not_bad_input(monkeypatch, tmp_path, capsys):
     import numpy as np
 
-    import pipeline.commands.solve as solve_cmd
+    import soundgeom.pipeline.commands.solve as solve_cmd
 
     def broken(*a, **k):
         return np.linalg.cholesky(-np.eye(2))  # raises inside numpy: a bug of ours

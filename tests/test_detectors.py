@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-import detectors as D
-from detectors.gcc import refine_peak
+import soundgeom.detectors as D
+from soundgeom.detectors.gcc import refine_peak
 
 FS = 48000
 C = 343.0
@@ -248,7 +248,7 @@ def test_onsets_constant_noise_floor_only_gives_nothing(rng):
 def test_edge_and_aic_pickers_on_a_step(rng):
     seg = np.r_[1e-3 * rng.standard_normal(200), rng.standard_normal(300)]
     assert abs(D.aic_pick(seg) - 200) <= 2
-    from detectors.onset import edge_pick
+    from soundgeom.detectors.onset import edge_pick
 
     assert -1 <= edge_pick(seg) - 200 <= 3
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import detectors
-from detectors import DetectorError
+from soundgeom import detectors
+from soundgeom.detectors import DetectorError
 
 FS = 48000
 F0, F1, DUR = 500.0, 4000.0, 0.05  # Hz, Hz, seconds

@@ -24,7 +24,7 @@ import pyroomacoustics as pra
 import pytest
 from conftest import FULL
 
-import detectors as D
+import soundgeom.detectors as D
 
 FS = 48000
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.experiments import audio
+from soundgeom.pipeline.experiments import audio
 
 
 @pytest.mark.slow

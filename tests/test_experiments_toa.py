@@ -7,11 +7,11 @@ import pytest
 import scipy.io as sio
 from conftest import FULL, shared_path
 
-from pipeline.cli import main
-from pipeline.experiments import toa_paper
-from solvers import Geometry
-from solvers.align import compare
-from solvers.toa import solve_lower_dim
+from soundgeom.pipeline.cli import main
+from soundgeom.pipeline.experiments import toa_paper
+from soundgeom.solvers import Geometry
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.toa import solve_lower_dim
 
 
 @pytest.mark.parametrize(("k", "published"), [(1, 0.0235), (2, 0.0395)])

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from solvers import Geometry, InputError
-from solvers.align import compare, node_errors, procrustes, relative_errors, rmse
-from solvers.synthetic import lower_dim_scene
+from soundgeom.solvers import Geometry, InputError
+from soundgeom.solvers.align import compare, node_errors, procrustes, relative_errors, rmse
+from soundgeom.solvers.synthetic import lower_dim_scene
 
 
 def random_rotation(rng, d, proper=True):

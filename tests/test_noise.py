@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from solvers._noise import free_parameters, robust_sigma
+from soundgeom.solvers._noise import free_parameters, robust_sigma
 
 
 def test_correction_recovers_the_noise_of_a_least_squares_fit(rng):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from pipeline.cli import main
-from pipeline.process import DEMO, detect, estimate_receiver_dim, process
-from solvers.synthetic import lower_dim_scene
+from soundgeom.pipeline.cli import main
+from soundgeom.pipeline.process import DEMO, detect, estimate_receiver_dim, process
+from soundgeom.solvers.synthetic import lower_dim_scene
 
 
 def run(argv, capsys):
@@ -150,7 +150,7 @@ def test_mismatched_lengths(tmp_path, capsys):
 
 def test_degenerate_geometry_through_process(tmp_path, capsys, monkeypatch):
     # the detections of a set-up whose 7 microphones lie on one line: exit 1, nothing written
-    import pipeline.process as proc
+    import soundgeom.pipeline.process as proc
 
     real = proc.detect(DEMO)
     g = lower_dim_scene(7, 4, 2, seed=5)
@@ -183,7 +183,7 @@ def test_degenerate_collinear_microphones(tmp_path, capsys):
     # microphones on a line, speakers around: the planar TOA solver must refuse clearly
     g = lower_dim_scene(7, 4, 2, seed=3)
     g.receivers[:, 1] = 0.3 * g.receivers[:, 0]
-    from pipeline.tables import write_matrix
+    from soundgeom.pipeline.tables import write_matrix
 
     write_matrix(tmp_path / "D.csv", g.distances())
     out = tmp_path / "out"
@@ -234,7 +234,7 @@ def test_receiver_dim_hint_3_is_honoured(tmp_path, capsys):
 
 
 def test_toa_model_choice_coplanar_speakers_vs_microphones(rng):
-    from pipeline.process import _solve_toa
+    from soundgeom.pipeline.process import _solve_toa
 
     # microphones in 3-D, speakers on one plane: the roles of the planar solver swap
     mics = rng.uniform(-1, 1, (7, 3))
@@ -243,8 +243,8 @@ def test_toa_model_choice_coplanar_speakers_vs_microphones(rng):
     chain = []
     g, p = _solve_toa(D, None, chain)
     assert p is None and "speakers coplanar" in chain[0]
-    from solvers import Geometry
-    from solvers.align import compare
+    from soundgeom.solvers import Geometry
+    from soundgeom.solvers.align import compare
 
     assert compare(g, Geometry(mics, spk), reflection=True).rmse < 1e-6
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import pipeline.process as proc
-from pipeline.process import DEMO, process
-from pipeline.recording import Recording, read_folder, write_folder
+import soundgeom.pipeline.process as proc
+from soundgeom.pipeline.process import DEMO, process
+from soundgeom.pipeline.recording import Recording, read_folder, write_folder
 
 
 def test_toa_windows_give_the_same_result(tmp_path, monkeypatch):
@@ -22,7 +22,7 @@ def test_toa_windows_give_the_same_result(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_tdoa_blocks_give_the_same_result(tmp_path, monkeypatch):
-    from pipeline.synth import make_scenario
+    from soundgeom.pipeline.synth import make_scenario
 
     rec = make_scenario("claps", tmp_path / "claps", seed=0, fs=16000)
     ref = process(rec, plots=False)

@@ -8,9 +8,9 @@ import soundfile as sf
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline import recording as rec
-from pipeline.cli import main
-from pipeline.recording import RecordingError, read_folder, write_folder
+from soundgeom.pipeline import recording as rec
+from soundgeom.pipeline.cli import main
+from soundgeom.pipeline.recording import RecordingError, read_folder, write_folder
 
 FS = 8000
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solvers import DegenerateError, Geometry, InputError
-from solvers.align import compare
-from solvers.refine import bundle_adjust, crlb, ellipsoids
-from solvers.refine.crlb import covariance
-from solvers.refine.gauge import Layout
+from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.refine import bundle_adjust, crlb, ellipsoids
+from soundgeom.solvers.refine.crlb import covariance
+from soundgeom.solvers.refine.gauge import Layout
 
 
 def _scene(rng, m, n, tdoa=False):
@@ -97,7 +97,7 @@ def test_schur_covariance_matches_dense_pseudo_inverse(rng):
         assert np.allclose(out["sender_cov"][j], full[np.ix_(k[:3], k[:3])], atol=1e-14)
         assert np.isclose(out["offset_std"][j], np.sqrt(full[k[3], k[3]]))
     # the pseudo-inverse gauge: no covariance along the rigid motions
-    from solvers.refine.gauge import rigid_nullspace
+    from soundgeom.solvers.refine.gauge import rigid_nullspace
 
     Q = rigid_nullspace(x, lay)
     assert Q.shape[1] == 6
@@ -212,7 +212,7 @@ def test_unplaced_nodes_are_left_out(rng):
 
 
 def test_sparse_path_matches_dense_and_is_robust(rng, monkeypatch):
-    import solvers.refine.bundle as bundle
+    import soundgeom.solvers.refine.bundle as bundle
 
     g = _scene(rng, 12, 40, tdoa=True)
     M = g.tdoa() + 1e-3 * rng.normal(size=(12, 40))

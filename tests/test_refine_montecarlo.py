@@ -18,9 +18,9 @@ import pytest
 from conftest import FULL
 from scipy.stats import chi2
 
-from solvers import Geometry
-from solvers.align import procrustes
-from solvers.refine import bundle_adjust, crlb, nees
+from soundgeom.solvers import Geometry
+from soundgeom.solvers.align import procrustes
+from soundgeom.solvers.refine import bundle_adjust, crlb, nees
 
 TRIALS = 200 if FULL else 40
 CONFIGS = [("toa", 10, 20), ("tdoa", 12, 40)]

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import solvers.refine.schur as schur_mod
-from solvers import Geometry, InputError
-from solvers.align import compare, procrustes, rmse
-from solvers.refine import bundle_adjust
-from solvers.refine.bundle import ROBUST_C
-from solvers.refine.schur import refine_nodes, robust_cost
+import soundgeom.solvers.refine.schur as schur_mod
+from soundgeom.solvers import Geometry, InputError
+from soundgeom.solvers.align import compare, procrustes, rmse
+from soundgeom.solvers.refine import bundle_adjust
+from soundgeom.solvers.refine.bundle import ROBUST_C
+from soundgeom.solvers.refine.schur import refine_nodes, robust_cost
 
 DATA1 = Path(__file__).resolve().parents[1] / "fixtures" / "tdoa-chirps" / "data1.npz"
 
@@ -175,9 +175,9 @@ def _counting(monkeypatch):
 
 
 def test_calibrations_refine_through_solvers_refine(rng, monkeypatch):
-    assert importlib.util.find_spec("solvers.tdoa._refine") is None  # no private BA left
-    tdoa_cal = importlib.import_module("solvers.tdoa.calibrate")
-    toa_cal = importlib.import_module("solvers.toa.calibrate")
+    assert importlib.util.find_spec("soundgeom.solvers.tdoa._refine") is None  # no private BA left
+    tdoa_cal = importlib.import_module("soundgeom.solvers.tdoa.calibrate")
+    toa_cal = importlib.import_module("soundgeom.solvers.toa.calibrate")
     assert tdoa_cal.refine_nodes is refine_nodes and toa_cal.refine_nodes is refine_nodes
     calls = _counting(monkeypatch)
     g = _scene(rng, 12, 30, True)
@@ -193,7 +193,7 @@ def test_calibrations_refine_through_solvers_refine(rng, monkeypatch):
 
 def test_real_chirps_data1_regression():
     """data1 (12 x 89): the shared refinement keeps calibrate at 3.65-3.68 cm (seed 0)."""
-    from solvers.tdoa import calibrate
+    from soundgeom.solvers.tdoa import calibrate
 
     with np.load(DATA1) as d:
         Z, rgt = d["z"], d["rgt"].T

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import ROOT, shared_path
 
-from solvers import Geometry, InputError
-from solvers.align import compare
-from solvers.refine import bundle_adjust
-from solvers.toa import solve_lower_dim
+from soundgeom.solvers import Geometry, InputError
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.refine import bundle_adjust
+from soundgeom.solvers.toa import solve_lower_dim
 
 #: issue 4 acceptance: RMSE over all 11 points after similarity alignment (metres)
 TARGET = {1: 0.0105, 2: 0.0395}
@@ -56,7 +56,7 @@ def test_table_experiment_after_bundle_adjustment(k):
 
 
 def test_plots_write_images(tmp_path, rng):
-    from pipeline.plots_refine import plot_residuals, plot_uncertainty
+    from soundgeom.pipeline.plots_refine import plot_residuals, plot_uncertainty
 
     truth = Geometry(rng.uniform(-1, 1, (8, 3)), rng.uniform(-2, 2, (15, 3)))
     M = truth.distances() + 1e-3 * rng.normal(size=(8, 15))
@@ -75,7 +75,7 @@ def test_plots_write_images(tmp_path, rng):
 
 
 def test_reproduce_table_ba(tmp_path, capsys):
-    from pipeline.cli import main
+    from soundgeom.pipeline.cli import main
 
     assert main(["-q", "reproduce", "table-ba", "--out", str(tmp_path)]) == 0
     out = Path(tmp_path) / "table-ba"

@@ -8,10 +8,17 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from pipeline.cli import main
-from pipeline.recording import read_folder
-from pipeline.synth import build_scene, make_scenario, make_takes, rooms, signals, synthesize
-from solvers import Geometry
+from soundgeom.pipeline.cli import main
+from soundgeom.pipeline.recording import read_folder
+from soundgeom.pipeline.synth import (
+    build_scene,
+    make_scenario,
+    make_takes,
+    rooms,
+    signals,
+    synthesize,
+)
+from soundgeom.solvers import Geometry
 
 
 def subsample_delay(y: np.ndarray, s: np.ndarray, guess: float, *, fmax: float = 0.4) -> float:
@@ -423,7 +430,7 @@ def test_cli_synth(tmp_path, capsys):
 @pytest.mark.parametrize(("layout", "tol"), [("experiment1", 0.02), ("experiment2", 0.1)])
 def test_table_layout_of_the_real_experiment(layout, tol):
     """The real experiment's reference, scaled to metres, reproduces its measured distances."""
-    from pipeline.synth.scenarios import TABLE_FIXTURES
+    from soundgeom.pipeline.synth.scenarios import TABLE_FIXTURES
 
     scene = build_scene("table", layout=layout, fs=8000)
     D = np.load(TABLE_FIXTURES / f"{layout}.npz")["D"]

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from conftest import FULL
 
-from solvers import DegenerateError, InputError
-from solvers.tdoa.offsets_6r8s import (
+from soundgeom.solvers import DegenerateError, InputError
+from soundgeom.solvers.tdoa.offsets_6r8s import (
     _CUBE,
     _RATIO,
     _coefficients,
@@ -15,7 +15,7 @@ from solvers.tdoa.offsets_6r8s import (
     solve_offsets_6r8s,
     solve_offsets_6r8s_batch,
 )
-from solvers.tdoa.offsets_poly import rank_residual, solve_offsets_poly_batch
+from soundgeom.solvers.tdoa.offsets_poly import rank_residual, solve_offsets_poly_batch
 
 TRIALS = 1000 if FULL else 200
 

@@ -9,10 +9,10 @@ import pytest
 import scipy.io as sio
 from conftest import FULL, shared_path
 
-from solvers import DegenerateError, Geometry, InputError
-from solvers.align import compare, procrustes, rmse
-from solvers.tdoa import calibrate
-from solvers.tdoa._extend import locate
+from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.align import compare, procrustes, rmse
+from soundgeom.solvers.tdoa import calibrate
+from soundgeom.solvers.tdoa._extend import locate
 
 
 def synthetic(seed: int, m=15, n=30, sigma=0.01, miss=0.02, outl=0.02, planar=False):

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from conftest import FULL
 
-from solvers import Geometry, InputError
-from solvers.align import compare
-from solvers.tdoa import calibrate
-from solvers.tdoa._small import _extend_offsets, small_hypotheses
+from soundgeom.solvers import Geometry, InputError
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.tdoa import calibrate
+from soundgeom.solvers.tdoa._small import _extend_offsets, small_hypotheses
 
 
 def small_case(seed: int, m=8, n=30, noise=1e-3, outl=0.0):
@@ -126,7 +126,9 @@ def test_few_senders_solve_each_block_once(size, monkeypatch):
     import importlib
     import math
 
-    cal = importlib.import_module("solvers.tdoa.calibrate")  # the module, not the function
+    cal = importlib.import_module(
+        "soundgeom.solvers.tdoa.calibrate"
+    )  # the module, not the function
 
     calls = []
     real = cal.small_hypotheses
@@ -178,8 +180,8 @@ def test_plane_5r6s(m, rng):
 
 @pytest.mark.slow
 def test_claps_end_to_end(tmp_path):
-    from pipeline.process import process
-    from pipeline.synth import make_scenario
+    from soundgeom.pipeline.process import process
+    from soundgeom.pipeline.synth import make_scenario
 
     make_scenario("claps", tmp_path / "claps", seed=0, fs=16000)
     res = process(tmp_path / "claps", plots=False)
@@ -189,8 +191,8 @@ def test_claps_end_to_end(tmp_path):
 
 @pytest.mark.slow
 def test_claps_six_microphones_end_to_end(tmp_path):
-    from pipeline.process import process
-    from pipeline.synth import make_scenario
+    from soundgeom.pipeline.process import process
+    from soundgeom.pipeline.synth import make_scenario
 
     rec = make_scenario("claps", tmp_path / "claps", seed=0, fs=16000)
     s = (rec / "session.toml").read_text()

@@ -6,8 +6,8 @@ import csv
 
 import numpy as np
 
-from pipeline.cli import main
-from solvers import Geometry
+from soundgeom.pipeline.cli import main
+from soundgeom.solvers import Geometry
 
 
 def _write(path, Z):

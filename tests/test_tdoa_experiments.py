@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.experiments import load_all
-from pipeline.experiments.tdoa_paper import fig2, fig3, plot_fig2, plot_fig3
+from soundgeom.pipeline.experiments import load_all
+from soundgeom.pipeline.experiments.tdoa_paper import fig2, fig3, plot_fig2, plot_fig3
 
 
 @pytest.mark.slow
@@ -35,5 +35,5 @@ def test_registered_and_chirps_writes_outputs(tmp_path):
     res = exps["tdoa-chirps"].run(tmp_path, quick=True, seed=0)
     assert res.mic_rmse < 0.045
     data = json.loads((tmp_path / "tdoa-chirps" / "results.json").read_text())
-    assert data["rows"][0][0].startswith("solvers.tdoa.calibrate")
+    assert data["rows"][0][0].startswith("soundgeom.solvers.tdoa.calibrate")
     assert (tmp_path / "tdoa-chirps" / "chirps.png").exists()

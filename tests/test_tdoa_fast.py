@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from conftest import FULL
 
-from solvers import DegenerateError, InputError
-from solvers.tdoa import solve_offsets, solve_tdoa
-from solvers.tdoa._hidden import minor_coefficients
-from solvers.tdoa.homotopy import abc
-from solvers.tdoa.offsets_5r6s import solve_offsets_5r6s, solve_offsets_5r6s_batch
-from solvers.tdoa.offsets_7r6s import solve_offsets_7r6s, solve_offsets_7r6s_batch
-from solvers.tdoa.offsets_poly import rank_residual, solve_offsets_poly
+from soundgeom.solvers import DegenerateError, InputError
+from soundgeom.solvers.tdoa import solve_offsets, solve_tdoa
+from soundgeom.solvers.tdoa._hidden import minor_coefficients
+from soundgeom.solvers.tdoa.homotopy import abc
+from soundgeom.solvers.tdoa.offsets_5r6s import solve_offsets_5r6s, solve_offsets_5r6s_batch
+from soundgeom.solvers.tdoa.offsets_7r6s import solve_offsets_7r6s, solve_offsets_7r6s_batch
+from soundgeom.solvers.tdoa.offsets_poly import rank_residual, solve_offsets_poly
 
 CASES = {
     (7, 6, 3): (solve_offsets_7r6s, solve_offsets_7r6s_batch),

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from conftest import FULL
 
-from solvers import DegenerateError, Geometry, InputError
-from solvers.align import compare
-from solvers.tdoa import (
+from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.tdoa import (
     solve_offsets,
     solve_offsets_linear,
     solve_offsets_pollefeys,

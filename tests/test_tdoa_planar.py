@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from conftest import FULL
 
-from solvers import DegenerateError, Geometry, InputError
-from solvers.align import compare
-from solvers.tdoa import solve_offsets, solve_tdoa, solve_tdoa_planar
-from solvers.tdoa.homotopy import abc
+from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.tdoa import solve_offsets, solve_tdoa, solve_tdoa_planar
+from soundgeom.solvers.tdoa.homotopy import abc
 
 TRIALS = 500 if FULL else 100
 

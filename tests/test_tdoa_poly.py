@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from conftest import FULL, ROOT
 
-from solvers import DegenerateError, Geometry, InputError
-from solvers.align import compare
-from solvers.tdoa import solve_offsets, solve_tdoa
-from solvers.tdoa._start_systems import START
-from solvers.tdoa.homotopy import abc, residual
-from solvers.tdoa.offsets_poly import (
+from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.tdoa import solve_offsets, solve_tdoa
+from soundgeom.solvers.tdoa._start_systems import START
+from soundgeom.solvers.tdoa.homotopy import abc, residual
+from soundgeom.solvers.tdoa.offsets_poly import (
     POLY_CASES,
     rank_residual,
     solve_offsets_poly,

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solvers import DegenerateError, InputError
-from solvers.ransac import iterations_needed, ransac
+from soundgeom.solvers import DegenerateError, InputError
+from soundgeom.solvers.ransac import iterations_needed, ransac
 
 
 def _line_problem(rng, n=60, frac=0.3):

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from conftest import FULL
 
-from solvers import DegenerateError, Geometry, InputError
-from solvers.align import compare
-from solvers.toa import solve_factorization
-from solvers.toa.factorization import _compact, _design, n_unknowns
+from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.toa import solve_factorization
+from soundgeom.solvers.toa.factorization import _compact, _design, n_unknowns
 
 TRIALS = 1000 if FULL else 150
 

@@ -7,9 +7,9 @@ import pytest
 import scipy.io as sio
 from conftest import shared_path
 
-from solvers import DegenerateError, Geometry, InputError
-from solvers.align import compare
-from solvers.toa import calibrate
+from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.align import compare
+from soundgeom.solvers.toa import calibrate
 
 
 def scene(seed: int, planar: bool, m=12, n=30, sigma=0.01, outl=0.03, miss=0.03):

@@ -7,10 +7,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from solvers import DegenerateError, Geometry, InputError
-from solvers.align import compare, relative_errors
-from solvers.synthetic import lower_dim_scene, toa_matrix
-from solvers.toa import min_receivers, solve_lower_dim, solve_lower_dim_batch
+from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.align import compare, relative_errors
+from soundgeom.solvers.synthetic import lower_dim_scene, toa_matrix
+from soundgeom.solvers.toa import min_receivers, solve_lower_dim, solve_lower_dim_batch
 
 
 def rel_errors(g: Geometry, truth: Geometry) -> np.ndarray:
@@ -233,7 +233,7 @@ def test_rank_deficiency_cause_for_every_p(p, extra):
 
 
 def test_diagnose_flags_data_that_span_more_dimensions():
-    from solvers.toa import diagnose_lower_dim
+    from soundgeom.solvers.toa import diagnose_lower_dim
 
     rng = np.random.default_rng(4)
     D = np.linalg.norm(rng.uniform(-1, 1, (10, 1, 3)) - rng.uniform(-2, 2, (1, 6, 3)), axis=2)
@@ -244,7 +244,7 @@ def test_diagnose_flags_data_that_span_more_dimensions():
 
 
 def test_diagnose_flags_nearly_degenerate_noisy_data():
-    from solvers.toa import diagnose_lower_dim
+    from soundgeom.solvers.toa import diagnose_lower_dim
 
     t = lower_dim_scene(10, 5, 2, seed=8)
     assert diagnose_lower_dim(toa_matrix(t, 1e-4, seed=1), 2) is None

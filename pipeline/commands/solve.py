@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from solvers import Geometry
-from solvers.toa import diagnose_lower_dim, solve_lower_dim
+from soundgeom.solvers import Geometry
+from soundgeom.solvers.toa import diagnose_lower_dim, solve_lower_dim
 
 from .. import __version__
 from ..atomic import staged_dir, write_text
@@ -105,7 +105,7 @@ def run_toa(args: argparse.Namespace) -> int:
         raise CLIError(f"--receiver-dim must be 1 or 2 for positions in 3-D space, got {p}")
     if p is None or np.isnan(D).any():
         # missing entries, or receivers and senders in the same space: robust solver
-        from solvers.toa import calibrate
+        from soundgeom.solvers.toa import calibrate
 
         if p == 1:
             raise CLIError("--receiver-dim 1 needs a complete matrix (no empty cells)")
@@ -147,7 +147,7 @@ def run_toa(args: argparse.Namespace) -> int:
 
 
 def run_tdoa(args: argparse.Namespace) -> int:
-    from solvers.tdoa import calibrate
+    from soundgeom.solvers.tdoa import calibrate
 
     Z, row_names, col_names = read_matrix(args.matrix)
     p = args.receiver_dim

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 MODULES = [
-    "pipeline.experiments.toa_paper",
-    "pipeline.experiments.refine_table",
-    "pipeline.experiments.audio",
-    "pipeline.experiments.tdoa_paper",
+    "soundgeom.pipeline.experiments.toa_paper",
+    "soundgeom.pipeline.experiments.refine_table",
+    "soundgeom.pipeline.experiments.audio",
+    "soundgeom.pipeline.experiments.tdoa_paper",
 ]
 
 

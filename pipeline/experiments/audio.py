@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from solvers import Geometry
-from solvers.align import compare, procrustes
+from soundgeom.solvers import Geometry
+from soundgeom.solvers.align import compare, procrustes
 
 from ..atomic import staged_dir, write_text
 from ..process import Result, process

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from solvers import Geometry
-from solvers.align import Comparison, compare
-from solvers.refine import Refinement, bundle_adjust
-from solvers.toa import solve_lower_dim
+from soundgeom.solvers import Geometry
+from soundgeom.solvers.align import Comparison, compare
+from soundgeom.solvers.refine import Refinement, bundle_adjust
+from soundgeom.solvers.toa import solve_lower_dim
 
 from ..atomic import staged_dir, write_text
 from ..plots_refine import plot_residuals, plot_uncertainty

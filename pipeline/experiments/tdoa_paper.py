@@ -19,14 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from solvers import Geometry, InputError
-from solvers.align import compare, procrustes, rmse
-from solvers.refine.schur import refine_nodes
-from solvers.tdoa import calibrate, solve_offsets, solve_offsets_pollefeys
-from solvers.tdoa._extend import locate
-from solvers.tdoa.offsets_poly import solve_offsets_poly_batch
-from solvers.tdoa.upgrade import positions_from_offsets, screen_offsets
-from solvers.toa import solve_factorization
+from soundgeom.solvers import Geometry, InputError
+from soundgeom.solvers.align import compare, procrustes, rmse
+from soundgeom.solvers.refine.schur import refine_nodes
+from soundgeom.solvers.tdoa import calibrate, solve_offsets, solve_offsets_pollefeys
+from soundgeom.solvers.tdoa._extend import locate
+from soundgeom.solvers.tdoa.offsets_poly import solve_offsets_poly_batch
+from soundgeom.solvers.tdoa.upgrade import positions_from_offsets, screen_offsets
+from soundgeom.solvers.toa import solve_factorization
 
 from ..progress import progress
 from ..tables import markdown_table
@@ -286,7 +286,7 @@ def chirps(seed: int = 0, ablation: bool = True) -> ChirpsResult:
     err = rmse(T.apply(g.receivers), rgt)
     rows = []
     if ablation:
-        cal = importlib.import_module("solvers.tdoa.calibrate")
+        cal = importlib.import_module("soundgeom.solvers.tdoa.calibrate")
         keep = cal.HUBER_K
         try:
             for k in (1.345, 2.0, 3.0, 4.0, 6.0):
@@ -370,7 +370,7 @@ def run_chirps(out_dir: Path, *, quick: bool = False, seed: int = 0) -> ChirpsRe
     g = res.geometry
     headers = ["method", "mic RMS (cm)", "time (s)", "inliers"]
     rows = [
-        ["solvers.tdoa.calibrate (this run)", f"{100 * res.mic_rmse:.2f}",
+        ["soundgeom.solvers.tdoa.calibrate (this run)", f"{100 * res.mic_rmse:.2f}",
          f"{res.time_s:.2f}", f"{int(g.inliers.sum())} / {int(np.isfinite(g.residuals).sum())}"],
         ["authors' MATLAB system under Octave (figures quoted in issue 3, not re-run)",
          "5.2", "~94", "-"],

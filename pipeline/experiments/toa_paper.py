@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from solvers import Geometry
-from solvers.align import compare, relative_errors
-from solvers.synthetic import lower_dim_scene, rng_from
-from solvers.toa import min_receivers, solve_lower_dim, solve_lower_dim_batch
+from soundgeom.solvers import Geometry
+from soundgeom.solvers.align import compare, relative_errors
+from soundgeom.solvers.synthetic import lower_dim_scene, rng_from
+from soundgeom.solvers.toa import min_receivers, solve_lower_dim, solve_lower_dim_batch
 
 from ..progress import progress
 from ..tables import markdown_table

@@ -1,6 +1,6 @@
 """Synthetic recordings with known geometry: room simulation, source signals, scenarios.
 
->>> from pipeline.synth import make_scenario            # doctest: +SKIP
+>>> from soundgeom.pipeline.synth import make_scenario            # doctest: +SKIP
 >>> make_scenario("claps", "out/claps", seed=1, take=0)  # doctest: +SKIP
 
 The heavy names (which import pyroomacoustics) load on first use, so that importing

@@ -374,7 +374,7 @@ def synthesize(
     names = scene.mic_names + [s.name for s in scene.sources]
     kinds = ["mic"] * m + [s.kind for s in scene.sources]
     reference = rec.Reference(names, kinds, np.vstack([scene.mics, pos]))
-    from solvers import Geometry
+    from soundgeom.solvers import Geometry
 
     geom = Geometry(
         receivers=scene.mics,

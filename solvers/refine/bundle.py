@@ -276,7 +276,7 @@ def bundle_adjust(
     Examples
     --------
     >>> import numpy as np
-    >>> from solvers import Geometry
+    >>> from soundgeom.solvers import Geometry
     >>> rng = np.random.default_rng(0)
     >>> truth = Geometry(rng.uniform(-1, 1, (6, 3)), rng.uniform(-2, 2, (10, 3)))
     >>> D = truth.distances() + 1e-3 * rng.normal(size=(6, 10))

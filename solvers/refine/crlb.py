@@ -246,7 +246,7 @@ def crlb(geometry: Geometry, model: str, sigma: float, mask: np.ndarray | None =
     Examples
     --------
     >>> import numpy as np
-    >>> from solvers import Geometry
+    >>> from soundgeom.solvers import Geometry
     >>> rng = np.random.default_rng(0)
     >>> g = Geometry(rng.uniform(-1, 1, (8, 3)), rng.uniform(-2, 2, (12, 3)))
     >>> b = crlb(g, "toa", sigma=1e-3)
