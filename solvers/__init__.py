@@ -5,7 +5,7 @@ matrices in metres, NaN where missing, and return :class:`Geometry`.
 """
 
 from . import align, synthetic
-from .errors import DegenerateError, InputError
+from .errors import DegenerateError, InputError, SolveError
 from .geometry import Geometry
 
-__all__ = ["DegenerateError", "Geometry", "InputError", "align", "synthetic"]
+__all__ = ["DegenerateError", "Geometry", "InputError", "SolveError", "align", "synthetic"]

@@ -55,6 +55,16 @@ class Geometry:
         1-sigma uncertainty of each offset, metres.
     receiver_names, sender_names : list of str, optional
         Labels used when writing results.
+    model : str, optional
+        The measurement model and sub-model that produced the geometry, e.g. ``"toa"``,
+        ``"toa-receivers-planar"``, ``"tdoa"``; set by :func:`soundgeom.solvers.calibrate`.
+    noise_m : float, optional
+        Estimated 1-sigma measurement noise, metres (the scale of the inlier decisions).
+    receiver_flags, sender_flags : list of str, optional
+        One entry per node: ``""`` for a node its observations determine, otherwise a short
+        reason, e.g. ``"undetermined: 8 of 8 entries rejected"`` (the position is NaN) or
+        ``"range undetermined, direction only"`` (placed, but weakly determined along one
+        direction).
     metadata : dict
         Free-form provenance: solver chain, settings, stopping reasons.
 
@@ -80,6 +90,10 @@ class Geometry:
     offset_std: np.ndarray | None = None
     receiver_names: list[str] | None = None
     sender_names: list[str] | None = None
+    model: str | None = None
+    noise_m: float | None = None
+    receiver_flags: list[str] | None = None
+    sender_flags: list[str] | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -100,11 +114,11 @@ class Geometry:
                 raise InputError(
                     f"receiver_dim must lie in [0, {self.dim}], got {self.receiver_dim}"
                 )
-        for name in ("receiver_names", "sender_names"):
+        for name in ("receiver_names", "sender_names", "receiver_flags", "sender_flags"):
             names = getattr(self, name)
             if names is not None:
                 names = [str(s) for s in names]
-                want = self.m if name == "receiver_names" else self.n
+                want = self.m if name.startswith("receiver") else self.n
                 if len(names) != want:
                     raise InputError(f"{name} must have {want} entries, got {len(names)}")
                 setattr(self, name, names)

@@ -135,7 +135,7 @@ def ransac(
             continue
         try:
             models = solve(smp)
-        except (InputError, np.linalg.LinAlgError):
+        except (DegenerateError, np.linalg.LinAlgError):
             continue
         if len(models):
             solved += 1

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from soundgeom.solvers import Geometry, InputError
+from soundgeom.solvers import DegenerateError, Geometry, InputError
 from soundgeom.solvers.align import compare, procrustes, rmse
 from soundgeom.solvers.refine.schur import refine_nodes
 from soundgeom.solvers.tdoa import calibrate, solve_offsets, solve_offsets_pollefeys
@@ -60,7 +60,7 @@ def _geometry_from_block(Z: np.ndarray, o: np.ndarray, n0: int) -> Geometry | No
     """Positions of all nodes from offsets of the first n0 senders (TOA + trilateration)."""
     try:
         sols = positions_from_offsets(Z[:, :n0], o, 3)
-    except InputError:
+    except (InputError, DegenerateError):
         return None
     if not sols:
         return None
@@ -114,7 +114,7 @@ def fig2(
                     else:
                         try:
                             cands = _offset_candidates(Z[:, :n0], kind, m0)
-                        except InputError:
+                        except (InputError, DegenerateError):
                             cands = []
                     best = None
                     for o in cands:
@@ -195,7 +195,7 @@ def fig3(
             o_rand = 10 * rng.normal(size=8)
             try:
                 sols = solve_factorization(Z - o_rand[None], 3)
-            except InputError:
+            except (InputError, DegenerateError):
                 sols = []
             if sols:
                 start = Geometry(sols[0].receivers, sols[0].senders, o_rand)
@@ -227,7 +227,7 @@ def fig3(
 def _geometry_from_6r8s(Z: np.ndarray, o: np.ndarray) -> Geometry | None:
     try:
         sols = positions_from_offsets(Z[:6], o, 3)
-    except InputError:
+    except (InputError, DegenerateError):
         return None
     if not sols:
         return None

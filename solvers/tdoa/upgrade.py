@@ -81,6 +81,8 @@ def positions_from_offsets(
             raise InputError(
                 f"receiver_dim={receiver_dim} needs dim={receiver_dim + 1}, got dim={K}"
             )
+        if D.min() < 0.0:  # negative distances: these offsets admit no solution here
+            return []
         sols = solve_lower_dim(D, receiver_dim, clamp_heights=clamp_heights)
     else:
         sols = solve_factorization(D, K, search_rounds=search_rounds)
