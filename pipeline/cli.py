@@ -18,6 +18,7 @@ from pathlib import Path
 from soundgeom.solvers.errors import DegenerateError, InputError
 
 from . import __version__
+from .atomic import Terminated
 from .errors import CLIError
 from .recording import RecordingError
 
@@ -111,8 +112,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         code, msg, err = 2, f"not found: {exc.filename or exc}", exc
     except OSError as exc:
         code, msg, err = 2, str(exc), exc
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM while writing (staged files removed)
+        terminated = isinstance(exc, Terminated)
+        print(f"soundgeom: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else 130
     except Exception as exc:  # a bug: still one line (and the traceback with -v)
         code, msg, err = 1, _internal(exc), exc
     if args.verbose:

@@ -34,7 +34,6 @@ import io
 import json
 import math
 import re
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -698,6 +697,13 @@ def write_folder(
             raise RecordingError(f"file name must be relative to the folder, got {rel!r}")
     if suffix == ".flac" and audio.shape[0] > FLAC_MAX_CHANNELS:
         per_channel = True
+    if force and out.is_dir():  # replace only a recording soundgeom wrote, never someone's
+        foreign = atomic.foreign_files(out, _recording_files(out, extra=list(extra_files or {})))
+        if foreign:
+            raise RecordingError(
+                f"{out} holds a recording soundgeom did not write ({foreign[0]}): --force "
+                "replaces only recordings written by soundgeom; choose another folder"
+            )
     with atomic.staged_dir(out) as tmp:
         if per_channel:
             width = max(2, len(str(audio.shape[0])))
@@ -717,8 +723,6 @@ def write_folder(
         for rel, text in (extra_files or {}).items():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             (tmp / rel).write_text(text, encoding="utf-8")
-        if force and out.exists():  # last step: everything is staged, clear the old recording
-            _clear_recording(out, extra=list(extra_files or {}))
     return out
 
 
@@ -742,11 +746,16 @@ def json_text(obj: Any, indent: str = "") -> str:
     return json.dumps(obj, allow_nan=False)
 
 
-def _clear_recording(out: Path, extra: list[str]) -> None:
-    for f in out.iterdir():
-        if f.is_file() and (
-            f.suffix.lower() in AUDIO_SUFFIXES or f.name in OWNED_FILES or f.name in extra
+def _recording_files(out: Path, extra: list[str]) -> list[str]:
+    """Relative paths of the recording's files in ``out`` (audio, session, reference, signals)."""
+    names = []
+    for f in sorted(out.rglob("*")):
+        rel = f.relative_to(out)
+        if not f.is_file() or rel.parts[0].startswith("."):
+            continue
+        top = len(rel.parts) == 1
+        if (top and (f.suffix.lower() in AUDIO_SUFFIXES or f.name in OWNED_FILES)) or (
+            rel.parts[0] == "signals" or str(rel) in extra
         ):
-            f.unlink()
-        elif f.is_dir() and f.name == "signals":
-            shutil.rmtree(f)
+            names.append(str(rel))
+    return names

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from . import out_path
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -18,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n")[1],
     )
     p.add_argument("folder", nargs="?", type=Path, help="recording folder (default: demo)")
-    p.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    p.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     p.add_argument("--speed-of-sound", type=float, default=None, metavar="M_PER_S")
     p.add_argument("--max-delay", type=float, default=None, metavar="S",
                    help="largest inter-microphone delay (seconds)")  # fmt: skip

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from . import out_path
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -16,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("folder", nargs="?", type=Path, help="recording folder (default: demo)")
-    p.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    p.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     p.add_argument(
         "--receiver-dim",
         type=int,

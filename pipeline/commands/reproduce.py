@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..experiments import load_all
+from . import out_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("name", choices=sorted(exps), metavar="NAME", help="experiment name")
-    p.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    p.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     p.add_argument("--quick", action="store_true", help="reduced run (fewer trials)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.set_defaults(func=run)

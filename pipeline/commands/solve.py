@@ -21,6 +21,7 @@ from .. import __version__
 from ..atomic import staged_dir, write_text
 from ..errors import CLIError
 from ..tables import read_matrix, write_positions
+from . import out_path
 
 log = logging.getLogger("soundgeom")
 #: Inlier fraction below which ``solve tdoa`` warns that the model may not fit the data.
@@ -54,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     toa.add_argument(
         "--transpose", action="store_true", help="the CSV has one row per sender instead"
     )
-    toa.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    toa.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     toa.set_defaults(func=run_toa, parser=toa)
     tdoa = kinds.add_parser(
         "tdoa",
@@ -75,7 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="2: the receivers lie in a plane (microphones on a table), senders in 3-D",
     )
     tdoa.add_argument("--sigma", type=float, default=None, help="noise std (m), optional")
-    tdoa.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    tdoa.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     tdoa.set_defaults(func=run_tdoa, parser=tdoa)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
 
 from ..errors import CLIError
+from . import out_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scenario", choices=SCENARIOS, metavar="SCENARIO", help="scenario name")
-    p.add_argument("--out", type=Path, required=True, help="output folder (must be empty)")
+    p.add_argument("--out", type=out_path, required=True, help="output folder (must be empty)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument(
         "--take",
