@@ -11,10 +11,18 @@ detect_known(audio, fs, signal, starts_s) -> (m, n) times of flight in seconds
 gcc_phat(x, y, fs, *, max_delay=None, interp="bandlimited") -> (delay_s, peak)
 pairwise_tdoa, triplet_consistency, solve_pairwise: GCC-PHAT over channel pairs
 detect_onsets, OnsetParams, associate: the stages of detect_events
-DetectorError (ValueError), ClippingWarning (UserWarning)
+DetectorError (ValueError); DetectorWarning (UserWarning): ClippingWarning, PolarityWarning,
+DuplicateChannelWarning
 """
 
-from ._validate import ClippingWarning, DetectorError
+from ._validate import (
+    ClippingWarning,
+    DetectorError,
+    DetectorWarning,
+    DuplicateChannelWarning,
+    PolarityWarning,
+    SilentChannelError,
+)
 from .associate import Associator, associate
 from .gcc import gcc_phat, pairwise_tdoa, solve_pairwise, triplet_consistency
 from .known import Known, detect_known
@@ -25,9 +33,13 @@ __all__ = [
     "Associator",
     "ClippingWarning",
     "DetectorError",
+    "DetectorWarning",
+    "DuplicateChannelWarning",
     "Events",
     "Known",
     "OnsetParams",
+    "PolarityWarning",
+    "SilentChannelError",
     "StreamingDetector",
     "aic_pick",
     "associate",

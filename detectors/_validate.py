@@ -10,10 +10,17 @@ import numpy as np
 __all__ = [
     "ClippingWarning",
     "DetectorError",
+    "DetectorWarning",
+    "DuplicateChannelWarning",
+    "PolarityWarning",
+    "SilentChannelError",
     "check_audio",
     "check_finite",
     "check_fs",
+    "update_identical",
     "warn_clipping",
+    "warn_duplicates",
+    "warn_polarity",
 ]
 
 
@@ -21,8 +28,45 @@ class DetectorError(ValueError):
     """Invalid detector input: wrong shape or dtype, empty or silent audio, NaN samples, ..."""
 
 
-class ClippingWarning(UserWarning):
+class SilentChannelError(DetectorError):
+    """Some channels are silent (all samples zero); ``channels`` lists their indices."""
+
+    def __init__(self, channels: list[int]):
+        super().__init__(f"channel(s) {channels} are silent (all samples zero)")
+        self.channels = channels
+
+
+class DetectorWarning(UserWarning):
+    """Base of the detectors' warnings about the audio (the pipeline reports them by name)."""
+
+
+class ClippingWarning(DetectorWarning):
     """A channel looks clipped (runs of samples at its peak magnitude); times may be biased."""
+
+
+class DuplicateChannelWarning(DetectorWarning):
+    """Channels that carry identical audio (a duplicated or mis-routed channel).
+
+    ``groups`` lists each set of identical channels (indices, ascending); at most one
+    channel of a group can be the microphone it claims to be.
+    """
+
+    def __init__(self, message: str, groups: list[list[int]]):
+        super().__init__(message)
+        self.groups = groups
+
+
+class PolarityWarning(DetectorWarning):
+    """Channels whose sounds arrive with inverted polarity (a miswired microphone).
+
+    The delays are measured with the polarity corrected, so the times stay right;
+    ``channels`` lists the channel indices (rows of the audio), ``events`` how many of the
+    events each was inverted in, ``of`` in how many it was observed.
+    """
+
+    def __init__(self, message: str, channels: list[int], events: list[int], of: list[int]):
+        super().__init__(message)
+        self.channels, self.events, self.of = channels, events, of
 
 
 #: A channel is reported as clipped when it has at least ``CLIP_MIN_RUNS`` runs of
@@ -142,3 +186,84 @@ def warn_clipping(
             stacklevel=3,
         )
     return clipped
+
+
+def warn_polarity(inverted: np.ndarray, observed: np.ndarray) -> list[int]:
+    """Warn (:class:`PolarityWarning`) about channels inverted in most of their events.
+
+    Parameters
+    ----------
+    inverted, observed : ndarray of bool, shape (m, n)
+        Per channel and event: polarity found inverted; arrival time measured.
+
+    Returns
+    -------
+    list of int
+        The channels reported.
+    """
+    k = inverted.sum(axis=1)
+    of = observed.sum(axis=1)
+    # only channels seen in at least half the events: a dead channel's stray picks say nothing
+    bad = [int(i) for i in np.flatnonzero((k >= 2) & (2 * k > of) & (2 * of >= observed.shape[1]))]
+    if bad:
+        warnings.warn(
+            PolarityWarning(
+                f"channel(s) {bad} arrive with inverted polarity (a swapped microphone "
+                "cable?); their delays were measured with the polarity corrected",
+                bad,
+                [int(k[i]) for i in bad],
+                [int(of[i]) for i in bad],
+            ),
+            stacklevel=3,
+        )
+    return bad
+
+
+def update_identical(same: np.ndarray, b: np.ndarray) -> None:
+    """Clear the pairs of ``same`` (m, m) whose channels differ anywhere in block ``b`` (m, k).
+
+    A cheap screen on each channel's extremes first; the exact sample comparison runs only
+    for pairs whose extremes agree (nearly never for real microphones).
+    """
+    if not same.any() or not b.shape[1]:
+        return
+    hi, lo = b.max(axis=1), b.min(axis=1)
+    same &= (hi[:, None] == hi[None, :]) & (lo[:, None] == lo[None, :])
+    for i, j in zip(*np.nonzero(np.triu(same)), strict=True):
+        if not np.array_equal(b[i], b[j]):
+            same[i, j] = same[j, i] = False
+
+
+def warn_duplicates(same: np.ndarray) -> list[list[int]]:
+    """Warn (:class:`DuplicateChannelWarning`) about groups of identical channels.
+
+    Parameters
+    ----------
+    same : ndarray of bool, shape (m, m)
+        True where two (non-silent) channels were sample for sample identical throughout.
+
+    Returns
+    -------
+    list of list of int
+        The groups reported.
+    """
+    groups: list[list[int]] = []
+    seen: set[int] = set()
+    for i in range(same.shape[0]):
+        if i in seen:
+            continue
+        g = [i, *(int(j) for j in np.flatnonzero(same[i]) if j > i)]
+        if len(g) > 1:
+            groups.append(g)
+            seen.update(g)
+    if groups:
+        warnings.warn(
+            DuplicateChannelWarning(
+                "identical channels "
+                + ", ".join(str(g) for g in groups)
+                + " (a duplicated or mis-routed channel?)",
+                groups,
+            ),
+            stacklevel=3,
+        )
+    return groups

@@ -243,7 +243,8 @@ def _pairwise_windows(
     """GCC-PHAT between all channel pairs of ``win`` (m, L); lags in samples.
 
     ``lag_lo``/``lag_hi`` (m, m) bound the integer lag searched for each pair.
-    Returns (ia, ib, lag, peak) for the pairs a < b.
+    Returns (ia, ib, lag, peak, polarity) for the pairs a < b; ``polarity`` (m,) is +1 or
+    -1 per channel (see :func:`channel_polarity`) and the pairs are correlated after it.
     """
     m, L = win.shape
     n = nfft or sfft.next_fast_len(2 * L, real=True)
@@ -254,10 +255,58 @@ def _pairwise_windows(
     lags = np.arange(-(L - 1), L)
     rl = r[:, lags % n]
     lo, hi = lag_lo[ia, ib][:, None], lag_hi[ia, ib][:, None]
-    rl = np.where((lags >= lo) & (lags <= hi), rl, -np.inf)
-    k0 = lags[np.argmax(rl, axis=1)]
+    inside = (lags >= lo) & (lags <= hi)
+    pos = np.where(inside, rl, -np.inf).max(axis=1, initial=-np.inf)
+    neg = np.where(inside, -rl, -np.inf).max(axis=1, initial=-np.inf)
+    pol = channel_polarity(m, ia, ib, np.where(neg > pos, -1.0, 1.0), np.maximum(pos, neg))
+    sign = pol[ia] * pol[ib]
+    if (sign < 0).any():
+        G, r, rl = G * sign[:, None], r * sign[:, None], rl * sign[:, None]
+    k0 = lags[np.argmax(np.where(inside, rl, -np.inf), axis=1)]
     lag, val = refine_peak(G, r, k0, n, interp)
-    return ia, ib, lag, val
+    return ia, ib, lag, val, pol
+
+
+def channel_polarity(
+    m: int, ia: np.ndarray, ib: np.ndarray, vote: np.ndarray, weight: np.ndarray
+) -> np.ndarray:
+    """Per-channel polarity (+1 or -1) that best explains the signs of pairwise peaks.
+
+    A pair whose strongest correlation peak is negative (``vote`` -1) says that exactly
+    one of its two channels is inverted (a swapped microphone cable: the commonest wiring
+    fault). The polarities ``p`` maximise ``sum w_ab * vote_ab * p_a * p_b`` by a few
+    rounds of weighted majority, starting from all +1; the majority is then taken as
+    normal (+1), so only a minority of channels can be called inverted.
+
+    Parameters
+    ----------
+    m : int
+        Number of channels.
+    ia, ib : ndarray of int, shape (q,)
+        Channel pairs.
+    vote : ndarray, shape (q,)
+        +1 where the pair's largest |correlation| is positive, -1 where negative.
+    weight : ndarray, shape (q,)
+        Confidence of each vote (the peak's magnitude), >= 0.
+
+    Returns
+    -------
+    ndarray, shape (m,)
+        +1 or -1 per channel.
+    """
+    p = np.ones(m)
+    if not (vote < 0).any():
+        return p
+    W = np.zeros((m, m))
+    W[ia, ib] = W[ib, ia] = np.where(np.isfinite(weight), weight, 0.0) * vote
+    for _ in range(4):
+        new = np.where(W @ p < 0, -1.0, 1.0)
+        if np.array_equal(new, p):
+            break
+        p = new
+    if (p < 0).sum() * 2 > m:  # only the relative polarity is observable
+        p = -p
+    return p
 
 
 def triplet_consistency(tau: np.ndarray, valid: np.ndarray, tol: float) -> np.ndarray:
@@ -397,7 +446,7 @@ def pairwise_tdoa(
     m, L = a.shape
     md = L // 2 if max_delay is None else int(np.ceil(max_delay * fs))
     lo = np.full((m, m), -md)
-    ia, ib, lag, val = _pairwise_windows(a, lo, -lo, interp)
+    ia, ib, lag, val, _ = _pairwise_windows(a, lo, -lo, interp)
     tau, peak, valid = _fill(m, ia, ib, lag, val, min_peak)
     keep = triplet_consistency(tau, valid, tol)
     t, keep = solve_pairwise(tau, np.where(keep, peak, 0.0), keep, tol)

@@ -20,7 +20,16 @@ from typing import NamedTuple
 import numpy as np
 import scipy.fft as sfft
 
-from ._validate import DetectorError, check_audio, check_fs, silent_channels, warn_clipping
+from ._validate import (
+    DetectorError,
+    SilentChannelError,
+    check_audio,
+    check_fs,
+    silent_channels,
+    update_identical,
+    warn_clipping,
+    warn_duplicates,
+)
 from .gcc import INTERP, refine_peak
 
 __all__ = ["Known", "detect_known"]
@@ -136,8 +145,11 @@ def detect_known(
     m, N = a.shape
     sil = silent_channels(a)
     if sil.size:
-        raise DetectorError(f"channel(s) {sil.tolist()} are silent (all samples zero)")
+        raise SilentChannelError(sil.tolist())
     warn_clipping(a)
+    same = ~np.eye(m, dtype=bool)
+    update_identical(same, a)
+    warn_duplicates(same)
     s = np.asarray(signal)
     if not np.issubdtype(s.dtype, np.floating) or s.ndim != 1 or s.size < 8:
         raise DetectorError(

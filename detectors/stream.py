@@ -19,6 +19,7 @@ channels' onset edges.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import statistics
 from collections.abc import Iterable
@@ -26,7 +27,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._validate import DetectorError, check_finite, check_fs, warn_clipping
+from ._validate import (
+    DetectorError,
+    SilentChannelError,
+    check_finite,
+    check_fs,
+    update_identical,
+    warn_clipping,
+    warn_duplicates,
+    warn_polarity,
+)
 from .associate import Associator
 from .gcc import INTERP, _pairwise_windows, solve_pairwise, triplet_consistency
 from .onset import FrontEnd, OnsetParams, refine_onset
@@ -56,6 +66,10 @@ class Events:
         leave gaps).
     rejected : int
         Candidate events dropped (too few consistent channels).
+    inverted : ndarray of bool, shape (m, n), optional
+        True where the channel's sound came with inverted polarity relative to the
+        majority of channels (a miswired microphone); the delays are measured after
+        correcting it. ``None`` when unknown.
     """
 
     times: np.ndarray
@@ -63,6 +77,7 @@ class Events:
     onsets: np.ndarray
     ids: np.ndarray
     rejected: int = 0
+    inverted: np.ndarray | None = None
 
     def __iter__(self):
         return iter((self.times, self.confidence))
@@ -80,13 +95,20 @@ class Events:
         """Join event lists in time order (``rejected`` is summed)."""
         if not parts:
             e = np.zeros((m, 0))
-            return Events(e, e.copy(), e.copy(), np.zeros(0, dtype=int), 0)
+            return Events(e, e.copy(), e.copy(), np.zeros(0, dtype=int), 0, e.astype(bool))
         return Events(
             np.concatenate([p.times for p in parts], axis=1),
             np.concatenate([p.confidence for p in parts], axis=1),
             np.concatenate([p.onsets for p in parts], axis=1),
             np.concatenate([p.ids for p in parts]),
             sum(p.rejected for p in parts),
+            np.concatenate(
+                [
+                    p.inverted if p.inverted is not None else np.zeros(p.times.shape, bool)
+                    for p in parts
+                ],
+                axis=1,
+            ),
         )
 
 
@@ -223,6 +245,7 @@ class StreamingDetector:
         self.pending: list[_Pending] = []
         self.ready: list[_Event] = []
         self.nonzero = np.zeros(m, dtype=bool)
+        self.same = ~np.eye(m, dtype=bool)  # pairs identical so far, sample for sample
         self.clipped: set[int] = set()
         self.n_candidates = 0
         self.rejected = 0
@@ -272,7 +295,8 @@ class StreamingDetector:
         if silent.size == self.m:
             raise DetectorError("audio is silent (all samples are zero)")
         if silent.size:
-            raise DetectorError(f"channel(s) {silent.tolist()} are silent (all samples zero)")
+            raise SilentChannelError(silent.tolist())
+        warn_duplicates(self.same)
         return self._advance(final=True)
 
     # -- internals ----------------------------------------------------------------------
@@ -303,6 +327,7 @@ class StreamingDetector:
             check_finite(b, "audio", where)
         if not self.nonzero.all():
             self.nonzero |= (hi != 0) | (lo != 0)
+        update_identical(self.same, b)
         # clipping: cheap screen (is the first extreme sample part of a flat top?), then
         # the full run-length check only for suspicious channels not yet reported
         n = b.shape[1]
@@ -400,7 +425,7 @@ class StreamingDetector:
     def _solve_adaptive(self, chs: np.ndarray, onsets: np.ndarray):
         """:meth:`_solve` with the window grown for band-limited events.
 
-        Returns (t, keep, peak, L) with L the window length used (samples).
+        Returns (t, keep, peak, polarity, L) with L the window length used (samples).
         """
         L = self.L
         best = (*self._solve(chs, onsets, L), L)
@@ -418,8 +443,8 @@ class StreamingDetector:
     def _solve(self, chs: np.ndarray, onsets: np.ndarray, L: int):
         """GCC-PHAT over all pairs of onset-aligned windows, triplet check, least squares.
 
-        Returns (t, keep, peak): per-channel times in samples (mean 0, NaN if rejected),
-        kept pairs and PHAT peaks.
+        Returns (t, keep, peak, polarity): per-channel times in samples (mean 0, NaN if
+        rejected), kept pairs, PHAT peaks and each channel's polarity (+1 / -1).
         """
         starts = np.floor(onsets).astype(np.int64) - self.pre
         if starts.min() >= self.buf_start and starts.max() + L <= self.samples_seen:
@@ -435,7 +460,7 @@ class StreamingDetector:
         Dm = math.ceil(self.D) + 2
         lo = np.maximum(-(L // 2), -Dm - ds)
         hi = np.minimum(L // 2, Dm - ds)
-        ia, ib, lag, val = _pairwise_windows(win, lo, hi, self.interp)
+        ia, ib, lag, val, pol = _pairwise_windows(win, lo, hi, self.interp)
         tau = np.zeros((k, k))
         peak = np.zeros((k, k))
         tau[ia, ib] = ds[ia, ib] + lag
@@ -464,7 +489,7 @@ class StreamingDetector:
                 t, keep = solve_pairwise(
                     tau, np.where(keep, peak, 0.0), keep, self.tol, min_pairs=mp
                 )
-        return t, keep, peak
+        return t, keep, peak, pol
 
     def _recover(self, c: int, t_good: np.ndarray) -> float | None:
         """Onset of channel ``c`` searched where the consistent channels allow it.
@@ -487,7 +512,7 @@ class StreamingDetector:
         onsets = np.array([e.onsets[c][0] for c in chs])
         raw = np.full(m, np.nan)
         raw[chs] = onsets
-        t, keep, peak, L = self._solve_adaptive(chs, onsets)
+        t, keep, peak, pol, L = self._solve_adaptive(chs, onsets)
         ok = np.isfinite(t)
         if ok.sum() < self.min_channels:
             self.rejected += 1
@@ -505,9 +530,9 @@ class StreamingDetector:
                     if o is not None:
                         new[c] = o
             chs2 = np.flatnonzero(np.isfinite(new))
-            t2, keep2, peak2 = self._solve(chs2, new[chs2], L)
+            t2, keep2, peak2, pol2 = self._solve(chs2, new[chs2], L)
             if np.isfinite(t2).sum() > ok.sum():
-                chs, onsets, t, keep, peak = chs2, new[chs2], t2, keep2, peak2
+                chs, onsets, t, keep, peak, pol = chs2, new[chs2], t2, keep2, peak2, pol2
                 ok = np.isfinite(t)
         offset = statistics.median((onsets[ok] - t[ok]).tolist())
         times = np.full((m, 1), np.nan)
@@ -517,7 +542,9 @@ class StreamingDetector:
         npairs = keep.sum(axis=1)
         mean_peak = np.where(npairs > 0, (peak * keep).sum(axis=1) / np.maximum(npairs, 1), 0.0)
         conf[chs, 0] = np.clip(mean_peak * npairs / max(k - 1, 1), 0.0, 1.0) * ok
-        return Events(times, conf, raw[:, None] / fs, np.array([cid]), 0)
+        inv = np.zeros((m, 1), dtype=bool)
+        inv[chs[ok], 0] = pol[ok] < 0
+        return Events(times, conf, raw[:, None] / fs, np.array([cid]), 0, inv)
 
 
 def _median_pair_peak(peak: np.ndarray) -> float:
@@ -531,7 +558,8 @@ def _median_pair_peak(peak: np.ndarray) -> float:
 def _finish(det: StreamingDetector, parts: list[Events]) -> Events:
     parts.append(det.finish())
     ev = Events.concatenate(det.m, parts)
-    return Events(ev.times, ev.confidence, ev.onsets, ev.ids, det.rejected)
+    warn_polarity(ev.inverted, np.isfinite(ev.times))
+    return dataclasses.replace(ev, rejected=det.rejected)
 
 
 def detect_events(

@@ -166,6 +166,36 @@ def _detect_tdoa(
     return ev.times, ev.confidence, settings
 
 
+def _enough_mics(mics: list[int], mode: str) -> None:
+    if len(mics) < MIN_MICS[mode]:
+        raise CLIError(
+            f"too few microphones for any solver: {len(mics)} (need at least "
+            f"{MIN_MICS[mode]} in {mode.upper()} mode)"
+        )
+
+
+def _names(rec: Recording, channels: list[int]) -> str:
+    return ", ".join(rec.mic_name(ch) for ch in channels)
+
+
+def _note(notes: list[str], msg: str) -> None:
+    """Record a warning for the summary and report, and show it once."""
+    if msg not in notes:
+        notes.append(msg)
+        log.warning("warning: %s", msg)
+
+
+def _detector_note(w: Warning, names: list[str]) -> str:
+    """A detector warning in the user's words: channels named as the microphones are."""
+    if isinstance(w, detectors.PolarityWarning):
+        return "; ".join(
+            f"{names[c]} arrives with inverted polarity in {k} of {n} events (a swapped "
+            "microphone cable?): its delays were measured with the polarity corrected"
+            for c, k, n in zip(w.channels, w.events, w.of, strict=True)
+        )
+    return str(w)
+
+
 def _envelope(rec: Recording, mics: list[int], max_points: int = 4000):
     """Peak envelope of the microphone channels and its rate: (m, k) array, Hz."""
     if not _streamed(rec, len(mics)):
@@ -434,30 +464,53 @@ def detect(
     if not (math.isfinite(c) and c > 0):
         raise CLIError(f"speed of sound must be a positive number of m/s, got {c}")
     mics = rec.mic_channels
-    if len(mics) < MIN_MICS[mode]:
-        raise CLIError(
-            f"too few microphones for any solver: {len(mics)} (need at least "
-            f"{MIN_MICS[mode]} in {mode.upper()} mode)"
-        )
+    _enough_mics(mics, mode)
+    notes: list[str] = []
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", detectors.ClippingWarning)
-        try:
-            if mode == "toa":
-                arrivals, conf, settings = _detect_toa(rec, mics)
-            else:
-                if max_delay is None:
-                    max_delay = _aperture_delay(rec, c)
-                arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
-        except detectors.DetectorError as exc:
-            raise CLIError(f"detection: {exc}") from None
-        except RecordingError as exc:  # an audio file that fails mid-way
-            raise CLIError(str(exc)) from None
-    notes = []
+        warnings.simplefilter("always", detectors.DetectorWarning)
+        while True:  # a silent channel is left out (named), not fatal
+            try:
+                if mode == "toa":
+                    arrivals, conf, settings = _detect_toa(rec, mics)
+                else:
+                    if max_delay is None:
+                        max_delay = _aperture_delay(rec, c)
+                    arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
+                break
+            except detectors.SilentChannelError as exc:
+                dead = [mics[i] for i in exc.channels]
+                mics = [ch for ch in mics if ch not in dead]
+                _note(notes, f"{_names(rec, dead)} silent (all samples zero): left out")
+                _enough_mics(mics, mode)
+            except detectors.DetectorError as exc:
+                raise CLIError(f"detection: {exc}") from None
+            except RecordingError as exc:  # an audio file that fails mid-way
+                raise CLIError(str(exc)) from None
+    drop = np.zeros(len(mics), dtype=bool)
     for w in caught:
-        msg = str(w.message)
-        if issubclass(w.category, detectors.ClippingWarning) and msg not in notes:
-            notes.append(msg)
-            log.warning("warning: %s", msg)
+        if isinstance(w.message, detectors.DuplicateChannelWarning):
+            for grp in w.message.groups:  # keep the first of identical channels
+                drop[grp[1:]] = True
+                _note(
+                    notes,
+                    f"{_names(rec, [mics[i] for i in grp[1:]])} "
+                    f"{'carries' if len(grp) == 2 else 'carry'} the same audio as "
+                    f"{rec.mic_name(mics[grp[0]])} (a duplicated or mis-routed channel?): "
+                    "left out",
+                )
+        elif issubclass(w.category, detectors.DetectorWarning):
+            _note(notes, _detector_note(w.message, [rec.mic_name(ch) for ch in mics]))
+    if drop.any():
+        mics = [ch for ch, d in zip(mics, drop, strict=True) if not d]
+        arrivals, conf = arrivals[~drop], conf[~drop]
+        _enough_mics(mics, mode)
+    empty = ~np.isfinite(arrivals).any(axis=1)
+    if empty.any() and not empty.all():  # a dead channel: nothing detected on it
+        dead = [ch for ch, e in zip(mics, empty, strict=True) if e]
+        _note(notes, f"{_names(rec, dead)}: no arrivals detected (dead channel?): left out")
+        mics = [ch for ch, e in zip(mics, empty, strict=True) if not e]
+        arrivals, conf = arrivals[~empty], conf[~empty]
+        _enough_mics(mics, mode)
     if arrivals.shape[1] == 0 or not np.isfinite(arrivals).any():
         what = "no events detected" if mode == "tdoa" else "no speaker arrivals detected"
         raise CLIError(f"{what} in {folder}", code=1)
@@ -556,7 +609,7 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
         raise CLIError("cannot solve: the solution has non-finite coordinates", code=1)
     steps.done("solve + refine")
     g = g.padded(3)
-    g.receiver_names = [f"mic{i + 1}" for i in range(g.m)]
+    g.receiver_names = [rec.mic_name(ch) for ch in mics]
     if mode == "toa":
         g.sender_names = [s.name for s in sess.speakers]
     else:

@@ -450,6 +450,15 @@ class Recording:
             return list(self.session.microphones)
         return [c for c in range(self.n_channels) if c != self.session.loopback]
 
+    def mic_name(self, channel: int) -> str:
+        """The name of the microphone on ``channel`` (0-based): ``micK`` for the K-th channel
+        that is not the loopback, whichever channels ``session.microphones`` selects, so a
+        left-out channel never renames the others (``reference.csv`` stays valid)."""
+        lb = self.session.loopback
+        if channel == lb:
+            return f"ch{channel + 1}"
+        return f"mic{channel + 1 - (lb is not None and channel > lb)}"
+
     def truth_geometry(self):
         """The ground truth as a :class:`solvers.Geometry` (None without ``truth.json``)."""
         if self.truth is None or "geometry" not in self.truth:
