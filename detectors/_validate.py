@@ -157,6 +157,19 @@ def silent_channels(a: np.ndarray) -> np.ndarray:
     return np.flatnonzero(~np.any(a != 0.0, axis=1))
 
 
+#: A channel whose peak is fewer than this many quantisation steps is quantised coarsely
+#: (very quiet fixed-point audio): its flat tops are quantisation steps, not clipping.
+CLIP_MIN_LEVELS = 64
+
+
+def _coarse(x: np.ndarray) -> bool:
+    """Whether the peak of ``x`` is fewer than ``CLIP_MIN_LEVELS`` of its smallest steps."""
+    u = np.unique(np.abs(x))
+    if u.size < 2:
+        return True
+    return bool(u[-1] < CLIP_MIN_LEVELS * np.diff(u).min())
+
+
 def warn_clipping(
     a: np.ndarray, *, name: str = "audio", offset: int = 0, channels: list[int] | None = None
 ) -> list[int]:
@@ -164,8 +177,9 @@ def warn_clipping(
 
     A channel looks clipped when at least ``CLIP_MIN_RUNS`` runs of ``CLIP_RUN`` or more
     consecutive samples sit at its peak magnitude (flat tops), which real band-limited
-    signals essentially never produce. ``channels`` labels the rows of ``a`` (default
-    0..m-1); the returned indices are those labels.
+    signals essentially never produce — unless the audio is so quiet that its fixed-point
+    steps are coarse (a peak of fewer than ``CLIP_MIN_LEVELS`` steps). ``channels`` labels
+    the rows of ``a`` (default 0..m-1); the returned indices are those labels.
     """
     clipped = []
     peak = np.maximum(a.max(axis=1), -a.min(axis=1))
@@ -175,7 +189,7 @@ def warn_clipping(
         at = np.abs(a[i]) >= thr[i, 0]
         d = np.diff(np.concatenate(([0], at.view(np.int8), [0])))
         starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-        if np.count_nonzero(ends - starts >= CLIP_RUN) >= CLIP_MIN_RUNS:
+        if np.count_nonzero(ends - starts >= CLIP_RUN) >= CLIP_MIN_RUNS and not _coarse(a[i]):
             clipped.append(int(i) if channels is None else int(channels[i]))
     if clipped:
         warnings.warn(

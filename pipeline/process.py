@@ -128,6 +128,11 @@ def _detect_toa(rec: Recording, mics: list[int]) -> tuple[np.ndarray, np.ndarray
     streamed = _streamed(rec, len(chans))
     settings = {"method": "known-signal matched filter", "loopback": loop}
     for spk in sess.speakers:
+        if not 0 <= spk.start_s < rec.duration:
+            raise CLIError(
+                f"speaker {spk.name}: start_s = {spk.start_s:g} s lies outside the recording "
+                f"(0 .. {rec.duration:.4g} s): check its start_s in session.toml"
+            )
         if streamed:
             s0 = int(np.floor(spk.start_s * rec.fs))
             w0 = max(s0 - KNOWN_PAD, 0)

@@ -536,9 +536,13 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
         infos = [_audio_info(f) for f in files]
         for f, (c, _, _) in zip(files, infos, strict=True):
             if c != 1:
+                others = ", ".join(g.name for g in files if g != f)
                 raise RecordingError(
-                    f"{f.name} has {c} channels; with several audio files each "
-                    "must be mono (one file per channel)"
+                    f"{f.name} has {c} channels, and {others} "
+                    f"{'is' if len(files) == 2 else 'are'} also at the top level: every "
+                    "top-level audio file is read as microphone channels, so with several "
+                    "files each must be mono (one file per channel); a speaker signal "
+                    "belongs in signals/"
                 )
         rates = [r for _, r, _ in infos]
         lengths = [n for _, _, n in infos]

@@ -141,3 +141,37 @@ def test_duplicated_channel_is_named_and_left_out(baseline, tmp_path, capsys, ca
     assert rc == 0, err
     assert "mic6 carries the same audio as mic5" in err
     assert _rmse(out) <= 1.0  # was 17-45 cm with no hint
+
+
+def test_quiet_fixed_point_audio_is_not_called_clipped():
+    from soundgeom.detectors._validate import warn_clipping
+
+    t = np.arange(48000) / 48000
+    quiet = np.round(3.4 * np.sin(2 * np.pi * 100 * t))[None] / 32768  # a few LSB: steps
+    assert warn_clipping(quiet) == []
+    loud = np.round(32767 * np.clip(1.5 * np.sin(2 * np.pi * 100 * t), -1, 1))[None] / 32768
+    with pytest.warns(detectors.ClippingWarning):
+        assert warn_clipping(loud) == [0]
+
+
+def test_start_s_beyond_the_recording_names_the_speaker(tmp_path, capsys):
+    from soundgeom.pipeline.process import DEMO
+
+    rec = tmp_path / "late"
+    shutil.copytree(DEMO, rec)
+    toml = (rec / "session.toml").read_text().replace("start_s = 0.3", "start_s = 30.0", 1)
+    (rec / "session.toml").write_text(toml)
+    rc = main(["process", str(rec), "--out", str(tmp_path / "o"), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "speaker spk1: start_s = 30 s lies outside the recording" in err
+
+
+def test_signal_file_at_the_top_level_is_explained(tmp_path, capsys):
+    from soundgeom.pipeline.process import DEMO
+
+    rec = tmp_path / "sig"
+    shutil.copytree(DEMO, rec)
+    shutil.copy(rec / "signals" / "sweep.wav", rec / "sweep.wav")
+    rc = main(["process", str(rec), "--out", str(tmp_path / "o"), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "a speaker signal belongs in signals/" in err and "sweep.wav" in err

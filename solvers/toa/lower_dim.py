@@ -383,7 +383,7 @@ def diagnose_lower_dim(D: np.ndarray, p: int, *, tol: float = 1e-4) -> str | Non
         return f"nearly degenerate: {_step5_cause(p)}"
     if len(sv) > p + 1 and sv[p + 1] > WRONG_DIM_TOL * sv[0]:
         return (
-            f"S has a large {p + 2}-th singular value (sigma_{p + 2}/sigma_1 = "
+            f"S has a large singular value number {p + 2} (sigma_{p + 2}/sigma_1 = "
             f"{sv[p + 1] / sv[0]:.1e}): the data do not look like receivers in a {p}-D "
             f"subspace; try p={p + 1} (or a solver for receivers and senders in the same space)"
         )
