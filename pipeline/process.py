@@ -35,8 +35,8 @@ from . import __version__
 from .atomic import staged_dir, write_text
 from .errors import CLIError
 from .progress import Steps
-from .recording import Recording, RecordingError, read_folder
-from .tables import write_matrix, write_positions
+from .recording import Recording, RecordingError, json_text, read_folder
+from .tables import geometry_json, write_matrix, write_positions
 
 __all__ = ["DEMO", "Result", "estimate_receiver_dim", "process"]
 
@@ -93,6 +93,9 @@ class Result:
         The numbers of the printed summary table.
     out : Path or None
         Where the outputs were written.
+    emission_s : ndarray, shape (n,), or None
+        When each source emitted, seconds on the recording's clock: the speakers'
+        ``start_s`` (TOA), ``offset / c`` (TDOA; NaN where undetermined).
     """
 
     geometry: Geometry
@@ -107,6 +110,7 @@ class Result:
     reference_senders: np.ndarray | None = None
     detector: dict[str, Any] = field(default_factory=dict)
     out: Path | None = None
+    emission_s: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------------ detection
@@ -378,6 +382,18 @@ class Detection:
         """Metres: TOA distances or TDOA ``c * arrival``, shape (m, n)."""
         return self.c * self.arrivals
 
+    @property
+    def receiver_names(self) -> list[str]:
+        """``mic1`` ... ``micM``, in the order of the microphone channels."""
+        return [f"mic{i + 1}" for i in range(len(self.mics))]
+
+    @property
+    def sender_names(self) -> list[str]:
+        """The speakers' session names (TOA), else ``event1`` ... ``eventN``."""
+        if self.mode == "toa":
+            return [s.name for s in self.recording.session.speakers]
+        return [f"event{j + 1}" for j in range(self.arrivals.shape[1])]
+
 
 def _aperture_delay(rec: Recording, c: float) -> float | None:
     """Largest inter-microphone delay (s) from the reference microphones, with 20 % margin.
@@ -462,13 +478,15 @@ def detect(
         what = "no events detected" if mode == "tdoa" else "no speaker arrivals detected"
         raise CLIError(f"{what} in {folder}", code=1)
     settings["speed_of_sound"] = c
+    settings["speed_of_sound_source"] = (
+        "command line" if speed_of_sound is not None else sess.c_source
+    )
     settings["warnings"] = notes
     det = Detection(rec, mics, mode, c, arrivals, conf, settings)
     if out is not None:
         with staged_dir(Path(out), owned=OUTPUTS) as tmp:
-            write_matrix(tmp / "arrivals.csv", arrivals)
-            write_matrix(tmp / f"{mode}.csv", det.matrix)
-            write_matrix(tmp / "confidence.csv", conf, fmt="%.4f")
+            _write_matrices(tmp, mode, arrivals, det.matrix, conf,
+                            det.receiver_names, det.sender_names)  # fmt: skip
             info = {"mode": mode, "microphone_channels": mics, **settings}
             write_text(tmp / "detection.json", json.dumps(info, indent=2) + "\n")
     return det
@@ -592,6 +610,7 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
             "mode": mode,
             "receiver_dim": p,
             "speed_of_sound": c,
+            "speed_of_sound_source": det.settings["speed_of_sound_source"],
             "detector": det.settings,
             "folder": str(folder),
             "versions": _versions(),
@@ -599,6 +618,7 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
         }
     )
     res = Result(g, mode, arrivals, M, conf, p, chain, summary, ref_r, ref_s, det.settings)
+    res.emission_s = _emission_times(g, mode, sess, c)
     steps.done("align")
     if out is not None:
         _write_outputs(res, rec, mics, Path(out), plots)
@@ -637,6 +657,13 @@ def _summary(g: Geometry, M: np.ndarray, mode: str, p: int | None, cmp_, c: floa
     return s
 
 
+def _emission_times(g: Geometry, mode: str, sess, c: float) -> np.ndarray | None:
+    """Seconds on the recording's clock per source: ``start_s`` (TOA), ``offset / c`` (TDOA)."""
+    if mode == "toa":
+        return np.array([s.start_s for s in sess.speakers], dtype=float)
+    return None if g.offsets is None else np.asarray(g.offsets, dtype=float) / c
+
+
 def _versions() -> dict[str, str]:
     import scipy
 
@@ -646,6 +673,18 @@ def _versions() -> dict[str, str]:
         "numpy": np.__version__,
         "scipy": scipy.__version__,
     }
+
+
+def summary_json(res: Result) -> str:
+    """``soundgeom process --json``: the summary, with the emission times (seconds, by
+    source name), where the speed of sound came from and the output folder, as JSON."""
+    g = res.geometry
+    d: dict[str, Any] = dict(res.summary)
+    d["speed of sound from"] = g.metadata.get("speed_of_sound_source")
+    if res.emission_s is not None:
+        d["emission_s"] = dict(zip(g.sender_names, res.emission_s.tolist()))
+    d["out"] = None if res.out is None else str(res.out)
+    return json_text(d)
 
 
 def format_summary(res: Result) -> str:
@@ -661,15 +700,33 @@ def format_summary(res: Result) -> str:
 
 
 # -------------------------------------------------------------------------- output
+def _write_matrices(tmp: Path, mode, arrivals, matrix, conf, mic_names, src_names) -> None:
+    """``arrivals.csv``, ``toa.csv`` / ``tdoa.csv`` and ``confidence.csv``, labelled:
+    microphone names in the first column, speaker / event names in the header."""
+    names = {"row_names": mic_names, "col_names": src_names, "corner": "mic"}
+    write_matrix(tmp / "arrivals.csv", arrivals, **names)
+    write_matrix(tmp / f"{mode}.csv", matrix, **names)
+    write_matrix(tmp / "confidence.csv", conf, fmt="%.4f", **names)
+
+
 def _write_outputs(res: Result, rec: Recording, mics: list[int], out: Path, plots: bool) -> None:
     g = res.geometry
     kind = "speaker" if res.mode == "toa" else "clap"
     with staged_dir(out, owned=OUTPUTS) as tmp:
-        write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind=kind)
-        write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
-        write_matrix(tmp / "arrivals.csv", res.arrivals)
-        write_matrix(tmp / f"{res.mode}.csv", res.matrix)
-        write_matrix(tmp / "confidence.csv", res.confidence, fmt="%.4f")
+        write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind=kind,
+                        emission_s=res.emission_s)  # fmt: skip
+        emission = None if res.emission_s is None else dict(zip(g.sender_names, res.emission_s))
+        write_text(
+            tmp / "geometry.json",
+            geometry_json(
+                g,
+                speed_of_sound=g.metadata.get("speed_of_sound"),
+                speed_of_sound_source=g.metadata.get("speed_of_sound_source"),
+                emission_s=emission,
+            ),
+        )
+        _write_matrices(tmp, res.mode, res.arrivals, res.matrix, res.confidence,
+                        g.receiver_names, g.sender_names)  # fmt: skip
         if plots:
             from .plots import plot_geometry, plot_timeline
             from .plots_refine import plot_residuals, plot_uncertainty

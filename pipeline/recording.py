@@ -16,6 +16,7 @@ name comparing numerically (``ch2`` before ``ch10``). Hidden files (``.name``) a
 ``session.toml`` (every key optional; an unknown key is an error that names it)::
 
     speed_of_sound = 343.0          # m/s; or temperature_c = 20.1 (then c is derived)
+    humidity_pct = 45               # with temperature_c: humid-air formula (0-30 °C)
     microphones = [0, 1, 2, 3]      # channel indices that are microphones (default: all)
     loopback = 7                    # channel carrying the emitted signal, if recorded
     receiver_dim = 2                # hint: microphones lie in a plane (1 = on a line)
@@ -52,6 +53,7 @@ from . import atomic
 __all__ = [
     "AUDIO_SUFFIXES",
     "KINDS",
+    "POSITION_EXTRAS",
     "Recording",
     "RecordingError",
     "Reference",
@@ -62,12 +64,19 @@ __all__ = [
     "parse_session",
     "read_folder",
     "speed_from_temperature",
+    "speed_in_humid_air",
     "write_folder",
 ]
 
 AUDIO_SUFFIXES = (".wav", ".flac")
 KINDS = ("mic", "speaker", "clap")
-SESSION_KEYS = ("speed_of_sound", "temperature_c", "microphones", "loopback", "receiver_dim")
+#: Columns of soundgeom's ``positions.csv`` after ``name,kind,x,y,z`` (each only when
+#: known); ``reference.csv`` may carry them too (they are ignored), so a result can serve
+#: as the reference of the next run.
+POSITION_EXTRAS = ("offset", "emission_s", "sx", "sy", "sz")
+SESSION_KEYS = (
+    "speed_of_sound", "temperature_c", "humidity_pct", "microphones", "loopback", "receiver_dim",
+)  # fmt: skip
 SPEAKER_KEYS = ("name", "signal", "start_s")
 SUBTYPES = {".wav": ("PCM_16", "PCM_24", "FLOAT"), ".flac": ("PCM_16", "PCM_24")}
 FLAC_MAX_CHANNELS = 8
@@ -84,6 +93,77 @@ def speed_from_temperature(temperature_c: float) -> float:
     ``c = 331.3 sqrt(1 + T / 273.15)`` (343.2 m/s at 20 °C).
     """
     return 331.3 * math.sqrt(1.0 + temperature_c / 273.15)
+
+
+#: Range of validity of :func:`speed_in_humid_air` (Cramer 1993), °C.
+HUMID_TEMPERATURE_RANGE = (0.0, 30.0)
+#: Coefficients a0 ... a15 of Cramer's eq. (1993, p. 2514).
+_CRAMER = (
+    331.5024, 0.603055, -0.000528, 51.471935, 0.1495874, -0.000782, -1.82e-7, 3.73e-8,
+    -2.93e-10, -85.20931, -0.228525, 5.91e-5, -2.835149, -2.15e-13, 29.179762, 0.000486,
+)  # fmt: skip
+
+
+def speed_in_humid_air(
+    temperature_c: float,
+    humidity_pct: float,
+    *,
+    pressure_kpa: float = 101.325,
+    co2_fraction: float = 0.0004,
+) -> float:
+    """Zero-frequency speed of sound in humid air, m/s.
+
+    O. Cramer, "The variation of the specific heat ratio and the speed of sound in air with
+    temperature, pressure, humidity, and CO2 concentration", J. Acoust. Soc. Am. 93(5),
+    2510-2516 (1993), the approximate formula of p. 2514, with the water-vapour mole
+    fraction from the relative humidity through the enhancement factor and the saturation
+    vapour pressure of R. S. Davis, Metrologia 29, 67-70 (1992) — the method of the NPL
+    speed-of-sound calculator. 343.99 m/s at 20 °C, 50 % RH, 101.325 kPa, 400 ppm CO2
+    (the dry-air formula of :func:`speed_from_temperature` gives 343.21 m/s, 0.23 % low).
+
+    Parameters
+    ----------
+    temperature_c : float
+        Air temperature, °C; the formula holds for 0 ... 30 °C.
+    humidity_pct : float
+        Relative humidity, percent, 0 ... 100.
+    pressure_kpa : float
+        Atmospheric pressure, kPa; the formula holds for 75 ... 102 kPa.
+    co2_fraction : float
+        Mole fraction of carbon dioxide (0.0004 = 400 ppm).
+
+    Raises
+    ------
+    RecordingError
+        An argument outside the formula's range of validity (the message names it).
+    """
+    lo, hi = HUMID_TEMPERATURE_RANGE
+    if not lo <= temperature_c <= hi:
+        raise RecordingError(
+            f"the humid-air formula (Cramer 1993) holds for temperatures of {lo:g} to {hi:g} "
+            f"°C, got temperature_c = {temperature_c:g}"
+        )
+    if not 0.0 <= humidity_pct <= 100.0:
+        raise RecordingError(f"humidity_pct must lie in [0, 100] %, got {humidity_pct:g}")
+    if not 75.0 <= pressure_kpa <= 102.0:
+        raise RecordingError(
+            f"the humid-air formula (Cramer 1993) holds for 75 to 102 kPa, got {pressure_kpa:g}"
+        )
+    if not 0.0 <= co2_fraction <= 0.01:
+        raise RecordingError(f"co2_fraction must lie in [0, 0.01], got {co2_fraction:g}")
+    t, p, xc = float(temperature_c), 1000.0 * float(pressure_kpa), float(co2_fraction)
+    T = t + 273.15
+    enhancement = 1.00062 + 3.14e-8 * p + 5.6e-7 * t * t
+    p_sat = math.exp(1.2811805e-5 * T * T - 1.9509874e-2 * T + 34.04926034 - 6.3536311e3 / T)
+    xw = humidity_pct / 100.0 * enhancement * p_sat / p  # water-vapour mole fraction
+    a = _CRAMER
+    return (
+        a[0] + a[1] * t + a[2] * t * t
+        + (a[3] + a[4] * t + a[5] * t * t) * xw
+        + (a[6] + a[7] * t + a[8] * t * t) * p
+        + (a[9] + a[10] * t + a[11] * t * t) * xc
+        + a[12] * xw * xw + a[13] * p * p + a[14] * xc * xc + a[15] * xw * p * xc
+    )  # fmt: skip
 
 
 # --------------------------------------------------------------------------- session
@@ -115,6 +195,7 @@ class Session:
 
     speed_of_sound: float | None = None
     temperature_c: float | None = None
+    humidity_pct: float | None = None
     microphones: list[int] | None = None
     loopback: int | None = None
     receiver_dim: int | None = None
@@ -126,12 +207,25 @@ class Session:
         return "toa" if self.speakers else "tdoa"
 
     def c(self, default: float = 343.0) -> float:
-        """Speed of sound in m/s: given, derived from the temperature, or ``default``."""
+        """Speed of sound in m/s: given, derived from the temperature (and the humidity:
+        :func:`speed_in_humid_air`), or ``default``."""
         if self.speed_of_sound is not None:
             return self.speed_of_sound
+        if self.temperature_c is not None and self.humidity_pct is not None:
+            return speed_in_humid_air(self.temperature_c, self.humidity_pct)
         if self.temperature_c is not None:
             return speed_from_temperature(self.temperature_c)
         return float(default)
+
+    @property
+    def c_source(self) -> str:
+        """Where :meth:`c` comes from: ``"given"`` (``speed_of_sound``), ``"temperature"``,
+        ``"temperature+humidity"`` or ``"default"``."""
+        if self.speed_of_sound is not None:
+            return "given"
+        if self.temperature_c is not None:
+            return "temperature+humidity" if self.humidity_pct is not None else "temperature"
+        return "default"
 
     def to_toml(self) -> str:
         """The TOML text of this session (round-trips through :func:`parse_session`)."""
@@ -225,6 +319,20 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
         s.temperature_c = t
     if s.speed_of_sound is not None and s.temperature_c is not None:
         raise RecordingError(f"{p}give speed_of_sound or temperature_c, not both")
+    if "humidity_pct" in data:
+        h = _number(f"{p}humidity_pct", data["humidity_pct"])
+        if not 0.0 <= h <= 100.0:
+            raise RecordingError(f"{p}humidity_pct must lie in [0, 100] %, got {h:g}")
+        if s.temperature_c is None:
+            raise RecordingError(f"{p}humidity_pct needs temperature_c (c is derived from both)")
+        lo, hi = HUMID_TEMPERATURE_RANGE
+        if not lo <= s.temperature_c <= hi:
+            raise RecordingError(
+                f"{p}humidity_pct: the humid-air formula (Cramer 1993) holds for "
+                f"temperature_c in [{lo:g}, {hi:g}] °C, got {s.temperature_c:g} (give "
+                "speed_of_sound, or temperature_c alone for the dry-air formula)"
+            )
+        s.humidity_pct = h
     if "microphones" in data:
         mics = data["microphones"]
         if not isinstance(mics, list) or not mics:
@@ -318,6 +426,11 @@ class Reference:
 def parse_reference(text: str) -> Reference:
     """Parse ``reference.csv`` text (header ``name,kind,x,y,z``; blank lines ignored).
 
+    soundgeom's own ``positions.csv`` is accepted too: the header may go on with any of
+    :data:`POSITION_EXTRAS` (``offset``, ``emission_s``, ``sx``, ``sy``, ``sz``), whose
+    values are ignored, and a row with x, y and z all empty (a node the run could not
+    determine) is skipped.
+
     Raises
     ------
     RecordingError
@@ -329,14 +442,23 @@ def parse_reference(text: str) -> Reference:
     if not rows:
         raise RecordingError("reference.csv is empty (expected header name,kind,x,y,z)")
     header = [c.strip().lower() for c in rows[0][1]]
-    if header != ["name", "kind", "x", "y", "z"]:
+    extra = header[5:]
+    if header[:5] != ["name", "kind", "x", "y", "z"] or any(
+        c not in POSITION_EXTRAS for c in extra
+    ):
         raise RecordingError(
-            f"reference.csv: header must be name,kind,x,y,z, got {','.join(rows[0][1])}"
+            f"reference.csv: header must be name,kind,x,y,z (optionally followed by "
+            f"{','.join(POSITION_EXTRAS)}), got {','.join(rows[0][1])}"
         )
-    names, kinds, pos = [], [], []
+    if len(set(extra)) != len(extra):
+        raise RecordingError("reference.csv: a column name is repeated in the header")
+    width = len(header)
+    names, kinds, pos, seen = [], [], [], set()
     for line, r in rows[1:]:
-        if len(r) != 5:
-            raise RecordingError(f"reference.csv line {line}: expected 5 fields, got {len(r)}")
+        if len(r) != width:
+            raise RecordingError(
+                f"reference.csv line {line}: expected {width} fields, got {len(r)}"
+            )
         name, kind = r[0].strip(), r[1].strip().lower()
         if not name:
             raise RecordingError(f"reference.csv line {line}: empty name")
@@ -344,13 +466,16 @@ def parse_reference(text: str) -> Reference:
             raise RecordingError(
                 f"reference.csv line {line}: kind must be mic, speaker or clap, got {r[1]!r}"
             )
-        if name in names:
+        if name in seen:
             raise RecordingError(f"reference.csv line {line}: name {name!r} is used twice")
+        seen.add(name)
+        if not any(c.strip() for c in r[2:5]):
+            continue  # undetermined in the run that wrote it: no reference position
         try:
-            xyz = [float(c) for c in r[2:]]
+            xyz = [float(c) for c in r[2:5]]
         except ValueError:
             raise RecordingError(
-                f"reference.csv line {line}: x, y, z must be numbers, got {','.join(r[2:])}"
+                f"reference.csv line {line}: x, y, z must be numbers, got {','.join(r[2:5])}"
             ) from None
         if not all(math.isfinite(c) for c in xyz):
             raise RecordingError(f"reference.csv line {line}: coordinates must be finite")
@@ -723,23 +848,58 @@ def write_folder(
 
 
 def json_text(obj: Any, indent: str = "") -> str:
-    """Indented JSON with every list of numbers on one line (matrices one row per line)."""
+    """Indented JSON, matrices one row per line: valid JSON that stays short to read.
+
+    A list of numbers is written on one line, a matrix (list of such lists) one row per
+    line, and a stack of matrices (e.g. per-node 3 x 3 covariances) one matrix per line.
+    NumPy arrays and scalars are converted; non-finite floats become ``null``.
+    """
     step = indent + "  "
 
     def scalar(v: Any) -> bool:
         return v is None or isinstance(v, (bool, int, float, str))
 
+    def depth(v: Any) -> int:  # nesting depth of a list of numbers, -1 when mixed
+        if scalar(v):
+            return 0
+        if isinstance(v, (list, tuple)) and v:
+            ds = {depth(x) for x in v}
+            return -1 if len(ds) != 1 or -1 in ds else 1 + ds.pop()
+        return -1
+
+    obj = _plain(obj)
     if isinstance(obj, dict):
         if not obj:
             return "{}"
         items = [f"{step}{json.dumps(str(k))}: {json_text(v, step)}" for k, v in obj.items()]
         return "{\n" + ",\n".join(items) + "\n" + indent + "}"
-    if isinstance(obj, (list, tuple)):
+    if isinstance(obj, list):
         if all(scalar(v) for v in obj):
-            return json.dumps(list(obj), allow_nan=False)
-        items = [f"{step}{json_text(v, step)}" for v in obj]
+            return json.dumps(obj, allow_nan=False)
+        d = depth(obj)
+        if d == 3:  # a stack of matrices: one matrix per line
+            items = [f"{step}{json.dumps(v, allow_nan=False)}" for v in obj]
+        else:
+            items = [f"{step}{json_text(v, step)}" for v in obj]
         return "[\n" + ",\n".join(items) + "\n" + indent + "]"
     return json.dumps(obj, allow_nan=False)
+
+
+def _plain(v: Any) -> Any:
+    """JSON-ready copy one level deep: arrays to lists, NumPy scalars to Python, NaN to None."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    elif isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, list):
+        return [_plain(x) for x in v]
+    if isinstance(v, Path):
+        return str(v)
+    return v
 
 
 def _clear_recording(out: Path, extra: list[str]) -> None:

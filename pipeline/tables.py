@@ -2,9 +2,11 @@
 
 Matrix CSV: rows = receivers, columns = senders, values in metres, an empty cell (or
 ``nan``) = missing. An optional header row and an optional first column of labels are
-recognised when they are not numbers.
+recognised when they are not numbers; :func:`write_matrix` writes them (microphone names
+in the first column, sender names in the header). ``-`` as the path reads standard input.
 
-``positions.csv``: ``name,kind,x,y,z`` and, where known, ``offset`` (TDOA, metres) and the
+``positions.csv``: ``name,kind,x,y,z`` and, where known, ``offset`` (TDOA, metres),
+``emission_s`` (when each source emitted, seconds on the recording's clock) and the
 1-σ uncertainties ``sx,sy,sz`` (metres).
 """
 
@@ -13,6 +15,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +24,10 @@ from soundgeom.solvers import Geometry
 
 from .atomic import write_text
 from .errors import CLIError
+from .recording import POSITION_EXTRAS, json_text
 
 __all__ = [
+    "geometry_json",
     "markdown_table",
     "positions_table",
     "read_matrix",
@@ -42,7 +47,7 @@ def _num(cell: str) -> float | None:
 
 
 def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[str] | None]:
-    """Read a measurement matrix CSV.
+    """Read a measurement matrix CSV (``"-"``: from standard input).
 
     Returns
     -------
@@ -51,13 +56,17 @@ def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[st
     row_names, col_names : list of str or None
         Labels from a first column / header row, when present.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise CLIError(f"no such file: {path}")
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise CLIError(f"{path} is not a text CSV file") from exc
+    if str(path) == "-":
+        path = Path("<stdin>")
+        text = sys.stdin.read().lstrip("\ufeff")
+    else:
+        path = Path(path)
+        if not path.is_file():
+            raise CLIError(f"no such file: {path}")
+        try:
+            text = path.read_text(encoding="utf-8-sig")
+        except UnicodeDecodeError as exc:
+            raise CLIError(f"{path} is not a text CSV file") from exc
     rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
     if not rows:
         raise CLIError(f"{path} is empty")
@@ -92,12 +101,50 @@ def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[st
     return M, row_names, col_names
 
 
-def write_matrix(path: str | Path, M: np.ndarray, fmt: str = "%.12g") -> None:
-    """Write a matrix as CSV (empty cell for NaN), atomically."""
+def write_matrix(
+    path: str | Path,
+    M: np.ndarray,
+    fmt: str = "%.12g",
+    *,
+    row_names: list[str] | None = None,
+    col_names: list[str] | None = None,
+    corner: str = "",
+) -> None:
+    """Write a matrix as CSV (empty cell for NaN), atomically.
+
+    Parameters
+    ----------
+    path : path
+    M : ndarray, shape (m, n)
+    fmt : str
+        printf-style format of each value.
+    row_names : list of str, optional
+        ``m`` labels written as the first column (receivers: microphone names).
+    col_names : list of str, optional
+        ``n`` labels written as a header row (senders: speaker or event names).
+    corner : str
+        The header's first cell when both kinds of label are written.
+
+    Labels must not look like numbers (:func:`read_matrix` would read them as data).
+    """
+    M = np.asarray(M, dtype=float)
+    if M.ndim != 2:
+        raise CLIError(f"a matrix must be 2-D, got shape {M.shape}")
+    for what, names, k in (("row", row_names, M.shape[0]), ("column", col_names, M.shape[1])):
+        if names is None:
+            continue
+        if len(names) != k:
+            raise CLIError(f"{len(names)} {what} names for {k} {what}s")
+        bad = [n for n in names if _num(str(n)) is not None]
+        if bad:
+            raise CLIError(f"{what} name {bad[0]!r} looks like a number")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    for row in np.asarray(M, dtype=float):
-        w.writerow(["" if not np.isfinite(v) else fmt % v for v in row])
+    if col_names is not None:
+        w.writerow(([corner] if row_names is not None else []) + [str(c) for c in col_names])
+    for i, row in enumerate(M):
+        cells = ["" if not np.isfinite(v) else fmt % v for v in row]
+        w.writerow(([str(row_names[i])] if row_names is not None else []) + cells)
     write_text(Path(path), buf.getvalue())
 
 
@@ -106,14 +153,24 @@ def positions_table(
     *,
     receiver_kind: str = "mic",
     sender_kind: str = "speaker",
+    emission_s: np.ndarray | None = None,
 ) -> list[dict[str, object]]:
-    """Rows of ``positions.csv`` for a geometry (coordinates padded to x, y, z)."""
+    """Rows of ``positions.csv`` for a geometry (coordinates padded to x, y, z).
+
+    ``emission_s`` (shape (n,), seconds on the recording's clock, NaN where unknown) fills
+    the sources' ``emission_s`` column.
+    """
     if g.dim > 3:
         raise CLIError(f"cannot write {g.dim}-D positions as x,y,z")
     rnames = g.receiver_names or [f"mic{i + 1}" for i in range(g.m)]
     snames = g.sender_names or [
         f"{'spk' if sender_kind == 'speaker' else 'event'}{j + 1}" for j in range(g.n)
     ]
+
+    if emission_s is not None:
+        emission_s = np.asarray(emission_s, dtype=float).reshape(-1)
+        if emission_s.shape != (g.n,):
+            raise CLIError(f"{emission_s.size} emission times for {g.n} senders")
 
     def std(cov: np.ndarray | None, k: int) -> list[float] | None:
         if cov is None:
@@ -131,6 +188,8 @@ def positions_table(
             row.update(dict(zip("xyz", xyz)))
             if g.offsets is not None:
                 row["offset"] = float(g.offsets[k]) if kind == sender_kind else ""
+            if emission_s is not None:
+                row["emission_s"] = float(emission_s[k]) if kind == sender_kind else ""
             s = std(cov, k)
             if s is not None:
                 s = s + [0.0] * (3 - g.dim)
@@ -140,20 +199,54 @@ def positions_table(
 
 
 def write_positions(
-    path: str | Path, g: Geometry, *, receiver_kind: str = "mic", sender_kind: str = "speaker"
+    path: str | Path,
+    g: Geometry,
+    *,
+    receiver_kind: str = "mic",
+    sender_kind: str = "speaker",
+    emission_s: np.ndarray | None = None,
 ) -> None:
-    """Write ``positions.csv`` (name,kind,x,y,z[,offset][,sx,sy,sz]) atomically."""
-    rows = positions_table(g, receiver_kind=receiver_kind, sender_kind=sender_kind)
+    """Write ``positions.csv`` (name,kind,x,y,z[,offset][,emission_s][,sx,sy,sz]) atomically.
+
+    Metres with 6 decimals, seconds with 9; a non-finite value (an undetermined node) is an
+    empty cell. The file is accepted as a recording's ``reference.csv``.
+    """
+    rows = positions_table(
+        g, receiver_kind=receiver_kind, sender_kind=sender_kind, emission_s=emission_s
+    )
     fields = ["name", "kind", "x", "y", "z"]
-    for extra in ("offset", "sx", "sy", "sz"):
+    for extra in POSITION_EXTRAS:
         if any(extra in r for r in rows):
             fields.append(extra)
+
+    def cell(k: str, v: object) -> object:
+        if not isinstance(v, float):
+            return v
+        if not math.isfinite(v):
+            return ""
+        return f"{v:.9f}" if k == "emission_s" else f"{v:.6f}"
+
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n", restval="")
     w.writeheader()
     for r in rows:
-        w.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in r.items()})
+        w.writerow({k: cell(k, v) for k, v in r.items()})
     write_text(Path(path), buf.getvalue())
+
+
+def geometry_json(g: Geometry, **extra: object) -> str:
+    """The text of ``geometry.json``: :meth:`Geometry.to_dict` plus ``extra`` top-level keys.
+
+    One matrix row per line (:func:`pipeline.recording.json_text`); still read by
+    ``Geometry.from_dict(json.load(f))``, which ignores the extra keys (for example
+    ``speed_of_sound``, ``speed_of_sound_source``, ``emission_s``).
+    """
+    d = g.to_dict()
+    clash = [k for k in extra if k in d]
+    if clash:
+        raise CLIError(f"geometry.json: {clash[0]!r} is a Geometry field")
+    d.update(extra)
+    return json_text(d) + "\n"
 
 
 def markdown_table(headers: list[str] | tuple[str, ...], rows: list[list[object]]) -> str:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .solve import add_json_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -33,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="largest inter-microphone delay for event association (seconds)",
     )
     p.add_argument("--no-plots", action="store_true", help="skip figures and report.html")
+    add_json_option(p)
     p.set_defaults(func=run)
 
 
@@ -48,6 +51,11 @@ def run(args: argparse.Namespace) -> int:
         max_delay=args.max_delay,
         plots=not args.no_plots,
     )
+    if args.json:
+        from ..process import summary_json
+
+        print(summary_json(res))
+        return 0
     shown = "bundled demo recording (fixtures/demo)" if args.folder is None else folder
     print(f"soundgeom process {shown}")
     print(format_summary(res))

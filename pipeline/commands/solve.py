@@ -1,15 +1,16 @@
 """``soundgeom solve toa D.csv ...``: measurement matrix in, positions out.
 
 The matrix CSV has one row per receiver (microphone) and one column per sender, values in
-metres, an empty cell for a missing entry (see :mod:`pipeline.tables`). Results go to
-``OUT/positions.csv`` (name,kind,x,y,z) and ``OUT/geometry.json``, written atomically.
+metres, an empty cell for a missing entry (see :mod:`pipeline.tables`); ``-`` reads it from
+standard input. Results go to ``OUT/positions.csv`` (name,kind,x,y,z) and
+``OUT/geometry.json``, written atomically; ``--json`` prints the summary as JSON.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,8 @@ from soundgeom.solvers.toa import diagnose_lower_dim, solve_lower_dim
 from .. import __version__
 from ..atomic import staged_dir, write_text
 from ..errors import CLIError
-from ..tables import read_matrix, write_positions
+from ..recording import json_text
+from ..tables import geometry_json, read_matrix, write_positions
 
 log = logging.getLogger("soundgeom")
 #: Inlier fraction below which ``solve tdoa`` warns that the model may not fit the data.
@@ -42,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "columns = senders (speakers); empty cell = missing."
         ),
     )
-    toa.add_argument("matrix", type=Path, help="CSV distance matrix, rows = receivers")
+    toa.add_argument("matrix", type=Path, help="CSV distance matrix, rows = receivers (- = stdin)")
     toa.add_argument(
         "--receiver-dim",
         type=int,
@@ -55,6 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--transpose", action="store_true", help="the CSV has one row per sender instead"
     )
     toa.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    add_json_option(toa)
     toa.set_defaults(func=run_toa, parser=toa)
     tdoa = kinds.add_parser(
         "tdoa",
@@ -65,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "calibration (RANSAC, bundle adjustment); positions.csv gets an offset column."
         ),
     )
-    tdoa.add_argument("matrix", type=Path, help="CSV TDOA matrix, rows = receivers")
+    tdoa.add_argument("matrix", type=Path, help="CSV TDOA matrix, rows = receivers (- = stdin)")
     tdoa.add_argument("--dim", type=int, default=3, choices=(2, 3), help="space dimension")
     tdoa.add_argument(
         "--receiver-dim",
@@ -75,25 +78,60 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="2: the receivers lie in a plane (microphones on a table), senders in 3-D",
     )
     tdoa.add_argument("--sigma", type=float, default=None, help="noise std (m), optional")
+    tdoa.add_argument(
+        "--speed-of-sound",
+        type=float,
+        default=343.0,
+        metavar="M_PER_S",
+        help="the speed of sound the matrix was made with (detection.json; default 343): "
+        "emission times in seconds = offsets / c",
+    )
     tdoa.add_argument("--out", type=Path, default=Path("soundgeom-out"), help="output folder")
+    add_json_option(tdoa)
     tdoa.set_defaults(func=run_tdoa, parser=tdoa)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
-def _summary(g: Geometry, D: np.ndarray, solver: str, out: Path) -> str:
-    res = D - g.distances()
-    ok = np.isfinite(res)
-    rms = float(np.sqrt(np.mean(res[ok] ** 2))) if ok.any() else float("nan")
-    mx = float(np.max(np.abs(res[ok]))) if ok.any() else float("nan")
-    lines = [
-        f"solver        {solver}",
-        f"receivers     {g.m}",
-        f"senders       {g.n}",
-        f"entries       {int(ok.sum())} of {D.size}",
-        f"residual RMS  {1000 * rms:.3f} mm (max {1000 * mx:.3f} mm)",
-        f"written       {out / 'positions.csv'}, {out / 'geometry.json'}",
-    ]
-    return "\n".join(lines)
+def add_json_option(p: argparse.ArgumentParser) -> None:
+    """``--json``: the summary as JSON on stdout (progress and warnings stay on stderr)."""
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the summary as JSON on stdout (nothing else; warnings go to stderr)",
+    )
+
+
+def print_summary(summary: dict, as_json: bool, text: list[str] | None = None) -> None:
+    """The summary on stdout: JSON (``--json``), else the ``text`` lines."""
+    if as_json:
+        print(json_text(summary))
+    elif text:
+        print("\n".join(text))
+
+
+def _rms_max_mm(res: np.ndarray) -> tuple[float, float]:
+    r = res[np.isfinite(res)]
+    if not r.size:
+        return math.nan, math.nan
+    return 1000 * float(np.sqrt(np.mean(r**2))), 1000 * float(np.max(np.abs(r)))
+
+
+def _summary(g: Geometry, D: np.ndarray, solver: str, out: Path) -> dict:
+    rms, mx = _rms_max_mm(D - g.distances())
+    return {
+        "solver": solver,
+        "receivers": g.m,
+        "senders": g.n,
+        "entries": int(np.isfinite(D).sum()),
+        "entries total": int(D.size),
+        "residual RMS (mm)": rms,
+        "residual max (mm)": mx,
+        "written": [str(out / "positions.csv"), str(out / "geometry.json")],
+    }
+
+
+def _input_name(path: Path) -> str:
+    return "<stdin>" if str(path) == "-" else str(path)
 
 
 def run_toa(args: argparse.Namespace) -> int:
@@ -132,7 +170,7 @@ def run_toa(args: argparse.Namespace) -> int:
         g.sender_names = col_names
     g.metadata.update(
         {
-            "input": str(args.matrix),
+            "input": _input_name(args.matrix),
             "model": "toa",
             "receiver_dim": p,
             "soundgeom": __version__,
@@ -141,8 +179,17 @@ def run_toa(args: argparse.Namespace) -> int:
     )
     with staged_dir(args.out) as tmp:
         write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="speaker")
-        write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
-    print(_summary(g, D, solver, args.out))
+        write_text(tmp / "geometry.json", geometry_json(g))
+    s = _summary(g, D, solver, args.out)
+    text = [
+        f"solver        {solver}",
+        f"receivers     {g.m}",
+        f"senders       {g.n}",
+        f"entries       {s['entries']} of {s['entries total']}",
+        f"residual RMS  {s['residual RMS (mm)']:.3f} mm (max {s['residual max (mm)']:.3f} mm)",
+        f"written       {', '.join(s['written'])}",
+    ]
+    print_summary(s, args.json, text)
     return 0
 
 
@@ -166,22 +213,50 @@ def run_tdoa(args: argparse.Namespace) -> int:
         g.receiver_names = row_names
     if col_names and len(col_names) == g.n:
         g.sender_names = col_names
-    g.metadata.update({"input": str(args.matrix), "model": "tdoa", "soundgeom": __version__})
-    with staged_dir(args.out) as tmp:
-        write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="clap")
-        write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
-    res = g.residuals[g.inliers]
-    print(
-        "\n".join(
-            [
-                f"solver        tdoa.calibrate ({g.metadata['minimal_problem']} RANSAC + "
-                "Huber bundle adjustment)",
-                f"receivers     {g.m}",
-                f"senders       {g.n} ({int(np.isnan(g.offsets).sum())} undetermined)",
-                f"inliers       {int(g.inliers.sum())} of {int(np.isfinite(Z).sum())} entries",
-                f"residual RMS  {1000 * float(np.sqrt(np.mean(res**2))):.3f} mm (inliers)",
-                f"written       {args.out / 'positions.csv'}, {args.out / 'geometry.json'}",
-            ]
-        )
+    c = args.speed_of_sound
+    if not (math.isfinite(c) and c > 0):
+        raise CLIError(f"--speed-of-sound must be a positive number of m/s, got {c}")
+    g.metadata.update(
+        {"input": _input_name(args.matrix), "model": "tdoa", "soundgeom": __version__}
     )
+    emission = g.offsets / c
+    with staged_dir(args.out) as tmp:
+        write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="clap",
+                        emission_s=emission)  # fmt: skip
+        write_text(
+            tmp / "geometry.json",
+            geometry_json(
+                g,
+                speed_of_sound=c,
+                emission_s=dict(zip(_names(g.sender_names, "event", g.n), emission.tolist())),
+            ),
+        )
+    rms, mx = _rms_max_mm(np.where(g.inliers, g.residuals, np.nan))
+    summary = {
+        "solver": f"tdoa.calibrate ({g.metadata['minimal_problem']} RANSAC + Huber bundle "
+        "adjustment)",
+        "receivers": g.m,
+        "senders": g.n,
+        "undetermined": int(np.isnan(g.offsets).sum()),
+        "inliers": int(g.inliers.sum()),
+        "entries": int(np.isfinite(Z).sum()),
+        "residual RMS (mm)": rms,
+        "residual max (mm)": mx,
+        "speed of sound (m/s)": c,
+        "emission_s": dict(zip(_names(g.sender_names, "event", g.n), emission.tolist())),
+        "written": [str(args.out / "positions.csv"), str(args.out / "geometry.json")],
+    }
+    text = [
+        f"solver        {summary['solver']}",
+        f"receivers     {g.m}",
+        f"senders       {g.n} ({summary['undetermined']} undetermined)",
+        f"inliers       {summary['inliers']} of {summary['entries']} entries",
+        f"residual RMS  {rms:.3f} mm (inliers)",
+        f"written       {', '.join(summary['written'])}",
+    ]
+    print_summary(summary, args.json, text)
     return 0
+
+
+def _names(names: list[str] | None, prefix: str, k: int) -> list[str]:
+    return list(names) if names else [f"{prefix}{j + 1}" for j in range(k)]

@@ -1,0 +1,206 @@
+"""Files and formats (issue 16, items 11 and 12): labelled matrices, positions.csv as
+reference.csv, --json, matrices from stdin, compact geometry.json, more audio formats,
+resampled speaker signals, humid-air speed of sound, emission times in seconds."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from soundgeom.pipeline.cli import main
+from soundgeom.pipeline.process import DEMO, detect, process
+from soundgeom.pipeline.tables import geometry_json, read_matrix, write_matrix
+from soundgeom.solvers import Geometry
+
+
+def run(argv, capsys):
+    rc = main(argv)
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def rows_of(path):
+    return list(csv.DictReader(open(path)))
+
+
+@pytest.fixture(scope="module")
+def demo_detection(tmp_path_factory):
+    out = tmp_path_factory.mktemp("det") / "det"
+    return detect(DEMO, out), out
+
+
+# ------------------------------------------------------------------ labelled matrices
+def test_detect_writes_labelled_matrices(demo_detection):
+    det, out = demo_detection
+    mics = [f"mic{i}" for i in range(1, 8)]
+    spks = ["spk1", "spk2", "spk3", "spk4"]
+    for name, values, tol in (
+        ("toa.csv", det.matrix, 1e-10),
+        ("arrivals.csv", det.arrivals, 1e-10),
+        ("confidence.csv", det.confidence, 5e-5),
+    ):
+        lines = (out / name).read_text().splitlines()
+        assert lines[0] == "mic," + ",".join(spks), name
+        assert [ln.split(",")[0] for ln in lines[1:]] == mics, name
+        M, rows, cols = read_matrix(out / name)
+        assert rows == mics and cols == spks, name
+        np.testing.assert_allclose(M, values, rtol=tol, atol=tol)
+
+
+def test_labelled_matrix_round_trip_through_solve(demo_detection, tmp_path, capsys):
+    det, out = demo_detection
+    rc, _, err = run(["solve", "toa", str(out / "toa.csv"), "--receiver-dim", "2",
+                           "--out", str(tmp_path / "sol"), "--json"], capsys)  # fmt: skip
+    assert rc == 0, err
+    rows = rows_of(tmp_path / "sol" / "positions.csv")
+    assert [r["name"] for r in rows] == det.receiver_names + det.sender_names
+    g = Geometry.from_dict(json.loads((tmp_path / "sol" / "geometry.json").read_text()))
+    # the solver saw the same numbers: its residuals are those of the detected matrix
+    np.testing.assert_allclose(det.matrix - g.distances(), g.residuals, atol=1e-9)
+    # an unlabelled copy of the same matrix gives the same geometry, with default names
+    write_matrix(tmp_path / "plain.csv", det.matrix)
+    assert main(["solve", "toa", str(tmp_path / "plain.csv"), "--receiver-dim", "2",
+                 "--out", str(tmp_path / "sol2"), "--json"]) == 0  # fmt: skip
+    capsys.readouterr()
+    g2 = Geometry.from_dict(json.loads((tmp_path / "sol2" / "geometry.json").read_text()))
+    np.testing.assert_allclose(g2.receivers, g.receivers, atol=1e-9)
+    assert g2.receiver_names is None and g.receiver_names[0] == "mic1"
+
+
+def test_write_matrix_refuses_labels_that_read_as_numbers(tmp_path):
+    from soundgeom.pipeline.errors import CLIError
+
+    with pytest.raises(CLIError, match="looks like a number"):
+        write_matrix(tmp_path / "m.csv", np.ones((2, 2)), row_names=["1", "2"])
+    with pytest.raises(CLIError, match="3 column names for 2 columns"):
+        write_matrix(tmp_path / "m.csv", np.ones((2, 2)), col_names=["a", "b", "c"])
+    write_matrix(tmp_path / "m.csv", np.array([[1.0, np.nan]]), col_names=["a", "b"])
+    M, rows, cols = read_matrix(tmp_path / "m.csv")
+    assert rows is None and cols == ["a", "b"] and np.isnan(M[0, 1])
+
+
+# ------------------------------------------------------------------ stdin and --json
+def test_solve_reads_the_matrix_from_stdin(demo_detection, tmp_path, capsys, monkeypatch):
+    det, out = demo_detection
+    monkeypatch.setattr("sys.stdin", io.StringIO((out / "toa.csv").read_text()))
+    rc, stdout, err = run(["solve", "toa", "-", "--receiver-dim", "2",
+                           "--out", str(tmp_path / "s"), "--json"], capsys)  # fmt: skip
+    assert rc == 0, err
+    s = json.loads(stdout)  # nothing but the JSON on stdout
+    assert s["receivers"] == 7 and s["entries"] == 28 and s["residual RMS (mm)"] < 0.5
+    g = Geometry.from_dict(json.loads((tmp_path / "s" / "geometry.json").read_text()))
+    assert g.metadata["input"] == "<stdin>" and g.sender_names == det.sender_names
+
+
+def test_empty_stdin_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))
+    rc, stdout, err = run(["solve", "tdoa", "-", "--out", str(tmp_path / "s")], capsys)
+    assert rc == 2 and stdout == "" and "<stdin> is empty" in err
+
+
+def test_process_and_detect_json_only_json_on_stdout(tmp_path, capsys):
+    rc, stdout, err = run(["process", str(DEMO), "--out", str(tmp_path / "o"), "--no-plots",
+                           "--json"], capsys)  # fmt: skip
+    assert rc == 0, err
+    s = json.loads(stdout)
+    assert s["mode"] == "toa" and s["microphones"] == 7 and s["inliers"] == 28
+    assert s["emission_s"] == {"spk1": 0.3, "spk2": 1.9, "spk3": 3.5, "spk4": 5.1}
+    assert s["speed of sound from"] == "given" and s["out"] == str(tmp_path / "o")
+    rc, stdout, err = run(["detect", str(DEMO), "--out", str(tmp_path / "d"), "--json",
+                           "--speed-of-sound", "340"], capsys)  # fmt: skip
+    assert rc == 0, err
+    s = json.loads(stdout)
+    assert s["microphones"][0] == "mic1" and s["speakers"][-1] == "spk4"
+    assert s["speed of sound (m/s)"] == 340.0 and s["speed of sound from"] == "command line"
+
+
+def test_solve_tdoa_json_and_emission_times(tmp_path, capsys):
+    rng = np.random.default_rng(3)
+    m, n, c = 9, 14, 343.0
+    R = rng.uniform(-2, 2, (m, 3))
+    S = rng.uniform(-2, 2, (n, 3))
+    t0 = rng.uniform(0.5, 3.0, n)  # emission times, seconds
+    Z = np.linalg.norm(R[:, None] - S[None], axis=2) + c * t0[None, :]
+    write_matrix(tmp_path / "z.csv", Z)
+    rc, stdout, err = run(["solve", "tdoa", str(tmp_path / "z.csv"), "--out",
+                           str(tmp_path / "o"), "--json"], capsys)  # fmt: skip
+    assert rc == 0, err
+    s = json.loads(stdout)
+    est = np.array(list(s["emission_s"].values()))
+    # offsets are determined up to one common shift of the clock: compare differences
+    np.testing.assert_allclose(est - est[0], t0 - t0[0], atol=1e-7)
+    rows = rows_of(tmp_path / "o" / "positions.csv")
+    col = [r["emission_s"] for r in rows]
+    assert col[:m] == [""] * m
+    np.testing.assert_allclose([float(v) for v in col[m:]], est, atol=1e-9)
+    d = json.loads((tmp_path / "o" / "geometry.json").read_text())
+    assert d["speed_of_sound"] == c and list(d["emission_s"].values()) == pytest.approx(est)
+
+
+# ------------------------------------------------------------------ geometry.json
+def test_geometry_json_one_row_per_line_and_round_trip():
+    rng = np.random.default_rng(0)
+    m, n = 8, 30
+    g = Geometry(rng.normal(size=(m, 3)), rng.normal(size=(n, 3)), offsets=rng.normal(size=n))
+    g.residuals = rng.normal(size=(m, n)) * 1e-3
+    g.residuals[0, 0] = np.nan
+    g.inliers = rng.random((m, n)) > 0.1
+    g.receiver_cov = np.stack([np.eye(3) * 1e-6] * m)
+    g.sender_cov = np.stack([np.eye(3) * 4e-6] * n)
+    g.offset_std = np.full(n, 1e-3)
+    g.receiver_names = [f"mic{i}" for i in range(m)]
+    g.metadata = {"chain": ["a", "b"], "sigma": np.float64(1e-3), "nested": {"x": [1, 2]}}
+    text = geometry_json(g, emission_s=dict(zip("ab", [0.5, np.nan])))
+    lines = text.count("\n")
+    # one line per matrix row (receivers, senders, residuals, inliers) and per 3x3
+    # covariance, plus brackets and scalars: far from the 839 of json.dumps(indent=2)
+    assert lines <= 4 * m + 2 * n + 40, lines
+    assert len(json.dumps(g.to_dict(), indent=2).splitlines()) > 3 * lines
+    d = json.loads(text)
+    assert d["emission_s"] == {"a": 0.5, "b": None}
+    back = Geometry.from_dict(d)
+    for f in ("receivers", "senders", "offsets", "residuals", "receiver_cov", "sender_cov"):
+        np.testing.assert_array_equal(getattr(back, f), getattr(g, f), err_msg=f)
+    assert np.array_equal(back.inliers, g.inliers) and back.receiver_names == g.receiver_names
+    assert back.metadata["nested"] == {"x": [1, 2]}
+
+
+# ------------------------------------------------------------ positions.csv as reference
+def test_positions_csv_is_accepted_as_reference(tmp_path):
+    first = process(DEMO, tmp_path / "run1", plots=False)
+    rec2 = tmp_path / "rec2"
+    shutil.copytree(DEMO, rec2)
+    shutil.copy(tmp_path / "run1" / "positions.csv", rec2 / "reference.csv")
+    second = process(rec2, tmp_path / "run2", plots=False)
+    s1, s2 = first.summary, second.summary
+    assert s1["RMSE vs reference, all (cm)"] > 0.01  # the original reference differs
+    # the same recording against its own result: zero up to the 1 um of positions.csv
+    assert s2["RMSE vs reference, mics (cm)"] < 1e-4
+    assert s2["RMSE vs reference, all (cm)"] < 1e-4
+    np.testing.assert_allclose(second.geometry.points, first.geometry.points, atol=2e-6)
+
+
+def test_reference_extra_columns_and_undetermined_rows():
+    from soundgeom.pipeline.recording import RecordingError, parse_reference
+
+    r = parse_reference(
+        "name,kind,x,y,z,offset,emission_s,sx,sy,sz\n"
+        "mic1,mic,1,2,3,,,0.1,0.1,0\n"
+        "event1,clap,,,,12.0,0.035,,,\n"
+        "event2,clap,4,5,6,13.0,0.038,0.2,0.2,0.2\n"
+    )
+    assert r.names == ["mic1", "event2"]
+    np.testing.assert_array_equal(r.positions, [[1, 2, 3], [4, 5, 6]])
+    with pytest.raises(RecordingError, match="header must be name,kind,x,y,z"):
+        parse_reference("name,kind,x,y,z,colour\nm,mic,0,0,0,red\n")
+    with pytest.raises(RecordingError, match="line 2: expected 6 fields, got 5"):
+        parse_reference("name,kind,x,y,z,sx\nm,mic,0,0,0\n")
+    with pytest.raises(RecordingError, match="line 3: name 'm' is used twice"):
+        parse_reference("name,kind,x,y,z,sx\nm,mic,,,,\nm,mic,0,0,0,1\n")
+    with pytest.raises(RecordingError, match="x, y, z must be numbers"):
+        parse_reference("name,kind,x,y,z\nm,mic,0,,0\n")
