@@ -3,7 +3,8 @@
 ::
 
     FOLDER/
-      *.wav | *.flac     one multichannel file, or one mono file per channel (name order)
+      *.wav | *.flac     one multichannel file, or one mono file per channel (name order);
+                         also .aiff/.aif, .w64, .rf64, .caf, .ogg (what soundfile reads)
       session.toml       optional description of the set-up
       reference.csv      optional reference geometry: name,kind,x,y,z (kind = mic|speaker|clap)
       truth.json         optional ground truth (written by ``soundgeom synth``)
@@ -63,12 +64,33 @@ __all__ = [
     "parse_reference",
     "parse_session",
     "read_folder",
+    "resample",
     "speed_from_temperature",
     "speed_in_humid_air",
     "write_folder",
 ]
 
-AUDIO_SUFFIXES = (".wav", ".flac")
+#: File-name endings of the audio formats read as channels, per libsndfile format. Formats
+#: the installed libsndfile lacks are left out (:func:`_audio_suffixes`). MP3 is not among
+#: them: its decoders' start-up delay and padding shift every arrival time.
+AUDIO_FORMATS = {
+    "WAV": (".wav",),
+    "FLAC": (".flac",),
+    "AIFF": (".aiff", ".aif", ".aifc"),
+    "W64": (".w64",),
+    "RF64": (".rf64",),
+    "CAF": (".caf",),
+    "OGG": (".ogg", ".oga", ".opus"),
+}
+
+
+def _audio_suffixes() -> tuple[str, ...]:
+    have = sf.available_formats()
+    return tuple(x for fmt, exts in AUDIO_FORMATS.items() if fmt in have for x in exts)
+
+
+#: Endings (lower case) of the audio files of a recording folder.
+AUDIO_SUFFIXES = _audio_suffixes()
 KINDS = ("mic", "speaker", "clap")
 #: Columns of soundgeom's ``positions.csv`` after ``name,kind,x,y,z`` (each only when
 #: known); ``reference.csv`` may carry them too (they are ignored), so a result can serve
@@ -176,7 +198,8 @@ class Speaker:
     name : str
         Label, matched against ``reference.csv`` names.
     signal : str
-        Path of the emitted mono signal, relative to the recording folder.
+        Path of the emitted mono signal, relative to the recording folder; at another
+        sample rate than the recording it is resampled (:func:`resample`).
     start_s : float
         When the signal started, seconds on the recording's clock.
     audio : ndarray, shape (samples,), optional
@@ -636,7 +659,7 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
     RecordingError
         Missing folder, no audio, several files that are not mono or whose sample rates or
         lengths differ, an invalid ``session.toml`` (naming the key), ``reference.csv`` or
-        ``truth.json``, or a speaker signal that is missing, not mono or at another rate.
+        ``truth.json``, or a speaker signal that is missing or not mono.
     """
     folder = Path(path)
     if not folder.exists():
@@ -645,7 +668,7 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
         raise RecordingError(f"not a folder: {folder} (a recording is a folder of audio files)")
     files = audio_files(folder)
     if not files:
-        raise RecordingError(f"no audio (*.wav or *.flac) in {folder}")
+        raise RecordingError(f"no audio ({', '.join('*' + x for x in AUDIO_SUFFIXES)}) in {folder}")
     if len(files) == 1:
         n_ch, fs, frames = _audio_info(files[0])
         names = [f"ch{k}" for k in range(n_ch)]
@@ -709,6 +732,7 @@ def _read_text(f: Path) -> str:
 
 
 def _speaker_signal(folder: Path, j: int, spk: Speaker, fs: int) -> np.ndarray:
+    """The emitted signal at the recording's rate ``fs`` (resampled when it differs)."""
     w = f"session.toml: speakers[{j}].signal"
     f = folder / spk.signal
     if not f.is_file():
@@ -718,8 +742,30 @@ def _speaker_signal(folder: Path, j: int, spk: Speaker, fs: int) -> np.ndarray:
     if a.shape[0] != 1:
         raise RecordingError(f"{w}: {spk.signal} must be mono, has {a.shape[0]} channels")
     if r != fs:
-        raise RecordingError(f"{w}: {spk.signal} is at {r} Hz, the recording at {fs} Hz")
+        return resample(a[0], r, fs)
     return a[0]
+
+
+def resample(x: np.ndarray, fs_from: int, fs_to: int) -> np.ndarray:
+    """Resample a signal by the exact rational ratio ``fs_to / fs_from``.
+
+    Polyphase filtering (:func:`scipy.signal.resample_poly`, Kaiser-windowed FIR, zero
+    phase): sample 0 stays at time 0, so a signal played at ``start_s`` keeps its timing.
+
+    Parameters
+    ----------
+    x : ndarray, shape (samples,)
+    fs_from, fs_to : int
+        Sample rates, Hz.
+
+    Returns
+    -------
+    ndarray, shape (ceil(samples * fs_to / fs_from),)
+    """
+    from scipy.signal import resample_poly
+
+    g = math.gcd(int(fs_from), int(fs_to))
+    return resample_poly(np.asarray(x, dtype=float), int(fs_to) // g, int(fs_from) // g)
 
 
 # --------------------------------------------------------------------------- writing

@@ -204,3 +204,165 @@ def test_reference_extra_columns_and_undetermined_rows():
         parse_reference("name,kind,x,y,z,sx\nm,mic,,,,\nm,mic,0,0,0,1\n")
     with pytest.raises(RecordingError, match="x, y, z must be numbers"):
         parse_reference("name,kind,x,y,z\nm,mic,0,,0\n")
+
+
+# ------------------------------------------------------------------ audio formats
+@pytest.mark.parametrize(
+    ("suffix", "fmt", "subtype", "tol"),
+    [
+        (".aiff", "AIFF", "PCM_24", 2e-7),
+        (".aif", "AIFF", "FLOAT", 1e-7),
+        (".w64", "W64", "PCM_16", 4e-5),
+        (".caf", "CAF", "PCM_24", 2e-7),
+        (".ogg", "OGG", "VORBIS", 0.05),  # lossy
+    ],
+)
+def test_folder_reads_other_audio_formats(tmp_path, suffix, fmt, subtype, tol):
+    import soundfile as sf
+
+    from soundgeom.pipeline.recording import AUDIO_SUFFIXES, read_folder
+
+    if fmt not in sf.available_formats():
+        pytest.skip(f"this libsndfile cannot write {fmt}")
+    assert suffix in AUDIO_SUFFIXES
+    fs = 16000
+    t = np.arange(4000) / fs
+    x = 0.4 * np.array([np.sin(2 * np.pi * f * t) for f in (440.0, 700.0, 1100.0)])
+    one = tmp_path / "one"
+    one.mkdir()
+    sf.write(str(one / f"rec{suffix.upper()}"), x.T, fs, format=fmt, subtype=subtype)
+    rec = read_folder(one)
+    assert rec.fs == fs and rec.n_channels == 3 and rec.n_samples == x.shape[1]
+    np.testing.assert_allclose(rec.audio, x, atol=tol)
+    per = tmp_path / "per"
+    per.mkdir()
+    for k, ch in enumerate(x):  # one mono file per channel, formats mixed
+        name = f"mic{k + 1}{suffix if k else '.wav'}"
+        sf.write(str(per / name), ch, fs, format=fmt if k else "WAV",
+                 subtype=subtype if k else "FLOAT")  # fmt: skip
+    rec = read_folder(per)
+    assert rec.channel_names == ["mic1", "mic2", "mic3"]
+    np.testing.assert_allclose(rec.read(100, 200, [2]), x[2:, 100:200], atol=tol)
+
+
+def test_no_audio_lists_the_accepted_formats(tmp_path):
+    from soundgeom.pipeline.recording import RecordingError, read_folder
+
+    (tmp_path / "x.mp3").write_bytes(b"")
+    with pytest.raises(RecordingError, match=r"no audio \(\*\.wav, \*\.flac, \*\.aiff"):
+        read_folder(tmp_path)
+
+
+# -------------------------------------------------------- resampled speaker signals
+def _sweep(t, dur=0.3, f0=200.0, f1=7000.0):
+    """A log sweep as a function of continuous time (seconds), zero outside [0, dur]."""
+    k = np.log(f1 / f0)
+    tc = np.clip(t, 0.0, dur)
+    w = np.where((t >= 0) & (t <= dur), np.sin(np.pi * tc / dur) ** 2, 0.0)
+    return 0.5 * w * np.sin(2 * np.pi * f0 * dur / k * (np.exp(tc / dur * k) - 1))
+
+
+def _sweep_folder(path, fs, fs_signal, tof, start=0.2):
+    import soundfile as sf
+
+    from soundgeom.pipeline.recording import Session, Speaker, write_folder
+
+    t = np.arange(int(0.6 * fs)) / fs
+    noise = 1e-4 * np.random.default_rng(0).standard_normal((len(tof), t.size))
+    audio = np.array([_sweep(t - start - d) for d in tof]) + noise
+    session = Session(speakers=[Speaker("spk1", "signals/sweep.wav", start)])
+    write_folder(path, audio, fs, session=session, audio_format="wav", subtype="FLOAT")
+    (path / "signals").mkdir()
+    ts = np.arange(int(0.3 * fs_signal) + 1) / fs_signal
+    sf.write(str(path / "signals" / "sweep.wav"), _sweep(ts), fs_signal, subtype="FLOAT")
+
+
+def test_speaker_signal_at_another_rate_is_resampled(tmp_path):
+    from soundgeom.pipeline.recording import read_folder
+
+    fs = 48000
+    tof = np.array([2.3456e-3, 4.01234e-3, 5.5e-3, 7.777e-3])  # seconds, off the grid
+    errors = {}
+    for fs_signal in (48000, 44100, 96000):  # native (baseline), 160/147, 1/2
+        folder = tmp_path / str(fs_signal)
+        _sweep_folder(folder, fs, fs_signal, tof)
+        sig = read_folder(folder).session.speakers[0].audio
+        assert sig.size == int(np.ceil((int(0.3 * fs_signal) + 1) * fs / fs_signal))
+        det = detect(folder)
+        errors[fs_signal] = np.abs(det.arrivals[:, 0] - tof) * fs  # samples
+    assert errors[48000].max() < 1e-3
+    for r in (44100, 96000):
+        assert errors[r].max() < 1e-3, (r, errors[r])
+        assert errors[r].max() < errors[48000].max() + 5e-4
+
+
+# ------------------------------------------------------------ speed of sound, humidity
+def test_speed_in_humid_air_against_published_values():
+    from soundgeom.pipeline.recording import speed_from_temperature, speed_in_humid_air
+
+    # NPL's calculator (Cramer 1993 + Davis 1992, 400 ppm CO2): 343.99 m/s at 20 °C, 50 % RH,
+    # 101.325 kPa
+    assert speed_in_humid_air(20.0, 50.0) == pytest.approx(343.99, abs=0.005)
+    # the dry-air formula is 0.23 % low there: ~9 mm over 4 m
+    dry = speed_from_temperature(20.0)
+    assert (speed_in_humid_air(20.0, 50.0) - dry) / dry == pytest.approx(0.0023, abs=2e-4)
+    # dry air: Cramer and the ideal-gas formula agree to 0.05 % over the range
+    for t in (0.0, 10.0, 20.0, 30.0):
+        assert speed_in_humid_air(t, 0.0) == pytest.approx(speed_from_temperature(t), rel=5e-4)
+    # more humidity, faster sound; lower pressure (more water per mole of air), faster too
+    cs = [speed_in_humid_air(25.0, h) for h in (0, 25, 50, 75, 100)]
+    assert all(np.diff(cs) > 0)
+    assert speed_in_humid_air(25.0, 80.0, pressure_kpa=80.0) > speed_in_humid_air(25.0, 80.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"temperature_c": -5.0, "humidity_pct": 50.0}, r"0 to 30 °C, got temperature_c = -5"),
+        ({"temperature_c": 20.0, "humidity_pct": 120.0}, r"humidity_pct must lie in \[0, 100\]"),
+        ({"temperature_c": 20.0, "humidity_pct": 50.0, "pressure_kpa": 60.0}, "75 to 102 kPa"),
+    ],
+)
+def test_speed_in_humid_air_range(kwargs, message):
+    from soundgeom.pipeline.recording import RecordingError, speed_in_humid_air
+
+    with pytest.raises(RecordingError, match=message):
+        speed_in_humid_air(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("toml", "c", "source"),
+    [
+        ("speed_of_sound = 340.5", 340.5, "given"),
+        ("temperature_c = 20.0", 343.2146, "temperature"),
+        ("temperature_c = 20.0\nhumidity_pct = 50", 343.987, "temperature+humidity"),
+        ("", 343.0, "default"),
+    ],
+)
+def test_session_speed_of_sound_and_its_source(toml, c, source):
+    from soundgeom.pipeline.recording import parse_session
+
+    s = parse_session(toml)
+    assert s.c() == pytest.approx(c, abs=1e-3) and s.c_source == source
+    back = parse_session(s.to_toml())
+    assert back.c() == s.c() and back.c_source == source
+
+
+def test_process_records_where_c_came_from(tmp_path):
+    folder = tmp_path / "rec"
+    shutil.copytree(DEMO, folder)
+    toml = (folder / "session.toml").read_text()
+    toml = toml.replace("speed_of_sound = 343.0", "temperature_c = 19.2\nhumidity_pct = 55")
+    (folder / "session.toml").write_text(toml)
+    res = process(folder, tmp_path / "out", plots=False)
+    from soundgeom.pipeline.recording import speed_in_humid_air
+
+    c = speed_in_humid_air(19.2, 55.0)
+    assert res.geometry.metadata["speed_of_sound"] == c
+    assert res.geometry.metadata["speed_of_sound_source"] == "temperature+humidity"
+    d = json.loads((tmp_path / "out" / "geometry.json").read_text())
+    assert d["speed_of_sound"] == c and d["speed_of_sound_source"] == "temperature+humidity"
+    assert d["emission_s"] == {"spk1": 0.3, "spk2": 1.9, "spk3": 3.5, "spk4": 5.1}
+    rows = rows_of(tmp_path / "out" / "positions.csv")
+    assert [r["emission_s"] for r in rows[7:]] == ["0.300000000", "1.900000000",
+                                                  "3.500000000", "5.100000000"]  # fmt: skip

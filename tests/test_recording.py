@@ -215,7 +215,15 @@ def test_mismatched_rates_lengths_and_channels(tmp_path, rng):
         ),
         ('[[speakers]]\nname = "a"\nsignal = "s/missing.wav"\nstart_s = 0', "file not found"),
         ('[[speakers]]\nname = "a"\nsignal = "s/stereo.wav"\nstart_s = 0', "must be mono"),
-        ('[[speakers]]\nname = "a"\nsignal = "s/fast.wav"\nstart_s = 0', "at 16000 Hz"),
+        ("humidity_pct = 50", "humidity_pct needs temperature_c"),
+        ("temperature_c = 20\nhumidity_pct = 101", r"humidity_pct must lie in \[0, 100\]"),
+        ('temperature_c = 20\nhumidity_pct = "wet"', "humidity_pct must be a number"),
+        (
+            "temperature_c = 35\nhumidity_pct = 50",
+            r"humidity_pct: the humid-air formula \(Cramer 1993\) holds for temperature_c "
+            r"in \[0, 30\] °C, got 35",
+        ),
+        ("speed_of_sound = 343.0\nhumidity_pct = 50", "humidity_pct needs temperature_c"),
     ],
 )
 def test_invalid_session_names_the_key(tmp_path, rng, text, message):
@@ -223,7 +231,6 @@ def test_invalid_session_names_the_key(tmp_path, rng, text, message):
     (tmp_path / "s").mkdir()
     sf.write(str(tmp_path / "s" / "s.wav"), rng.uniform(-0.5, 0.5, 50), FS)
     sf.write(str(tmp_path / "s" / "stereo.wav"), rng.uniform(-0.5, 0.5, (50, 2)), FS)
-    sf.write(str(tmp_path / "s" / "fast.wav"), rng.uniform(-0.5, 0.5, 50), 16000)
     (tmp_path / "session.toml").write_text(text)
     with pytest.raises(RecordingError, match=message) as exc:
         read_folder(tmp_path)
