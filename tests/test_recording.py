@@ -146,7 +146,7 @@ def test_missing_folder_and_not_a_folder(tmp_path):
 
 def test_no_audio(tmp_path):
     (tmp_path / "session.toml").write_text("")
-    with pytest.raises(RecordingError, match=r"no audio \(\*\.wav or \*\.flac\)"):
+    with pytest.raises(RecordingError, match=r"no audio \(\*\.wav, \*\.flac, "):
         read_folder(tmp_path)
 
 
