@@ -59,7 +59,7 @@ def _offset_candidates(Z: np.ndarray, kind: str, m0: int) -> list[np.ndarray]:
 def _geometry_from_block(Z: np.ndarray, o: np.ndarray, n0: int) -> Geometry | None:
     """Positions of all nodes from offsets of the first n0 senders (TOA + trilateration)."""
     try:
-        sols = positions_from_offsets(Z[:, :n0], o, 3)
+        sols = positions_from_offsets(Z[:, :n0], o, dim=3)
     except (InputError, DegenerateError):
         return None
     if not sols:
@@ -226,7 +226,7 @@ def fig3(
 
 def _geometry_from_6r8s(Z: np.ndarray, o: np.ndarray) -> Geometry | None:
     try:
-        sols = positions_from_offsets(Z[:6], o, 3)
+        sols = positions_from_offsets(Z[:6], o, dim=3)
     except (InputError, DegenerateError):
         return None
     if not sols:

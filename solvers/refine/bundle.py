@@ -30,6 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 
+from .._input import check_matrix
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 from ._threads import single_thread
@@ -269,7 +270,8 @@ def bundle_adjust(
     Raises
     ------
     InputError
-        Bad shapes, non-finite values, unknown model, loss or method, bad ``fixed``.
+        Bad shapes, infinite values or entries beyond 1e12 m in ``M``, non-finite initial
+        values, unknown model, loss or method, bad ``fixed``.
     DegenerateError
         A node without enough measurements, or receivers too degenerate to fix the gauge.
 
@@ -285,6 +287,7 @@ def bundle_adjust(
     >>> ref.success, bool(np.abs(ref.residuals).max() < 5e-3)
     (True, True)
     """
+    M = check_matrix(M, "bundle_adjust", name="M", missing=True)
     kw = {"model": model, "receiver_dim": receiver_dim, "loss": loss, "sigma": sigma}
     kw.update(method=method, polish=polish)
     with single_thread():
@@ -414,8 +417,6 @@ def _bundle_adjust(
         raise InputError(
             f"M must have shape (m, n) = ({init.m}, {init.n}) to match init, got {M.shape}"
         )
-    if np.isinf(M).any():
-        raise InputError("M has infinite entries (use NaN for missing ones)")
     if not (np.isfinite(init.receivers).all() and np.isfinite(init.senders).all()):
         raise InputError("init has non-finite positions")
     if sigma is not None and (not np.isfinite(sigma) or sigma <= 0):

@@ -28,6 +28,7 @@ import itertools
 
 import numpy as np
 
+from .._input import centre_columns, check_matrix
 from ..errors import DegenerateError, InputError
 from .homotopy import abc, newton_bilinear
 
@@ -45,20 +46,6 @@ SAME_TOL = 1e-9
 SHIFT = 0.4142
 #: Relative distance below which two solutions are one.
 DUP_TOL = 1e-5
-
-
-def _normalize(Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Z (N, m, n) -> (Z - mu_j) / s: each sender's column centred (an exact shift of its
-    offset, which keeps the pencil well conditioned when the offsets dwarf the geometry),
-    then one scale per instance. The offsets map as ``o = s o' + mu``.
-
-    Returns Zn (N, m, n), mu (N, n) and s (N,).
-    """
-    mu = Z.mean(axis=1)
-    Zc = Z - mu[:, None, :]
-    s = np.sqrt((Zc**2).mean(axis=(1, 2)))
-    s = np.where(s > 0, s, 1.0)
-    return Zc / s[:, None, None], mu, s
 
 
 @functools.lru_cache(maxsize=8)
@@ -296,10 +283,10 @@ def solve_hidden(
         Instances whose rank condition does not determine the offsets.
     """
     Z = np.asarray(Z, dtype=float)
-    if not np.isfinite(Z).all():
-        raise InputError("Z has missing or infinite entries: the solver needs a complete matrix")
     Nb, _m, _n = Z.shape
-    Zn, mu, s = _normalize(Z)
+    # each sender's column centred (an exact shift of its offset, which keeps the pencil
+    # well conditioned when the offsets dwarf the geometry), one scale per instance
+    Zn, mu, s = centre_columns(Z)
     A, B, c = abc(Zn)
     C = minor_coefficients(A, B, c, K)
     scale = np.abs(C).reshape(Nb, C.shape[1], -1).max(axis=2)
@@ -363,9 +350,10 @@ def solve_hidden_retry(
             f"Z must have shape (N, {size[0]}, {size[1]}) "
             f"({size[0]} receivers x {size[1]} senders), got {Z.shape}"
         )
+    Z = check_matrix(Z, f"solve_offsets_{size[0]}r{size[1]}s", ndim=3)
     out, degenerate = solve_hidden(Z, K, shifts)
     if strict and degenerate.any():
-        same, what = _coincident(_normalize(Z)[0])
+        same, what = _coincident(centre_columns(Z)[0])
         if same.any():
             raise DegenerateError(
                 f"degenerate {size[0]}r/{size[1]}s TDOA matrix: {what[int(np.argmax(same))]} "

@@ -115,7 +115,7 @@ def small_hypotheses(
             if len(use) >= min_cols:
                 gs = solve_factorization(D, K)
             else:  # too few columns: the local search of the minimal TOA problem
-                gs = positions_from_offsets(Zb, o, K, search_rounds=SEARCH_ROUNDS)
+                gs = positions_from_offsets(Zb, o, dim=K, search_rounds=SEARCH_ROUNDS)
                 use = cols
         except DegenerateError:
             continue

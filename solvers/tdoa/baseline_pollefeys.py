@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import centre_columns, check_dim, check_matrix
 from ..errors import DegenerateError, InputError
-from ._common import check_complete, check_dim, plane_word
+from ._common import plane_word
 
 __all__ = ["solve_offsets_pollefeys"]
 
@@ -56,15 +57,14 @@ def solve_offsets_pollefeys(Z: np.ndarray, dim: int = 3) -> np.ndarray:
     True
     """
     K = check_dim(dim)
-    Z = check_complete(Z)
+    Z = check_matrix(Z, "solve_offsets_pollefeys")
     m, n = Z.shape
     if n != K + 2 or m < 2 * K + 4:
         raise InputError(
             f"the Pollefeys-Nister solver in {K}-D needs exactly {K + 2} senders (columns) "
             f"and at least {2 * K + 4} receivers (rows), got Z of shape {m} x {n}"
         )
-    scale = float(np.sqrt(np.mean(Z**2))) or 1.0
-    Zs = Z / scale
+    Zs, mu, scale = centre_columns(Z)  # exact offset shift, then one scale
     M = np.hstack([Zs**2, -2.0 * Zs])
     square = M.shape[0] == M.shape[1]
     if square:  # minimal: singular values for the check, LU for the solution
@@ -80,4 +80,4 @@ def solve_offsets_pollefeys(Z: np.ndarray, dim: int = 3) -> np.ndarray:
     w = u[:n]
     if np.min(np.abs(w)) <= 1e-12 * np.abs(u).max():
         raise DegenerateError("the Pollefeys-Nister system has a vanishing coefficient")
-    return u[n:] / w * scale
+    return u[n:] / w * scale + mu

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import centre_columns, check_dim, check_matrix
 from ..errors import InputError
-from ._common import check_complete, check_dim
 from .baseline_pollefeys import solve_offsets_pollefeys
 from .offsets_linear import min_size, solve_offsets_linear
 
@@ -18,7 +18,9 @@ def solve_offsets(Z: np.ndarray, dim: int = 3, *, method: str = "auto") -> list[
     Parameters
     ----------
     Z : ndarray, shape (m, n)
-        ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete.
+        ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete, ``|z_ij| <=
+        1e12``. Shift invariant: adding ``c_j`` to column ``j`` adds ``c_j`` to ``o_j`` in
+        every solution and changes nothing else (the columns are centred first).
     dim : int
         Dimension ``K`` of the affine span of receivers and senders.
     method : {"auto", "linear", "poly", "homotopy", "pollefeys"}
@@ -38,12 +40,19 @@ def solve_offsets(Z: np.ndarray, dim: int = 3, *, method: str = "auto") -> list[
     Raises
     ------
     InputError
-        Bad shape, NaN, or a size no solver handles.
+        Bad shape, NaN/inf, an entry beyond 1e12 m, or a size no solver handles.
     DegenerateError
         Degenerate configuration (message names the cause).
     """
     K = check_dim(dim)
-    Z = check_complete(Z)
+    Z = check_matrix(Z, "solve_offsets")
+    Zc, mu, _ = centre_columns(Z, scale=False)
+    return [o + mu for o in offsets_centred(Zc, K, method)]
+
+
+def offsets_centred(Z: np.ndarray, K: int, method: str = "auto") -> list[np.ndarray]:
+    """:func:`solve_offsets` of an already checked matrix with centred columns (the offsets
+    of that matrix: callers add the column shift back)."""
     m, n = Z.shape
     if method == "pollefeys":
         return [solve_offsets_pollefeys(Z, K)]

@@ -40,6 +40,7 @@ import itertools
 
 import numpy as np
 
+from .._input import centre_columns, check_matrix
 from ..errors import DegenerateError, InputError
 from .homotopy import abc, newton_bilinear
 
@@ -262,26 +263,20 @@ def solve_offsets_6r8s_batch(Z: np.ndarray) -> list[list[np.ndarray]]:
     Z = np.asarray(Z, dtype=float)
     if Z.ndim != 3 or Z.shape[1:] != (M_RX, N_TX):
         raise InputError(f"Z must have shape (N, 6, 8) (6 receivers x 8 senders), got {Z.shape}")
-    if not np.isfinite(Z).all():
-        if np.isnan(Z).any():
-            raise InputError(
-                "Z has missing entries (NaN): the 6r/8s solver needs a complete matrix; "
-                "use solvers.tdoa.calibrate for missing data"
-            )
-        raise InputError("Z has infinite entries")
+    Z = check_matrix(Z, "solve_offsets_6r8s", ndim=3)
     Nb = Z.shape[0]
     out: list[list[np.ndarray]] = [[] for _ in range(Nb)]
     if Nb == 0:
         return out
     # z_ij - mu_j = ||r_i - s_j|| + (o_j - mu_j): a per-sender shift is exact, and it keeps
     # the normalised offsets at the scale of the geometry however large the true ones are
-    mu = Z.mean(axis=1)  # (N, 8)
-    D = Z - mu[:, None, :]
-    s = np.sqrt(np.einsum("nij,nij->n", D, D) / (M_RX * N_TX))
-    idx = np.nonzero(s > 1e-12 * (1.0 + np.abs(mu).max(axis=1)))[0]
+    Zn, mu, s = centre_columns(Z)
+    # every column constant to rounding: nothing to solve
+    spread = s * np.abs(Zn).max(axis=(1, 2))
+    idx = np.nonzero(spread > 1e-12 * (1.0 + np.abs(mu).max(axis=1)))[0]
     if len(idx) == 0:
         return out
-    Zn = D[idx] / s[idx, None, None]
+    Zn = Zn[idx]
     A, B, c = _coefficients(Zn)
     with np.errstate(all="ignore"):
         try:
@@ -343,13 +338,11 @@ def solve_offsets_6r8s(Z: np.ndarray) -> list[np.ndarray]:
 
 def _check_degenerate(Z: np.ndarray) -> None:
     """Raise DegenerateError when the 6 x 8 problem is not minimal (checked after a failure)."""
-    mu = Z.mean(axis=0)
-    s = (Z - mu).std()
-    if not s > 1e-12 * (1.0 + np.abs(mu).max()):
+    Zn, mu, s = centre_columns(Z[None])
+    if not s[0] * np.abs(Zn).max() > 1e-12 * (1.0 + np.abs(mu).max()):
         raise DegenerateError(
             "every column of Z is constant: each sender is equally far from all receivers"
         )
-    Zn = ((Z - mu) / s)[None]
     with np.errstate(all="ignore"):
         M0, M1, *_ = _pencil(*_coefficients(Zn))
     if _singular(M0, M1)[0]:

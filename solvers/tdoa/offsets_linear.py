@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import centre_columns, check_dim, check_matrix
 from ..errors import DegenerateError, InputError
-from ._common import check_complete, check_dim, plane_word
+from ._common import plane_word
 
 __all__ = ["min_size", "solve_offsets_linear"]
 
@@ -81,7 +82,9 @@ def solve_offsets_linear(Z: np.ndarray, dim: int = 3) -> np.ndarray:
     ----------
     Z : ndarray, shape (m, n)
         ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete.
-        ``m >= 2 dim + 3`` and ``n >= dim + 2`` (9r/5s in 3D, 7r/4s in 2D).
+        ``m >= 2 dim + 3`` and ``n >= dim + 2`` (9r/5s in 3D, 7r/4s in 2D). Adding a
+        constant to a column adds it to that offset and changes nothing else (the columns
+        are centred first: offsets of any size up to 1e12 m are fine).
     dim : int
         Dimension of the affine span of receivers and senders.
 
@@ -107,7 +110,7 @@ def solve_offsets_linear(Z: np.ndarray, dim: int = 3) -> np.ndarray:
     True
     """
     K = check_dim(dim)
-    Z = check_complete(Z)
+    Z = check_matrix(Z, "solve_offsets_linear")
     m, n = Z.shape
     mmin, nmin = min_size(K)
     if m < mmin or n < nmin:
@@ -116,11 +119,10 @@ def solve_offsets_linear(Z: np.ndarray, dim: int = 3) -> np.ndarray:
             f"least {mmin} receivers (rows) and {nmin} senders (columns), got Z of shape "
             f"{m} x {n}"
         )
-    # conditioning: work in units of the RMS entry
-    scale = float(np.sqrt(np.mean(Z**2))) or 1.0
-    Zs = Z / scale
+    # conditioning: each column shifted (an exact shift of its offset), then one scale
+    Zs, mu, scale = centre_columns(Z)
     if n == nmin:
-        return _solve_group(Zs, K) * scale
+        return _solve_group(Zs, K) * scale + mu
     # more senders: groups of K + 1 sharing sender 1 (the last group is padded)
     others = np.arange(1, n)
     o = np.empty(n)
@@ -133,4 +135,4 @@ def solve_offsets_linear(Z: np.ndarray, dim: int = 3) -> np.ndarray:
         o[idx] = og[1:]
         o1.append(og[0])
     o[0] = float(np.mean(o1))
-    return o * scale
+    return o * scale + mu

@@ -21,9 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import centre_columns, check_dim, check_matrix
 from ..errors import InputError
-from ._common import check_complete, check_dim
-from ._hidden import _normalize
 from ._start_systems import START
 from .homotopy import track
 
@@ -76,9 +75,7 @@ def solve_offsets_poly_batch(
         The real offset solutions of every instance, metres.
     """
     K = check_dim(dim)
-    Z = np.asarray(Z, dtype=float)
-    if Z.ndim != 3:
-        raise InputError(f"Z must have shape (N, m, n), got {Z.shape}")
+    Z = check_matrix(Z, "solve_offsets_poly_batch", ndim=3)
     Nb, m, n = Z.shape
     if (m, n, K) not in POLY_CASES:
         sizes = ", ".join(f"{a}r/{b}s in {k}-D" for a, b, k in POLY_CASES)
@@ -86,13 +83,11 @@ def solve_offsets_poly_batch(
             f"no polynomial offset solver for {m} receivers x {n} senders in {K}-D "
             f"(available: {sizes})"
         )
-    if not np.isfinite(Z).all():
-        raise InputError("Z has missing or infinite entries: the solver needs a complete matrix")
     if method not in ("auto", "hidden", "homotopy"):
         raise InputError(f"unknown method {method!r}: use auto, hidden or homotopy")
     if method != "homotopy":
         return _fast((m, n, K))(Z)
-    Zn, mu, s = _normalize(Z)
+    Zn, mu, s = centre_columns(Z)
     starts = START[(m, n, K)]
     Z0, X0 = starts[0]
     npath = len(X0)
@@ -173,7 +168,7 @@ def solve_offsets_poly(Z: np.ndarray, dim: int, *, method: str = "auto") -> list
     >>> 1 <= len(sols) <= 5, min(float(np.abs(x - o).max()) for x in sols) < 1e-8
     (True, True)
     """
-    Z = check_complete(Z)
+    Z = check_matrix(Z, "solve_offsets_poly")
     K = check_dim(dim)
     if method in ("auto", "hidden") and (*Z.shape, K) in POLY_CASES:
         return _fast_one((*Z.shape, K))(Z)  # raises DegenerateError for a degenerate matrix
@@ -181,11 +176,16 @@ def solve_offsets_poly(Z: np.ndarray, dim: int, *, method: str = "auto") -> list
 
 
 def rank_residual(Z: np.ndarray, offsets: np.ndarray, dim: int) -> float:
-    """Relative size of the singular values beyond ``dim`` of the compacted matrix (unitless)."""
+    """Relative size of the singular values beyond ``dim`` of the compacted matrix (unitless).
+
+    Computed after the exact column shift (:func:`solvers._input.centre_columns`), so it is
+    the same for ``(Z + c, offsets + c)`` as for ``(Z, offsets)``.
+    """
     from .homotopy import abc
 
-    A, B, c = abc(np.asarray(Z, dtype=float))
-    o = np.asarray(offsets, dtype=float)
+    Zc, mu, _ = centre_columns(Z, scale=False)
+    A, B, c = abc(Zc)
+    o = np.asarray(offsets, dtype=float) - mu
     F = A + B * o[None, 1:] + c[:, None] * o[0]
     sv = np.linalg.svd(F, compute_uv=False)
     return float(np.sqrt(np.sum(sv[dim:] ** 2)) / max(sv[0], 1e-300))

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import centre_columns, check_dim, check_matrix
 from ..errors import InputError
 from ..geometry import Geometry
-from ._common import check_complete, check_dim
 
 __all__ = ["solve_tdoa_planar"]
 
@@ -33,7 +33,8 @@ def solve_tdoa_planar(
     Parameters
     ----------
     Z : ndarray, shape (m, n)
-        ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete.
+        ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete, ``|z_ij| <=
+        1e12`` (shift invariant, as :func:`solvers.tdoa.solve_tdoa`).
         ``m >= 2p + 3`` and ``n >= p + 2`` for the linear offsets (7r/4s for a plane), or
         the sizes of the p-D polynomial solver (5r/6s for a plane; then ``m >= 6`` is still
         needed by the TOA step when ``p = 2``).
@@ -60,26 +61,33 @@ def solve_tdoa_planar(
     >>> bool(np.allclose(g.offsets, o)), bool(np.allclose(g.tdoa(), Z))
     (True, True)
     """
-    from .offsets import solve_offsets
-    from .upgrade import positions_from_offsets, screen_offsets
+    p = check_dim(receiver_dim, "receiver_dim")
+    Z = check_matrix(Z, "solve_tdoa_planar")
+    return planar_centred(Z, p, clamp_heights)
 
-    p = check_dim(receiver_dim)
+
+def planar_centred(Z: np.ndarray, p: int, clamp_heights: bool) -> list[Geometry]:
+    """:func:`solve_tdoa_planar` of a checked matrix, solved on centred columns."""
+    from .offsets import offsets_centred
+    from .upgrade import positions_from_offsets, screen_offsets, uncentre
+
     if p != 2:
         raise InputError(
             f"TDOA with receivers in a {p}-D subspace is not supported: only receivers in a "
             "plane (receiver_dim=2, senders in 3-D) are (the 1-D linear offset system is "
             "rank deficient)"
         )
-    Z = check_complete(Z)
     if Z.shape[0] < 1 + p + p * (p + 1) // 2:
         raise InputError(
             f"too few receivers for TDOA with receivers in a {p}-D subspace: the TOA step "
             f"needs at least {1 + p + p * (p + 1) // 2}, got {Z.shape[0]}"
         )
+    Zc, mu, _ = centre_columns(Z, scale=False)
     out = []
-    for o in screen_offsets(Z, solve_offsets(Z, p)):
-        for g in positions_from_offsets(Z, o, p + 1, receiver_dim=p, clamp_heights=clamp_heights):
+    for o in screen_offsets(Zc, offsets_centred(Zc, p)):
+        kw = {"dim": p + 1, "receiver_dim": p, "clamp_heights": clamp_heights}
+        for g in positions_from_offsets(Zc, o, **kw):
             g.metadata["offset_solver"] = f"{p}-D rank constraints (planar receivers)"
-            out.append(g)
+            out.append(uncentre(g, mu))
     out.sort(key=lambda g: float(np.sqrt(np.mean(g.residuals**2))))
     return out

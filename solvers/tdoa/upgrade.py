@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import centre_columns, check_dim, check_matrix
 from ..errors import InputError
 from ..geometry import Geometry
 from ..toa.factorization import solve_factorization
 from ..toa.lower_dim import solve_lower_dim
-from ._common import check_complete, check_dim
 
 __all__ = ["positions_from_offsets", "screen_offsets", "solve_tdoa"]
 
@@ -40,9 +40,9 @@ def screen_offsets(Z: np.ndarray, cands: list[np.ndarray]) -> list[np.ndarray]:
 def positions_from_offsets(
     Z: np.ndarray,
     offsets: np.ndarray,
+    *,
     dim: int = 3,
     receiver_dim: int | None = None,
-    *,
     clamp_heights: bool = False,
     search_rounds: int = 10,
 ) -> list[Geometry]:
@@ -71,7 +71,7 @@ def positions_from_offsets(
         Zero or one solutions, with ``offsets`` set and ``residuals = Z - model``.
     """
     K = check_dim(dim)
-    Z = check_complete(Z)
+    Z = check_matrix(Z, "positions_from_offsets")
     o = np.asarray(offsets, dtype=float).reshape(-1)
     if o.shape != (Z.shape[1],):
         raise InputError(f"offsets must have shape ({Z.shape[1]},), got {o.shape}")
@@ -116,7 +116,10 @@ def solve_tdoa(
     Parameters
     ----------
     Z : ndarray, shape (m, n)
-        ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete.
+        ``z_ij = ||r_i - s_j|| + o_j`` in metres, rows = receivers, complete, ``|z_ij| <=
+        1e12``. Shift invariant: the columns are centred first (an exact shift of the
+        offsets, added back to the result), so adding ``c_j`` to column ``j`` adds ``c_j``
+        to ``offsets[j]`` and changes nothing else.
     dim : int
         Dimension of the senders (and of the receivers unless ``receiver_dim`` is given).
     receiver_dim : int, optional
@@ -145,25 +148,30 @@ def solve_tdoa(
     >>> bool(np.allclose(g.offsets, o)), bool(np.allclose(g.tdoa(), Z))
     (True, True)
     """
-    from .offsets import solve_offsets
-
     K = check_dim(dim)
-    Z = check_complete(Z)
+    Z = check_matrix(Z, "solve_tdoa")
     if receiver_dim is not None and receiver_dim < K:
-        from .planar import solve_tdoa_planar
+        from .planar import planar_centred
 
         if receiver_dim != K - 1:
             raise InputError(
                 f"receiver_dim={receiver_dim} needs dim={receiver_dim + 1}, got dim={K}"
             )
+        return planar_centred(Z, check_dim(receiver_dim, "receiver_dim"), clamp_heights)
+    return _tdoa_centred(Z, K, method)
 
-        return solve_tdoa_planar(Z, receiver_dim, clamp_heights=clamp_heights)
+
+def _tdoa_centred(Z: np.ndarray, K: int, method: str) -> list[Geometry]:
+    """:func:`solve_tdoa` (receivers in ``K``-D) of a checked matrix, on centred columns."""
+    from .offsets import offsets_centred
+
+    Zc, mu, _ = centre_columns(Z, scale=False)
     out = []
     for how in (method, "homotopy"):
-        for o in screen_offsets(Z, solve_offsets(Z, K, method=how)):
-            for g in positions_from_offsets(Z, o, K):
+        for o in screen_offsets(Zc, offsets_centred(Zc, K, how)):
+            for g in positions_from_offsets(Zc, o, dim=K):
                 g.metadata["offset_solver"] = how
-                out.append(g)
+                out.append(uncentre(g, mu))
         # nothing from the fast polynomial solvers (a degenerate configuration has a
         # positive-dimensional solution set): the homotopy's points let the TOA step name
         # the cause, e.g. coplanar receivers
@@ -171,3 +179,10 @@ def solve_tdoa(
             break
     out.sort(key=lambda g: float(np.sqrt(np.mean(g.residuals**2))))
     return out
+
+
+def uncentre(g: Geometry, mu: np.ndarray) -> Geometry:
+    """A solution of the centred matrix ``Z - mu`` as one of ``Z``: offsets ``+ mu`` (the
+    residuals, computed on the centred matrix, are the same)."""
+    g.offsets = g.offsets + mu
+    return g

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import check_dim, check_matrix
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 
@@ -61,22 +62,6 @@ def _unpack(theta: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
     H[..., ia, ib] = theta[..., :nq]
     H[..., ib, ia] = theta[..., :nq]
     return H, theta[..., nq:]
-
-
-def _check(D: np.ndarray, dim: int) -> np.ndarray:
-    if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim < 1:
-        raise InputError(f"dim must be an integer >= 1, got {dim!r}")
-    D = np.asarray(D, dtype=float)
-    if D.ndim != 2:
-        raise InputError(f"D must have shape (m, n), got an array of shape {D.shape}")
-    if np.isnan(D).any():
-        raise InputError(
-            "D has missing entries (NaN): the factorization solver needs a complete matrix; "
-            "use solvers.toa.calibrate for missing data"
-        )
-    if not np.isfinite(D).all():
-        raise InputError("D has infinite entries")
-    return D
 
 
 def _compact(D: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -302,7 +287,8 @@ def solve_factorization(D: np.ndarray, dim: int = 3, *, search_rounds: int = 10)
     Parameters
     ----------
     D : ndarray, shape (m, n)
-        Distances ``||r_i - s_j||`` in metres, rows = receivers, complete (no NaN).
+        Distances ``||r_i - s_j||`` in metres, rows = receivers, complete (no NaN),
+        ``|d_ij| <= 1e12``.
     dim : int
         Dimension ``K`` of both point sets (3: space, 2: plane).
     search_rounds : int
@@ -330,7 +316,7 @@ def solve_factorization(D: np.ndarray, dim: int = 3, *, search_rounds: int = 10)
     Raises
     ------
     InputError
-        Wrong shape, NaN, too few receivers and senders.
+        Wrong shape, NaN/inf, an entry beyond 1e12 m, too few receivers and senders.
     DegenerateError
         Receivers or senders do not span ``dim`` dimensions, or the upgrade system is rank
         deficient.
@@ -345,8 +331,8 @@ def solve_factorization(D: np.ndarray, dim: int = 3, *, search_rounds: int = 10)
     >>> bool(np.allclose(g.distances(), D))
     True
     """
-    D = _check(D, dim)
-    K = int(dim)
+    K = check_dim(dim)
+    D = check_matrix(D, "solve_factorization", name="D", calibrate="solvers.toa.calibrate")
     m, n = D.shape
     N = n_unknowns(K)
     if m < K + 1 or n < K + 1:

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.linalg import lapack
 
+from .._input import check_dim, check_matrix
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 
@@ -71,18 +72,12 @@ class LowerDimBatch(NamedTuple):
     real: np.ndarray
 
 
-def _check_p(p: int) -> int:
-    if isinstance(p, bool) or not isinstance(p, (int, np.integer)) or p < 1:
-        raise InputError(f"receiver dimension p must be an integer >= 1, got {p!r}")
-    return int(p)
-
-
-def _check_D(D: np.ndarray, p: int, batch: bool) -> np.ndarray:
-    D = np.asarray(D, dtype=float)
-    want = 3 if batch else 2
-    if D.ndim != want:
-        shape = "(N, m, n)" if batch else "(m, n)"
-        raise InputError(f"D must have shape {shape}, got an array of shape {D.shape}")
+def _check_D(D: np.ndarray, p: int, batch: bool, entry: str | None = None) -> np.ndarray:
+    entry = entry or ("solve_lower_dim_batch" if batch else "solve_lower_dim")
+    D = check_matrix(
+        D, entry, name="D", ndim=3 if batch else 2, nonnegative=True,
+        calibrate="solvers.toa.calibrate",
+    )  # fmt: skip
     m, n = D.shape[-2:]
     mmin = min_receivers(p)
     if m < mmin or n < p + 1:
@@ -90,15 +85,6 @@ def _check_D(D: np.ndarray, p: int, batch: bool) -> np.ndarray:
             f"too few receivers or senders for p={p}: need at least {mmin} receivers "
             f"(rows) and {p + 1} senders (columns), got D of shape {m} x {n}"
         )
-    if not (D.min(initial=0.0) >= 0.0 and np.isfinite(D).all()):  # one pass when valid
-        if np.isnan(D).any():
-            raise InputError(
-                "D has missing entries (NaN): this solver needs a complete matrix; "
-                "use solvers.toa.calibrate for missing data"
-            )
-        if not np.isfinite(D).all():
-            raise InputError("D has infinite entries")
-        raise InputError("D has negative distances")
     return D
 
 
@@ -368,8 +354,8 @@ def diagnose_lower_dim(D: np.ndarray, p: int, *, tol: float = 1e-4) -> str | Non
     str or None
         The cause, or None when the configuration is well conditioned.
     """
-    p = _check_p(p)
-    D = _check_D(D, p, batch=False)
+    p = check_dim(p, "receiver dimension p")
+    D = _check_D(D, p, batch=False, entry="diagnose_lower_dim")
     D2 = D * D
     S = D2[1:] - D2[0]
     sv = np.linalg.svd(S, compute_uv=False)
@@ -421,7 +407,8 @@ def solve_lower_dim(D: np.ndarray, p: int, *, clamp_heights: bool = False) -> li
     Raises
     ------
     InputError
-        Wrong shape, NaN/inf, negative distances, too few receivers or senders.
+        Wrong shape, NaN/inf, an entry beyond 1e12 m, negative distances, too few
+        receivers or senders.
     DegenerateError
         Theorem 3.1: S has rank < p + 1 because the receivers or the senders' projections
         span less than assumed (the message says which, and suggests the lower ``p`` for
@@ -440,7 +427,7 @@ def solve_lower_dim(D: np.ndarray, p: int, *, clamp_heights: bool = False) -> li
     >>> bool(np.allclose(g.distances(), D))
     True
     """
-    p = _check_p(p)
+    p = check_dim(p, "receiver dimension p")
     D = _check_D(D, p, batch=False)
     receivers, senders, failed = _solve_one(D, p, clamp_heights)
     if failed == "rank":
@@ -494,7 +481,7 @@ def solve_lower_dim_batch(D: np.ndarray, p: int, *, clamp_heights: bool = False)
     >>> sol.receivers.shape, int(sol.real.sum())
     ((100, 6, 3), 100)
     """
-    p = _check_p(p)
+    p = check_dim(p, "receiver dimension p")
     D = _check_D(D, p, batch=True)
     if D.shape[0] == 0:
         m, n = D.shape[1:]
