@@ -120,15 +120,19 @@ def centre_columns(
     ``z_ij - mu_j = ||r_i - s_j|| + (o_j - mu_j)``: subtracting a constant from a column
     shifts that sender's offset by the same constant and changes nothing else, so a solver
     run on ``Zn`` returns offsets ``o'`` with ``o = s o' + mu`` (positions scale by ``s``).
-    ``mu_j`` is the column mean, ``s`` the RMS of the centred entries: the numbers the
+    ``mu_j`` is the column mean and ``s`` the RMS of the shifted entries: the numbers the
     solvers square stay at the scale of the geometry for offsets of any size (a recording
     of an hour has offsets of ~1e6 m; without the shift the linear offset solver loses all
-    precision there).
+    precision there). The mean is taken of the differences to the column minimum, which
+    are exact (two doubles within a factor 2 of each other subtract exactly), so ``Z + c``
+    and ``Z`` give the same ``Zn`` bit for bit whenever ``Z + c`` is itself exact. (Not
+    the minimum itself: a receiver nearest to every sender would get a zero row, which
+    makes the linear offset system singular.)
 
     Parameters
     ----------
     Z : ndarray, shape (..., m, n)
-        Complete TDOA matrices, metres (a stack of instances is centred one by one).
+        Complete TDOA matrices, metres (a stack of instances is shifted one by one).
     scale : bool
         Also divide by ``s`` (False: ``s = 1``).
 
@@ -138,11 +142,14 @@ def centre_columns(
     mu : ndarray, shape (..., n)
         Column means, metres.
     s : ndarray, shape (...)
-        Scale, metres (1 when the centred matrix is zero or ``scale`` is False).
+        Scale, metres (1 when the shifted matrix is zero or ``scale`` is False).
     """
     Z = np.asarray(Z, dtype=float)
-    mu = Z.mean(axis=-2)
-    Zc = Z - mu[..., None, :]
+    lo = Z.min(axis=-2)
+    D = Z - lo[..., None, :]  # exact once the shift exceeds the geometry
+    mean = D.mean(axis=-2)
+    Zc = D - mean[..., None, :]
+    mu = lo + mean
     if not scale:
         return Zc, mu, np.ones(Z.shape[:-2])
     s = np.sqrt(np.mean(Zc**2, axis=(-2, -1)))

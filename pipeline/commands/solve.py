@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from soundgeom.solvers import Geometry
+from soundgeom.solvers._input import check_matrix
 from soundgeom.solvers.toa import diagnose_lower_dim, solve_lower_dim
 
 from .. import __version__
@@ -100,6 +101,7 @@ def run_toa(args: argparse.Namespace) -> int:
     D, row_names, col_names = read_matrix(args.matrix)
     if args.transpose:
         D, row_names, col_names = D.T, col_names, row_names
+    check_matrix(D, "soundgeom solve toa", name="D", missing=True, nonnegative=True)
     p = args.receiver_dim
     if p is not None and p not in (1, 2):
         raise CLIError(f"--receiver-dim must be 1 or 2 for positions in 3-D space, got {p}")
@@ -150,6 +152,7 @@ def run_tdoa(args: argparse.Namespace) -> int:
     from soundgeom.solvers.tdoa import calibrate
 
     Z, row_names, col_names = read_matrix(args.matrix)
+    check_matrix(Z, "soundgeom solve tdoa", missing=True)
     p = args.receiver_dim
     if p is not None and (args.dim != 3 or p != 2):
         raise CLIError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import centre_columns
 from ..errors import DegenerateError
 from ..geometry import Geometry
 from ..toa.factorization import solve_factorization
@@ -48,7 +49,13 @@ def small_size(m: int, K: int) -> tuple[int, int] | None:
 
 
 def _extend_offsets(Zb: np.ndarray, o: np.ndarray, Zr: np.ndarray, K: int):
-    """Offsets (n,) of the columns of ``Zr`` (7, n) and their relative rank residuals (n,)."""
+    """Offsets (n,) of the columns of ``Zr`` (7, n) and their relative rank residuals (n,).
+
+    Computed on centred columns (an exact shift of each offset): the squares stay at the
+    scale of the geometry however large the offsets are."""
+    Zb, mu, _ = centre_columns(Zb, scale=False)
+    Zr, mur, _ = centre_columns(Zr, scale=False)
+    o = o - mu
     F = Zb**2 - 2 * Zb * o[None]
     U = np.linalg.svd(F, full_matrices=False)[0][:, : K + 2]
     P = np.eye(len(Zb)) - U @ U.T
@@ -59,7 +66,7 @@ def _extend_offsets(Zb: np.ndarray, o: np.ndarray, Zr: np.ndarray, K: int):
     res = np.linalg.norm(a + b * oj[None], axis=0)
     # in metres of distance: dF ~ 2 d dz
     d = np.maximum(np.mean(np.abs(Zr - oj[None]), axis=0), 1e-9)
-    return oj, res / (2 * d)
+    return oj + mur, res / (2 * d)
 
 
 def small_hypotheses(

@@ -30,8 +30,8 @@ is reduced to one 20 x 20 eigenvalue problem in the hidden variable ``t = o_0``:
    the square bilinear system of :mod:`solvers.tdoa.homotopy` and kept only when the rank
    condition holds to working precision.
 
-Everything is computed on the normalised matrix ``(Z - column means) / std`` (an exact
-per-sender shift of the offsets, then a scale) and mapped back.
+Everything is computed on the normalised matrix of :func:`solvers._input.centre_columns`
+(an exact per-sender shift of the offsets, then a scale) and mapped back.
 """
 
 from __future__ import annotations
