@@ -5,10 +5,9 @@
 1. read the folder (:func:`pipeline.recording.read_folder`);
 2. detect: known-signal times of flight when ``session.toml`` lists speakers (TOA), else
    sound events (TDOA);
-3. choose the model and solver: the microphones' dimension comes from the
-   ``receiver_dim`` hint of the session when given, else it is estimated from the data
-   (coplanar microphones -> the lower-dimensional solvers);
-4. robust initialization and bundle adjustment with uncertainty;
+3. solve with :func:`soundgeom.solvers.calibrate`: the microphones' dimension comes from
+   the ``receiver_dim`` hint of the session when given, else the sub-model (3-D, coplanar
+   or collinear microphones, coplanar speakers) is chosen by evidence;
 5. alignment to ``reference.csv`` when present (rigid, mirror allowed; each speaker's
    mirror image in the microphone plane resolved in the coplanar case);
 6. outputs, written atomically to OUT, never into the folder.
@@ -38,7 +37,7 @@ from .progress import Steps
 from .recording import Recording, RecordingError, read_folder
 from .tables import write_matrix, write_positions
 
-__all__ = ["DEMO", "Result", "estimate_receiver_dim", "process"]
+__all__ = ["DEMO", "Result", "process"]
 
 log = logging.getLogger("soundgeom")
 
@@ -63,9 +62,6 @@ OUTPUTS = (
 )  # fmt: skip
 #: Inlier residual RMS (m) above which the chosen model is reported as doubtful.
 RESIDUAL_WARN = 0.005
-#: Relative size of the 3rd singular value of the double-compacted squared-distance matrix
-#: below which the microphones count as coplanar.
-PLANAR_TOL = 0.02
 
 
 @dataclass
@@ -180,132 +176,19 @@ def _envelope(rec: Recording, mics: list[int], max_points: int = 4000):
     return np.concatenate(parts, axis=1), rec.fs / hop
 
 
-# ------------------------------------------------------------------- model choice
-def estimate_receiver_dim(D: np.ndarray) -> int | None:
-    """2 when a TOA matrix has the rank of a planar configuration, else None.
-
-    Uses the double-compacted matrix ``T[i, j] = d_ij^2 - d_i0^2 - d_0j^2 + d_00^2`` (rows
-    and columns with missing entries dropped), whose rank is the smaller of the dimensions
-    spanned by the receivers and by the senders: 3 in general, 2 when either side is
-    coplanar. Which side it is cannot be told from the rank; :func:`process` fits both.
-
-    Parameters
-    ----------
-    D : ndarray, shape (m, n)
-        Distances in metres, NaN where missing.
-    """
-    D2 = np.asarray(D, dtype=float) ** 2
-    rows = np.isfinite(D2).all(axis=1)
-    cols = np.isfinite(D2[rows]).all(axis=0)
-    D2 = D2[rows][:, cols]
-    if D2.shape[0] < 5 or D2.shape[1] < 4:
-        return None
-    T = D2[1:, 1:] - D2[1:, :1] - D2[:1, 1:] + D2[0, 0]
-    sv = np.linalg.svd(T, compute_uv=False)
-    return 2 if sv[2] < PLANAR_TOL * sv[0] else None
-
-
-def _planarity(points: np.ndarray) -> float:
-    """Thickness of a point set: smallest over largest principal standard deviation."""
-    X = points - points.mean(axis=0)
-    sv = np.linalg.svd(X, compute_uv=False)
-    return float(sv[-1] / sv[0]) if sv[0] > 0 else 0.0
-
-
 # ------------------------------------------------------------------------ solving
-def _toa_planar(D: np.ndarray, chain: list[str]) -> Geometry:
-    """Receivers coplanar, senders in 3-D: linear solver + robust bundle adjustment."""
-    from soundgeom.solvers import toa
-    from soundgeom.solvers.refine import bundle_adjust
+def _solve(M: np.ndarray, mode: str, hint: int | None, chain: list[str]) -> Geometry:
+    """Geometry of the matrix: :func:`soundgeom.solvers.calibrate` chooses the sub-model."""
+    from soundgeom.solvers import calibrate
 
-    if np.isnan(D).any():
-        g = toa.calibrate(D, dim=3, receiver_dim=2)
-        chain.append("toa.calibrate (RANSAC over the lower-dimensional solver, p=2)")
-        return g
-    sols = toa.solve_lower_dim(D, 2, clamp_heights=True)
-    if not sols:
-        hint = toa.diagnose_lower_dim(D, 2)
-        raise DegenerateError(hint or "the linear TOA solver found no real solution")
-    chain.append("toa.solve_lower_dim (p=2)")
-    ref = bundle_adjust(D, sols[0], model="toa", receiver_dim=2, loss="huber")
-    chain.append(f"refine.bundle_adjust (toa, receiver_dim=2, huber): {ref.message}")
-    g = ref.geometry
-    g.metadata["sigma"] = ref.sigma
+    g = calibrate(M, mode, dim=3, receiver_dim=hint)
+    choice = g.metadata["model_choice"]
+    how = "given" if choice["forced"] else "chosen by the information criterion"
+    chain.append(f"solvers.calibrate: {g.model} ({how})")
+    solver = g.metadata.get("solver", f"{mode}.calibrate")
+    problem = g.metadata.get("minimal_problem", "")
+    chain.append(f"{solver} ({problem} RANSAC + bundle adjustment)")
     return g
-
-
-def _swap(g: Geometry) -> Geometry:
-    """Exchange the roles of receivers and senders (TOA is symmetric in them)."""
-    t = lambda a: None if a is None else a.T  # noqa: E731
-    return Geometry(
-        receivers=g.senders, senders=g.receivers, residuals=t(g.residuals),
-        inliers=t(g.inliers), receiver_cov=g.sender_cov, sender_cov=g.receiver_cov,
-        metadata=g.metadata,
-    )  # fmt: skip
-
-
-def _solve_toa(D: np.ndarray, hint: int | None, chain: list[str]) -> tuple[Geometry, int | None]:
-    """TOA geometry; ``hint`` 2 (coplanar microphones), 3 (general) or None (choose)."""
-    from soundgeom.solvers import toa
-
-    if hint == 2:
-        return _toa_planar(D, chain), 2
-    if hint == 3 or estimate_receiver_dim(D) != 2:
-        g = toa.calibrate(D, dim=3)
-        chain.append("toa.calibrate (RANSAC + bundle adjustment, 3-D)")
-        return g, None
-    # The TOA matrix has the rank of a planar configuration: the microphones or the
-    # speakers are coplanar (the rank cannot tell which). Fit each model and keep the one
-    # that explains the data; a planar model is preferred when it fits as well as 3-D.
-    cands: list[tuple[float, str, Geometry, int | None, list[str]]] = []
-    for label, fit in (
-        ("microphones coplanar", lambda c: (_toa_planar(D, c), 2)),
-        ("speakers coplanar", lambda c: (_swap(_toa_planar(D.T, c)), None)),
-        ("3-D", lambda c: (toa.calibrate(D, dim=3), None)),
-    ):
-        sub: list[str] = []
-        try:
-            g, p = fit(sub)
-        except (DegenerateError, InputError) as exc:
-            log.info("TOA model '%s' not used: %s", label, exc)
-            continue
-        penalty = 1.0 if label != "3-D" else 1.5
-        cands.append((penalty * _rms(g.residuals), label, g, p, sub))
-    if not cands:
-        raise DegenerateError("no TOA model fits: the microphones or speakers are degenerate")
-    _, label, g, p, sub = min(cands, key=lambda c: c[0])
-    chain.append(f"model chosen by residual: {label} (TOA matrix has planar rank)")
-    chain.extend(sub)
-    return g, p
-
-
-def _solve_tdoa(Z: np.ndarray, hint: int | None, chain: list[str]) -> tuple[Geometry, int | None]:
-    """TDOA geometry; ``hint`` 2 (coplanar microphones), 3 (general) or None (choose)."""
-    from soundgeom.solvers import tdoa
-
-    if hint == 2:
-        g = tdoa.calibrate(Z, dim=3, receiver_dim=2)
-        chain.append("tdoa.calibrate (receiver_dim=2)")
-        return g, 2
-    try:
-        g = tdoa.calibrate(Z, dim=3)
-    except DegenerateError as exc:
-        if hint == 3:
-            raise
-        log.info("3-D TDOA calibration failed (%s); trying coplanar microphones", exc)
-        g = tdoa.calibrate(Z, dim=3, receiver_dim=2)
-        chain.append("tdoa.calibrate (receiver_dim=2, after the 3-D solver failed)")
-        return g, 2
-    chain.append("tdoa.calibrate (dim=3)")
-    if hint is None and _planarity(g.receivers) < PLANAR_TOL:
-        try:
-            g2 = tdoa.calibrate(Z, dim=3, receiver_dim=2)
-        except (DegenerateError, InputError):
-            return g, None
-        if _rms(g2.residuals) <= 1.2 * _rms(g.residuals):
-            chain.append("tdoa.calibrate (receiver_dim=2: the microphones came out coplanar)")
-            return g2, 2
-    return g, None
 
 
 def _rms(res: np.ndarray | None) -> float:
@@ -351,7 +234,7 @@ def _reference_arrays(
         score = float(np.minimum(cost[rows, cols], 0.5).sum())
         if best is None or score < best[0]:
             best = (score, rows, cols, cost)
-        if _planarity(g.receivers[ok]) > PLANAR_TOL:
+        if g.receiver_dim is None or g.receiver_dim >= g.dim:
             break  # a 3-D array fixes the mirror
     _, rows, cols, cost = best
     for i, j in zip(rows, cols):
@@ -494,8 +377,8 @@ def process(
         Output folder (written atomically; must not be inside ``folder``). Nothing is
         written when None.
     receiver_dim : int, optional
-        Override: 2 when the microphones lie in a plane, 3 when they do not. Default: the
-        session's hint, else estimated from the data.
+        Override: 1 when the microphones lie on a line, 2 in a plane, 3 when they do not.
+        Default: the session's hint, else chosen by :func:`soundgeom.solvers.calibrate`.
     speed_of_sound : float, optional
         m/s; default from the session (or 343 m/s).
     max_delay : float, optional
@@ -514,8 +397,10 @@ def process(
         1 when the data cannot be solved (no events, degenerate geometry).
     """
     folder = DEMO if folder is None else Path(folder)
-    if receiver_dim is not None and receiver_dim not in (2, 3):
-        raise CLIError(f"receiver_dim must be 2 (coplanar microphones) or 3, got {receiver_dim}")
+    if receiver_dim is not None and receiver_dim not in (1, 2, 3):
+        raise CLIError(
+            f"receiver_dim must be 1 (collinear microphones), 2 (coplanar) or 3, got {receiver_dim}"
+        )
     if out is not None:
         _check_out(folder, Path(out))
     steps = Steps(["read + detect", "solve + refine", "align", "write"], desc="process")
@@ -532,20 +417,18 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
     arrivals, conf, sess = det.arrivals, det.confidence, det.recording.session
     hint = receiver_dim
     if hint is None and sess.receiver_dim is not None:
-        if sess.receiver_dim not in (2, 3):
+        if sess.receiver_dim not in (1, 2, 3):
             raise CLIError(
                 f"session.toml: receiver_dim = {sess.receiver_dim} is not supported by "
-                "'process' (use 2 for coplanar microphones or 3)"
+                "'process' (use 1 for collinear microphones, 2 for coplanar or 3)"
             )
         hint = sess.receiver_dim
     M = c * arrivals
     chain: list[str] = []
     what = "speakers" if mode == "toa" else "events"
     try:
-        if mode == "toa":
-            g, p = _solve_toa(M, hint, chain)
-        else:
-            g, p = _solve_tdoa(M, hint, chain)
+        g = _solve(M, mode, hint, chain)
+        p = g.receiver_dim
     except DegenerateError as exc:
         raise CLIError(f"cannot solve: {exc}", code=1) from None
     except InputError as exc:
@@ -623,7 +506,7 @@ def _summary(g: Geometry, M: np.ndarray, mode: str, p: int | None, cmp_, c: floa
         else math.nan,
         "speed of sound (m/s)": c,
     }
-    sig = g.metadata.get("sigma")
+    sig = g.noise_m if g.noise_m is not None else g.metadata.get("sigma")
     if sig is not None:
         s["estimated noise (mm)"] = 1000 * float(sig)
     if g.receiver_cov is not None:

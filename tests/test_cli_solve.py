@@ -115,12 +115,12 @@ def test_degenerate_geometry_exit_1(tmp_path, capsys):
 def test_a_library_error_is_an_internal_error_not_bad_input(monkeypatch, tmp_path, capsys):
     import numpy as np
 
-    import soundgeom.pipeline.commands.solve as solve_cmd
+    from soundgeom.solvers import toa
 
     def broken(*a, **k):
         return np.linalg.cholesky(-np.eye(2))  # raises inside numpy: a bug of ours
 
-    monkeypatch.setattr(solve_cmd, "solve_lower_dim", broken)
+    monkeypatch.setattr(toa, "calibrate", broken)
     write_matrix(tmp_path / "D.csv", lower_dim_scene(6, 3, 2, seed=0).distances())
     rc, _, err = run(["solve", "toa", str(tmp_path / "D.csv"), "--receiver-dim", "2",
                       "--out", str(tmp_path / "o")], capsys)  # fmt: skip

@@ -10,7 +10,7 @@ import pytest
 import soundfile as sf
 
 from soundgeom.pipeline.cli import main
-from soundgeom.pipeline.process import DEMO, detect, estimate_receiver_dim, process
+from soundgeom.pipeline.process import DEMO, detect, process
 from soundgeom.solvers.synthetic import lower_dim_scene
 
 
@@ -85,14 +85,6 @@ def test_detect_then_solve_by_hand(tmp_path, capsys):
     assert (tmp_path / "sol" / "positions.csv").exists()
 
 
-def test_estimate_receiver_dim():
-    g = lower_dim_scene(8, 5, 2, seed=0)
-    assert estimate_receiver_dim(g.distances()) == 2
-    rng = np.random.default_rng(0)
-    D = np.linalg.norm(rng.normal(size=(8, 1, 3)) - rng.normal(size=(1, 5, 3)), axis=2)
-    assert estimate_receiver_dim(D) is None
-
-
 # ------------------------------------------------------------------ bad input
 def copy_demo(tmp_path):
     dst = tmp_path / "rec"
@@ -148,8 +140,7 @@ def test_mismatched_lengths(tmp_path, capsys):
     expect_error(capsys, ["process", str(rec), "--out", str(out)], 2, "length", out)
 
 
-def test_degenerate_geometry_through_process(tmp_path, capsys, monkeypatch):
-    # the detections of a set-up whose 7 microphones lie on one line: exit 1, nothing written
+def _collinear_detection(monkeypatch):
     import soundgeom.pipeline.process as proc
 
     real = proc.detect(DEMO)
@@ -158,8 +149,28 @@ def test_degenerate_geometry_through_process(tmp_path, capsys, monkeypatch):
     fake = proc.Detection(real.recording, real.mics, "toa", real.c, g.distances() / real.c,
                           real.confidence, dict(real.settings))  # fmt: skip
     monkeypatch.setattr(proc, "detect", lambda *a, **k: fake)
+    return g
+
+
+def test_degenerate_geometry_through_process(tmp_path, capsys, monkeypatch):
+    # 7 microphones on one line, told they are coplanar: exit 1 naming the cause
+    _collinear_detection(monkeypatch)
     out = tmp_path / "out"
-    expect_error(capsys, ["process", "--out", str(out)], 1, "collinear", out)
+    expect_error(capsys, ["process", "--receiver-dim", "2", "--out", str(out)], 1,
+                 "collinear", out)  # fmt: skip
+
+
+def test_collinear_microphones_are_recognized_by_process(monkeypatch):
+    import soundgeom.pipeline.process as proc
+
+    truth = _collinear_detection(monkeypatch)
+    proc.detect().recording.session.receiver_dim = None  # the demo says "coplanar"
+    res = process(plots=False)
+    assert res.geometry.model == "toa-receivers-collinear" and res.receiver_dim == 1
+    assert "toa-receivers-collinear" in res.chain[0]
+    # positions along the line: the inter-microphone distances are exact
+    d = lambda X: np.linalg.norm(X[:, None] - X[None], axis=2)  # noqa: E731
+    np.testing.assert_allclose(d(res.geometry.receivers), d(truth.receivers), atol=1e-6)
 
 
 def test_too_few_microphones(tmp_path, capsys):
@@ -233,20 +244,12 @@ def test_receiver_dim_hint_3_is_honoured(tmp_path, capsys):
     assert rc == 2 and "cannot solve 7 microphones x 4 speakers" in err
 
 
-def test_toa_model_choice_coplanar_speakers_vs_microphones(rng):
-    from soundgeom.pipeline.process import _solve_toa
-
-    # microphones in 3-D, speakers on one plane: the roles of the planar solver swap
-    mics = rng.uniform(-1, 1, (7, 3))
-    spk = np.column_stack([rng.uniform(-1.5, 1.5, (8, 2)), np.full(8, 1.7)])
-    D = np.linalg.norm(mics[:, None] - spk[None], axis=2)
-    chain = []
-    g, p = _solve_toa(D, None, chain)
-    assert p is None and "speakers coplanar" in chain[0]
-    from soundgeom.solvers import Geometry
-    from soundgeom.solvers.align import compare
-
-    assert compare(g, Geometry(mics, spk), reflection=True).rmse < 1e-6
+def test_process_records_the_model_choice(demo_result):
+    res, _out = demo_result
+    g = res.geometry
+    # the demo's session.toml says receiver_dim = 2: obeyed, and recorded as given
+    assert g.model == "toa-receivers-planar" and g.metadata["model_choice"]["forced"]
+    assert res.chain[0] == "solvers.calibrate: toa-receivers-planar (given)"
 
 
 def test_quiet_and_verbose_after_the_command(tmp_path, capsys, caplog):

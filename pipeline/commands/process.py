@@ -20,9 +20,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--receiver-dim",
         type=int,
-        choices=(2, 3),
+        choices=(1, 2, 3),
         default=None,
-        help="2: microphones in a plane, 3: not (default: session hint, else estimated)",
+        help="1: microphones on a line, 2: in a plane, 3: neither (default: session hint, "
+        "else chosen from the data)",
     )
     p.add_argument("--speed-of-sound", type=float, default=None, metavar="M_PER_S")
     p.add_argument(

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from soundgeom.solvers import Geometry
-from soundgeom.solvers.toa import diagnose_lower_dim, solve_lower_dim
+from soundgeom.solvers.toa import diagnose_lower_dim
 
 from .. import __version__
 from ..atomic import staged_dir, write_text
@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="P",
         help="receivers lie in a P-dimensional affine subspace (2: on a table, 1: on a line); "
-        "senders are then solved in P+1 dimensions",
+        "senders are then solved in P+1 dimensions (default: chosen from the data)",
     )
     toa.add_argument(
         "--transpose", action="store_true", help="the CSV has one row per sender instead"
@@ -96,35 +96,31 @@ def _summary(g: Geometry, D: np.ndarray, solver: str, out: Path) -> str:
     return "\n".join(lines)
 
 
+def _choice(g: Geometry) -> str:
+    """One line: the chosen sub-model and how it was chosen."""
+    mc = g.metadata.get("model_choice", {})
+    how = "given" if mc.get("forced") else "chosen by the information criterion"
+    return f"{g.model} ({how})"
+
+
 def run_toa(args: argparse.Namespace) -> int:
+    from soundgeom.solvers import calibrate
+
     D, row_names, col_names = read_matrix(args.matrix)
     if args.transpose:
         D, row_names, col_names = D.T, col_names, row_names
     p = args.receiver_dim
     if p is not None and p not in (1, 2):
         raise CLIError(f"--receiver-dim must be 1 or 2 for positions in 3-D space, got {p}")
-    if p is None or np.isnan(D).any():
-        # missing entries, or receivers and senders in the same space: robust solver
-        from soundgeom.solvers.toa import calibrate
-
-        if p == 1:
-            raise CLIError("--receiver-dim 1 needs a complete matrix (no empty cells)")
-        g = calibrate(D, dim=3, receiver_dim=p)
-        solver = f"toa.calibrate (RANSAC + bundle adjustment{', p=2' if p else ''})"
-    else:
-        sols = solve_lower_dim(D, p)
-        hint = diagnose_lower_dim(D, p)
-        if not sols:
-            raise CLIError(
-                hint
-                or "no real solution: the data are too noisy or inconsistent for the linear "
-                "solver (C not positive definite or a negative squared sender height)",
-                code=1,
-            )
+    g = calibrate(D, "toa", dim=3, receiver_dim=p)
+    if g.receiver_dim == 2 and np.isfinite(D).all():
+        hint = diagnose_lower_dim(D, 2)  # e.g. a near-degenerate receiver plane
         if hint:
             log.warning("warning: %s", hint)
-        g = sols[0]
-        solver = f"toa.lower_dim (p={p})"
+    solver = (
+        f"solvers.calibrate: {_choice(g)}; toa.calibrate "
+        f"({g.metadata.get('minimal_problem', '')} RANSAC + bundle adjustment)"
+    )
     g = g.padded(3)
     if row_names and len(row_names) == g.m:
         g.receiver_names = row_names
@@ -133,8 +129,7 @@ def run_toa(args: argparse.Namespace) -> int:
     g.metadata.update(
         {
             "input": str(args.matrix),
-            "model": "toa",
-            "receiver_dim": p,
+            "receiver_dim": g.receiver_dim,
             "soundgeom": __version__,
             "note": "each sender is determined up to its mirror image in the receiver subspace",
         }
@@ -147,13 +142,13 @@ def run_toa(args: argparse.Namespace) -> int:
 
 
 def run_tdoa(args: argparse.Namespace) -> int:
-    from soundgeom.solvers.tdoa import calibrate
+    from soundgeom.solvers import calibrate
 
     Z, row_names, col_names = read_matrix(args.matrix)
     p = args.receiver_dim
     if p is not None and (args.dim != 3 or p != 2):
         raise CLIError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")
-    g = calibrate(Z, args.dim, args.sigma, receiver_dim=p).padded(3)
+    g = calibrate(Z, "tdoa", dim=args.dim, sigma=args.sigma, receiver_dim=p).padded(3)
     frac = g.metadata.get("inlier_fraction", 1.0)
     if frac < LOW_INLIERS:
         log.warning(
@@ -166,7 +161,7 @@ def run_tdoa(args: argparse.Namespace) -> int:
         g.receiver_names = row_names
     if col_names and len(col_names) == g.n:
         g.sender_names = col_names
-    g.metadata.update({"input": str(args.matrix), "model": "tdoa", "soundgeom": __version__})
+    g.metadata.update({"input": str(args.matrix), "soundgeom": __version__})
     with staged_dir(args.out) as tmp:
         write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="clap")
         write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
@@ -174,8 +169,8 @@ def run_tdoa(args: argparse.Namespace) -> int:
     print(
         "\n".join(
             [
-                f"solver        tdoa.calibrate ({g.metadata['minimal_problem']} RANSAC + "
-                "Huber bundle adjustment)",
+                f"solver        solvers.calibrate: {_choice(g)}; tdoa.calibrate "
+                f"({g.metadata['minimal_problem']} RANSAC + Huber bundle adjustment)",
                 f"receivers     {g.m}",
                 f"senders       {g.n} ({int(np.isnan(g.offsets).sum())} undetermined)",
                 f"inliers       {int(g.inliers.sum())} of {int(np.isfinite(Z).sum())} entries",

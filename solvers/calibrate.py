@@ -1,0 +1,340 @@
+"""One entry for robust calibration: the sub-model is chosen by the evidence of the data.
+
+:func:`calibrate` fits every sub-model that the measurement model and the matrix size
+allow — all nodes in ``dim`` dimensions, receivers coplanar (or collinear), senders
+coplanar (TOA is symmetric in its two roles) — with :func:`soundgeom.solvers.toa.calibrate`
+or :func:`soundgeom.solvers.tdoa.calibrate`, and keeps the one with the lowest
+information criterion
+
+.. math::
+
+    C = \\sum_{ij \\,\\mathrm{observed}} \\min\\big((r_{ij} / \\hat\\sigma)^2,\\ T^2\\big)
+        + k \\log N,
+
+where ``r`` are the residuals of the fit (an observed entry the fit left unexplained, e.g.
+of a node it could not place, counts ``T^2``), ``k`` its free parameters (node coordinates
+and offsets minus the rigid gauge), ``N`` the number of observed entries, ``T = 3`` the
+truncation that bounds the influence of gross outliers (Torr's robust GRIC), and
+``sigma_hat`` one noise scale for all candidates: the smallest degrees-of-freedom corrected
+robust noise estimate among them (the model that explains the data best defines the
+noise; a wrong model only inflates its own estimate). Nested models that fit equally well
+(coplanar receivers are a special case of 3-D) are then separated by ``log N`` per extra
+parameter, the Bayesian information criterion's price.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from soundgeom.errors import DegenerateError, InputError, SolveError, SoundgeomError
+
+from ._noise import free_parameters, robust_sigma
+from .geometry import Geometry
+
+__all__ = ["MODELS", "calibrate"]
+
+log = logging.getLogger("soundgeom")
+
+#: Every value :func:`calibrate` may write to ``Geometry.model``.
+MODELS = (
+    "toa",
+    "toa-receivers-planar",
+    "toa-receivers-collinear",
+    "toa-senders-planar",
+    "toa-senders-collinear",
+    "tdoa",
+    "tdoa-receivers-planar",
+    "tdoa-receivers-collinear",
+)
+#: Truncation of the squared normalized residual, in noise standard deviations.
+TRUNCATION = 3.0
+#: The TDOA lower-dimensional fit is tried only when the full fit failed or its receivers
+#: are thinner than this (smallest / largest principal spread). It is a cost gate only,
+#: the choice is made by the criterion; 3-D arrays (data1: 0.42) are far above it.
+TDOA_THIN = 0.15
+_SUFFIX = {1: "collinear", 2: "planar"}
+
+
+@dataclass
+class _Candidate:
+    name: str
+    fit_dim: int  # dimension of the fit
+    receiver_dim: int | None  # of the fitted rows (None: full)
+    swapped: bool  # rows of the fit are the senders
+
+
+def _candidates(model: str, dim: int, receiver_dim: int | None, m: int, n: int) -> list[_Candidate]:
+    """Sub-models to try, simplest first (ties go to the earlier one)."""
+    if receiver_dim is not None:  # the user's word: only that model
+        if receiver_dim >= dim:
+            return [_Candidate(model, dim, None, False)]
+        name = f"{model}-receivers-{_SUFFIX[receiver_dim]}"
+        return [_Candidate(name, receiver_dim + 1, receiver_dim, False)]
+    out = []
+    for p in range(1, dim):
+        out.append(_Candidate(f"{model}-receivers-{_SUFFIX[p]}", p + 1, p, False))
+        if model == "toa" and p == dim - 1:
+            out.append(_Candidate(f"toa-senders-{_SUFFIX[p]}", p + 1, p, True))
+    if model == "tdoa":  # no TDOA solver for collinear receivers in 3-D
+        out = [c for c in out if c.fit_dim == dim]
+    return [*out, _Candidate(model, dim, None, False)]
+
+
+def _swap(g: Geometry) -> Geometry:
+    """Exchange the roles of receivers and senders (TOA is symmetric in them)."""
+    t = lambda a: None if a is None else a.T  # noqa: E731
+    return Geometry(
+        receivers=g.senders, senders=g.receivers, residuals=t(g.residuals),
+        inliers=t(g.inliers), receiver_cov=g.sender_cov, sender_cov=g.receiver_cov,
+        receiver_names=g.sender_names, sender_names=g.receiver_names, noise_m=g.noise_m,
+        receiver_flags=g.sender_flags, sender_flags=g.receiver_flags, metadata=g.metadata,
+    )  # fmt: skip
+
+
+def _sigma(res: np.ndarray, inliers: np.ndarray | None, k: int, M: np.ndarray) -> float:
+    """Noise estimate of one fit, metres: ``sqrt(sum r^2 / (N - k))`` over its inliers.
+
+    The exact degrees-of-freedom correction matters: a 7 x 4 table fit has 28 entries and
+    23 free parameters. Falls back to the robust estimate when the fit has no spare
+    equations.
+    """
+    use = np.isfinite(res) if inliers is None else inliers & np.isfinite(res)
+    dof = int(use.sum()) - k
+    if dof < 1:
+        return robust_sigma(res, M, k)
+    low = robust_sigma(np.zeros(1), M)  # the floor of exact data
+    return max(float(np.sqrt(np.sum(res[use] ** 2) / dof)), low)
+
+
+def _thickness(points: np.ndarray) -> float:
+    """Smallest over largest principal spread of the finite points (0: flat)."""
+    X = points[np.isfinite(points).all(axis=1)]
+    if len(X) < 3:
+        return 0.0
+    sv = np.linalg.svd(X - X.mean(axis=0), compute_uv=False)
+    return float(sv[-1] / sv[0]) if sv[0] > 0 else 0.0
+
+
+def _covariances(g: Geometry, model: str, noise: float) -> None:
+    """Fill missing node covariances from the Gauss–Newton information at the estimate.
+
+    Only the placed nodes and the inlier entries enter; unplaced nodes get NaN.
+    """
+    from .refine import crlb
+
+    if g.receiver_cov is not None and g.sender_cov is not None:
+        return
+    okr = np.isfinite(g.receivers).all(axis=1)
+    oks = np.isfinite(g.senders).all(axis=1)
+    if g.offsets is not None:
+        oks &= np.isfinite(g.offsets)
+    sub = Geometry(
+        g.receivers[okr],
+        g.senders[oks],
+        offsets=None if g.offsets is None else g.offsets[oks],
+        receiver_dim=g.receiver_dim,
+    )
+    mask = g.inliers[np.ix_(okr, oks)]
+    b = crlb(sub, model, noise, mask)
+    d = g.dim
+    g.receiver_cov = np.full((g.m, d, d), np.nan)
+    g.sender_cov = np.full((g.n, d, d), np.nan)
+    g.receiver_cov[okr], g.sender_cov[oks] = b.receiver_cov, b.sender_cov
+    if g.offsets is not None and b.offset_std is not None and g.offset_std is None:
+        g.offset_std = np.full(g.n, np.nan)
+        g.offset_std[oks] = b.offset_std
+
+
+def calibrate(
+    M: np.ndarray,
+    model: str = "toa",
+    *,
+    dim: int = 3,
+    receiver_dim: int | None = None,
+    sigma: float | None = None,
+    threshold: float | None = None,
+    max_iter: int = 200,
+    confidence: float = 0.999,
+    seed: int | np.random.Generator | None = 0,
+    keep: int = 3,
+    covariances: bool = True,
+) -> Geometry:
+    """Robust self-calibration of a TOA or TDOA matrix, the sub-model chosen by evidence.
+
+    Parameters
+    ----------
+    M : ndarray, shape (m, n)
+        Metres, rows = receivers (microphones), columns = senders (speakers, sound events),
+        NaN where missing; may hold gross outliers. TOA: distances ``||r_i - s_j||``.
+        TDOA: ``||r_i - s_j|| + o_j`` (arrival time times the speed of sound).
+    model : {"toa", "tdoa"}
+        The measurement model.
+    dim : int
+        Dimension of the space (3: a room, 2: a plane).
+    receiver_dim : int, optional
+        The receivers' dimension when known: ``dim`` (general position), ``dim - 1``
+        (coplanar in 3-D), ``1`` (collinear; TOA only). Obeyed: only that model is fitted.
+        Default: every sub-model the matrix size allows is fitted and the criterion of
+        :mod:`soundgeom.solvers.calibrate` chooses.
+    sigma : float, optional
+        Measurement noise standard deviation, metres; also the criterion's noise scale.
+        Estimated from the residuals when omitted.
+    threshold, max_iter, confidence, seed, keep
+        Passed on to :func:`soundgeom.solvers.toa.calibrate` /
+        :func:`soundgeom.solvers.tdoa.calibrate` (RANSAC threshold in metres, samples,
+        confidence, randomness, hypotheses refined).
+    covariances : bool
+        Fill ``receiver_cov`` / ``sender_cov`` (m^2) from the Gauss–Newton information at
+        the estimate (noise ``noise_m``, inlier entries) when the solver did not.
+
+    Returns
+    -------
+    Geometry
+        In ``dim`` dimensions (a collinear-receiver fit is padded with zero coordinates:
+        receivers on the first axis, each sender known up to a rotation about it).
+        ``model`` names the chosen sub-model (one of :data:`MODELS`), ``receiver_dim`` is
+        set for lower-dimensional receivers, ``noise_m`` is the fit's noise estimate, and
+        ``metadata["model_choice"]`` holds the evidence: the criterion, the noise scale,
+        and per candidate its cost, free parameters, residual RMS, inlier count, or why it
+        could not be fitted.
+
+    Raises
+    ------
+    InputError
+        Bad arguments, or a matrix that no candidate can take (too few receivers or
+        senders, no complete minimal block); the messages of every candidate are joined.
+    DegenerateError
+        Every candidate that could be tried is degenerate for the data (e.g. receivers
+        collinear with ``receiver_dim=2``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(1)
+    >>> mics = np.column_stack([rng.uniform(-1, 1, (7, 2)), np.zeros(7)])  # on a table
+    >>> spk = rng.uniform(-2, 2, (5, 3))
+    >>> D = np.linalg.norm(mics[:, None] - spk[None], axis=2)
+    >>> g = calibrate(D, "toa")
+    >>> g.model, g.receiver_dim
+    ('toa-receivers-planar', 2)
+    """
+    from . import tdoa, toa
+
+    if model not in ("toa", "tdoa"):
+        raise InputError(f"model must be 'toa' or 'tdoa', got {model!r}")
+    if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or not 2 <= dim <= 3:
+        raise InputError(f"dim must be 2 or 3, got {dim!r}")
+    dim = int(dim)
+    if receiver_dim is not None:
+        ok = (1, dim) if model == "toa" else (dim - 1, dim)
+        if isinstance(receiver_dim, bool) or receiver_dim not in range(ok[0], ok[1] + 1):
+            raise InputError(
+                f"receiver_dim must be an integer in [{ok[0]}, {dim}] for {model.upper()} in "
+                f"{dim}-D, got {receiver_dim!r}"
+            )
+        receiver_dim = int(receiver_dim)
+    if sigma is not None and (not np.isfinite(sigma) or sigma <= 0):
+        raise InputError(f"sigma must be a positive number of metres, got {sigma!r}")
+    M = np.asarray(M, dtype=float)
+    if M.ndim != 2:
+        raise InputError(f"the matrix must have shape (m, n), got an array of shape {M.shape}")
+    solver: Callable[..., Geometry] = toa.calibrate if model == "toa" else tdoa.calibrate
+    kw: dict[str, Any] = dict(sigma=sigma, threshold=threshold, max_iter=max_iter)
+    kw.update(confidence=confidence, seed=seed, keep=keep)
+    cands = _candidates(model, dim, receiver_dim, *M.shape)
+    if model == "tdoa" and len(cands) > 1:  # full model first: the gate needs it
+        cands = cands[-1:] + cands[:-1]
+
+    obs = np.isfinite(M)
+    N = int(obs.sum())
+    fits: list[tuple[_Candidate, Geometry, int]] = []
+    evidence: list[dict[str, Any]] = []
+    errors: list[tuple[_Candidate, SoundgeomError]] = []
+    for c in cands:
+        if model == "tdoa" and c.receiver_dim is not None and receiver_dim is None:
+            full = [g for cc, g, _ in fits if cc.receiver_dim is None]
+            if full and _thickness(full[0].receivers) >= TDOA_THIN:
+                evidence.append({"model": c.name, "skipped": "the full fit's receivers are "
+                                 f"not thin (thickness >= {TDOA_THIN})"})  # fmt: skip
+                continue
+        A = M.T if c.swapped else M
+        try:
+            g = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, **kw)
+        except (InputError, SolveError) as exc:
+            log.info("model %s not fitted: %s", c.name, exc)
+            errors.append((c, exc))
+            evidence.append({"model": c.name, "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        rows_p = c.receiver_dim if c.receiver_dim is not None else c.fit_dim
+        k = free_parameters(g.receivers, g.senders, g.offsets, c.fit_dim, rows_p)
+        fits.append((c, g, k))
+    if not fits:
+        if len(errors) == 1:
+            raise errors[0][1]
+        msg = "; ".join(f"{c.name}: {e}" for c, e in errors)
+        if any(isinstance(e, SolveError) for _, e in errors):
+            raise DegenerateError(f"no {model.upper()} model fits the data ({msg})")
+        raise InputError(f"no {model.upper()} model can be fitted ({msg})")
+
+    # one noise scale for every candidate
+    res = [g.residuals.T if c.swapped else g.residuals for c, g, _ in fits]
+    sig_c = [_sigma(r, g.inliers.T if c.swapped else g.inliers, k, M)
+             for r, (c, g, k) in zip(res, fits)]  # fmt: skip
+    scale = float(sigma) if sigma is not None else min(sig_c)
+    lam = math.log(max(N, 2))
+    costs = []
+    for (c, g, k), r, s in zip(fits, res, sig_c):
+        r = r[obs]
+        fin = np.isfinite(r)
+        z = np.where(fin, (np.where(fin, r, 0.0) / scale) ** 2, np.inf)
+        fit_cost = float(np.minimum(z, TRUNCATION**2).sum())
+        cost = fit_cost + lam * k
+        costs.append(cost)
+        evidence.append(
+            {
+                "model": c.name,
+                "cost": cost,
+                "fit_cost": fit_cost,
+                "free_parameters": k,
+                "sigma_m": s,
+                "rms_m": float(np.sqrt(np.mean(r[fin] ** 2))) if fin.any() else math.nan,
+                "inliers": int(g.inliers.sum()) if g.inliers is not None else None,
+                "unexplained": int((~fin).sum()),
+            }
+        )
+    order = [c.name for c in cands]
+    evidence.sort(key=lambda e: order.index(e["model"]))
+    best = int(np.argmin(costs))  # ties: the first, i.e. the simplest
+    c, g, _ = fits[best]
+    if covariances and g.inliers is not None:
+        _try_covariances(g, model, float(g.metadata.get("sigma_m", scale)))
+    if c.swapped:
+        g = _swap(g)
+    if g.dim < dim:
+        g = g.padded(dim)
+    g.model = c.name
+    if g.noise_m is None and g.metadata.get("sigma_m") is not None:
+        g.noise_m = float(g.metadata["sigma_m"])
+    g.metadata["model_choice"] = {
+        "chosen": c.name,
+        "forced": receiver_dim is not None,
+        "criterion": f"sum min((r/sigma)^2, {TRUNCATION:g}^2) + log(N) * free_parameters",
+        "sigma_m": scale,
+        "sigma_given": sigma is not None,
+        "entries": N,
+        "candidates": evidence,
+    }
+    return g
+
+
+def _try_covariances(g: Geometry, model: str, noise: float) -> None:
+    try:
+        _covariances(g, model, noise)
+    except SoundgeomError as exc:  # e.g. a gauge the placed nodes cannot fix
+        g.metadata["covariance_note"] = f"no covariances: {exc}"
