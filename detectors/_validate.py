@@ -7,6 +7,8 @@ import warnings
 
 import numpy as np
 
+from soundgeom.errors import InputError
+
 __all__ = [
     "ClippingWarning",
     "DetectorError",
@@ -17,7 +19,7 @@ __all__ = [
 ]
 
 
-class DetectorError(ValueError):
+class DetectorError(InputError):
     """Invalid detector input: wrong shape or dtype, empty or silent audio, NaN samples, ..."""
 
 

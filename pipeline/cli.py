@@ -2,8 +2,8 @@
 
 Every command lives in its own module under :mod:`pipeline.commands` and exposes
 ``register(subparsers)``; the module names are listed in ``COMMANDS``. Errors are reported
-as one line on stderr with exit code 2 (bad input) or 1 (failure to solve), never a
-traceback (``-v`` shows it).
+as one line on stderr, never a traceback (``-v`` shows it); the exit code follows the
+error's type (:func:`exit_code`): 2 bad input, 1 cannot solve or internal error.
 """
 
 from __future__ import annotations
@@ -13,13 +13,10 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
-from soundgeom.solvers.errors import DegenerateError, InputError
+from soundgeom.errors import InputError, MissingDependencyError, SolveError
 
 from . import __version__
-from .errors import CLIError
-from .recording import RecordingError
 
 COMMANDS = [
     "soundgeom.pipeline.commands.process",
@@ -29,7 +26,7 @@ COMMANDS = [
     "soundgeom.pipeline.commands.synth",
 ]
 
-__all__ = ["CLIError", "build_parser", "main"]
+__all__ = ["build_parser", "exit_code", "main"]
 
 log = logging.getLogger("soundgeom")
 
@@ -61,24 +58,25 @@ def _common_options(sub: argparse._SubParsersAction) -> None:
                 _common_options(action)
 
 
-_OURS = tuple(
-    str(Path(__file__).resolve().parents[1] / pkg) for pkg in ("pipeline", "detectors", "solvers")
-)
+def exit_code(exc: BaseException) -> tuple[int, str]:
+    """Exit code and one-line message for an error that ended a command.
 
-
-def _raised_by_us(exc: BaseException) -> bool:
-    """True when the innermost frame that raised ``exc`` is soundgeom code (input checks),
-    False when it comes from a library (numpy, scipy, ...): that is a bug, not bad input."""
-    tb = exc.__traceback__
-    last = None
-    while tb is not None:
-        last = tb.tb_frame.f_code.co_filename
-        tb = tb.tb_next
-    return last is not None and str(Path(last).resolve()).startswith(_OURS)
-
-
-def _internal(exc: BaseException) -> str:
-    return f"internal error: {type(exc).__name__}: {exc} (run with -v for details)"
+    By type only: :class:`~soundgeom.errors.InputError`,
+    :class:`~soundgeom.errors.MissingDependencyError` and :class:`OSError` (a file that
+    cannot be read or written) are bad input, 2; :class:`~soundgeom.errors.SolveError`
+    (including :class:`~soundgeom.errors.DegenerateError`) is "cannot solve: ...", 1;
+    anything else, e.g. a plain ``ValueError`` from inside numpy, is a bug of soundgeom:
+    "internal error: ...", 1.
+    """
+    if isinstance(exc, SolveError):
+        return 1, f"cannot solve: {exc}"
+    if isinstance(exc, (InputError, MissingDependencyError)):
+        return 2, str(exc)
+    if isinstance(exc, FileNotFoundError):
+        return 2, f"not found: {exc.filename or exc}"
+    if isinstance(exc, OSError):
+        return 2, str(exc)
+    return 1, f"internal error: {type(exc).__name__}: {exc} (run with -v for details)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -97,24 +95,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rc = args.func(args)
         return int(rc or 0)
-    except CLIError as exc:
-        code, msg, err = exc.code, str(exc), exc
-    except DegenerateError as exc:
-        code, msg, err = 1, f"cannot solve: {exc}", exc
-    except (InputError, RecordingError) as exc:
-        code, msg, err = 2, str(exc), exc
-    except ValueError as exc:  # our validation (e.g. detectors.DetectorError), or a bug
-        code, msg, err = 2, str(exc), exc
-        if not _raised_by_us(exc):
-            code, msg = 1, _internal(exc)
-    except FileNotFoundError as exc:
-        code, msg, err = 2, f"not found: {exc.filename or exc}", exc
-    except OSError as exc:
-        code, msg, err = 2, str(exc), exc
     except KeyboardInterrupt:
         return 130
-    except Exception as exc:  # a bug: still one line (and the traceback with -v)
-        code, msg, err = 1, _internal(exc), exc
+    except Exception as exc:  # reported as one line (and the traceback with -v)
+        code, msg = exit_code(exc)
+        err = exc
     if args.verbose:
         log.error("details", exc_info=err)
     msg = " ".join(str(msg).split())  # always one line

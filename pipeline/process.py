@@ -27,12 +27,12 @@ from typing import Any
 import numpy as np
 
 from soundgeom import detectors
-from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.errors import InputError, SolveError
+from soundgeom.solvers import Geometry
 from soundgeom.solvers.align import compare, procrustes
 
 from . import __version__
 from .atomic import staged_dir, write_text
-from .errors import CLIError
 from .progress import Steps
 from .recording import Recording, RecordingError, read_folder
 from .tables import write_matrix, write_positions
@@ -278,13 +278,13 @@ def _aperture_delay(rec: Recording, c: float) -> float | None:
 
 def _check_out(folder: Path, out: Path) -> None:
     if out.exists() and not out.is_dir():
-        raise CLIError(f"the output {out} exists and is not a folder")
+        raise InputError(f"the output {out} exists and is not a folder")
     try:
         inside = out.resolve().is_relative_to(folder.resolve())
     except OSError:
         inside = False
     if inside:
-        raise CLIError(f"the output folder {out} must not be inside the recording {folder}")
+        raise InputError(f"the output folder {out} must not be inside the recording {folder}")
 
 
 def detect(
@@ -301,24 +301,24 @@ def detect(
 
     Raises
     ------
-    CLIError
-        Exit code 2 for bad input, 1 when nothing is detected.
+    InputError
+        Bad input: the folder, its audio or session (a :class:`RecordingError`), the
+        detector's input (:class:`soundgeom.detectors.DetectorError`), too few microphones.
+    SolveError
+        Nothing was detected.
     """
     folder = DEMO if folder is None else Path(folder)
     if out is not None:
         _check_out(folder, Path(out))
-    try:
-        rec = read_folder(folder)
-    except RecordingError as exc:
-        raise CLIError(str(exc)) from None
+    rec = read_folder(folder)
     sess = rec.session
     mode = sess.mode
     c = float(speed_of_sound) if speed_of_sound is not None else sess.c()
     if not (math.isfinite(c) and c > 0):
-        raise CLIError(f"speed of sound must be a positive number of m/s, got {c}")
+        raise InputError(f"speed of sound must be a positive number of m/s, got {c}")
     mics = rec.mic_channels
     if len(mics) < MIN_MICS[mode]:
-        raise CLIError(
+        raise InputError(
             f"too few microphones for any solver: {len(mics)} (need at least "
             f"{MIN_MICS[mode]} in {mode.upper()} mode)"
         )
@@ -332,9 +332,7 @@ def detect(
                     max_delay = _aperture_delay(rec, c)
                 arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
         except detectors.DetectorError as exc:
-            raise CLIError(f"detection: {exc}") from None
-        except RecordingError as exc:  # an audio file that fails mid-way
-            raise CLIError(str(exc)) from None
+            raise detectors.DetectorError(f"detection: {exc}") from exc
     notes = []
     for w in caught:
         msg = str(w.message)
@@ -343,7 +341,7 @@ def detect(
             log.warning("warning: %s", msg)
     if arrivals.shape[1] == 0 or not np.isfinite(arrivals).any():
         what = "no events detected" if mode == "tdoa" else "no speaker arrivals detected"
-        raise CLIError(f"{what} in {folder}", code=1)
+        raise SolveError(f"{what} in {folder}")
     settings["speed_of_sound"] = c
     settings["warnings"] = notes
     det = Detection(rec, mics, mode, c, arrivals, conf, settings)
@@ -392,13 +390,16 @@ def process(
 
     Raises
     ------
-    CLIError
-        With exit code 2 for bad input (folder, audio, session, too few microphones) and
-        1 when the data cannot be solved (no events, degenerate geometry).
+    InputError
+        Bad input: folder, audio, session, too few microphones, a matrix too small for the
+        requested model (a :class:`ValueError`).
+    SolveError
+        The data cannot be solved: no events, degenerate geometry
+        (:class:`soundgeom.errors.DegenerateError`), no model found.
     """
     folder = DEMO if folder is None else Path(folder)
     if receiver_dim is not None and receiver_dim not in (1, 2, 3):
-        raise CLIError(
+        raise InputError(
             f"receiver_dim must be 1 (collinear microphones), 2 (coplanar) or 3, got {receiver_dim}"
         )
     if out is not None:
@@ -418,7 +419,7 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
     hint = receiver_dim
     if hint is None and sess.receiver_dim is not None:
         if sess.receiver_dim not in (1, 2, 3):
-            raise CLIError(
+            raise RecordingError(
                 f"session.toml: receiver_dim = {sess.receiver_dim} is not supported by "
                 "'process' (use 1 for collinear microphones, 2 for coplanar or 3)"
             )
@@ -429,14 +430,12 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
     try:
         g = _solve(M, mode, hint, chain)
         p = g.receiver_dim
-    except DegenerateError as exc:
-        raise CLIError(f"cannot solve: {exc}", code=1) from None
     except InputError as exc:
-        raise CLIError(
+        raise InputError(
             f"cannot solve {len(mics)} microphones x {M.shape[1]} {what}: {exc}"
-        ) from None
+        ) from exc
     if not np.isfinite(g.points).all():
-        raise CLIError("cannot solve: the solution has non-finite coordinates", code=1)
+        raise SolveError("the solution has non-finite coordinates")
     steps.done("solve + refine")
     g = g.padded(3)
     g.receiver_names = [f"mic{i + 1}" for i in range(g.m)]

@@ -42,6 +42,8 @@ from typing import Any
 import numpy as np
 import soundfile as sf
 
+from soundgeom.errors import InputError
+
 try:  # Python >= 3.11
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
@@ -74,7 +76,7 @@ FLAC_MAX_CHANNELS = 8
 OWNED_FILES = ("session.toml", "reference.csv", "truth.json")
 
 
-class RecordingError(ValueError):
+class RecordingError(InputError):
     """A recording folder (or one of its files) is missing or invalid; the message says why."""
 
 

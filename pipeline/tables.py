@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+from soundgeom.errors import InputError
 from soundgeom.solvers import Geometry
 
 from .atomic import write_text
-from .errors import CLIError
 
 __all__ = [
     "markdown_table",
@@ -53,14 +53,14 @@ def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[st
     """
     path = Path(path)
     if not path.is_file():
-        raise CLIError(f"no such file: {path}")
+        raise InputError(f"no such file: {path}")
     try:
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise CLIError(f"{path} is not a text CSV file") from exc
+        raise InputError(f"{path} is not a text CSV file") from exc
     rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
     if not rows:
-        raise CLIError(f"{path} is empty")
+        raise InputError(f"{path} is empty")
     col_names = None
     head = [c for c in rows[0][1:] if c.strip()]
     if head and all(_num(c) is None for c in head):
@@ -74,19 +74,19 @@ def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[st
             col_names = col_names[1:]
     widths = {len(r) for r in rows}
     if len(widths) != 1:
-        raise CLIError(f"{path}: rows have different numbers of columns {sorted(widths)}")
+        raise InputError(f"{path}: rows have different numbers of columns {sorted(widths)}")
     vals = []
     for i, r in enumerate(rows):
         out = []
         for j, c in enumerate(r):
             v = _num(c)
             if v is None:
-                raise CLIError(f"{path}: row {i + 1}, column {j + 1}: {c!r} is not a number")
+                raise InputError(f"{path}: row {i + 1}, column {j + 1}: {c!r} is not a number")
             out.append(v)
         vals.append(out)
     M = np.array(vals, dtype=float)
     if M.size == 0:
-        raise CLIError(f"{path} holds no values")
+        raise InputError(f"{path} holds no values")
     if col_names is not None and len(col_names) != M.shape[1]:
         col_names = None
     return M, row_names, col_names
@@ -109,7 +109,7 @@ def positions_table(
 ) -> list[dict[str, object]]:
     """Rows of ``positions.csv`` for a geometry (coordinates padded to x, y, z)."""
     if g.dim > 3:
-        raise CLIError(f"cannot write {g.dim}-D positions as x,y,z")
+        raise InputError(f"cannot write {g.dim}-D positions as x,y,z")
     rnames = g.receiver_names or [f"mic{i + 1}" for i in range(g.m)]
     snames = g.sender_names or [
         f"{'spk' if sender_kind == 'speaker' else 'event'}{j + 1}" for j in range(g.n)

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from soundgeom.errors import InputError
 from soundgeom.solvers import Geometry
 from soundgeom.solvers.toa import diagnose_lower_dim
 
 from .. import __version__
 from ..atomic import staged_dir, write_text
-from ..errors import CLIError
 from ..tables import read_matrix, write_positions
 
 log = logging.getLogger("soundgeom")
@@ -111,7 +111,7 @@ def run_toa(args: argparse.Namespace) -> int:
         D, row_names, col_names = D.T, col_names, row_names
     p = args.receiver_dim
     if p is not None and p not in (1, 2):
-        raise CLIError(f"--receiver-dim must be 1 or 2 for positions in 3-D space, got {p}")
+        raise InputError(f"--receiver-dim must be 1 or 2 for positions in 3-D space, got {p}")
     g = calibrate(D, "toa", dim=3, receiver_dim=p)
     if g.receiver_dim == 2 and np.isfinite(D).all():
         hint = diagnose_lower_dim(D, 2)  # e.g. a near-degenerate receiver plane
@@ -147,7 +147,7 @@ def run_tdoa(args: argparse.Namespace) -> int:
     Z, row_names, col_names = read_matrix(args.matrix)
     p = args.receiver_dim
     if p is not None and (args.dim != 3 or p != 2):
-        raise CLIError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")
+        raise InputError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")
     g = calibrate(Z, "tdoa", dim=args.dim, sigma=args.sigma, receiver_dim=p).padded(3)
     frac = g.metadata.get("inlier_fraction", 1.0)
     if frac < LOW_INLIERS:

@@ -6,7 +6,7 @@ import argparse
 import math
 from pathlib import Path
 
-from ..errors import CLIError
+from soundgeom.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -75,16 +75,16 @@ def run(args: argparse.Namespace) -> int:
     from ..synth import make_scenario
 
     if args.rt60 is not None and (not math.isfinite(args.rt60) or args.rt60 < 0):
-        raise CLIError(f"--rt60 must be >= 0 seconds, got {args.rt60}")
+        raise InputError(f"--rt60 must be >= 0 seconds, got {args.rt60}")
     if args.snr is not None and math.isnan(args.snr):
-        raise CLIError("--snr must be a number of dB")
+        raise InputError("--snr must be a number of dB")
     if args.max_order is not None and args.max_order < 0:
-        raise CLIError(f"--max-order must be >= 0, got {args.max_order}")
+        raise InputError(f"--max-order must be >= 0, got {args.max_order}")
     if args.take < 0:
-        raise CLIError(f"--take must be >= 0, got {args.take}")
+        raise InputError(f"--take must be >= 0, got {args.take}")
     subtype = {"16": "PCM_16", "24": "PCM_24", "float": "FLOAT"}[args.bit_depth]
     if subtype == "FLOAT" and args.format == "flac":
-        raise CLIError("--bit-depth float needs --format wav (FLAC stores integers)")
+        raise InputError("--bit-depth float needs --format wav (FLAC stores integers)")
     out = make_scenario(
         args.scenario,
         args.out,

@@ -16,6 +16,8 @@ import numpy as np
 import pyroomacoustics as pra
 from scipy.signal import oaconvolve
 
+from soundgeom.errors import InputError
+
 __all__ = [
     "Emission",
     "RoomSpec",
@@ -66,11 +68,11 @@ class RoomSpec:
     def __post_init__(self) -> None:
         d = np.asarray(self.dims, dtype=float)
         if d.shape != (3,) or not np.all(np.isfinite(d)) or np.any(d <= 0):
-            raise ValueError(f"room dims must be 3 positive lengths in metres, got {self.dims}")
+            raise InputError(f"room dims must be 3 positive lengths in metres, got {self.dims}")
         if not np.isfinite(self.rt60) or self.rt60 < 0:
-            raise ValueError(f"rt60 must be >= 0 seconds, got {self.rt60}")
+            raise InputError(f"rt60 must be >= 0 seconds, got {self.rt60}")
         if self.max_order is not None and self.max_order < 0:
-            raise ValueError(f"max_order must be >= 0, got {self.max_order}")
+            raise InputError(f"max_order must be >= 0, got {self.max_order}")
 
 
 @dataclass
@@ -110,7 +112,7 @@ def acoustics(dims: tuple[float, float, float], rt60: float, c: float = 343.0) -
     try:
         e_abs, order = pra.inverse_sabine(rt60, list(dims), c=c)
     except ValueError:
-        raise ValueError(
+        raise InputError(
             f"rt60 = {rt60} s is too short for a {dims[0]} x {dims[1]} x {dims[2]} m room "
             "(walls would absorb more than everything); use a longer rt60 or 0 for anechoic"
         ) from None
@@ -128,7 +130,7 @@ def arrival_times(
 def _check_inside(name: str, pts: np.ndarray, dims: np.ndarray) -> None:
     bad = np.flatnonzero(np.any((pts <= 0) | (pts >= dims), axis=1))
     if bad.size:
-        raise ValueError(f"{name} {int(bad[0])} at {pts[bad[0]].tolist()} m is outside the room")
+        raise InputError(f"{name} {int(bad[0])} at {pts[bad[0]].tolist()} m is outside the room")
 
 
 def render(
@@ -166,9 +168,9 @@ def render(
     mics = np.asarray(mics, dtype=float).reshape(-1, 3)
     dims = np.asarray(room.dims, dtype=float)
     if not emissions:
-        raise ValueError("render needs at least one emission")
+        raise InputError("render needs at least one emission")
     if fs <= 0:
-        raise ValueError(f"fs must be a positive sample rate, got {fs}")
+        raise InputError(f"fs must be a positive sample rate, got {fs}")
     _check_inside("microphone", mics, dims)
     _check_inside("source", np.array([e.position for e in emissions], dtype=float), dims)
     kw = {}
@@ -182,7 +184,7 @@ def render(
     if room.max_order is not None:
         order = room.max_order
     elif order > MAX_IMAGE_ORDER:
-        raise ValueError(
+        raise InputError(
             f"rt60 = {room.rt60} s needs image order {order} in this room (more than "
             f"{MAX_IMAGE_ORDER}, too slow): use ray tracing or set max_order"
         )
@@ -260,7 +262,7 @@ def add_sensor_noise(
     """
     peak = float(np.max(np.abs(clean)))
     if peak == 0:
-        raise ValueError("the clean signal is silent")
+        raise InputError("the clean signal is silent")
     gain = 10 ** (level_dbfs / 20) / peak
     x = clean * gain
     noise_rms = 0.0

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from soundgeom.errors import InputError
+
 from .. import recording as rec
 from . import rooms, signals
 from .catalog import DEFAULTS, LAYOUTS, SCENARIOS
@@ -278,12 +280,12 @@ def build_scene(
         experiment (see :func:`table_experiment_layout`).
     """
     if name not in BUILDERS:
-        raise ValueError(f"unknown scenario {name!r} (choose from {', '.join(SCENARIOS)})")
+        raise InputError(f"unknown scenario {name!r} (choose from {', '.join(SCENARIOS)})")
     fs = int(DEFAULTS["fs"] if fs is None else fs)
     if fs < 8000 or fs > 384000:
-        raise ValueError(f"fs must lie in [8000, 384000] Hz, got {fs}")
+        raise InputError(f"fs must lie in [8000, 384000] Hz, got {fs}")
     if take < 0:
-        raise ValueError(f"take must be >= 0, got {take}")
+        raise InputError(f"take must be >= 0, got {take}")
     room = rooms.RoomSpec(
         ROOMS[name],
         rt60=float(DEFAULTS["rt60"] if rt60 is None else rt60),
@@ -292,9 +294,9 @@ def build_scene(
         air_absorption=air_absorption,
     )
     if layout not in LAYOUTS:
-        raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+        raise InputError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     if layout != "random" and name != "table":
-        raise ValueError(f"layout {layout!r} is for the table scenario only")
+        raise InputError(f"layout {layout!r} is for the table scenario only")
     extra = {"layout": layout} if name == "table" else {}
     scene = BUILDERS[name](int(seed), int(take), fs, room, **extra)
     scene.params.update({"seed": int(seed), "take": int(take)})
@@ -331,9 +333,9 @@ def synthesize(
         for s in scene.sources
     ]
     if np.isnan(snr_db) or snr_db == -np.inf:
-        raise ValueError(f"snr_db must be a number of dB or inf, got {snr_db}")
+        raise InputError(f"snr_db must be a number of dB or inf, got {snr_db}")
     if not np.isfinite(level_dbfs):
-        raise ValueError(f"level_dbfs must be finite, got {level_dbfs}")
+        raise InputError(f"level_dbfs must be finite, got {level_dbfs}")
     seed = int(scene.params.get("seed", 0)) * 1000 + int(scene.params.get("take", 0))
     clean, info = rooms.render(scene.room, scene.mics, emissions, fs, seed=seed)
     c = info["c"]
@@ -520,7 +522,7 @@ def make_takes(
         The folders written, in take order.
     """
     if takes < 1:
-        raise ValueError(f"takes must be >= 1, got {takes}")
+        raise InputError(f"takes must be >= 1, got {takes}")
     out_dir = Path(out_dir)
     return [
         make_scenario(name, out_dir / f"take-{k}", seed=seed, take=k, **kwargs)

@@ -9,13 +9,15 @@ from __future__ import annotations
 import numpy as np
 from scipy import signal as sps
 
+from soundgeom.errors import InputError
+
 __all__ = ["chirp", "clap", "mls_burst", "moving_path", "noise_burst", "sweep"]
 
 
 def _normalize(x: np.ndarray) -> np.ndarray:
     peak = float(np.max(np.abs(x)))
     if peak == 0.0 or not np.isfinite(peak):
-        raise ValueError("signal is silent or not finite")
+        raise InputError("signal is silent or not finite")
     return x / peak
 
 
@@ -31,12 +33,12 @@ def _fades(x: np.ndarray, fs: float, fade_s: float) -> np.ndarray:
 
 def _check(fs: float, duration: float) -> int:
     if not np.isfinite(fs) or fs <= 0:
-        raise ValueError(f"fs must be a positive sample rate in Hz, got {fs}")
+        raise InputError(f"fs must be a positive sample rate in Hz, got {fs}")
     if not np.isfinite(duration) or duration <= 0:
-        raise ValueError(f"duration must be positive seconds, got {duration}")
+        raise InputError(f"duration must be positive seconds, got {duration}")
     n = round(duration * fs)
     if n < 4:
-        raise ValueError(f"duration {duration} s is shorter than 4 samples at {fs} Hz")
+        raise InputError(f"duration {duration} s is shorter than 4 samples at {fs} Hz")
     return n
 
 
@@ -110,9 +112,9 @@ def sweep(
     n = _check(fs, duration)
     f1 = 0.45 * fs if f1 is None else f1
     if not 0 < f0 < f1 <= fs / 2:
-        raise ValueError(f"sweep needs 0 < f0 < f1 <= fs/2, got f0={f0}, f1={f1}, fs={fs}")
+        raise InputError(f"sweep needs 0 < f0 < f1 <= fs/2, got f0={f0}, f1={f1}, fs={fs}")
     if kind not in ("log", "linear"):
-        raise ValueError(f"kind must be 'log' or 'linear', got {kind!r}")
+        raise InputError(f"kind must be 'log' or 'linear', got {kind!r}")
     t = np.arange(n) / fs
     method = "logarithmic" if kind == "log" else "linear"
     x = sps.chirp(t, f0=f0, t1=duration, f1=f1, method=method, phi=-90)
@@ -143,7 +145,7 @@ def chirp(
     n = _check(fs, duration)
     f1 = min(f1, 0.45 * fs)
     if not 0 < f0 < f1:
-        raise ValueError(f"chirp needs 0 < f0 < f1, got f0={f0}, f1={f1} (fs={fs})")
+        raise InputError(f"chirp needs 0 < f0 < f1, got f0={f0}, f1={f1} (fs={fs})")
     t = np.arange(n) / fs
     x = sps.chirp(t, f0=f0, t1=duration, f1=f1, method="linear", phi=-90)
     return _normalize(x * sps.windows.tukey(n, taper))
@@ -152,9 +154,9 @@ def chirp(
 def mls_burst(nbits: int = 12, *, repeats: int = 1) -> np.ndarray:
     """A maximum-length sequence of ``2**nbits - 1`` samples as ±1, repeated ``repeats`` times."""
     if not 2 <= nbits <= 24:
-        raise ValueError(f"nbits must lie in [2, 24], got {nbits}")
+        raise InputError(f"nbits must lie in [2, 24], got {nbits}")
     if repeats < 1:
-        raise ValueError(f"repeats must be >= 1, got {repeats}")
+        raise InputError(f"repeats must be >= 1, got {repeats}")
     seq = sps.max_len_seq(nbits)[0].astype(float) * 2.0 - 1.0
     return np.tile(seq, repeats)
 
@@ -173,7 +175,7 @@ def noise_burst(
     if band is not None:
         lo, hi = band
         if not 0 < lo < hi < fs / 2:
-            raise ValueError(f"band must satisfy 0 < lo < hi < fs/2, got {band} at fs={fs}")
+            raise InputError(f"band must satisfy 0 < lo < hi < fs/2, got {band} at fs={fs}")
         sos = sps.butter(4, [lo, hi], btype="bandpass", fs=fs, output="sos")
         x = sps.sosfiltfilt(sos, x)
     return _normalize(_fades(x, fs, fade_s))
@@ -211,7 +213,7 @@ def moving_path(
     low = np.asarray(low, dtype=float)
     high = np.asarray(high, dtype=float)
     if n < 1 or low.shape != high.shape or np.any(high <= low):
-        raise ValueError("moving_path needs n >= 1 and a box with high > low")
+        raise InputError("moving_path needs n >= 1 and a box with high > low")
     u = np.linspace(0.0, 1.0, n)
     d = low.shape[0]
     freq = turns * rng.uniform(0.7, 1.3, size=(d, 2)) * np.array([1.0, 2.1])

@@ -57,7 +57,7 @@ def rho(z: np.ndarray, loss: str) -> np.ndarray:
         return 2 * (np.sqrt(1 + z) - 1)
     if loss == "cauchy":
         return np.log1p(z)
-    raise ValueError(f"unknown loss {loss!r}")
+    raise InputError(f"unknown loss {loss!r}")
 
 
 def rho1(z: np.ndarray, loss: str) -> np.ndarray:
@@ -70,7 +70,7 @@ def rho1(z: np.ndarray, loss: str) -> np.ndarray:
         return 1.0 / (1 + z)
     if loss == "linear":
         return np.ones_like(z)
-    raise ValueError(f"unknown loss {loss!r}")
+    raise InputError(f"unknown loss {loss!r}")
 
 
 def robust_cost(e: np.ndarray, loss: str, f_scale: float) -> float:
