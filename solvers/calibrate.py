@@ -141,7 +141,7 @@ def _covariances(g: Geometry, model: str, noise: float) -> None:
         receiver_dim=g.receiver_dim,
     )
     mask = g.inliers[np.ix_(okr, oks)]
-    b = crlb(sub, model, noise, mask)
+    b = crlb(sub, model, sigma=noise, mask=mask)
     d = g.dim
     g.receiver_cov = np.full((g.m, d, d), np.nan)
     g.sender_cov = np.full((g.n, d, d), np.nan)

@@ -62,7 +62,7 @@ def lower_dim_scene(m: int, n: int, p: int, seed: int | np.random.Generator | No
 
 
 def toa_matrix(
-    g: Geometry, sigma: float = 0.0, seed: int | np.random.Generator | None = None
+    g: Geometry, *, sigma: float = 0.0, seed: int | np.random.Generator | None = None
 ) -> np.ndarray:
     """Distances ``||r_i - s_j||`` plus i.i.d. Gaussian noise of std ``sigma`` (metres).
 
@@ -77,7 +77,7 @@ def toa_matrix(
 
 
 def tdoa_matrix(
-    g: Geometry, sigma: float = 0.0, seed: int | np.random.Generator | None = None
+    g: Geometry, *, sigma: float = 0.0, seed: int | np.random.Generator | None = None
 ) -> np.ndarray:
     """``||r_i - s_j|| + o_j`` plus i.i.d. Gaussian noise of std ``sigma`` (metres).
 

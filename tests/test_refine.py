@@ -153,18 +153,18 @@ def test_receiver_dim_keeps_receivers_in_plane(rng):
 
 def test_crlb_and_ellipsoids(rng):
     g = _scene(rng, 10, 20)
-    b1, b2 = crlb(g, "toa", 1e-3), crlb(g, "toa", 2e-3)
+    b1, b2 = crlb(g, "toa", sigma=1e-3), crlb(g, "toa", sigma=2e-3)
     assert np.isclose(b2.rms, 2 * b1.rms)
     mask = rng.random((10, 20)) < 0.7
-    assert crlb(g, "toa", 1e-3, mask=mask).rms > b1.rms  # less data, larger bound
+    assert crlb(g, "toa", sigma=1e-3, mask=mask).rms > b1.rms  # less data, larger bound
     radii, axes = ellipsoids(b1.sender_cov)
     assert radii.shape == (20, 3) and np.all(np.diff(radii, axis=1) <= 0)
     v = np.einsum("kd,kde,ke->k", axes[:, :, 0], b1.sender_cov, axes[:, :, 0])
     assert np.allclose(np.sqrt(v), radii[:, 0])
     with pytest.raises(InputError, match="sigma"):
-        crlb(g, "toa", 0.0)
+        crlb(g, "toa", sigma=0.0)
     with pytest.raises(InputError, match="model"):
-        crlb(g, "toe", 1e-3)
+        crlb(g, "toe", sigma=1e-3)
 
 
 def test_bad_input_raises_with_cause(rng):

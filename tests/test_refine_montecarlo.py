@@ -34,7 +34,7 @@ def _run(model: str, m: int, n: int, sigma: float, trials: int, seed: int, metho
     o = rng.uniform(-1, 1, n) if model == "tdoa" else None
     truth = Geometry(r, s, offsets=o)
     clean = truth.distances() if o is None else truth.tdoa()
-    bound = crlb(truth, model, sigma)
+    bound = crlb(truth, model, sigma=sigma)
     sq, ne, dofs = [], [], []
     for _ in range(trials):
         M = clean + sigma * rng.normal(size=clean.shape)

@@ -66,7 +66,7 @@ def test_noise_grows_smoothly_without_blowups():
         errs = []
         for seed in range(40):
             truth = lower_dim_scene(15, 8, p, seed=seed)
-            sols = solve_lower_dim(toa_matrix(truth, sigma, seed=1000 + seed), p)
+            sols = solve_lower_dim(toa_matrix(truth, sigma=sigma, seed=1000 + seed), p)
             if sols:
                 errs.append(np.median(rel_errors(sols[0], truth)))
         # most instances stay real; senders close to the plane can get a negative squared
@@ -88,7 +88,7 @@ def test_complex_solution_is_not_returned_as_real():
     # noisy instances whose only failure is a negative squared sender height (step 8)
     found = 0
     for seed in range(300):
-        D = np.abs(toa_matrix(lower_dim_scene(8, 4, 2, seed=seed), 0.02, seed=seed))
+        D = np.abs(toa_matrix(lower_dim_scene(8, 4, 2, seed=seed), sigma=0.02, seed=seed))
         strict = solve_lower_dim(D, 2)
         clamped = solve_lower_dim(D, 2, clamp_heights=True)
         if strict or not clamped:
@@ -104,7 +104,7 @@ def test_complex_solution_is_not_returned_as_real():
 def test_c_not_positive_definite_is_complex():
     found = 0
     for seed in range(300):
-        D = np.abs(toa_matrix(lower_dim_scene(6, 3, 2, seed=seed), 0.05, seed=seed))
+        D = np.abs(toa_matrix(lower_dim_scene(6, 3, 2, seed=seed), sigma=0.05, seed=seed))
         if solve_lower_dim_batch(D[None], 2, clamp_heights=True).real[0]:
             continue  # C was positive definite
         found += 1
@@ -120,7 +120,7 @@ def test_batch_agrees_with_single_form(extra_m, extra_n):
         for seed in range(50):
             t = scene(p, extra_m, extra_n, 100 * p + seed)
             truths.append(t)
-            Ds.append(toa_matrix(t, 1e-3 * (seed % 3), seed=rng))
+            Ds.append(toa_matrix(t, sigma=1e-3 * (seed % 3), seed=rng))
         Ds = np.stack(Ds)
         b = solve_lower_dim_batch(Ds, p)
         assert b.receivers.shape == (50, truths[0].m, p + 1)
@@ -240,14 +240,14 @@ def test_diagnose_flags_data_that_span_more_dimensions():
     msg = diagnose_lower_dim(D, 2)  # receivers in 3-D, not on a plane
     assert msg is not None and "try p=3" in msg
     planar = lower_dim_scene(10, 6, 2, seed=4)
-    assert diagnose_lower_dim(toa_matrix(planar, 1e-3, seed=1), 2) is None
+    assert diagnose_lower_dim(toa_matrix(planar, sigma=1e-3, seed=1), 2) is None
 
 
 def test_diagnose_flags_nearly_degenerate_noisy_data():
     from soundgeom.solvers.toa import diagnose_lower_dim
 
     t = lower_dim_scene(10, 5, 2, seed=8)
-    assert diagnose_lower_dim(toa_matrix(t, 1e-4, seed=1), 2) is None
+    assert diagnose_lower_dim(toa_matrix(t, sigma=1e-4, seed=1), 2) is None
     t.receivers[:, 1] = 0.5 * t.receivers[:, 0]
-    msg = diagnose_lower_dim(toa_matrix(t, 1e-7, seed=1), 2)
+    msg = diagnose_lower_dim(toa_matrix(t, sigma=1e-7, seed=1), 2)
     assert msg is not None and "nearly degenerate" in msg and "collinear" in msg

@@ -216,7 +216,7 @@ def _layout_for(geometry: Geometry, model: str) -> Layout:
     return Layout(geometry.m, geometry.n, d, pr, model == "tdoa")
 
 
-def crlb(geometry: Geometry, model: str, sigma: float, mask: np.ndarray | None = None) -> CRLB:
+def crlb(geometry: Geometry, model: str, *, sigma: float, mask: np.ndarray | None = None) -> CRLB:
     """Cramér–Rao bound on the positions for a geometry, noise level and missing data.
 
     Parameters
