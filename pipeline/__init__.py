@@ -4,3 +4,20 @@ The pipeline composes :mod:`detectors` and :mod:`solvers` and owns all I/O and p
 """
 
 __version__ = "0.1.0"
+
+# (``process`` and ``detect`` are at the top: ``soundgeom.process``; here ``process`` is
+# the module of that name)
+__all__ = ["SolveResult", "__version__", "solve"]
+
+_LAZY = {
+    "solve": "soundgeom.pipeline.solving",
+    "SolveResult": "soundgeom.pipeline.solving",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'soundgeom.pipeline' has no attribute {name!r}")

@@ -34,10 +34,18 @@ from soundgeom.solvers.align import compare, procrustes
 from . import __version__
 from .atomic import staged_dir, write_text
 from .progress import Steps
-from .recording import Recording, RecordingError, read_folder
+from .recording import (
+    Recording,
+    RecordingError,
+    Reference,
+    Session,
+    parse_reference,
+    parse_session,
+    read_folder,
+)
 from .tables import write_matrix, write_positions
 
-__all__ = ["DEMO", "Result", "process"]
+__all__ = ["DEMO", "Result", "detect", "from_arrays", "process"]
 
 log = logging.getLogger("soundgeom")
 
@@ -287,8 +295,68 @@ def _check_out(folder: Path, out: Path) -> None:
         raise InputError(f"the output folder {out} must not be inside the recording {folder}")
 
 
+#: ``Recording.path`` of a recording built from arrays.
+IN_MEMORY = Path("<arrays>")
+
+
+def from_arrays(
+    audio: np.ndarray,
+    fs: int,
+    session: Session | dict[str, Any] | str | None = None,
+    *,
+    signals: dict[str, np.ndarray] | None = None,
+    reference: Reference | str | None = None,
+) -> Recording:
+    """A :class:`Recording` of audio already in memory (what a folder would hold).
+
+    Parameters
+    ----------
+    audio : ndarray, shape (channels, samples)
+        Samples, float in [-1, 1].
+    fs : int
+        Sample rate, Hz.
+    session : Session, dict or str, optional
+        What ``session.toml`` would say: a :class:`Session`, the parsed table, or the TOML
+        text. None: an empty session (TDOA, every channel a microphone).
+    signals : dict of str to ndarray, optional
+        Each speaker's emitted mono signal (at ``fs``), by speaker name or by its
+        ``signal`` entry; needed for speakers whose ``audio`` is not set.
+    reference : Reference or str, optional
+        Known positions: a :class:`Reference` or the text of a ``reference.csv``.
+
+    Raises
+    ------
+    RecordingError
+        Bad shapes, sample rate, session, missing speaker signals.
+    """
+    x = np.asarray(audio, dtype=float)
+    if x.ndim != 2 or x.shape[1] == 0:
+        raise RecordingError(f"audio must have shape (channels, samples), got {x.shape}")
+    if not np.isfinite(x).all():
+        raise RecordingError("audio has non-finite samples")
+    if isinstance(fs, bool) or not float(fs).is_integer() or fs <= 0:
+        raise RecordingError(f"fs must be a positive whole number of Hz, got {fs!r}")
+    if session is None:
+        sess = Session()
+    elif isinstance(session, Session):
+        sess = session
+    else:
+        sess = parse_session(session, n_channels=x.shape[0])
+    for spk in sess.speakers:
+        if spk.audio is None:
+            sig = (signals or {}).get(spk.name, (signals or {}).get(spk.signal))
+            if sig is None:
+                raise RecordingError(f"no signal for speaker {spk.name!r}: pass signals=")
+            spk.audio = np.asarray(sig, dtype=float).reshape(-1)
+    ref = parse_reference(reference) if isinstance(reference, str) else reference
+    return Recording(
+        path=IN_MEMORY, fs=int(fs), channel_names=[f"ch{i}" for i in range(x.shape[0])],
+        session=sess, reference=ref, frames=x.shape[1], _audio=x,
+    )  # fmt: skip
+
+
 def detect(
-    folder: str | Path | None = None,
+    folder: str | Path | Recording | None = None,
     out: str | Path | None = None,
     *,
     speed_of_sound: float | None = None,
@@ -296,6 +364,7 @@ def detect(
 ) -> Detection:
     """Read a recording folder and detect its arrival times (``soundgeom detect``).
 
+    ``folder`` may also be a :class:`Recording` already in memory (:func:`from_arrays`).
     With ``out``, writes ``arrivals.csv`` (seconds), ``toa.csv`` or ``tdoa.csv`` (metres,
     the input of ``soundgeom solve``), ``confidence.csv`` and ``detection.json``.
 
@@ -307,10 +376,13 @@ def detect(
     SolveError
         Nothing was detected.
     """
-    folder = DEMO if folder is None else Path(folder)
-    if out is not None:
-        _check_out(folder, Path(out))
-    rec = read_folder(folder)
+    if isinstance(folder, Recording):
+        rec, folder = folder, folder.path
+    else:
+        folder = DEMO if folder is None else Path(folder)
+        if out is not None:
+            _check_out(folder, Path(out))
+        rec = read_folder(folder)
     sess = rec.session
     mode = sess.mode
     c = float(speed_of_sound) if speed_of_sound is not None else sess.c()
@@ -357,9 +429,14 @@ def detect(
 
 # ---------------------------------------------------------------------------- main
 def process(
-    folder: str | Path | None = None,
+    folder: str | Path | Recording | None = None,
     out: str | Path | None = None,
     *,
+    audio: np.ndarray | None = None,
+    fs: int | None = None,
+    session: Session | dict[str, Any] | str | None = None,
+    signals: dict[str, np.ndarray] | None = None,
+    reference: Reference | str | None = None,
     receiver_dim: int | None = None,
     speed_of_sound: float | None = None,
     max_delay: float | None = None,
@@ -369,11 +446,16 @@ def process(
 
     Parameters
     ----------
-    folder : path, optional
-        A recording folder (see ``docs/recording-folder.md``); the bundled demo when None.
+    folder : path or Recording, optional
+        A recording folder (see ``docs/recording-folder.md``); the bundled demo when None
+        (and no ``audio``).
     out : path, optional
         Output folder (written atomically; must not be inside ``folder``). Nothing is
         written when None.
+    audio, fs, session, signals, reference
+        Instead of a folder, audio already in memory: ``audio`` (channels, samples) at
+        ``fs`` Hz, with what ``session.toml`` and ``reference.csv`` would say (see
+        :func:`from_arrays`). Same code path as a folder.
     receiver_dim : int, optional
         Override: 1 when the microphones lie on a line, 2 in a plane, 3 when they do not.
         Default: the session's hint, else chosen by :func:`soundgeom.solvers.calibrate`.
@@ -397,12 +479,21 @@ def process(
         The data cannot be solved: no events, degenerate geometry
         (:class:`soundgeom.errors.DegenerateError`), no model found.
     """
-    folder = DEMO if folder is None else Path(folder)
+    if audio is not None:
+        if folder is not None:
+            raise InputError("give either a folder or audio arrays, not both")
+        if fs is None:
+            raise InputError("audio needs its sample rate: fs=")
+        folder = from_arrays(audio, fs, session, signals=signals, reference=reference)
+    elif fs is not None or session is not None or signals is not None or reference is not None:
+        raise InputError("fs, session, signals and reference go with audio=")
+    if not isinstance(folder, Recording):
+        folder = DEMO if folder is None else Path(folder)
     if receiver_dim is not None and receiver_dim not in (1, 2, 3):
         raise InputError(
             f"receiver_dim must be 1 (collinear microphones), 2 (coplanar) or 3, got {receiver_dim}"
         )
-    if out is not None:
+    if out is not None and not isinstance(folder, Recording):
         _check_out(folder, Path(out))
     steps = Steps(["read + detect", "solve + refine", "align", "write"], desc="process")
     try:
@@ -475,7 +566,7 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
             "receiver_dim": p,
             "speed_of_sound": c,
             "detector": det.settings,
-            "folder": str(folder),
+            "folder": str(rec.path),
             "versions": _versions(),
             "summary": summary,
         }

@@ -8,23 +8,11 @@ metres, an empty cell for a missing entry (see :mod:`pipeline.tables`). Results 
 from __future__ import annotations
 
 import argparse
-import json
-import logging
 from pathlib import Path
 
-import numpy as np
-
 from soundgeom.errors import InputError
-from soundgeom.solvers import Geometry
-from soundgeom.solvers.toa import diagnose_lower_dim
 
-from .. import __version__
-from ..atomic import staged_dir, write_text
-from ..tables import read_matrix, write_positions
-
-log = logging.getLogger("soundgeom")
-#: Inlier fraction below which ``solve tdoa`` warns that the model may not fit the data.
-LOW_INLIERS = 0.7
+from ..solving import solve
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -80,103 +68,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
-def _summary(g: Geometry, D: np.ndarray, solver: str, out: Path) -> str:
-    res = D - g.distances()
-    ok = np.isfinite(res)
-    rms = float(np.sqrt(np.mean(res[ok] ** 2))) if ok.any() else float("nan")
-    mx = float(np.max(np.abs(res[ok]))) if ok.any() else float("nan")
-    lines = [
-        f"solver        {solver}",
-        f"receivers     {g.m}",
-        f"senders       {g.n}",
-        f"entries       {int(ok.sum())} of {D.size}",
-        f"residual RMS  {1000 * rms:.3f} mm (max {1000 * mx:.3f} mm)",
-        f"written       {out / 'positions.csv'}, {out / 'geometry.json'}",
-    ]
-    return "\n".join(lines)
-
-
-def _choice(g: Geometry) -> str:
-    """One line: the chosen sub-model and how it was chosen."""
-    mc = g.metadata.get("model_choice", {})
-    how = "given" if mc.get("forced") else "chosen by the information criterion"
-    return f"{g.model} ({how})"
-
-
 def run_toa(args: argparse.Namespace) -> int:
-    from soundgeom.solvers import calibrate
-
-    D, row_names, col_names = read_matrix(args.matrix)
-    if args.transpose:
-        D, row_names, col_names = D.T, col_names, row_names
     p = args.receiver_dim
     if p is not None and p not in (1, 2):
         raise InputError(f"--receiver-dim must be 1 or 2 for positions in 3-D space, got {p}")
-    g = calibrate(D, "toa", dim=3, receiver_dim=p)
-    if g.receiver_dim == 2 and np.isfinite(D).all():
-        hint = diagnose_lower_dim(D, 2)  # e.g. a near-degenerate receiver plane
-        if hint:
-            log.warning("warning: %s", hint)
-    solver = (
-        f"solvers.calibrate: {_choice(g)}; toa.calibrate "
-        f"({g.metadata.get('minimal_problem', '')} RANSAC + bundle adjustment)"
-    )
-    g = g.padded(3)
-    if row_names and len(row_names) == g.m:
-        g.receiver_names = row_names
-    if col_names and len(col_names) == g.n:
-        g.sender_names = col_names
-    g.metadata.update(
-        {
-            "input": str(args.matrix),
-            "receiver_dim": g.receiver_dim,
-            "soundgeom": __version__,
-            "note": "each sender is determined up to its mirror image in the receiver subspace",
-        }
-    )
-    with staged_dir(args.out) as tmp:
-        write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="speaker")
-        write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
-    print(_summary(g, D, solver, args.out))
+    res = solve(args.matrix, "toa", receiver_dim=p, transpose=args.transpose, out=args.out)
+    print(res.summary())
     return 0
 
 
 def run_tdoa(args: argparse.Namespace) -> int:
-    from soundgeom.solvers import calibrate
-
-    Z, row_names, col_names = read_matrix(args.matrix)
     p = args.receiver_dim
     if p is not None and (args.dim != 3 or p != 2):
         raise InputError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")
-    g = calibrate(Z, "tdoa", dim=args.dim, sigma=args.sigma, receiver_dim=p).padded(3)
-    frac = g.metadata.get("inlier_fraction", 1.0)
-    if frac < LOW_INLIERS:
-        log.warning(
-            "warning: only %.0f %% of the entries fit the model: the data may span more "
-            "dimensions than --dim %d, be very noisy, or hold many outliers",
-            100 * frac,
-            args.dim,
-        )
-    if row_names and len(row_names) == g.m:
-        g.receiver_names = row_names
-    if col_names and len(col_names) == g.n:
-        g.sender_names = col_names
-    g.metadata.update({"input": str(args.matrix), "soundgeom": __version__})
-    with staged_dir(args.out) as tmp:
-        write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind="clap")
-        write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
-    res = g.residuals[g.inliers]
-    print(
-        "\n".join(
-            [
-                f"solver        solvers.calibrate: {_choice(g)}; tdoa.calibrate "
-                f"({g.metadata['minimal_problem']} RANSAC + Huber bundle adjustment)",
-                f"receivers     {g.m}",
-                f"senders       {g.n} ({int(np.isnan(g.offsets).sum())} undetermined)",
-                f"inliers       {int(g.inliers.sum())} of {int(np.isfinite(Z).sum())} entries",
-                f"residual RMS  {1000 * float(np.sqrt(np.mean(res**2))):.3f} mm (inliers)",
-                f"written       {args.out / 'positions.csv'}, {args.out / 'geometry.json'}",
-            ]
-        )
-    )
+    res = solve(args.matrix, "tdoa", dim=args.dim, receiver_dim=p, sigma=args.sigma, out=args.out)
+    print(res.summary())
     return 0

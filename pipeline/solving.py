@@ -1,0 +1,182 @@
+"""Matrix in, geometry out: the Python face of ``soundgeom solve``.
+
+:func:`solve` reads a TOA or TDOA matrix (an array, or a CSV file with optional row and
+column labels), solves it with :func:`soundgeom.solvers.calibrate` (the sub-model chosen by
+evidence unless ``receiver_dim`` is given), names the nodes, collects the warnings the
+command line prints, and optionally writes ``positions.csv`` and ``geometry.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from soundgeom.errors import InputError
+from soundgeom.solvers import Geometry
+
+from . import __version__
+from .atomic import staged_dir, write_text
+from .tables import read_matrix, write_positions
+
+__all__ = ["LOW_INLIERS", "SolveResult", "solve"]
+
+log = logging.getLogger("soundgeom")
+#: Inlier fraction below which the fit is reported as doubtful.
+LOW_INLIERS = 0.7
+
+
+@dataclass
+class SolveResult:
+    """What :func:`solve` found.
+
+    Attributes
+    ----------
+    geometry : Geometry
+        3-D positions (metres) named after the matrix labels (``mic1``... / ``spk1``... or
+        ``event1``... without labels); ``geometry.model`` is the chosen sub-model.
+    matrix : ndarray, shape (m, n)
+        The solved matrix, metres (rows = receivers).
+    model : {"toa", "tdoa"}
+    solver : str
+        One line: the chosen sub-model, how it was chosen, the minimal problem.
+    warnings : list of str
+        What the command line prints as warnings.
+    out : Path or None
+        Where the outputs were written.
+    """
+
+    geometry: Geometry
+    matrix: np.ndarray
+    model: str
+    solver: str
+    warnings: list[str] = field(default_factory=list)
+    out: Path | None = None
+
+    def summary(self) -> str:
+        """The lines ``soundgeom solve`` prints."""
+        g, M = self.geometry, self.matrix
+        res = M - (g.distances() if self.model == "toa" else g.tdoa())
+        ok = np.isfinite(res)
+        inl = ok if g.inliers is None else ok & g.inliers
+        rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("nan")
+        lines = [f"solver        {self.solver}", f"receivers     {g.m}"]
+        if self.model == "toa":
+            mx = float(np.max(np.abs(res[ok]))) if ok.any() else float("nan")
+            lines += [
+                f"senders       {g.n}",
+                f"entries       {int(ok.sum())} of {M.size}",
+                f"residual RMS  {1000 * rms:.3f} mm (max {1000 * mx:.3f} mm)",
+            ]
+        else:
+            lines += [
+                f"senders       {g.n} ({int(np.isnan(g.offsets).sum())} undetermined)",
+                f"inliers       {int(inl.sum())} of {int(np.isfinite(M).sum())} entries",
+                f"residual RMS  {1000 * rms:.3f} mm (inliers)",
+            ]
+        if self.out is not None:
+            o = self.out
+            lines.append(f"written       {o / 'positions.csv'}, {o / 'geometry.json'}")
+        return "\n".join(lines)
+
+
+def solve(
+    matrix: np.ndarray | str | Path,
+    model: str = "toa",
+    *,
+    dim: int = 3,
+    receiver_dim: int | None = None,
+    sigma: float | None = None,
+    transpose: bool = False,
+    out: str | Path | None = None,
+    seed: int = 0,
+) -> SolveResult:
+    """Solve a TOA or TDOA matrix for receiver and sender positions (``soundgeom solve``).
+
+    Parameters
+    ----------
+    matrix : ndarray, shape (m, n), or path
+        Metres, rows = receivers, NaN (or an empty CSV cell) where missing. A path is read
+        with :func:`soundgeom.pipeline.tables.read_matrix`; its row and column labels, when
+        present, name the nodes.
+    model : {"toa", "tdoa"}
+    dim : int
+        Space dimension (3; 2 for a plane).
+    receiver_dim : int, optional
+        The receivers' dimension when known (TOA: 1 or 2; TDOA: 2); default: chosen from
+        the data by :func:`soundgeom.solvers.calibrate`.
+    sigma : float, optional
+        Measurement noise standard deviation, metres.
+    transpose : bool
+        The matrix has one row per sender.
+    out : path, optional
+        Write ``positions.csv`` and ``geometry.json`` there (atomically).
+    seed : int
+        Randomness of the robust estimator.
+
+    Returns
+    -------
+    SolveResult
+
+    Raises
+    ------
+    InputError
+        Unreadable or invalid matrix, bad options, too few receivers or senders.
+    SolveError
+        The data cannot be solved (e.g. :class:`soundgeom.errors.DegenerateError`).
+    """
+    from soundgeom.solvers import calibrate
+    from soundgeom.solvers.toa import diagnose_lower_dim
+
+    if model not in ("toa", "tdoa"):
+        raise InputError(f"model must be 'toa' or 'tdoa', got {model!r}")
+    rows = cols = None
+    if isinstance(matrix, (str, Path)):
+        source = str(matrix)
+        M, rows, cols = read_matrix(Path(matrix))
+    else:
+        source = "array"
+        M = np.array(matrix, dtype=float)
+    if transpose:
+        M, rows, cols = M.T, cols, rows
+    g = calibrate(M, model, dim=dim, receiver_dim=receiver_dim, sigma=sigma, seed=seed)
+    notes: list[str] = []
+    if model == "toa" and g.receiver_dim == 2 and dim == 3 and np.isfinite(M).all():
+        hint = diagnose_lower_dim(M, 2)  # e.g. a near-degenerate receiver plane
+        if hint:
+            notes.append(hint)
+    frac = g.metadata.get("inlier_fraction", 1.0)
+    if frac < LOW_INLIERS:
+        notes.append(
+            f"only {100 * frac:.0f} % of the entries fit the model: the data may span more "
+            f"dimensions than --dim {dim}, be very noisy, or hold many outliers"
+        )
+    for n in notes:
+        log.warning("warning: %s", n)
+    mc = g.metadata.get("model_choice", {})
+    how = "given" if mc.get("forced") else "chosen by the information criterion"
+    solver = (
+        f"solvers.calibrate: {g.model} ({how}); {model}.calibrate "
+        f"({g.metadata.get('minimal_problem', '')} RANSAC + bundle adjustment)"
+    )
+    g = g.padded(3) if g.dim < 3 else g
+    g.receiver_names = rows if rows and len(rows) == g.m else [f"mic{i + 1}" for i in range(g.m)]
+    kind = "spk" if model == "toa" else "event"
+    g.sender_names = cols if cols and len(cols) == g.n else [f"{kind}{j + 1}" for j in range(g.n)]
+    g.metadata.update({"input": source, "soundgeom": __version__, "warnings": notes})
+    if model == "toa":
+        g.metadata["note"] = (
+            "each sender is determined up to its mirror image in the receiver subspace"
+        )
+    res = SolveResult(g, M, model, solver, notes)
+    if out is not None:
+        out = Path(out)
+        sender_kind = "speaker" if model == "toa" else "clap"
+        with staged_dir(out) as tmp:
+            write_positions(tmp / "positions.csv", g, receiver_kind="mic", sender_kind=sender_kind)
+            write_text(tmp / "geometry.json", json.dumps(g.to_dict(), indent=2) + "\n")
+        res.out = out
+    return res
