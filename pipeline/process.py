@@ -5,10 +5,9 @@
 1. read the folder (:func:`pipeline.recording.read_folder`);
 2. detect: known-signal times of flight when ``session.toml`` lists speakers (TOA), else
    sound events (TDOA);
-3. choose the model and solver: the microphones' dimension comes from the
-   ``receiver_dim`` hint of the session when given, else it is estimated from the data
-   (coplanar microphones -> the lower-dimensional solvers);
-4. robust initialization and bundle adjustment with uncertainty;
+3. solve with :func:`soundgeom.solvers.calibrate`: the microphones' dimension comes from
+   the ``receiver_dim`` hint of the session when given, else the sub-model (3-D, coplanar
+   or collinear microphones, coplanar speakers) is chosen by evidence;
 5. alignment to ``reference.csv`` when present (rigid, mirror allowed; each speaker's
    mirror image in the microphone plane resolved in the coplanar case);
 6. outputs, written atomically to OUT, never into the folder.
@@ -28,17 +27,26 @@ from typing import Any
 import numpy as np
 
 from soundgeom import detectors
-from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.errors import InputError, SolveError
+from soundgeom.solvers import Geometry
 from soundgeom.solvers.align import compare, procrustes
 
 from . import __version__
 from .atomic import staged_dir, write_text
-from .errors import CLIError
 from .progress import Steps
-from .recording import Recording, RecordingError, json_text, read_folder
+from .recording import (
+    Recording,
+    RecordingError,
+    Reference,
+    Session,
+    json_text,
+    parse_reference,
+    parse_session,
+    read_folder,
+)
 from .tables import geometry_json, write_matrix, write_positions
 
-__all__ = ["DEMO", "Result", "estimate_receiver_dim", "process"]
+__all__ = ["DEMO", "Result", "detect", "from_arrays", "process"]
 
 log = logging.getLogger("soundgeom")
 
@@ -63,9 +71,6 @@ OUTPUTS = (
 )  # fmt: skip
 #: Inlier residual RMS (m) above which the chosen model is reported as doubtful.
 RESIDUAL_WARN = 0.005
-#: Relative size of the 3rd singular value of the double-compacted squared-distance matrix
-#: below which the microphones count as coplanar.
-PLANAR_TOL = 0.02
 
 
 @dataclass
@@ -133,7 +138,7 @@ def _detect_toa(rec: Recording, mics: list[int]) -> tuple[np.ndarray, np.ndarray
     settings = {"method": "known-signal matched filter", "loopback": loop}
     for spk in sess.speakers:
         if not 0 <= spk.start_s < rec.duration:
-            raise CLIError(
+            raise InputError(
                 f"speaker {spk.name}: start_s = {spk.start_s:g} s lies outside the recording "
                 f"(0 .. {rec.duration:.4g} s): check its start_s in session.toml"
             )
@@ -177,7 +182,7 @@ def _detect_tdoa(
 
 def _enough_mics(mics: list[int], mode: str) -> None:
     if len(mics) < MIN_MICS[mode]:
-        raise CLIError(
+        raise InputError(
             f"too few microphones for any solver: {len(mics)} (need at least "
             f"{MIN_MICS[mode]} in {mode.upper()} mode)"
         )
@@ -219,132 +224,19 @@ def _envelope(rec: Recording, mics: list[int], max_points: int = 4000):
     return np.concatenate(parts, axis=1), rec.fs / hop
 
 
-# ------------------------------------------------------------------- model choice
-def estimate_receiver_dim(D: np.ndarray) -> int | None:
-    """2 when a TOA matrix has the rank of a planar configuration, else None.
-
-    Uses the double-compacted matrix ``T[i, j] = d_ij^2 - d_i0^2 - d_0j^2 + d_00^2`` (rows
-    and columns with missing entries dropped), whose rank is the smaller of the dimensions
-    spanned by the receivers and by the senders: 3 in general, 2 when either side is
-    coplanar. Which side it is cannot be told from the rank; :func:`process` fits both.
-
-    Parameters
-    ----------
-    D : ndarray, shape (m, n)
-        Distances in metres, NaN where missing.
-    """
-    D2 = np.asarray(D, dtype=float) ** 2
-    rows = np.isfinite(D2).all(axis=1)
-    cols = np.isfinite(D2[rows]).all(axis=0)
-    D2 = D2[rows][:, cols]
-    if D2.shape[0] < 5 or D2.shape[1] < 4:
-        return None
-    T = D2[1:, 1:] - D2[1:, :1] - D2[:1, 1:] + D2[0, 0]
-    sv = np.linalg.svd(T, compute_uv=False)
-    return 2 if sv[2] < PLANAR_TOL * sv[0] else None
-
-
-def _planarity(points: np.ndarray) -> float:
-    """Thickness of a point set: smallest over largest principal standard deviation."""
-    X = points - points.mean(axis=0)
-    sv = np.linalg.svd(X, compute_uv=False)
-    return float(sv[-1] / sv[0]) if sv[0] > 0 else 0.0
-
-
 # ------------------------------------------------------------------------ solving
-def _toa_planar(D: np.ndarray, chain: list[str]) -> Geometry:
-    """Receivers coplanar, senders in 3-D: linear solver + robust bundle adjustment."""
-    from soundgeom.solvers import toa
-    from soundgeom.solvers.refine import bundle_adjust
+def _solve(M: np.ndarray, mode: str, hint: int | None, chain: list[str]) -> Geometry:
+    """Geometry of the matrix: :func:`soundgeom.solvers.calibrate` chooses the sub-model."""
+    from soundgeom.solvers import calibrate
 
-    if np.isnan(D).any():
-        g = toa.calibrate(D, dim=3, receiver_dim=2)
-        chain.append("toa.calibrate (RANSAC over the lower-dimensional solver, p=2)")
-        return g
-    sols = toa.solve_lower_dim(D, 2, clamp_heights=True)
-    if not sols:
-        hint = toa.diagnose_lower_dim(D, 2)
-        raise DegenerateError(hint or "the linear TOA solver found no real solution")
-    chain.append("toa.solve_lower_dim (p=2)")
-    ref = bundle_adjust(D, sols[0], model="toa", receiver_dim=2, loss="huber")
-    chain.append(f"refine.bundle_adjust (toa, receiver_dim=2, huber): {ref.message}")
-    g = ref.geometry
-    g.metadata["sigma"] = ref.sigma
+    g = calibrate(M, mode, dim=3, receiver_dim=hint)
+    choice = g.metadata["model_choice"]
+    how = "given" if choice["forced"] else "chosen by the information criterion"
+    chain.append(f"solvers.calibrate: {g.model} ({how})")
+    solver = g.metadata.get("solver", f"{mode}.calibrate")
+    problem = g.metadata.get("minimal_problem", "")
+    chain.append(f"{solver} ({problem} RANSAC + bundle adjustment)")
     return g
-
-
-def _swap(g: Geometry) -> Geometry:
-    """Exchange the roles of receivers and senders (TOA is symmetric in them)."""
-    t = lambda a: None if a is None else a.T  # noqa: E731
-    return Geometry(
-        receivers=g.senders, senders=g.receivers, residuals=t(g.residuals),
-        inliers=t(g.inliers), receiver_cov=g.sender_cov, sender_cov=g.receiver_cov,
-        metadata=g.metadata,
-    )  # fmt: skip
-
-
-def _solve_toa(D: np.ndarray, hint: int | None, chain: list[str]) -> tuple[Geometry, int | None]:
-    """TOA geometry; ``hint`` 2 (coplanar microphones), 3 (general) or None (choose)."""
-    from soundgeom.solvers import toa
-
-    if hint == 2:
-        return _toa_planar(D, chain), 2
-    if hint == 3 or estimate_receiver_dim(D) != 2:
-        g = toa.calibrate(D, dim=3)
-        chain.append("toa.calibrate (RANSAC + bundle adjustment, 3-D)")
-        return g, None
-    # The TOA matrix has the rank of a planar configuration: the microphones or the
-    # speakers are coplanar (the rank cannot tell which). Fit each model and keep the one
-    # that explains the data; a planar model is preferred when it fits as well as 3-D.
-    cands: list[tuple[float, str, Geometry, int | None, list[str]]] = []
-    for label, fit in (
-        ("microphones coplanar", lambda c: (_toa_planar(D, c), 2)),
-        ("speakers coplanar", lambda c: (_swap(_toa_planar(D.T, c)), None)),
-        ("3-D", lambda c: (toa.calibrate(D, dim=3), None)),
-    ):
-        sub: list[str] = []
-        try:
-            g, p = fit(sub)
-        except (DegenerateError, InputError) as exc:
-            log.info("TOA model '%s' not used: %s", label, exc)
-            continue
-        penalty = 1.0 if label != "3-D" else 1.5
-        cands.append((penalty * _rms(g.residuals), label, g, p, sub))
-    if not cands:
-        raise DegenerateError("no TOA model fits: the microphones or speakers are degenerate")
-    _, label, g, p, sub = min(cands, key=lambda c: c[0])
-    chain.append(f"model chosen by residual: {label} (TOA matrix has planar rank)")
-    chain.extend(sub)
-    return g, p
-
-
-def _solve_tdoa(Z: np.ndarray, hint: int | None, chain: list[str]) -> tuple[Geometry, int | None]:
-    """TDOA geometry; ``hint`` 2 (coplanar microphones), 3 (general) or None (choose)."""
-    from soundgeom.solvers import tdoa
-
-    if hint == 2:
-        g = tdoa.calibrate(Z, dim=3, receiver_dim=2)
-        chain.append("tdoa.calibrate (receiver_dim=2)")
-        return g, 2
-    try:
-        g = tdoa.calibrate(Z, dim=3)
-    except DegenerateError as exc:
-        if hint == 3:
-            raise
-        log.info("3-D TDOA calibration failed (%s); trying coplanar microphones", exc)
-        g = tdoa.calibrate(Z, dim=3, receiver_dim=2)
-        chain.append("tdoa.calibrate (receiver_dim=2, after the 3-D solver failed)")
-        return g, 2
-    chain.append("tdoa.calibrate (dim=3)")
-    if hint is None and _planarity(g.receivers) < PLANAR_TOL:
-        try:
-            g2 = tdoa.calibrate(Z, dim=3, receiver_dim=2)
-        except (DegenerateError, InputError):
-            return g, None
-        if _rms(g2.residuals) <= 1.2 * _rms(g.residuals):
-            chain.append("tdoa.calibrate (receiver_dim=2: the microphones came out coplanar)")
-            return g2, 2
-    return g, None
 
 
 def _rms(res: np.ndarray | None) -> float:
@@ -390,7 +282,7 @@ def _reference_arrays(
         score = float(np.minimum(cost[rows, cols], 0.5).sum())
         if best is None or score < best[0]:
             best = (score, rows, cols, cost)
-        if _planarity(g.receivers[ok]) > PLANAR_TOL:
+        if g.receiver_dim is None or g.receiver_dim >= g.dim:
             break  # a 3-D array fixes the mirror
     _, rows, cols, cost = best
     for i, j in zip(rows, cols):
@@ -446,17 +338,77 @@ def _aperture_delay(rec: Recording, c: float) -> float | None:
 
 def _check_out(folder: Path, out: Path) -> None:
     if out.exists() and not out.is_dir():
-        raise CLIError(f"the output {out} exists and is not a folder")
+        raise InputError(f"the output {out} exists and is not a folder")
     try:
         inside = out.resolve().is_relative_to(folder.resolve())
     except OSError:
         inside = False
     if inside:
-        raise CLIError(f"the output folder {out} must not be inside the recording {folder}")
+        raise InputError(f"the output folder {out} must not be inside the recording {folder}")
+
+
+#: ``Recording.path`` of a recording built from arrays.
+IN_MEMORY = Path("<arrays>")
+
+
+def from_arrays(
+    audio: np.ndarray,
+    fs: int,
+    session: Session | dict[str, Any] | str | None = None,
+    *,
+    signals: dict[str, np.ndarray] | None = None,
+    reference: Reference | str | None = None,
+) -> Recording:
+    """A :class:`Recording` of audio already in memory (what a folder would hold).
+
+    Parameters
+    ----------
+    audio : ndarray, shape (channels, samples)
+        Samples, float in [-1, 1].
+    fs : int
+        Sample rate, Hz.
+    session : Session, dict or str, optional
+        What ``session.toml`` would say: a :class:`Session`, the parsed table, or the TOML
+        text. None: an empty session (TDOA, every channel a microphone).
+    signals : dict of str to ndarray, optional
+        Each speaker's emitted mono signal (at ``fs``), by speaker name or by its
+        ``signal`` entry; needed for speakers whose ``audio`` is not set.
+    reference : Reference or str, optional
+        Known positions: a :class:`Reference` or the text of a ``reference.csv``.
+
+    Raises
+    ------
+    RecordingError
+        Bad shapes, sample rate, session, missing speaker signals.
+    """
+    x = np.asarray(audio, dtype=float)
+    if x.ndim != 2 or x.shape[1] == 0:
+        raise RecordingError(f"audio must have shape (channels, samples), got {x.shape}")
+    if not np.isfinite(x).all():
+        raise RecordingError("audio has non-finite samples")
+    if isinstance(fs, bool) or not float(fs).is_integer() or fs <= 0:
+        raise RecordingError(f"fs must be a positive whole number of Hz, got {fs!r}")
+    if session is None:
+        sess = Session()
+    elif isinstance(session, Session):
+        sess = session
+    else:
+        sess = parse_session(session, n_channels=x.shape[0])
+    for spk in sess.speakers:
+        if spk.audio is None:
+            sig = (signals or {}).get(spk.name, (signals or {}).get(spk.signal))
+            if sig is None:
+                raise RecordingError(f"no signal for speaker {spk.name!r}: pass signals=")
+            spk.audio = np.asarray(sig, dtype=float).reshape(-1)
+    ref = parse_reference(reference) if isinstance(reference, str) else reference
+    return Recording(
+        path=IN_MEMORY, fs=int(fs), channel_names=[f"ch{i}" for i in range(x.shape[0])],
+        session=sess, reference=ref, frames=x.shape[1], _audio=x,
+    )  # fmt: skip
 
 
 def detect(
-    folder: str | Path | None = None,
+    folder: str | Path | Recording | None = None,
     out: str | Path | None = None,
     *,
     speed_of_sound: float | None = None,
@@ -464,26 +416,30 @@ def detect(
 ) -> Detection:
     """Read a recording folder and detect its arrival times (``soundgeom detect``).
 
+    ``folder`` may also be a :class:`Recording` already in memory (:func:`from_arrays`).
     With ``out``, writes ``arrivals.csv`` (seconds), ``toa.csv`` or ``tdoa.csv`` (metres,
     the input of ``soundgeom solve``), ``confidence.csv`` and ``detection.json``.
 
     Raises
     ------
-    CLIError
-        Exit code 2 for bad input, 1 when nothing is detected.
+    InputError
+        Bad input: the folder, its audio or session (a :class:`RecordingError`), the
+        detector's input (:class:`soundgeom.detectors.DetectorError`), too few microphones.
+    SolveError
+        Nothing was detected.
     """
-    folder = DEMO if folder is None else Path(folder)
-    if out is not None:
-        _check_out(folder, Path(out))
-    try:
+    if isinstance(folder, Recording):
+        rec, folder = folder, folder.path
+    else:
+        folder = DEMO if folder is None else Path(folder)
+        if out is not None:
+            _check_out(folder, Path(out))
         rec = read_folder(folder)
-    except RecordingError as exc:
-        raise CLIError(str(exc)) from None
     sess = rec.session
     mode = sess.mode
     c = float(speed_of_sound) if speed_of_sound is not None else sess.c()
     if not (math.isfinite(c) and c > 0):
-        raise CLIError(f"speed of sound must be a positive number of m/s, got {c}")
+        raise InputError(f"speed of sound must be a positive number of m/s, got {c}")
     mics = rec.mic_channels
     _enough_mics(mics, mode)
     notes: list[str] = []
@@ -504,9 +460,7 @@ def detect(
                 _note(notes, f"{_names(rec, dead)} silent (all samples zero): left out")
                 _enough_mics(mics, mode)
             except detectors.DetectorError as exc:
-                raise CLIError(f"detection: {exc}") from None
-            except RecordingError as exc:  # an audio file that fails mid-way
-                raise CLIError(str(exc)) from None
+                raise detectors.DetectorError(f"detection: {exc}") from exc
     drop = np.zeros(len(mics), dtype=bool)
     for w in caught:
         if isinstance(w.message, detectors.DuplicateChannelWarning):
@@ -534,7 +488,7 @@ def detect(
         _enough_mics(mics, mode)
     if arrivals.shape[1] == 0 or not np.isfinite(arrivals).any():
         what = "no events detected" if mode == "tdoa" else "no speaker arrivals detected"
-        raise CLIError(f"{what} in {folder}", code=1)
+        raise SolveError(f"{what} in {folder}")
     settings["speed_of_sound"] = c
     settings["speed_of_sound_source"] = (
         "command line" if speed_of_sound is not None else sess.c_source
@@ -552,9 +506,14 @@ def detect(
 
 # ---------------------------------------------------------------------------- main
 def process(
-    folder: str | Path | None = None,
+    folder: str | Path | Recording | None = None,
     out: str | Path | None = None,
     *,
+    audio: np.ndarray | None = None,
+    fs: int | None = None,
+    session: Session | dict[str, Any] | str | None = None,
+    signals: dict[str, np.ndarray] | None = None,
+    reference: Reference | str | None = None,
     receiver_dim: int | None = None,
     speed_of_sound: float | None = None,
     max_delay: float | None = None,
@@ -564,14 +523,19 @@ def process(
 
     Parameters
     ----------
-    folder : path, optional
-        A recording folder (see ``docs/recording-folder.md``); the bundled demo when None.
+    folder : path or Recording, optional
+        A recording folder (see ``docs/recording-folder.md``); the bundled demo when None
+        (and no ``audio``).
     out : path, optional
         Output folder (written atomically; must not be inside ``folder``). Nothing is
         written when None.
+    audio, fs, session, signals, reference
+        Instead of a folder, audio already in memory: ``audio`` (channels, samples) at
+        ``fs`` Hz, with what ``session.toml`` and ``reference.csv`` would say (see
+        :func:`from_arrays`). Same code path as a folder.
     receiver_dim : int, optional
-        Override: 2 when the microphones lie in a plane, 3 when they do not. Default: the
-        session's hint, else estimated from the data.
+        Override: 1 when the microphones lie on a line, 2 in a plane, 3 when they do not.
+        Default: the session's hint, else chosen by :func:`soundgeom.solvers.calibrate`.
     speed_of_sound : float, optional
         m/s; default from the session (or 343 m/s).
     max_delay : float, optional
@@ -585,14 +549,28 @@ def process(
 
     Raises
     ------
-    CLIError
-        With exit code 2 for bad input (folder, audio, session, too few microphones) and
-        1 when the data cannot be solved (no events, degenerate geometry).
+    InputError
+        Bad input: folder, audio, session, too few microphones, a matrix too small for the
+        requested model (a :class:`ValueError`).
+    SolveError
+        The data cannot be solved: no events, degenerate geometry
+        (:class:`soundgeom.errors.DegenerateError`), no model found.
     """
-    folder = DEMO if folder is None else Path(folder)
-    if receiver_dim is not None and receiver_dim not in (2, 3):
-        raise CLIError(f"receiver_dim must be 2 (coplanar microphones) or 3, got {receiver_dim}")
-    if out is not None:
+    if audio is not None:
+        if folder is not None:
+            raise InputError("give either a folder or audio arrays, not both")
+        if fs is None:
+            raise InputError("audio needs its sample rate: fs=")
+        folder = from_arrays(audio, fs, session, signals=signals, reference=reference)
+    elif fs is not None or session is not None or signals is not None or reference is not None:
+        raise InputError("fs, session, signals and reference go with audio=")
+    if not isinstance(folder, Recording):
+        folder = DEMO if folder is None else Path(folder)
+    if receiver_dim is not None and receiver_dim not in (1, 2, 3):
+        raise InputError(
+            f"receiver_dim must be 1 (collinear microphones), 2 (coplanar) or 3, got {receiver_dim}"
+        )
+    if out is not None and not isinstance(folder, Recording):
         _check_out(folder, Path(out))
     steps = Steps(["read + detect", "solve + refine", "align", "write"], desc="process")
     try:
@@ -608,28 +586,24 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
     arrivals, conf, sess = det.arrivals, det.confidence, det.recording.session
     hint = receiver_dim
     if hint is None and sess.receiver_dim is not None:
-        if sess.receiver_dim not in (2, 3):
-            raise CLIError(
+        if sess.receiver_dim not in (1, 2, 3):
+            raise RecordingError(
                 f"session.toml: receiver_dim = {sess.receiver_dim} is not supported by "
-                "'process' (use 2 for coplanar microphones or 3)"
+                "'process' (use 1 for collinear microphones, 2 for coplanar or 3)"
             )
         hint = sess.receiver_dim
     M = c * arrivals
     chain: list[str] = []
     what = "speakers" if mode == "toa" else "events"
     try:
-        if mode == "toa":
-            g, p = _solve_toa(M, hint, chain)
-        else:
-            g, p = _solve_tdoa(M, hint, chain)
-    except DegenerateError as exc:
-        raise CLIError(f"cannot solve: {exc}", code=1) from None
+        g = _solve(M, mode, hint, chain)
+        p = g.receiver_dim
     except InputError as exc:
-        raise CLIError(
+        raise InputError(
             f"cannot solve {len(mics)} microphones x {M.shape[1]} {what}: {exc}"
-        ) from None
+        ) from exc
     if not np.isfinite(g.points).all():
-        raise CLIError("cannot solve: the solution has non-finite coordinates", code=1)
+        raise SolveError("the solution has non-finite coordinates")
     steps.done("solve + refine")
     g = g.padded(3)
     g.receiver_names = det.receiver_names
@@ -670,7 +644,7 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
             "speed_of_sound": c,
             "speed_of_sound_source": det.settings["speed_of_sound_source"],
             "detector": det.settings,
-            "folder": str(folder),
+            "folder": str(rec.path),
             "versions": _versions(),
             "summary": summary,
         }
@@ -701,7 +675,7 @@ def _summary(g: Geometry, M: np.ndarray, mode: str, p: int | None, cmp_, c: floa
         else math.nan,
         "speed of sound (m/s)": c,
     }
-    sig = g.metadata.get("sigma")
+    sig = g.noise_m if g.noise_m is not None else g.metadata.get("sigma")
     if sig is not None:
         s["estimated noise (mm)"] = 1000 * float(sig)
     if g.receiver_cov is not None:

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from soundgeom.errors import InputError
 from soundgeom.solvers import Geometry
 
 from .atomic import write_text
-from .errors import CLIError
 from .recording import POSITION_EXTRAS, json_text
 
 __all__ = [
@@ -62,14 +62,14 @@ def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[st
     else:
         path = Path(path)
         if not path.is_file():
-            raise CLIError(f"no such file: {path}")
+            raise InputError(f"no such file: {path}")
         try:
             text = path.read_text(encoding="utf-8-sig")
         except UnicodeDecodeError as exc:
-            raise CLIError(f"{path} is not a text CSV file") from exc
+            raise InputError(f"{path} is not a text CSV file") from exc
     rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
     if not rows:
-        raise CLIError(f"{path} is empty")
+        raise InputError(f"{path} is empty")
     col_names = None
     head = [c for c in rows[0][1:] if c.strip()]
     if head and all(_num(c) is None for c in head):
@@ -83,19 +83,19 @@ def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[st
             col_names = col_names[1:]
     widths = {len(r) for r in rows}
     if len(widths) != 1:
-        raise CLIError(f"{path}: rows have different numbers of columns {sorted(widths)}")
+        raise InputError(f"{path}: rows have different numbers of columns {sorted(widths)}")
     vals = []
     for i, r in enumerate(rows):
         out = []
         for j, c in enumerate(r):
             v = _num(c)
             if v is None:
-                raise CLIError(f"{path}: row {i + 1}, column {j + 1}: {c!r} is not a number")
+                raise InputError(f"{path}: row {i + 1}, column {j + 1}: {c!r} is not a number")
             out.append(v)
         vals.append(out)
     M = np.array(vals, dtype=float)
     if M.size == 0:
-        raise CLIError(f"{path} holds no values")
+        raise InputError(f"{path} holds no values")
     if col_names is not None and len(col_names) != M.shape[1]:
         col_names = None
     return M, row_names, col_names
@@ -129,15 +129,15 @@ def write_matrix(
     """
     M = np.asarray(M, dtype=float)
     if M.ndim != 2:
-        raise CLIError(f"a matrix must be 2-D, got shape {M.shape}")
+        raise InputError(f"a matrix must be 2-D, got shape {M.shape}")
     for what, names, k in (("row", row_names, M.shape[0]), ("column", col_names, M.shape[1])):
         if names is None:
             continue
         if len(names) != k:
-            raise CLIError(f"{len(names)} {what} names for {k} {what}s")
+            raise InputError(f"{len(names)} {what} names for {k} {what}s")
         bad = [n for n in names if _num(str(n)) is not None]
         if bad:
-            raise CLIError(f"{what} name {bad[0]!r} looks like a number")
+            raise InputError(f"{what} name {bad[0]!r} looks like a number")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     if col_names is not None:
@@ -161,7 +161,7 @@ def positions_table(
     the sources' ``emission_s`` column.
     """
     if g.dim > 3:
-        raise CLIError(f"cannot write {g.dim}-D positions as x,y,z")
+        raise InputError(f"cannot write {g.dim}-D positions as x,y,z")
     rnames = g.receiver_names or [f"mic{i + 1}" for i in range(g.m)]
     snames = g.sender_names or [
         f"{'spk' if sender_kind == 'speaker' else 'event'}{j + 1}" for j in range(g.n)
@@ -170,7 +170,7 @@ def positions_table(
     if emission_s is not None:
         emission_s = np.asarray(emission_s, dtype=float).reshape(-1)
         if emission_s.shape != (g.n,):
-            raise CLIError(f"{emission_s.size} emission times for {g.n} senders")
+            raise InputError(f"{emission_s.size} emission times for {g.n} senders")
 
     def std(cov: np.ndarray | None, k: int) -> list[float] | None:
         if cov is None:
@@ -244,7 +244,7 @@ def geometry_json(g: Geometry, **extra: object) -> str:
     d = g.to_dict()
     clash = [k for k in extra if k in d]
     if clash:
-        raise CLIError(f"geometry.json: {clash[0]!r} is a Geometry field")
+        raise InputError(f"geometry.json: {clash[0]!r} is a Geometry field")
     d.update(extra)
     return json_text(d) + "\n"
 

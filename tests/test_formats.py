@@ -69,11 +69,11 @@ def test_labelled_matrix_round_trip_through_solve(demo_detection, tmp_path, caps
     capsys.readouterr()
     g2 = Geometry.from_dict(json.loads((tmp_path / "sol2" / "geometry.json").read_text()))
     np.testing.assert_allclose(g2.receivers, g.receivers, atol=1e-9)
-    assert g2.receiver_names is None and g.receiver_names[0] == "mic1"
+    assert g2.receiver_names[0] == g.receiver_names[0] == "mic1"  # default names
 
 
 def test_write_matrix_refuses_labels_that_read_as_numbers(tmp_path):
-    from soundgeom.pipeline.errors import CLIError
+    from soundgeom.errors import InputError as CLIError
 
     with pytest.raises(CLIError, match="looks like a number"):
         write_matrix(tmp_path / "m.csv", np.ones((2, 2)), row_names=["1", "2"])
