@@ -1,26 +1,44 @@
 """Figures a person would rather look at: geometry against a reference, detection timelines.
 
-All functions write a PNG and return nothing; matplotlib runs headless (Agg).
+Every function builds a :class:`matplotlib.figure.Figure` directly (no pyplot, no backend
+switch: the caller's matplotlib state is left alone), returns it, and writes it to ``path``
+when one is given. ``ax=`` draws into an existing axes instead of a new figure.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from soundgeom.solvers import Geometry
 
-__all__ = ["plot_geometry", "plot_timeline"]
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+__all__ = ["MIC_COLOR", "REF_COLOR", "SOURCE_COLOR", "new_figure", "plot_geometry", "plot_timeline"]
+
+#: Marker colours shared by the figures, the report and the interactive 3-D view.
+MIC_COLOR = "#d62728"
+SOURCE_COLOR = "#1f77b4"
+REF_COLOR = "#222222"
+#: Thickness (smallest / largest principal spread) below which points count as planar.
+PLANAR_TOL = 0.02
 
 
-def _plt():
-    import matplotlib
+def new_figure(**kw: Any) -> Figure:
+    """A figure not registered with pyplot (nothing global changes; garbage-collected)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    return Figure(**kw)
 
-    return plt
+
+def save(fig: Figure, path: str | Path | None, dpi: int = 110) -> None:
+    """Write ``fig`` to ``path`` (format from the suffix) when ``path`` is given."""
+    if path is not None:
+        fig.savefig(path, dpi=dpi)
 
 
 def _pad3(x: np.ndarray) -> np.ndarray:
@@ -30,113 +48,209 @@ def _pad3(x: np.ndarray) -> np.ndarray:
     return np.pad(x, ((0, 0), (0, 3 - x.shape[1])))
 
 
+def is_planar(points: np.ndarray, tol: float = PLANAR_TOL) -> bool:
+    """Whether the finite rows of ``points`` (k, d) lie close to a plane."""
+    P = np.asarray(points, dtype=float)
+    P = P[np.isfinite(P).all(axis=1)]
+    if len(P) < 4:
+        return True
+    sv = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+    return bool(sv[0] == 0 or sv[-1] < tol * sv[0])
+
+
+def equal_aspect_3d(ax: Axes, points: np.ndarray) -> None:
+    """Limits and box aspect of a 3-D axes so that one metre is as long on every axis.
+
+    A flat scene stays flat (3.5 x 3 x 1.1 m is drawn as a slab, not a cube); an axis with
+    no extent gets 5 % of the largest so the box does not collapse.
+    """
+    P = np.asarray(points, dtype=float)
+    P = P[np.isfinite(P).all(axis=1)]
+    if not len(P):
+        return
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    span = hi - lo
+    big = float(span.max()) or 1.0
+    span = np.maximum(span, 0.05 * big)
+    pad = 0.05 * big
+    mid = 0.5 * (lo + hi)
+    lims = [(mid[k] - span[k] / 2 - pad, mid[k] + span[k] / 2 + pad) for k in range(3)]
+    ax.set_xlim(*lims[0])
+    ax.set_ylim(*lims[1])
+    ax.set_zlim(*lims[2])
+    ax.set_box_aspect([b - a for a, b in lims])
+
+
+def _names(names: list[str] | None, k: int, prefix: str) -> list[str]:
+    return list(names) if names else [f"{prefix}{i + 1}" for i in range(k)]
+
+
+def _draw(
+    ax: Axes,
+    dims: int,
+    R: np.ndarray,
+    S: np.ndarray,
+    refs: list[tuple[np.ndarray | None, np.ndarray]],
+    rnames: list[str],
+    snames: list[str],
+    sender_label: str,
+) -> None:
+    """Markers, reference, error lines and labels of one view (dims 3 or 2)."""
+    ok_r, ok_s = np.isfinite(R).all(axis=1), np.isfinite(S).all(axis=1)
+    ax.scatter(*R[ok_r, :dims].T, marker="^", s=44, color=MIC_COLOR, label="microphones")
+    ax.scatter(*S[ok_s, :dims].T, marker="o", s=22, color=SOURCE_COLOR, label=sender_label)
+    for k, (ref, est) in enumerate(refs):
+        if ref is None:
+            continue
+        ref = _pad3(np.asarray(ref, dtype=float))
+        ok = np.isfinite(ref).all(axis=1)
+        ax.scatter(*ref[ok, :dims].T, marker="^" if k == 0 else "o", s=80 if k == 0 else 40,
+                   facecolors="none", edgecolors=REF_COLOR, linewidths=0.8,
+                   label="reference" if k == 0 else None)  # fmt: skip
+        ok &= np.isfinite(est).all(axis=1)
+        for a, b in zip(est[ok], ref[ok]):
+            ax.plot(*np.stack([a, b])[:, :dims].T, color="gray", lw=0.7)
+    small = 6 if len(snames) > 12 else 7
+    for pts, names, ok, fs, color in (
+        (R, rnames, ok_r, 7, MIC_COLOR),
+        (S, snames, ok_s, small, SOURCE_COLOR),
+    ):
+        for i in np.flatnonzero(ok):
+            if dims == 3:
+                ax.text(*pts[i, :3], " " + names[i], fontsize=fs, color=color)
+            else:
+                ax.annotate(names[i], pts[i, :2], fontsize=fs, color=color, xytext=(3, 3),
+                            textcoords="offset points")  # fmt: skip
+
+
 def plot_geometry(
-    path: Path,
     g: Geometry,
+    path: str | Path | None = None,
     *,
     reference_receivers: np.ndarray | None = None,
     reference_senders: np.ndarray | None = None,
     title: str = "",
     sender_label: str = "sources",
-) -> None:
-    """3-D view and top view of a geometry, with the reference drawn where given.
+    top_view: bool | None = None,
+    ax: Axes | None = None,
+) -> Figure:
+    """3-D view (equal aspect, nodes labelled) and, for a planar array, a top view.
 
     Parameters
     ----------
-    path : Path
-        PNG to write.
     g : Geometry
         Estimated positions (metres), in the reference frame when a reference is given.
+        NaN (undetermined) nodes are left out.
+    path : str or Path, optional
+        Image to write (PNG, SVG, PDF, ... from the suffix).
     reference_receivers : ndarray, shape (m, 3), optional
-        Reference microphone positions, same order as ``g.receivers`` (NaN rows skipped).
+        Reference microphone positions, same order as ``g.receivers`` (NaN rows skipped);
+        drawn hollow, with a grey line from each estimate to its reference.
     reference_senders : ndarray, shape (n, 3), optional
         Reference source positions, same order as ``g.senders``.
     title : str
         Figure title.
     sender_label : str
         Legend name of the senders ("speakers", "claps", ...).
+    top_view : bool, optional
+        Add the x-y view beside the 3-D one. Default: when the microphones are coplanar
+        (the view a planar array is read in).
+    ax : Axes, optional
+        Draw only one view into this axes: the 3-D view when it is a 3-D axes
+        (``projection="3d"``), else the top view.
+
+    Returns
+    -------
+    Figure
+        ``ax.figure`` when ``ax`` is given.
     """
-    plt = _plt()
     R, S = _pad3(g.receivers), _pad3(g.senders)
-    fig = plt.figure(figsize=(12, 5.5))
-    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
-    ax2 = fig.add_subplot(1, 2, 2)
     refs = [(reference_receivers, R), (reference_senders, S)]
-    for ax, dims in ((ax3, 3), (ax2, 2)):
-        ax.scatter(*R[:, :dims].T, marker="^", s=40, color="C3", label="microphones")
-        ax.scatter(*S[:, :dims].T, marker="o", s=14, color="C0", label=sender_label)
-        for k, (ref, est) in enumerate(refs):
-            if ref is None:
-                continue
-            ref = _pad3(np.asarray(ref, dtype=float))
-            ok = np.isfinite(ref).all(axis=1)
-            ax.scatter(*ref[ok, :dims].T, marker="^" if k == 0 else "o", s=70 if k == 0 else 30,
-                       facecolors="none", edgecolors="k", linewidths=0.8,
-                       label="reference" if k == 0 else None)  # fmt: skip
-            for a, b in zip(est[ok], ref[ok]):
-                ax.plot(*np.stack([a, b])[:, :dims].T, color="gray", lw=0.6)
-    for i, r in enumerate(g.receiver_names or [f"mic{i + 1}" for i in range(g.m)]):
-        ax2.annotate(r, R[i, :2], fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax3.set_xlabel("x (m)")
-    ax3.set_ylabel("y (m)")
-    ax3.set_zlabel("z (m)")
-    ax3.set_title("3-D view")
-    ax2.set_xlabel("x (m)")
-    ax2.set_ylabel("y (m)")
-    ax2.set_aspect("equal", adjustable="datalim")
-    ax2.grid(True, alpha=0.3)
-    ax2.set_title("top view")
-    ax2.legend(fontsize=8, loc="best")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    rnames = _names(g.receiver_names, g.m, "mic")
+    snames = _names(g.sender_names, g.n, "src")
+    pts = [R, S] + [_pad3(np.asarray(r, dtype=float)) for r, _ in refs if r is not None]
+    allp = np.vstack(pts)
+    if ax is not None:
+        fig = ax.figure
+        axes = [(ax, 3 if getattr(ax, "name", "") == "3d" else 2)]
+    else:
+        if top_view is None:
+            top_view = is_planar(R)
+        fig = new_figure(figsize=(12, 5.5) if top_view else (8, 6.5))
+        import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3-D projection)
+
+        axes = [(fig.add_subplot(1, 2 if top_view else 1, 1, projection="3d"), 3)]
+        if top_view:
+            axes.append((fig.add_subplot(1, 2, 2), 2))
+    for a, dims in axes:
+        _draw(a, dims, R, S, refs, rnames, snames, sender_label)
+        a.set_xlabel("x (m)")
+        a.set_ylabel("y (m)")
+        if dims == 3:
+            a.set_zlabel("z (m)")
+            equal_aspect_3d(a, allp)
+            a.set_title("3-D view (equal scale on every axis)")
+        else:
+            a.set_aspect("equal", adjustable="datalim")
+            a.grid(True, alpha=0.3)
+            a.set_title("top view")
+        a.legend(fontsize=8, loc="best")
+    if ax is None:
+        if title:
+            fig.suptitle(title)
+        fig.tight_layout()
+    save(fig, path)
+    return fig
 
 
 def plot_timeline(
-    path: Path,
     audio: np.ndarray,
     fs: float,
     arrivals: np.ndarray,
+    path: str | Path | None = None,
     *,
     channel_names: list[str] | None = None,
     emissions: np.ndarray | None = None,
     max_points: int = 4000,
-) -> None:
+) -> Figure:
     """Per-channel waveform envelope with the detected arrivals (flanks) marked.
 
     Parameters
     ----------
-    path : Path
-        PNG to write.
     audio : ndarray, shape (m, samples)
-        The microphone channels.
+        The microphone channels (or an envelope of them).
     fs : float
-        Sample rate, Hz.
+        Sample rate of ``audio``, Hz.
     arrivals : ndarray, shape (m, n)
         Arrival times in seconds (NaN where missing).
+    path : str or Path, optional
+        Image to write.
     channel_names : list of str, optional
     emissions : ndarray, shape (n,), optional
         Emission times in seconds (drawn as dashed lines).
     max_points : int
         Envelope resolution (the envelope is the max of |x| over blocks).
+
+    Returns
+    -------
+    Figure
     """
-    plt = _plt()
     m, N = audio.shape
     hop = max(1, N // max_points)
     k = N // hop
     env = np.abs(audio[:, : k * hop]).reshape(m, k, hop).max(axis=2)
     t = (np.arange(k) + 0.5) * hop / fs
-    fig, axes = plt.subplots(m, 1, figsize=(12, 0.9 * m + 1.2), sharex=True, squeeze=False)
+    fig = new_figure(figsize=(12, 0.9 * m + 1.2))
+    axes = fig.subplots(m, 1, sharex=True, squeeze=False)
     for i in range(m):
         ax = axes[i, 0]
         scale = env[i].max() or 1.0
         ax.fill_between(t, 0, env[i] / scale, color="0.6", lw=0)
         a = arrivals[i][np.isfinite(arrivals[i])]
-        ax.vlines(a, 0, 1, color="C3", lw=0.8)
+        ax.vlines(a, 0, 1, color=MIC_COLOR, lw=0.8)
         if emissions is not None:
-            ax.vlines(emissions[np.isfinite(emissions)], 0, 1, color="C0", lw=0.6, ls="--")
+            ax.vlines(emissions[np.isfinite(emissions)], 0, 1, color=SOURCE_COLOR, lw=0.6,
+                      ls="--")  # fmt: skip
         ax.set_ylim(0, 1.05)
         ax.set_yticks([])
         name = channel_names[i] if channel_names else f"mic{i + 1}"
@@ -147,5 +261,5 @@ def plot_timeline(
     axes[-1, 0].set_xlabel("time (s)")
     axes[0, 0].set_title("envelope per channel, detected arrivals in red")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path, dpi=100)
+    return fig

@@ -1,4 +1,7 @@
-"""Plots of a bundle adjustment: residuals and uncertainty ellipses (matplotlib, Agg).
+"""Plots of a bundle adjustment: residuals and uncertainty ellipses.
+
+Figures are built without pyplot (see :mod:`soundgeom.pipeline.plots`): each function
+returns its :class:`matplotlib.figure.Figure` and writes it when given a path.
 
 - :func:`plot_residuals` — residual histogram (inliers / outliers) and the per-entry
   residual map (rows = receivers, columns = senders).
@@ -9,35 +12,39 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from soundgeom.solvers import Geometry, InputError
 from soundgeom.solvers.refine import ellipsoids
 
+from .plots import MIC_COLOR, SOURCE_COLOR, new_figure, save
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
 __all__ = ["plot_residuals", "plot_uncertainty"]
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_residuals(geometry: Geometry, path: str | Path, *, title: str = "") -> None:
+def plot_residuals(
+    geometry: Geometry, path: str | Path | None = None, *, title: str = ""
+) -> Figure:
     """Residual histogram and per-entry residual map of a refined geometry.
 
     Parameters
     ----------
     geometry : Geometry
         With ``residuals`` (m, n) in metres (NaN = missing) and optionally ``inliers``.
-    path : str or Path
+    path : str or Path, optional
         Output image (PNG), written as is (callers stage it atomically).
     title : str
         Figure title.
+
+    Returns
+    -------
+    Figure
     """
     if geometry.residuals is None:
         raise InputError("the geometry has no residuals: refine it first")
@@ -46,8 +53,10 @@ def plot_residuals(geometry: Geometry, path: str | Path, *, title: str = "") -> 
     inl = geometry.inliers if geometry.inliers is not None else obs
     inl = np.asarray(inl, dtype=bool) & obs
     out = obs & ~inl
-    plt = _plt()
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    import matplotlib
+
+    fig = new_figure(figsize=(11, 4.2))
+    ax1, ax2 = fig.subplots(1, 2)
     vals = res[inl]
     if vals.size:
         ax1.hist(vals, bins=max(10, min(60, vals.size // 3)), color="tab:blue", label="inliers")
@@ -66,7 +75,7 @@ def plot_residuals(geometry: Geometry, path: str | Path, *, title: str = "") -> 
     ax1.legend(fontsize=8)
     lim = float(np.nanmax(np.abs(vals))) if vals.size else 1.0
     shown = np.ma.masked_invalid(np.where(out, np.nan, res))
-    cmap = plt.get_cmap("RdBu_r").with_extremes(bad="0.45")
+    cmap = matplotlib.colormaps["RdBu_r"].with_extremes(bad="0.45")
     im = ax2.imshow(shown, cmap=cmap, vmin=-lim, vmax=lim, aspect="auto", interpolation="nearest")
     oi, oj = np.nonzero(out)
     if oi.size:
@@ -83,8 +92,8 @@ def plot_residuals(geometry: Geometry, path: str | Path, *, title: str = "") -> 
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
+    return fig
 
 
 def _ellipse_xy(cov: np.ndarray, k: float, n: int = 60) -> np.ndarray:
@@ -97,19 +106,20 @@ def _ellipse_xy(cov: np.ndarray, k: float, n: int = 60) -> np.ndarray:
 
 def plot_uncertainty(
     geometry: Geometry,
-    path: str | Path,
+    path: str | Path | None = None,
     *,
     reference: Geometry | None = None,
     magnify: float | None = None,
     title: str = "",
-) -> None:
+    ax: Axes | None = None,
+) -> Figure:
     """Top view of the geometry with 1-sigma uncertainty ellipses.
 
     Parameters
     ----------
     geometry : Geometry
         With ``receiver_cov`` / ``sender_cov`` (m^2); positions in metres.
-    path : str or Path
+    path : str or Path, optional
         Output image (PNG).
     reference : Geometry, optional
         Reference positions (same frame) drawn for comparison.
@@ -117,27 +127,42 @@ def plot_uncertainty(
         Ellipse magnification; default: so that the largest ellipse is ~5 % of the scene.
     title : str
         Figure title.
+    ax : Axes, optional
+        Draw into this (2-D) axes instead of a new figure.
+
+    Returns
+    -------
+    Figure
+        ``ax.figure`` when ``ax`` is given.
     """
     if geometry.receiver_cov is None or geometry.sender_cov is None:
         raise InputError("the geometry has no covariances: refine it first")
     if geometry.dim < 2:
         raise InputError("a top view needs at least 2-D coordinates")
     covs = np.concatenate([geometry.receiver_cov, geometry.sender_cov])
+    covs = covs[np.isfinite(covs).all(axis=(1, 2))]
     big = float(np.sqrt(np.max(np.linalg.eigvalsh(covs[:, :2, :2])))) if len(covs) else 0.0
-    extent = float(np.ptp(geometry.points[:, :2], axis=0).max()) or 1.0
+    pts = geometry.points[np.isfinite(geometry.points).all(axis=1)]
+    extent = float(np.ptp(pts[:, :2], axis=0).max()) if len(pts) else 1.0
+    extent = extent or 1.0
     if magnify is None:
         magnify = 0.05 * extent / big if big > 0 else 1.0
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 6))
+    if ax is None:
+        fig = new_figure(figsize=(7, 6))
+        ax = fig.add_subplot(1, 1, 1)
+        own = True
+    else:
+        fig, own = ax.figure, False
     if reference is not None:
         ax.scatter(*reference.receivers[:, :2].T, marker="+", color="0.5", s=50, label="reference")
         ax.scatter(*reference.senders[:, :2].T, marker="+", color="0.5", s=50)
     for pts, cov, color, lab in (
-        (geometry.receivers, geometry.receiver_cov, "tab:blue", "receivers"),
-        (geometry.senders, geometry.sender_cov, "tab:red", "senders"),
+        (geometry.receivers, geometry.receiver_cov, MIC_COLOR, "receivers"),
+        (geometry.senders, geometry.sender_cov, SOURCE_COLOR, "senders"),
     ):
-        ax.scatter(*pts[:, :2].T, s=12, color=color, label=lab)
-        for p, c in zip(pts, cov):
+        ok = np.isfinite(pts).all(axis=1) & np.isfinite(cov).all(axis=(1, 2))
+        ax.scatter(*pts[ok, :2].T, s=12, color=color, label=lab)
+        for p, c in zip(pts[ok], cov[ok]):
             e = _ellipse_xy(c, magnify) + p[:2]
             ax.plot(*e.T, color=color, lw=0.8)
     ax.set_aspect("equal")
@@ -152,6 +177,7 @@ def plot_uncertainty(
         fontsize=8,
     )
     ax.legend(fontsize=8, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    if own:
+        fig.tight_layout()
+    save(fig, path)
+    return fig

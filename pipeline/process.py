@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -38,7 +39,7 @@ from .progress import Steps
 from .recording import Recording, RecordingError, read_folder
 from .tables import write_matrix, write_positions
 
-__all__ = ["DEMO", "Result", "estimate_receiver_dim", "process"]
+__all__ = ["DEMO", "Result", "Summary", "estimate_receiver_dim", "process"]
 
 log = logging.getLogger("soundgeom")
 
@@ -59,7 +60,7 @@ KNOWN_PAD = 64
 OUTPUTS = (
     "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "tdoa.csv",
     "confidence.csv", "detection.json", "geometry.png", "residuals.png",
-    "uncertainty.png", "timeline.png", "report.html",
+    "uncertainty.png", "timeline.png", "report.html", "view3d.html",
 )  # fmt: skip
 #: Inlier residual RMS (m) above which the chosen model is reported as doubtful.
 RESIDUAL_WARN = 0.005
@@ -68,7 +69,121 @@ RESIDUAL_WARN = 0.005
 PLANAR_TOL = 0.02
 
 
-@dataclass
+@dataclass(frozen=True)
+class Summary:
+    """The numbers of a processed recording, as named fields (SI units).
+
+    Lengths are metres; ``None`` where a quantity is unknown (no reference, no
+    covariance, ...). :meth:`rows` gives the labelled display table that the command line
+    prints and the report shows; :meth:`to_dict` the JSON form (field names as keys).
+
+    Attributes
+    ----------
+    mode : {"toa", "tdoa"}
+    microphones, sources : int
+        Numbers of nodes (including undetermined ones).
+    coplanar_microphones : bool
+    entries_observed, entries_total, inliers : int
+        Entries of the (m, n) matrix: finite, all, used by the estimate.
+    residual_rms_m : float
+        RMS of the inlier residuals, metres (NaN without residuals).
+    speed_of_sound_m_s : float
+    speed_of_sound_source : str
+        Where the speed of sound came from (option, session.toml, default).
+    model : str or None
+        The sub-model chosen (``Geometry.model``), when the solver recorded it.
+    noise_m : float or None
+        Estimated 1-sigma measurement noise, metres.
+    mic_sigma_median_m, source_sigma_median_m : float or None
+        Median over nodes of the 1-sigma position uncertainty ``sqrt(trace(cov))``, metres.
+    rmse_mics_m, rmse_sources_m, rmse_all_m : float or None
+        RMS error against ``reference.csv`` after alignment, metres.
+    undetermined : tuple of str
+        ``"name: reason"`` for each node whose position is not (fully) determined.
+    warnings : tuple of str
+    """
+
+    mode: str
+    microphones: int
+    sources: int
+    coplanar_microphones: bool
+    entries_observed: int
+    entries_total: int
+    inliers: int
+    residual_rms_m: float
+    speed_of_sound_m_s: float
+    speed_of_sound_source: str = ""
+    model: str | None = None
+    noise_m: float | None = None
+    mic_sigma_median_m: float | None = None
+    source_sigma_median_m: float | None = None
+    rmse_mics_m: float | None = None
+    rmse_sources_m: float | None = None
+    rmse_all_m: float | None = None
+    undetermined: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
+
+    def rows(self) -> list[tuple[str, str]]:
+        """(label, formatted value) pairs of the display table (CLI and report)."""
+
+        def mm(x: float) -> str:
+            return f"{1000 * x:.2f}"
+
+        def cm(x: float) -> str:
+            return f"{100 * x:.2f}"
+
+        out = [
+            ("mode", self.mode),
+            ("microphones", str(self.microphones)),
+            ("sources", str(self.sources)),
+            ("coplanar microphones", str(self.coplanar_microphones)),
+        ]
+        if self.model:
+            out.append(("model", self.model))
+        out += [
+            ("entries observed", str(self.entries_observed)),
+            ("entries total", str(self.entries_total)),
+            ("inliers", str(self.inliers)),
+            ("residual RMS (mm)", mm(self.residual_rms_m)),
+            ("speed of sound (m/s)", f"{self.speed_of_sound_m_s:.2f}"),
+        ]
+        for label, v, f in (
+            ("estimated noise (mm)", self.noise_m, mm),
+            ("mic 1-sigma, median (mm)", self.mic_sigma_median_m, mm),
+            ("source 1-sigma, median (mm)", self.source_sigma_median_m, mm),
+            ("RMSE vs reference, mics (cm)", self.rmse_mics_m, cm),
+            ("RMSE vs reference, sources (cm)", self.rmse_sources_m, cm),
+            ("RMSE vs reference, all (cm)", self.rmse_all_m, cm),
+        ):
+            if v is not None:
+                out.append((label, f(v)))
+        if self.undetermined:
+            out.append(("undetermined", "; ".join(self.undetermined)))
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary with the field names as keys (NaN as ``None``)."""
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                d[k] = None
+            elif isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    def _repr_html_(self) -> str:
+        import html
+
+        body = "".join(
+            f"<tr><th style='text-align:left'>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>"
+            for k, v in self.rows()
+        )
+        warn = "".join(f"<tr><td colspan='2'>warning: {html.escape(w)}</td></tr>"
+                       for w in self.warnings)  # fmt: skip
+        return f"<table class='soundgeom-summary'>{body}{warn}</table>"
+
+
+@dataclass(repr=False)
 class Result:
     """What :func:`process` found.
 
@@ -89,10 +204,16 @@ class Result:
         2 when the microphones were treated as coplanar.
     chain : list of str
         The solvers used, in order.
-    summary : dict
-        The numbers of the printed summary table.
+    summary : Summary
+        The numbers of the printed summary table, as named fields.
+    reference_receivers, reference_senders : ndarray, shape (m, 3) / (n, 3), optional
+        Reference positions in the estimate's node order (NaN where unknown), metres.
+    detector : dict
+        Detector settings (method, speed of sound and where it came from, warnings).
     out : Path or None
         Where the outputs were written.
+    command : str or None
+        The command line or Python call that produced the result (provenance).
     """
 
     geometry: Geometry
@@ -102,11 +223,51 @@ class Result:
     confidence: np.ndarray
     receiver_dim: int | None
     chain: list[str]
-    summary: dict[str, Any]
+    summary: Summary
     reference_receivers: np.ndarray | None = None
     reference_senders: np.ndarray | None = None
     detector: dict[str, Any] = field(default_factory=dict)
     out: Path | None = None
+    command: str | None = None
+
+    def __repr__(self) -> str:
+        s = self.summary
+        parts = [f"{s.mode.upper()}", f"{s.microphones} microphones", f"{s.sources} sources"]
+        if s.coplanar_microphones:
+            parts.append("coplanar microphones")
+        line2 = [f"residual RMS {1000 * s.residual_rms_m:.3g} mm"]
+        if s.noise_m is not None:
+            line2.append(f"noise {1000 * s.noise_m:.3g} mm")
+        if s.rmse_all_m is not None:
+            line2.append(f"RMSE vs reference {100 * s.rmse_all_m:.3g} cm")
+        elif s.rmse_mics_m is not None:
+            line2.append(f"RMSE vs reference (mics) {100 * s.rmse_mics_m:.3g} cm")
+        if s.undetermined:
+            line2.append(f"{len(s.undetermined)} undetermined")
+        tail = f",\n  out={str(self.out)!r}" if self.out is not None else ""
+        return f"Result({', '.join(parts)},\n  {', '.join(line2)}{tail})"
+
+    def _repr_html_(self) -> str:
+        import html
+
+        where = f" &rarr; <code>{html.escape(str(self.out))}</code>" if self.out else ""
+        return (
+            f"<div class='soundgeom-result'><b>soundgeom Result</b>{where}"
+            f"{self.summary._repr_html_()}</div>"
+        )
+
+    def figure(self, **kw: Any):
+        """The geometry figure (3-D view, top view when planar) as a matplotlib ``Figure``.
+
+        Keyword arguments go to :func:`soundgeom.pipeline.plots.plot_geometry`. The
+        caller's pyplot state and backend are not touched.
+        """
+        from .plots import plot_geometry
+
+        kw.setdefault("reference_receivers", self.reference_receivers)
+        kw.setdefault("reference_senders", self.reference_senders)
+        kw.setdefault("sender_label", "speakers" if self.mode == "toa" else "claps")
+        return plot_geometry(self.geometry, **kw)
 
 
 # ------------------------------------------------------------------------ detection
@@ -230,7 +391,7 @@ def _toa_planar(D: np.ndarray, chain: list[str]) -> Geometry:
     ref = bundle_adjust(D, sols[0], model="toa", receiver_dim=2, loss="huber")
     chain.append(f"refine.bundle_adjust (toa, receiver_dim=2, huber): {ref.message}")
     g = ref.geometry
-    g.metadata["sigma"] = ref.sigma
+    g.noise_m = float(ref.sigma)
     return g
 
 
@@ -240,7 +401,8 @@ def _swap(g: Geometry) -> Geometry:
     return Geometry(
         receivers=g.senders, senders=g.receivers, residuals=t(g.residuals),
         inliers=t(g.inliers), receiver_cov=g.sender_cov, sender_cov=g.receiver_cov,
-        metadata=g.metadata,
+        model=g.model, noise_m=g.noise_m, receiver_flags=g.sender_flags,
+        sender_flags=g.receiver_flags, metadata=g.metadata,
     )  # fmt: skip
 
 
@@ -393,6 +555,17 @@ def _aperture_delay(rec: Recording, c: float) -> float | None:
     return 1.2 * span / c + 1e-3
 
 
+def _speed_source(sess, given: float | None) -> str:
+    """Where the speed of sound comes from, in words (for the report)."""
+    if given is not None:
+        return "given on the command line / as an argument"
+    if sess.speed_of_sound is not None:
+        return "session.toml: speed_of_sound"
+    if sess.temperature_c is not None:
+        return f"session.toml: temperature_c = {sess.temperature_c:g} °C (dry air)"
+    return "default (343 m/s; session.toml gives neither speed_of_sound nor temperature_c)"
+
+
 def _check_out(folder: Path, out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise CLIError(f"the output {out} exists and is not a folder")
@@ -431,6 +604,7 @@ def detect(
     sess = rec.session
     mode = sess.mode
     c = float(speed_of_sound) if speed_of_sound is not None else sess.c()
+    c_source = _speed_source(sess, speed_of_sound)
     if not (math.isfinite(c) and c > 0):
         raise CLIError(f"speed of sound must be a positive number of m/s, got {c}")
     mics = rec.mic_channels
@@ -462,6 +636,7 @@ def detect(
         what = "no events detected" if mode == "tdoa" else "no speaker arrivals detected"
         raise CLIError(f"{what} in {folder}", code=1)
     settings["speed_of_sound"] = c
+    settings["speed_of_sound_source"] = c_source
     settings["warnings"] = notes
     det = Detection(rec, mics, mode, c, arrivals, conf, settings)
     if out is not None:
@@ -483,6 +658,7 @@ def process(
     speed_of_sound: float | None = None,
     max_delay: float | None = None,
     plots: bool = True,
+    command: str | None = None,
 ) -> Result:
     """Geometry of a recording folder, end to end.
 
@@ -501,7 +677,10 @@ def process(
     max_delay : float, optional
         Largest inter-microphone delay in seconds for event association (TDOA).
     plots : bool
-        Write the figures and ``report.html``.
+        Write the figures, ``report.html`` and ``view3d.html``.
+    command : str, optional
+        How the run was asked for, recorded in the report's provenance (the command line
+        passes its own); default: this Python call.
 
     Returns
     -------
@@ -520,12 +699,24 @@ def process(
         _check_out(folder, Path(out))
     steps = Steps(["read + detect", "solve + refine", "align", "write"], desc="process")
     try:
-        return _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
+        res = _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
+                       command or _python_call(folder, out, receiver_dim, speed_of_sound,
+                                               max_delay, plots))  # fmt: skip
+        return res
     finally:
         steps.close()
 
 
-def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots) -> Result:
+def _python_call(folder, out, receiver_dim, speed_of_sound, max_delay, plots) -> str:
+    """The Python call that :func:`process` was given, as text (report provenance)."""
+    kw = {"receiver_dim": receiver_dim, "speed_of_sound": speed_of_sound,
+          "max_delay": max_delay, "plots": plots}  # fmt: skip
+    args = [repr(str(folder)), repr(None if out is None else str(out))]
+    args += [f"{k}={v!r}" for k, v in kw.items() if v is not None and not (k == "plots" and v)]
+    return f"soundgeom.pipeline.process.process({', '.join(args)})"
+
+
+def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots, command) -> Result:
     det = detect(folder, speed_of_sound=speed_of_sound, max_delay=max_delay)
     steps.done("read + detect")
     rec, mics, mode, c = det.recording, det.mics, det.mode, det.c
@@ -576,16 +767,16 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
         meta = g.metadata
         g = cmp_.estimate
         g.metadata = meta
-    summary = _summary(g, M, mode, p, cmp_, c)
-    if summary["residual RMS (mm)"] > 1000 * RESIDUAL_WARN:
+    summary = _summary(g, M, mode, p, cmp_, c, det.settings.get("speed_of_sound_source", ""))
+    if summary.residual_rms_m > RESIDUAL_WARN:
         notes.append(
-            f"residual RMS {summary['residual RMS (mm)']:.1f} mm is large for the chosen model "
+            f"residual RMS {1000 * summary.residual_rms_m:.1f} mm is large for the chosen model "
             f"({chain[0] if chain else mode}): check the detections, or the set-up "
             "(for example coplanar speakers rather than coplanar microphones)"
         )
         log.warning("warning: %s", notes[-1])
     if notes:
-        summary["warnings"] = notes
+        summary = dataclasses.replace(summary, warnings=tuple(notes))
     g.metadata.update(
         {
             "solver_chain": chain,
@@ -595,10 +786,12 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
             "detector": det.settings,
             "folder": str(folder),
             "versions": _versions(),
-            "summary": summary,
+            "command": command,
+            "summary": summary.to_dict(),
         }
     )
     res = Result(g, mode, arrivals, M, conf, p, chain, summary, ref_r, ref_s, det.settings)
+    res.command = command
     steps.done("align")
     if out is not None:
         _write_outputs(res, rec, mics, Path(out), plots)
@@ -607,57 +800,93 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots)
     return res
 
 
-def _summary(g: Geometry, M: np.ndarray, mode: str, p: int | None, cmp_, c: float) -> dict:
+def _noise(g: Geometry) -> float | None:
+    """The estimated noise: ``Geometry.noise_m``, else what the solver chain recorded."""
+    if g.noise_m is not None:
+        return float(g.noise_m)
+    # until every solver fills noise_m: toa/tdoa.calibrate record "sigma_m"
+    v = g.metadata.get("sigma_m")
+    return None if v is None or not np.isfinite(v) else float(v)
+
+
+def _median_sigma(cov: np.ndarray | None) -> float | None:
+    if cov is None:
+        return None
+    sd = np.sqrt(np.trace(cov, axis1=1, axis2=2))
+    sd = sd[np.isfinite(sd)]
+    return float(np.median(sd)) if sd.size else None
+
+
+def _undetermined(g: Geometry) -> tuple[str, ...]:
+    """``"name: reason"`` per node that is NaN or flagged."""
+    out = []
+    for pts, names, flags in (
+        (g.receivers, g.receiver_names, g.receiver_flags),
+        (g.senders, g.sender_names, g.sender_flags),
+    ):
+        for i in range(len(pts)):
+            flag = flags[i] if flags else ""
+            nan = not np.isfinite(pts[i]).all()
+            if flag or nan:
+                name = names[i] if names else str(i + 1)
+                out.append(f"{name}: {flag or 'undetermined (no position)'}")
+    return tuple(out)
+
+
+def _summary(
+    g: Geometry, M: np.ndarray, mode: str, p: int | None, cmp_, c: float, c_source: str
+) -> Summary:
     obs = np.isfinite(M)
     inl = g.inliers if g.inliers is not None else obs
-    s: dict[str, Any] = {
-        "mode": mode,
-        "microphones": g.m,
-        "sources": g.n,
-        "coplanar microphones": bool(p == 2),
-        "entries observed": int(obs.sum()),
-        "entries total": int(M.size),
-        "inliers": int((inl & obs).sum()),
-        "residual RMS (mm)": 1000 * _rms(np.where(inl, g.residuals, np.nan))
+    rmse: dict[str, float | None] = {"mics": None, "sources": None, "all": None}
+    if cmp_ is not None:
+        rmse["mics"] = float(cmp_.receiver_rmse)
+        if np.isfinite(cmp_.sender_errors).any():
+            rmse["sources"] = float(cmp_.sender_rmse)
+            rmse["all"] = float(cmp_.rmse)
+    return Summary(
+        mode=mode,
+        microphones=g.m,
+        sources=g.n,
+        coplanar_microphones=bool(p == 2),
+        entries_observed=int(obs.sum()),
+        entries_total=int(M.size),
+        inliers=int((inl & obs).sum()),
+        residual_rms_m=_rms(np.where(inl, g.residuals, np.nan))
         if g.residuals is not None
         else math.nan,
-        "speed of sound (m/s)": c,
-    }
-    sig = g.metadata.get("sigma")
-    if sig is not None:
-        s["estimated noise (mm)"] = 1000 * float(sig)
-    if g.receiver_cov is not None:
-        tr = np.sqrt(np.trace(g.receiver_cov, axis1=1, axis2=2))
-        s["mic 1-sigma, median (mm)"] = 1000 * float(np.median(tr))
-    if cmp_ is not None:
-        s["RMSE vs reference, mics (cm)"] = 100 * cmp_.receiver_rmse
-        if np.isfinite(cmp_.sender_errors).any():
-            s["RMSE vs reference, sources (cm)"] = 100 * cmp_.sender_rmse
-            s["RMSE vs reference, all (cm)"] = 100 * cmp_.rmse
-    return s
+        speed_of_sound_m_s=float(c),
+        speed_of_sound_source=c_source,
+        model=g.model,
+        noise_m=_noise(g),
+        mic_sigma_median_m=_median_sigma(g.receiver_cov),
+        source_sigma_median_m=_median_sigma(g.sender_cov),
+        rmse_mics_m=rmse["mics"],
+        rmse_sources_m=rmse["sources"],
+        rmse_all_m=rmse["all"],
+        undetermined=_undetermined(g),
+    )
+
+
+#: Distributions whose versions the provenance records (besides soundgeom and Python).
+VERSIONED = ("numpy", "scipy", "soundfile", "librosa", "matplotlib", "pyroomacoustics")
 
 
 def _versions() -> dict[str, str]:
-    import scipy
+    from importlib import metadata
 
-    return {
-        "soundgeom": __version__,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-    }
+    out = {"soundgeom": __version__, "python": platform.python_version()}
+    for name in VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
 
 
 def format_summary(res: Result) -> str:
-    """The summary as an aligned two-column table."""
-    lines = []
-    for k, v in res.summary.items():
-        if k == "warnings":
-            continue
-        if isinstance(v, float):
-            v = f"{v:.2f}"
-        lines.append(f"  {k:<34} {v}")
-    return "\n".join(lines)
+    """The summary as an aligned two-column table (the command line's output)."""
+    return "\n".join(f"  {k:<34} {v}" for k, v in res.summary.rows())
 
 
 # -------------------------------------------------------------------------- output
@@ -671,35 +900,38 @@ def _write_outputs(res: Result, rec: Recording, mics: list[int], out: Path, plot
         write_matrix(tmp / f"{res.mode}.csv", res.matrix)
         write_matrix(tmp / "confidence.csv", res.confidence, fmt="%.4f")
         if plots:
-            from .plots import plot_geometry, plot_timeline
-            from .plots_refine import plot_residuals, plot_uncertainty
-            from .report import write_report
+            _write_figures(res, rec, mics, tmp)
 
-            plot_geometry(
-                tmp / "geometry.png",
-                g,
-                reference_receivers=res.reference_receivers,
-                reference_senders=res.reference_senders,
-                title=f"{rec.path.name}: {res.mode.upper()}, {g.m} microphones, {g.n} sources",
-                sender_label="speakers" if res.mode == "toa" else "events",
-            )
-            if g.residuals is not None:
-                plot_residuals(g, tmp / "residuals.png", title="residuals (measured - model)")
-            if g.receiver_cov is not None and g.sender_cov is not None:
-                plot_uncertainty(g, tmp / "uncertainty.png", title="1-sigma uncertainty")
-            arr = res.arrivals
-            emis = None
-            if res.mode == "toa":  # draw absolute arrival times on the recording clock
-                starts = np.array([s.start_s for s in rec.session.speakers])
-                arr = arr + starts[None, :]
-                emis = starts
-            env, env_fs = _envelope(rec, mics)
-            plot_timeline(
-                tmp / "timeline.png",
-                env,
-                env_fs,
-                arr,
-                channel_names=g.receiver_names,
-                emissions=emis,
-            )
-            write_report(tmp / "report.html", res, rec)
+
+def _write_figures(res: Result, rec: Recording, mics: list[int], tmp: Path) -> None:
+    """The figures, ``report.html`` (figures embedded) and ``view3d.html`` into ``tmp``."""
+    from .plots import plot_geometry, plot_timeline
+    from .plots_refine import plot_residuals, plot_uncertainty
+    from .report import write_report
+    from .view3d import write_view3d
+
+    g = res.geometry
+    sender_label = "speakers" if res.mode == "toa" else "claps"
+    plot_geometry(
+        g,
+        tmp / "geometry.png",
+        reference_receivers=res.reference_receivers,
+        reference_senders=res.reference_senders,
+        title=f"{rec.path.name}: {res.mode.upper()}, {g.m} microphones, {g.n} sources",
+        sender_label=sender_label,
+    )
+    if g.residuals is not None:
+        plot_residuals(g, tmp / "residuals.png", title="residuals (measured - model)")
+    if g.receiver_cov is not None and g.sender_cov is not None:
+        plot_uncertainty(g, tmp / "uncertainty.png", title="1-sigma uncertainty")
+    arr = res.arrivals
+    emis = None
+    if res.mode == "toa":  # draw absolute arrival times on the recording clock
+        starts = np.array([s.start_s for s in rec.session.speakers])
+        arr = arr + starts[None, :]
+        emis = starts
+    env, env_fs = _envelope(rec, mics)
+    plot_timeline(env, env_fs, arr, tmp / "timeline.png", channel_names=g.receiver_names,
+                  emissions=emis)  # fmt: skip
+    write_view3d(tmp / "view3d.html", res, title=rec.path.name)
+    write_report(tmp / "report.html", res, rec)

@@ -238,6 +238,67 @@ class Geometry:
             kw[f.name] = v
         return Geometry(**kw)
 
+    # --------------------------------------------------------------- display
+    def _display_rows(self) -> list[tuple[str, str]]:
+        """(label, value) pairs of the short summary shown by ``repr`` and in notebooks."""
+        rows = [("receivers", _count(self.receivers, self.receiver_flags))]
+        rows.append(("senders", _count(self.senders, self.sender_flags)))
+        rows.append(
+            (
+                "dimension",
+                str(self.dim)
+                + (
+                    f" (receivers in {self.receiver_dim}-D)"
+                    if self.receiver_dim is not None and self.receiver_dim < self.dim
+                    else ""
+                ),
+            )
+        )
+        if self.model:
+            rows.append(("model", self.model))
+        if self.noise_m is not None and np.isfinite(self.noise_m):
+            rows.append(("noise (1-sigma)", _mm(self.noise_m)))
+        if self.residuals is not None:
+            r = self.residuals
+            use = np.isfinite(r) if self.inliers is None else (self.inliers & np.isfinite(r))
+            if use.any():
+                rms = float(np.sqrt(np.mean(r[use] ** 2)))
+                rows.append(("residual RMS", f"{_mm(rms)} over {int(use.sum())} entries"))
+        for side, cov in (("receiver", self.receiver_cov), ("sender", self.sender_cov)):
+            if cov is not None:
+                sd = np.sqrt(np.trace(cov, axis1=1, axis2=2))
+                sd = sd[np.isfinite(sd)]
+                if sd.size:
+                    rows.append((f"{side} 1-sigma, median", _mm(float(np.median(sd)))))
+        if self.offsets is not None:
+            rows.append(("offsets", f"{int(np.isfinite(self.offsets).sum())} (TDOA)"))
+        for side, flags in (("receiver", self.receiver_flags), ("sender", self.sender_flags)):
+            names = self.receiver_names if side == "receiver" else self.sender_names
+            noted = [(i, f) for i, f in enumerate(flags or []) if f]
+            if noted:
+                txt = "; ".join(
+                    f"{names[i] if names else f'{side}{i + 1}'}: {f}" for i, f in noted[:3]
+                )
+                more = f" (+{len(noted) - 3} more)" if len(noted) > 3 else ""
+                rows.append((f"{side} flags", txt + more))
+        return rows
+
+    def __repr__(self) -> str:
+        rows = self._display_rows()
+        head = f"Geometry({rows[0][1]} receivers, {rows[1][1]} senders, {self.dim}-D"
+        rest = [f"{k} {v}" for k, v in rows[3:]]
+        return head + ("" if not rest else ",\n  " + ",\n  ".join(rest)) + ")"
+
+    def _repr_html_(self) -> str:
+        import html
+
+        body = "".join(
+            f"<tr><th style='text-align:left'>{html.escape(k)}</th>"
+            f"<td style='text-align:left'>{html.escape(v)}</td></tr>"
+            for k, v in self._display_rows()
+        )
+        return f"<table class='soundgeom-geometry'><caption>Geometry</caption>{body}</table>"
+
     # ------------------------------------------------------------ serialize
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (arrays as nested lists, NaN as ``None``)."""
@@ -270,6 +331,18 @@ class Geometry:
                 v = np.array(_unnull(v), dtype=dtype)
             kw[f.name] = v
         return cls(**kw)
+
+
+def _mm(x: float) -> str:
+    """A length in metres shown in millimetres with 3 significant digits."""
+    return f"{1000 * x:.3g} mm"
+
+
+def _count(points: np.ndarray, flags: list[str] | None) -> str:
+    """``"7"``, or ``"7 (2 undetermined)"`` when some positions are NaN."""
+    k = int(points.shape[0])
+    nan = int((~np.isfinite(points).all(axis=1)).sum())
+    return f"{k}" if not nan else f"{k} ({nan} undetermined)"
 
 
 def _deepcopy(v: Any) -> Any:

@@ -10,7 +10,13 @@ import pytest
 import soundfile as sf
 
 from soundgeom.pipeline.cli import main
-from soundgeom.pipeline.process import DEMO, detect, estimate_receiver_dim, process
+from soundgeom.pipeline.process import (
+    DEMO,
+    detect,
+    estimate_receiver_dim,
+    format_summary,
+    process,
+)
 from soundgeom.solvers.synthetic import lower_dim_scene
 
 
@@ -38,9 +44,9 @@ def test_demo_toa_end_to_end_is_accurate(demo_result):
     res, _ = demo_result
     assert res.mode == "toa" and res.receiver_dim == 2
     s = res.summary
-    assert s["RMSE vs reference, all (cm)"] <= 1.0
-    assert s["RMSE vs reference, mics (cm)"] <= 1.0
-    assert s["inliers"] == 28
+    assert s.rmse_all_m <= 0.01
+    assert s.rmse_mics_m <= 0.01
+    assert s.inliers == 28
     # in the frame of reference.csv: the microphones sit on the table (z = 0.75 m)
     np.testing.assert_allclose(res.geometry.receivers[:, 2], 0.75, atol=0.01)
     assert res.geometry.receiver_cov is not None
@@ -58,8 +64,9 @@ def test_demo_outputs_are_complete(demo_result):
     assert [r["name"] for r in rows[7:]] == ["spk1", "spk2", "spk3", "spk4"]
     assert {"sx", "sy", "sz"} <= set(rows[0])
     html = (out / "report.html").read_text()
-    for img in ("geometry.png", "residuals.png", "timeline.png"):
-        assert f"src='{img}'" in html
+    for img in ("geometry", "residuals", "timeline"):  # embedded: the page can be mailed
+        assert f"id='img-{img}' alt='{img}.png' src='data:image/png;base64," in html
+    assert "href='positions.csv'" in html and "href='view3d.html'" in html
     assert "RMSE vs reference" in html
     # nothing was written into the input folder
     assert tree(DEMO) == DEMO_TREE
@@ -213,8 +220,9 @@ def test_reference_with_other_names_is_reported(tmp_path, caplog):
     (rec / "reference.csv").write_text(text)
     with caplog.at_level("WARNING", logger="soundgeom"):
         res = process(rec, plots=False)
-    assert "RMSE vs reference, mics (cm)" not in res.summary
-    assert any("reference.csv is not used" in w for w in res.summary["warnings"])
+    assert res.summary.rmse_mics_m is None
+    assert "RMSE vs reference" not in format_summary(res)
+    assert any("reference.csv is not used" in w for w in res.summary.warnings)
 
 
 def test_stale_outputs_of_an_earlier_run_are_removed(tmp_path):
@@ -268,4 +276,4 @@ def test_reference_csv_with_a_bom_is_read(tmp_path):
     rec = copy_demo(tmp_path)
     (rec / "reference.csv").write_bytes(b"\xef\xbb\xbf" + (rec / "reference.csv").read_bytes())
     res = process(rec, plots=False)
-    assert res.summary["RMSE vs reference, all (cm)"] < 1.0
+    assert res.summary.rmse_all_m < 0.01

@@ -185,8 +185,8 @@ def test_claps_end_to_end(tmp_path):
 
     make_scenario("claps", tmp_path / "claps", seed=0, fs=16000)
     res = process(tmp_path / "claps", plots=False)
-    err = res.summary["RMSE vs reference, mics (cm)"]
-    assert err <= 2.0, err  # measured 0.10 cm
+    err = res.summary.rmse_mics_m
+    assert err <= 0.02, err  # measured 0.10 cm
 
 
 @pytest.mark.slow
@@ -200,5 +200,5 @@ def test_claps_six_microphones_end_to_end(tmp_path):
     res = process(rec, plots=False)
     assert res.geometry.metadata["minimal_problem"] == "6r/8s"
     assert res.geometry.receivers.shape[0] == 6
-    err = res.summary["RMSE vs reference, mics (cm)"]
-    assert err <= 2.0, err
+    err = res.summary.rmse_mics_m
+    assert err <= 0.02, err

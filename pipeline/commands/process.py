@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 from pathlib import Path
 
 
@@ -36,6 +37,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _command_line(args: argparse.Namespace) -> str:
+    """The command as it took effect (for the report's provenance)."""
+    parts = ["soundgeom", "process"]
+    if args.folder is not None:
+        parts.append(str(args.folder))
+    parts += ["--out", str(args.out)]
+    for opt, v in (("--receiver-dim", args.receiver_dim), ("--speed-of-sound", args.speed_of_sound),
+                   ("--max-delay", args.max_delay)):  # fmt: skip
+        if v is not None:
+            parts += [opt, str(v)]
+    if args.no_plots:
+        parts.append("--no-plots")
+    return shlex.join(parts)
+
+
 def run(args: argparse.Namespace) -> int:
     from ..process import DEMO, format_summary, process
 
@@ -47,9 +63,12 @@ def run(args: argparse.Namespace) -> int:
         speed_of_sound=args.speed_of_sound,
         max_delay=args.max_delay,
         plots=not args.no_plots,
+        command=_command_line(args),
     )
     shown = "bundled demo recording (fixtures/demo)" if args.folder is None else folder
     print(f"soundgeom process {shown}")
     print(format_summary(res))
-    print(f"  {'written to':<34} {args.out}/ (report.html, positions.csv, geometry.json)")
+    print(
+        f"  {'written to':<34} {args.out}/ (report.html, view3d.html, positions.csv, geometry.json)"
+    )
     return 0
