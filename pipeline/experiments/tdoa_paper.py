@@ -144,9 +144,10 @@ def fig2(
 
 
 def plot_fig2(res: Fig2Result, path: Path) -> None:
-    import matplotlib.pyplot as plt
+    from ..plots import new_figure
 
-    fig, ax = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    fig = new_figure(figsize=(10, 7))
+    ax = fig.subplots(2, 2, sharex=True)
     for (name, size), (noise, offs, poss) in res.curves.items():
         row = 0 if size == "minimal" else 1
         x = np.maximum(np.array(noise), 1e-7)
@@ -163,7 +164,6 @@ def plot_fig2(res: Fig2Result, path: Path) -> None:
     fig.suptitle("TDOA solvers under Gaussian noise (paper Fig. 2)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 @dataclass
@@ -243,10 +243,11 @@ def _geometry_from_6r8s(Z: np.ndarray, o: np.ndarray) -> Geometry | None:
 
 
 def plot_fig3(res: Fig3Result, path: Path) -> None:
-    import matplotlib.pyplot as plt
+    from ..plots import new_figure
 
     c = res.curves
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    fig = new_figure(figsize=(10, 4))
+    ax = fig.subplots(1, 2)
     ax[0].semilogy(c["m"], c["random"], "o-", label="random offsets")
     ax[0].semilogy(c["m"], c["ours"], "s-", label="6r/8s solver")
     ax[0].set_ylabel("median position error after BA (m)")
@@ -260,7 +261,6 @@ def plot_fig3(res: Fig3Result, path: Path) -> None:
     fig.suptitle("Bundle adjustment initialization (paper Fig. 3)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 @dataclass
@@ -305,10 +305,11 @@ def chirps(seed: int = 0, ablation: bool = True) -> ChirpsResult:
 
 
 def plot_chirps(res: ChirpsResult, path: Path) -> None:
-    import matplotlib.pyplot as plt
+    from ..plots import new_figure
 
     g = res.geometry
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
+    fig = new_figure(figsize=(11, 4.5))
+    ax = fig.subplots(1, 2)
     ax[0].plot(res.rgt[:, 0], res.rgt[:, 1], "k+", ms=12, label="microphones, motion capture")
     ax[0].plot(g.receivers[:, 0], g.receivers[:, 1], "ro", mfc="none", label="microphones, ours")
     ok = np.isfinite(g.senders).all(axis=1)
@@ -325,7 +326,6 @@ def plot_chirps(res: ChirpsResult, path: Path) -> None:
     ax[1].set_title(f"{int(g.inliers.sum())} inliers of {r.size} entries")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 @experiment("tdoa-fig2", "TDOA paper Fig. 2: offset/position errors vs noise, 4 solvers")

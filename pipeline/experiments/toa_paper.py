@@ -121,13 +121,11 @@ def fig1(runs: int = 1000, ps: tuple[int, ...] = (2, 3, 4), seed: int = 0) -> Fi
 
 
 def plot_fig1(res: Fig1Result, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..plots import new_figure
 
     ps = sorted(res.receivers)
-    fig, axes = plt.subplots(2, len(ps), figsize=(4 * len(ps), 6), squeeze=False)
+    fig = new_figure(figsize=(4 * len(ps), 6))
+    axes = fig.subplots(2, len(ps), squeeze=False)
     bins = np.linspace(-17, -8, 46)
     for col, p in enumerate(ps):
         for row, (label, data) in enumerate(
@@ -141,7 +139,6 @@ def plot_fig1(res: Fig1Result, path: Path) -> None:
     fig.suptitle(f"Minimal solver on exact data, {res.runs} runs per p (cf. paper Fig. 1)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 # --------------------------------------------------------------------- Figure 2
@@ -231,12 +228,10 @@ def fig2(
 
 
 def plot_fig2(res: Fig2Result, path: Path) -> None:
-    import matplotlib
+    from ..plots import new_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig = new_figure(figsize=(12, 4.5))
+    ax1, ax2 = fig.subplots(1, 2)
     for a, (m, n) in enumerate(res.sizes):
         ax1.loglog(res.sigmas, res.receiver_median[a], "o-", color=f"C{a}", label=f"{m}r/{n}s")
         ax1.loglog(res.sigmas, res.sender_median[a], "x--", color=f"C{a}")
@@ -255,7 +250,6 @@ def plot_fig2(res: Fig2Result, path: Path) -> None:
     fig.suptitle(f"p = 2, {res.runs} runs per point (cf. paper Fig. 2)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 # -------------------------------------------------------------- table experiment
@@ -297,12 +291,9 @@ def table_experiment(k: int) -> TableResult:
 
 
 def plot_table(results: list[TableResult], path: Path) -> None:
-    import matplotlib
+    from ..plots import new_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(6 * len(results), 5.5))
+    fig = new_figure(figsize=(6 * len(results), 5.5))
     for i, r in enumerate(results):
         ax = fig.add_subplot(1, len(results), i + 1, projection="3d")
         est, ref = r.comparison.estimate, r.comparison.reference
@@ -319,7 +310,6 @@ def plot_table(results: list[TableResult], path: Path) -> None:
     fig.suptitle("Table experiments: reconstruction (red) vs reference (blue), cf. paper Fig. 3b")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 # ------------------------------------------------------------ registered commands
