@@ -790,8 +790,8 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
             "summary": summary.to_dict(),
         }
     )
-    res = Result(g, mode, arrivals, M, conf, p, chain, summary, ref_r, ref_s, det.settings)
-    res.command = command
+    res = Result(g, mode, arrivals, M, conf, p, chain, summary, ref_r, ref_s, det.settings,
+                 command=command)  # fmt: skip
     steps.done("align")
     if out is not None:
         _write_outputs(res, rec, mics, Path(out), plots)

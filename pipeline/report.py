@@ -33,7 +33,7 @@ h1 { font-size: 1.5em; } h2 { font-size: 1.15em; margin-top: 1.6em; }
 table { border-collapse: collapse; font-size: 0.88em; margin: 0.4em 0; }
 td, th { border: 1px solid #ccc; padding: 2px 7px; text-align: right; }
 th { background: #f3f3f3; } td:first-child, th:first-child { text-align: left; }
-td.flag { text-align: left; color: #a33; }
+#mic-table td:last-child, #source-table td:last-child { text-align: left; color: #a33; }
 tr.undetermined td { background: #fdecea; }
 img { max-width: 100%; border: 1px solid #eee; margin: 0.5em 0; }
 code { background: #f6f6f6; padding: 0 3px; }
@@ -197,7 +197,7 @@ def _node_table(rows: list[NodeRow], kind: str, tdoa: bool, has_ref: bool) -> st
         cells += [_mm(r.residual_rms, 3), f"{r.inliers} / {r.observed}"]
         if tdoa and kind == "source":
             cells.append("" if not np.isfinite(r.offset_s) else f"{r.offset_s:.6f}")
-        cells.append(f"<span class='flag'>{_esc(r.flag)}</span>")
+        cells.append(_esc(r.flag))
         out.append(cells)
         cls.append("undetermined" if r.flag or not r.determined else "")
     return _table(heads, out, cls, table_id=f"{kind}-table")

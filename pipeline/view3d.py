@@ -44,6 +44,7 @@ button { font-size: 0.85em; margin-right: 4px; }
 <div class="legend"><span style="color:__MIC__">&#9650; microphones</span>
 <span style="color:__SRC__">&#9679; __SRCLABEL__</span>
 <span style="color:__REF__">&#9675; reference</span><span style="color:#888">— error</span>
+<span style="color:#888">faint: flagged (hover for why)</span>
 <button data-view="persp">reset</button><button data-view="top">top</button>
 <button data-view="front">front</button><button data-view="side">side</button>
 <span class="hint">drag to rotate, wheel to zoom, hover a marker; 1 m is the same length
@@ -64,7 +65,9 @@ on every axis</span></div></header>
   var lo = [0, 1, 2].map(function (k) { return Math.min.apply(null, coord(k)); });
   var hi = [0, 1, 2].map(function (k) { return Math.max.apply(null, coord(k)); });
   var mid = [0, 1, 2].map(function (k) { return (lo[k] + hi[k]) / 2; });
-  var size = Math.max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) || 1;
+  // the bounding box's diagonal fits the view whatever the rotation
+  var size = Math.sqrt([0, 1, 2].reduce(function (a, k) {
+    return a + (hi[k] - lo[k]) * (hi[k] - lo[k]); }, 0)) || 1;
   function el_(tag, attrs, parent) {
     var e = document.createElementNS(NS, tag);
     for (var k in attrs) e.setAttribute(k, attrs[k]);
@@ -76,7 +79,7 @@ on every axis</span></div></header>
     var ca = Math.cos(az), sa = Math.sin(az), ce = Math.cos(el), se = Math.sin(el);
     var xr = ca * x - sa * y, yr = sa * x + ca * y;      // rotate about z
     var up = ce * z + se * yr, depth = ce * yr - se * z; // tilt
-    var s = zoom * 0.8 * Math.min(W, H) / size;
+    var s = zoom * 0.92 * Math.min(W, H) / size;
     return [W / 2 + s * xr, H / 2 - s * up, depth];
   }
   function draw() {
@@ -115,6 +118,7 @@ on every axis</span></div></header>
       }
       items.push({d: p[2], f: function () {
         var g = el_("g", {"class": "node " + n.kind, "data-name": n.name});
+        if (n.flag) g.setAttribute("opacity", 0.45);  // placed, but weakly determined
         var m;
         if (n.kind === "mic") {
           m = el_("path", {d: "M" + p[0] + "," + (p[1] - 8) + "l7,12h-14z", fill: D.colors.mic,
@@ -191,7 +195,7 @@ def view3d_html(res: Result, *, title: str = "") -> str:
             ref = [round(float(v), 5) for v in r.reference]
         nodes.append({
             "name": r.name, "kind": r.kind, "p": [round(float(v), 5) for v in r.position],
-            "ref": ref, "info": _info(r),
+            "ref": ref, "info": _info(r), "flag": r.flag,
         })  # fmt: skip
     data = {"nodes": nodes, "colors": {"mic": MIC_COLOR, "src": SOURCE_COLOR, "ref": REF_COLOR}}
     js = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")

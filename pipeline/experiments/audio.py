@@ -75,7 +75,7 @@ def run_table_audio(out_dir: Path, *, quick: bool = False, seed: int = 0) -> dic
                 src = Path(tmp) / "out" / name
                 if src.exists():
                     (st / name).write_bytes(src.read_bytes())
-            data = {"errors_m": err, "summary": res.summary, "chain": res.chain}
+            data = {"errors_m": err, "summary": res.summary.to_dict(), "chain": res.chain}
             write_text(st / "results.json", json.dumps(data, indent=2) + "\n")
             write_text(st / "table.md", f"# {title}\n\n{table}\n")
     print(f"{title}\n\n{table}\n\nwritten to {dest}/")
