@@ -110,7 +110,8 @@ def test_process_and_detect_json_only_json_on_stdout(tmp_path, capsys):
     s = json.loads(stdout)
     assert s["mode"] == "toa" and s["microphones"] == 7 and s["inliers"] == 28
     assert s["emission_s"] == {"spk1": 0.3, "spk2": 1.9, "spk3": 3.5, "spk4": 5.1}
-    assert s["speed of sound from"] == "given" and s["out"] == str(tmp_path / "o")
+    assert s["speed_of_sound_source"] == "session.toml: speed_of_sound"
+    assert s["out"] == str(tmp_path / "o")
     rc, stdout, err = run(["detect", str(DEMO), "--out", str(tmp_path / "d"), "--json",
                            "--speed-of-sound", "340"], capsys)  # fmt: skip
     assert rc == 0, err
@@ -178,10 +179,10 @@ def test_positions_csv_is_accepted_as_reference(tmp_path):
     shutil.copy(tmp_path / "run1" / "positions.csv", rec2 / "reference.csv")
     second = process(rec2, tmp_path / "run2", plots=False)
     s1, s2 = first.summary, second.summary
-    assert s1["RMSE vs reference, all (cm)"] > 0.01  # the original reference differs
+    assert s1.rmse_all_m > 1e-4  # the original reference differs
     # the same recording against its own result: zero up to the 1 um of positions.csv
-    assert s2["RMSE vs reference, mics (cm)"] < 1e-4
-    assert s2["RMSE vs reference, all (cm)"] < 1e-4
+    assert s2.rmse_mics_m < 1e-6
+    assert s2.rmse_all_m < 1e-6
     np.testing.assert_allclose(second.geometry.points, first.geometry.points, atol=2e-6)
 
 

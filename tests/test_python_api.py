@@ -85,7 +85,7 @@ def test_process_arrays_equals_process_folder(demo_arrays, tmp_path):
     b = soundgeom.process(DEMO, plots=False)
     np.testing.assert_allclose(a.geometry.receivers, b.geometry.receivers, atol=1e-12)
     np.testing.assert_allclose(a.arrivals, b.arrivals, atol=1e-15)
-    assert a.summary["RMSE vs reference, all (cm)"] == b.summary["RMSE vs reference, all (cm)"]
+    assert a.summary.rmse_all_m == b.summary.rmse_all_m
     assert (tmp_path / "o" / "report.html").exists()
 
 
