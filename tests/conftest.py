@@ -31,3 +31,17 @@ def shared_path(*parts: str) -> Path:
     p = SHARED.joinpath(*parts)
     assert p.exists(), f"missing shared data {p}"
     return p
+
+
+@pytest.fixture(scope="session")
+def dask_client():
+    """A real in-process Dask cluster (one worker, two threads), shared by the tests."""
+    from distributed import Client, LocalCluster
+
+    with (
+        LocalCluster(
+            processes=False, n_workers=1, threads_per_worker=2, dashboard_address=":0"
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        yield client

@@ -1,0 +1,198 @@
+"""Where independent tasks run: in this process, or on a Dask distributed cluster.
+
+One mechanism for everything that fans out — ``soundgeom batch`` (one task per recording
+folder) and the Monte-Carlo reproductions (one task per trial or per cell of trials):
+
+- :func:`cluster` opens a :class:`distributed.Client` on a new ``LocalCluster`` (``workers``
+  processes, one thread each) or on a running scheduler (``scheduler="tcp://host:8786"``),
+  or yields None (serial) when given neither;
+- :func:`map_tasks` maps a function over arguments on that client, or serially when the
+  client is None, with a progress bar over completed tasks; results come back in input
+  order;
+- :func:`map_seeds` does the same for seeded trials: task ``k`` gets the ``k``-th child of
+  ``numpy.random.SeedSequence(seed)``, so a run gives the same numbers serially and on
+  any number of workers, and a reduced run repeats the first tasks of the full one.
+
+Functions sent to a cluster must be importable module-level functions (worker processes
+import ``soundgeom`` themselves).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any, TypeVar
+
+from soundgeom.errors import InputError, MissingDependencyError
+
+from .progress import progress
+
+__all__ = ["cluster", "default_workers", "map_seeds", "map_tasks"]
+
+R = TypeVar("R")
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError as exc:  # pragma: no cover - a dependency of soundgeom
+        raise MissingDependencyError(
+            "running on a cluster needs Dask distributed: pip install distributed"
+        ) from exc
+    return distributed
+
+
+@contextlib.contextmanager
+def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterator[Any]:
+    """A Dask client for the duration of the block, or None to run serially.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Start a ``LocalCluster`` of this many worker processes, one thread each (BLAS
+        limited to one thread per worker), closed at the end of the block.
+    scheduler : str, optional
+        Address of a running scheduler (``tcp://host:8786``); its workers must be able to
+        import ``soundgeom``. Not together with ``workers``.
+
+    Yields
+    ------
+    distributed.Client or None
+        None when neither is given.
+
+    Raises
+    ------
+    InputError
+        ``workers`` < 1, or both arguments given.
+    """
+    if workers is not None and scheduler is not None:
+        raise InputError("give either a number of workers or a scheduler address, not both")
+    if workers is not None and (isinstance(workers, bool) or int(workers) != workers):
+        raise InputError(f"the number of workers must be an integer, got {workers!r}")
+    if workers is not None and workers < 1:
+        raise InputError(f"the number of workers must be >= 1, got {workers}")
+    if workers is None and scheduler is None:
+        yield None
+        return
+    distributed = _distributed()
+    with _own_logs():
+        if scheduler is not None:
+            try:
+                client = distributed.Client(scheduler, timeout="10s")
+            except OSError as exc:
+                msg = f"cannot reach the Dask scheduler at {scheduler}: {exc}"
+                raise InputError(msg) from None
+            with client:
+                yield client
+            return
+        one = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        with (
+            distributed.LocalCluster(
+                n_workers=int(workers),
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=":0",  # any free port: several clusters on one machine
+                env=one,
+            ) as lc,
+            distributed.Client(lc) as client,
+        ):
+            yield client
+
+
+@contextlib.contextmanager
+def _own_logs() -> Iterator[None]:
+    """Keep Dask's log records (its own handlers show warnings) out of soundgeom's output."""
+    logger = logging.getLogger("distributed")
+    old = logger.propagate
+    logger.propagate = False
+    try:
+        yield
+    finally:
+        logger.propagate = old
+
+
+def map_tasks(
+    fn: Callable[..., R],
+    *iterables: Iterable[Any],
+    client: Any = None,
+    desc: str = "",
+    errors: str = "raise",
+) -> list[R]:
+    """``[fn(*args) for args in zip(*iterables)]``, on ``client`` or serially.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level function (it is pickled to the workers).
+    *iterables
+        Its arguments, one iterable per parameter, as for :func:`map`.
+    client : distributed.Client, optional
+        Run the tasks there; serially in this process when None.
+    desc : str
+        Label of the progress bar (over completed tasks).
+    errors : {"raise", "return"}
+        What a failing task gives: its exception is raised (the other tasks are cancelled),
+        or returned in its place in the result list.
+
+    Returns
+    -------
+    list
+        The results, in the order of the arguments.
+    """
+    if errors not in ("raise", "return"):
+        raise InputError(f"errors must be 'raise' or 'return', got {errors!r}")
+    calls = list(zip(*iterables))
+    out: list[Any] = [None] * len(calls)
+    if client is None:
+        for k in progress(range(len(calls)), desc=desc, total=len(calls)):
+            try:
+                out[k] = fn(*calls[k])
+            except Exception as exc:
+                if errors == "raise":
+                    raise
+                out[k] = exc
+        return out
+    distributed = _distributed()
+    futures = client.map(fn, *[list(c) for c in zip(*calls)], pure=False) if calls else []
+    index = {f.key: k for k, f in enumerate(futures)}
+    try:
+        done = distributed.as_completed(futures)
+        for fut in progress(done, desc=desc, total=len(futures)):
+            k = index[fut.key]
+            if fut.status == "finished":
+                out[k] = fut.result()
+                continue
+            exc = fut.exception()
+            if errors == "raise":
+                raise exc
+            out[k] = exc
+    finally:
+        client.cancel([f for f in futures if not f.done()])
+    return out
+
+
+def map_seeds(
+    fn: Callable[..., R],
+    items: Sequence[Any],
+    seed: int,
+    *,
+    client: Any = None,
+    desc: str = "",
+) -> list[R]:
+    """``[fn(item, child_k) for k, item in enumerate(items)]`` with independent seeds.
+
+    ``child_k = numpy.random.SeedSequence(seed).spawn(len(items))[k]`` (pass it to
+    ``numpy.random.default_rng``): task ``k``'s random numbers depend only on ``seed`` and
+    ``k``, not on where or in which order the tasks run.
+    """
+    import numpy as np
+
+    children = np.random.SeedSequence(seed).spawn(len(items))
+    return map_tasks(fn, list(items), children, client=client, desc=desc)
+
+
+def default_workers(tasks: int) -> int:
+    """Worker processes for ``tasks`` tasks by default: one per core, at most one per task."""
+    return max(1, min(os.cpu_count() or 1, tasks))

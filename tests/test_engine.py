@@ -1,0 +1,65 @@
+"""pipeline.engine: one mechanism to map tasks serially or on a real Dask cluster."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from soundgeom.errors import InputError
+from soundgeom.pipeline.engine import cluster, map_seeds, map_tasks
+
+
+def _affine(x, a):
+    return a * x + 1
+
+
+def _fails_on_three(x):
+    if x == 3:
+        raise ValueError(f"bad item {x}")
+    return x
+
+
+def _draw(n, seq):
+    return np.random.default_rng(seq).normal(size=n)
+
+
+def test_map_tasks_in_order_serially_and_on_a_cluster(dask_client):
+    xs, As = list(range(12)), [2] * 12
+    serial = map_tasks(_affine, xs, As)
+    assert serial == [2 * x + 1 for x in xs]
+    assert map_tasks(_affine, xs, As, client=dask_client) == serial
+    assert map_tasks(_affine, [], [], client=dask_client) == []
+
+
+@pytest.mark.parametrize("where", ["serial", "cluster"])
+def test_map_tasks_errors(where, request):
+    client = request.getfixturevalue("dask_client") if where == "cluster" else None
+    got = map_tasks(_fails_on_three, range(5), client=client, errors="return")
+    assert got[:3] == [0, 1, 2] and got[4] == 4
+    assert isinstance(got[3], ValueError) and "bad item 3" in str(got[3])
+    with pytest.raises(ValueError, match="bad item 3"):
+        map_tasks(_fails_on_three, range(5), client=client)
+
+
+def test_map_seeds_same_numbers_serially_and_on_a_cluster(dask_client):
+    serial = map_seeds(_draw, [3, 4, 5], seed=11)
+    dist = map_seeds(_draw, [3, 4, 5], seed=11, client=dask_client)
+    for a, b in zip(serial, dist, strict=True):
+        assert np.array_equal(a, b)
+    # a reduced run repeats the first tasks of the full one; another seed differs
+    assert np.array_equal(map_seeds(_draw, [3], seed=11)[0], serial[0])
+    assert not np.array_equal(map_seeds(_draw, [3], seed=12)[0], serial[0])
+    # independent streams per task, not one stream cut in pieces
+    assert not np.array_equal(serial[1][:3], serial[0])
+
+
+def test_cluster_arguments():
+    with cluster() as c:
+        assert c is None
+    for bad in (0, -2, 1.5):
+        with pytest.raises(InputError, match="workers"), cluster(workers=bad):
+            pass
+    with pytest.raises(InputError, match="not both"), cluster(workers=2, scheduler="tcp://x:1"):
+        pass
+    with pytest.raises(InputError, match="errors"):
+        map_tasks(_affine, [1], [1], errors="ignore")
