@@ -13,46 +13,21 @@ Reduced run by default (40 trials); ``SOUNDGEOM_FULL=1`` runs the 200 trials of 
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 from conftest import FULL
 from scipy.stats import chi2
 
-from soundgeom.solvers import Geometry
-from soundgeom.solvers.align import procrustes
-from soundgeom.solvers.refine import bundle_adjust, crlb, nees
+from soundgeom.pipeline.experiments.crlb_montecarlo import CONFIGS, SIGMAS, montecarlo
 
 TRIALS = 200 if FULL else 40
-CONFIGS = [("toa", 10, 20), ("tdoa", 12, 40)]
-SIGMAS = [1e-4, 1e-3, 1e-2]
+CONFIGS = list(CONFIGS)
+SIGMAS = list(SIGMAS)
 
 
 def _run(model: str, m: int, n: int, sigma: float, trials: int, seed: int, method: str = "trf"):
-    rng = np.random.default_rng(seed)
-    r = rng.uniform(-1, 1, (m, 3))
-    s = rng.uniform(-2, 2, (n, 3))
-    o = rng.uniform(-1, 1, n) if model == "tdoa" else None
-    truth = Geometry(r, s, offsets=o)
-    clean = truth.distances() if o is None else truth.tdoa()
-    bound = crlb(truth, model, sigma)
-    sq, ne, dofs = [], [], []
-    for _ in range(trials):
-        M = clean + sigma * rng.normal(size=clean.shape)
-        start = Geometry(
-            r + 0.02 * rng.normal(size=r.shape),
-            s + 0.02 * rng.normal(size=s.shape),
-            offsets=None if o is None else o + 0.02 * rng.normal(size=n),
-        )
-        ref = bundle_adjust(M, start, model=model, sigma=sigma, method=method)
-        assert ref.success
-        est = ref.geometry
-        T = procrustes(est.points, truth.points, reflection=True)
-        sq.append(np.sum((T.apply(est.points) - truth.points) ** 2))
-        v, dof = nees(est, truth, ref.covariance, ref.layout)
-        ne.append(v)
-        dofs.append(dof)
-    rms = float(np.sqrt(np.mean(sq) / (m + n)))
-    return rms, bound.rms, float(np.sum(ne)), int(np.sum(dofs))
+    r = montecarlo(model, m, n, sigma, trials, seed, method=method)
+    assert r.trials == trials and r.errors.shape == (trials,)
+    return r.rms, r.bound, r.nees, r.dof
 
 
 @pytest.mark.slow

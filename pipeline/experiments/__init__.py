@@ -1,6 +1,8 @@
 """Reproductions of the papers' experiments, reachable as ``soundgeom reproduce NAME``.
 
 Each module registers its experiments with :func:`experiment`; ``MODULES`` lists them.
+Monte-Carlo experiments (``trials=True``) take a ``client`` too and spread their trials
+over it with :func:`pipeline.engine.map_seeds` (``soundgeom reproduce NAME --workers N``).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ MODULES = [
     "soundgeom.pipeline.experiments.refine_table",
     "soundgeom.pipeline.experiments.audio",
     "soundgeom.pipeline.experiments.tdoa_paper",
+    "soundgeom.pipeline.experiments.crlb_montecarlo",
 ]
 
 
@@ -24,16 +27,21 @@ class Experiment:
     name: str
     help: str
     run: Callable[..., object]  # run(out_dir: Path, *, quick: bool, seed: int) -> object
+    #: run also takes ``client`` (a Dask client or None) and maps its trials over it
+    trials: bool = False
 
 
 REGISTRY: dict[str, Experiment] = {}
 
 
-def experiment(name: str, help: str) -> Callable[[Callable[..., object]], Callable[..., object]]:
-    """Register ``run(out_dir, *, quick=False, seed=0)`` as ``soundgeom reproduce NAME``."""
+def experiment(
+    name: str, help: str, *, trials: bool = False
+) -> Callable[[Callable[..., object]], Callable[..., object]]:
+    """Register ``run(out_dir, *, quick=False, seed=0)`` as ``soundgeom reproduce NAME``
+    (with ``trials=True``: ``run(out_dir, *, quick=False, seed=0, client=None)``)."""
 
     def deco(fn: Callable[..., object]) -> Callable[..., object]:
-        REGISTRY[name] = Experiment(name, help, fn)
+        REGISTRY[name] = Experiment(name, help, fn, trials)
         return fn
 
     return deco

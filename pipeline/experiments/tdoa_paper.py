@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from soundgeom.solvers.tdoa.offsets_poly import solve_offsets_poly_batch
 from soundgeom.solvers.tdoa.upgrade import positions_from_offsets, screen_offsets
 from soundgeom.solvers.toa import solve_factorization
 
+from ..engine import map_seeds
 from ..progress import progress
 from ..tables import markdown_table
 from . import experiment, finish
@@ -92,55 +94,74 @@ def fig2(
     noise: tuple[float, ...] = NOISE,
     solvers: tuple[str, ...] | None = None,
     sizes: tuple[str, ...] = ("minimal", "20x20"),
+    client: Any = None,
 ) -> Fig2Result:
-    """Median offset / position errors (m) vs noise, minimal sizes and 20 x 20."""
-    rng = np.random.default_rng(seed)
+    """Median offset / position errors (m) vs noise, minimal sizes and 20 x 20.
+
+    Each (solver, size, noise) cell is one task of :func:`pipeline.engine.map_seeds`
+    with its own seed: the same numbers serially and on a Dask ``client``.
+    """
     res = Fig2Result(runs)
+    cells, keys = [], []
     for name, (m0, n0, kind) in SOLVERS.items():
         if solvers is not None and name not in solvers:
             continue
         for size in sizes:
             m, n = (m0, n0) if size == "minimal" else (20, 20)
-            offs, poss = [], []
             for sigma in noise:
-                eo, ep, solved = [], [], 0
-                scenes = [_scene(rng, m, n) for _ in range(runs)]
-                Zs = [g.tdoa() + sigma * rng.normal(size=(m, n)) for g in scenes]
-                if kind == "poly":  # all paths of all trials at once
-                    batch = solve_offsets_poly_batch(np.array([Z[:m0, :n0] for Z in Zs]), 3)
-                for t, (g, Z) in enumerate(zip(scenes, Zs, strict=True)):
-                    if kind == "poly":
-                        cands = screen_offsets(Z[:m0, :n0], batch[t])
-                    else:
-                        try:
-                            cands = _offset_candidates(Z[:, :n0], kind, m0)
-                        except (InputError, DegenerateError):
-                            cands = []
-                    best = None
-                    for o in cands:
-                        est = _geometry_from_block(Z, o, n0)
-                        if est is None:
-                            continue
-                        r = float(np.sqrt(np.mean((Z - est.tdoa()) ** 2)))
-                        if best is None or r < best[0]:
-                            best = (r, est)
-                    if best is None:
-                        eo.append(np.inf)
-                        ep.append(np.inf)
-                        continue
-                    solved += 1
-                    est = best[1]
-                    eo.append(float(np.mean(np.abs(est.offsets - g.offsets))))
-                    ep.append(compare(est, g).rmse)
-                mo, mp = float(np.median(eo)), float(np.median(ep))
-                offs.append(mo)
-                poss.append(mp)
-                res.rows.append(
-                    [name, f"{m}r/{n}s", f"{sigma:.0e}", f"{mo:.2e}", f"{mp:.2e}",
-                     f"{solved}/{runs}"]
-                )  # fmt: skip
-            res.curves[(name, size)] = (noise, offs, poss)
+                cells.append((m, n, m0, n0, kind, sigma, runs))
+                keys.append((name, size))
+    out = map_seeds(_fig2_cell, cells, seed, client=client, desc="tdoa fig2")
+    for (m, n, _, _, _, sigma, _), key, (mo, mp, solved) in zip(cells, keys, out, strict=True):
+        _, offs, poss = res.curves.setdefault(key, (noise, [], []))
+        offs.append(mo)
+        poss.append(mp)
+        res.rows.append(
+            [key[0], f"{m}r/{n}s", f"{sigma:.0e}", f"{mo:.2e}", f"{mp:.2e}", f"{solved}/{runs}"]
+        )
     return res
+
+
+def _fig2_cell(
+    cell: tuple[int, int, int, int, str, float, int], seq: np.random.SeedSequence
+) -> tuple[float, float, int]:
+    """One cell of Fig. 2: ``runs`` scenes m x n, noise sigma, offsets from an m0 x n0 block.
+
+    Returns the median offset error, the median position error (m; inf when unsolved)
+    and the number of solved runs.
+    """
+    m, n, m0, n0, kind, sigma, runs = cell
+    rng = np.random.default_rng(seq)
+    eo, ep, solved = [], [], 0
+    scenes = [_scene(rng, m, n) for _ in range(runs)]
+    Zs = [g.tdoa() + sigma * rng.normal(size=(m, n)) for g in scenes]
+    if kind == "poly":  # all paths of all trials at once
+        batch = solve_offsets_poly_batch(np.array([Z[:m0, :n0] for Z in Zs]), 3)
+    for t, (g, Z) in enumerate(zip(scenes, Zs, strict=True)):
+        if kind == "poly":
+            cands = screen_offsets(Z[:m0, :n0], batch[t])
+        else:
+            try:
+                cands = _offset_candidates(Z[:, :n0], kind, m0)
+            except (InputError, DegenerateError):
+                cands = []
+        best = None
+        for o in cands:
+            est = _geometry_from_block(Z, o, n0)
+            if est is None:
+                continue
+            r = float(np.sqrt(np.mean((Z - est.tdoa()) ** 2)))
+            if best is None or r < best[0]:
+                best = (r, est)
+        if best is None:
+            eo.append(np.inf)
+            ep.append(np.inf)
+            continue
+        solved += 1
+        est = best[1]
+        eo.append(float(np.mean(np.abs(est.offsets - g.offsets))))
+        ep.append(compare(est, g).rmse)
+    return float(np.median(eo)), float(np.median(ep)), solved
 
 
 def plot_fig2(res: Fig2Result, path: Path) -> None:
@@ -328,9 +349,13 @@ def plot_chirps(res: ChirpsResult, path: Path) -> None:
     plt.close(fig)
 
 
-@experiment("tdoa-fig2", "TDOA paper Fig. 2: offset/position errors vs noise, 4 solvers")
-def run_fig2(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig2Result:
-    res = fig2(runs=10 if quick else 100, seed=seed)
+@experiment(
+    "tdoa-fig2", "TDOA paper Fig. 2: offset/position errors vs noise, 4 solvers", trials=True
+)
+def run_fig2(
+    out_dir: Path, *, quick: bool = False, seed: int = 0, client: Any = None
+) -> Fig2Result:
+    res = fig2(runs=10 if quick else 100, seed=seed, client=client)
     notes = (
         "\n\nMedian over runs of the mean absolute offset error and of the RMS position "
         "error after a rigid alignment (reflection allowed). Among several real solutions "

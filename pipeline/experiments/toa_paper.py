@@ -9,8 +9,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -19,6 +21,7 @@ from soundgeom.solvers.align import compare, relative_errors
 from soundgeom.solvers.synthetic import lower_dim_scene, rng_from
 from soundgeom.solvers.toa import min_receivers, solve_lower_dim, solve_lower_dim_batch
 
+from ..engine import map_seeds
 from ..progress import progress
 from ..tables import markdown_table
 from . import experiment, finish
@@ -192,6 +195,7 @@ def fig2(
     sizes: tuple[tuple[int, int], ...] = FIG2_SIZES,
     sigmas: tuple[float, ...] = FIG2_SIGMAS,
     seed: int = 0,
+    client: Any = None,
 ) -> Fig2Result:
     """Relative error vs additive Gaussian noise on D, p = 2 (the paper's Fig. 2).
 
@@ -201,33 +205,49 @@ def fig2(
     negative; the share due to C alone is reported too (a sender near the receiver plane
     easily gets a negative squared height under noise, and with many senders one of them
     usually does).
+
+    Each (size, sigma) cell is one task of :func:`pipeline.engine.map_seeds` with its own
+    seed: the same numbers serially and on a Dask ``client``.
     """
-    rng = rng_from(seed)
     p = 2
+    jobs = [(a, b) for a in range(len(sizes)) for b in range(len(sigmas))]
+    cells = [(*sizes[a], sigmas[b], runs, p) for a, b in jobs]
+    out = map_seeds(_fig2_cell, cells, seed, client=client, desc="fig2")
     rmed = np.full((len(sizes), len(sigmas)), np.nan)
     smed = np.full_like(rmed, np.nan)
     cpct = np.zeros_like(rmed)
     pdpct = np.zeros_like(rmed)
-    jobs = [(a, b) for a in range(len(sizes)) for b in range(len(sigmas))]
-    for a, b in progress(jobs, desc="fig2", total=len(jobs)):
-        m, n = sizes[a]
-        scenes = _scenes(runs, m, n, p, rng)
-        D = np.stack([g.distances() for g in scenes])
-        D = D + sigmas[b] * rng.normal(size=D.shape)
-        D = np.abs(D)
-        sol = solve_lower_dim_batch(D, p)
-        er_all, es_all = [], []
-        for k in np.flatnonzero(sol.real):
-            er, es = _rel_errors(sol.receivers[k], sol.senders[k], scenes[k], p)
-            er_all.append(np.median(er))
-            es_all.append(np.median(es))
-        if er_all:
-            rmed[a, b] = float(np.median(er_all))
-            smed[a, b] = float(np.median(es_all))
-        cpct[a, b] = 100.0 * float((~sol.real).mean())
-        # the rest of the complex cases are negative squared heights (step 8)
-        pdpct[a, b] = 100.0 * float((~solve_lower_dim_batch(D, p, clamp_heights=True).real).mean())
+    for (a, b), (r, s_, c, pd) in zip(jobs, out, strict=True):
+        rmed[a, b], smed[a, b], cpct[a, b], pdpct[a, b] = r, s_, c, pd
     return Fig2Result(tuple(sizes), tuple(sigmas), rmed, smed, cpct, pdpct, runs)
+
+
+def _fig2_cell(
+    cell: tuple[int, int, float, int, int], seq: np.random.SeedSequence
+) -> tuple[float, float, float, float]:
+    """One cell of Fig. 2: ``runs`` scenes m x n with noise sigma, solved in one batch.
+
+    Returns the median receiver and sender relative errors (NaN without a real solution),
+    the complex share (%) and the share with C not positive definite (%).
+    """
+    m, n, sigma, runs, p = cell
+    rng = np.random.default_rng(seq)
+    scenes = _scenes(runs, m, n, p, rng)
+    D = np.stack([g.distances() for g in scenes])
+    D = D + sigma * rng.normal(size=D.shape)
+    D = np.abs(D)
+    sol = solve_lower_dim_batch(D, p)
+    er_all, es_all = [], []
+    for k in np.flatnonzero(sol.real):
+        er, es = _rel_errors(sol.receivers[k], sol.senders[k], scenes[k], p)
+        er_all.append(np.median(er))
+        es_all.append(np.median(es))
+    rmed = float(np.median(er_all)) if er_all else math.nan
+    smed = float(np.median(es_all)) if es_all else math.nan
+    cpct = 100.0 * float((~sol.real).mean())
+    # the rest of the complex cases are negative squared heights (step 8)
+    pdpct = 100.0 * float((~solve_lower_dim_batch(D, p, clamp_heights=True).real).mean())
+    return rmed, smed, cpct, pdpct
 
 
 def plot_fig2(res: Fig2Result, path: Path) -> None:
@@ -333,9 +353,13 @@ def run_fig1(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig1Result
     return res
 
 
-@experiment("toa-fig2", "TOA paper Fig. 2: relative error vs noise, complex-solution share")
-def run_fig2(out_dir: Path, *, quick: bool = False, seed: int = 0) -> Fig2Result:
-    res = fig2(runs=100 if quick else 1000, seed=seed)
+@experiment(
+    "toa-fig2", "TOA paper Fig. 2: relative error vs noise, complex-solution share", trials=True
+)
+def run_fig2(
+    out_dir: Path, *, quick: bool = False, seed: int = 0, client: Any = None
+) -> Fig2Result:
+    res = fig2(runs=100 if quick else 1000, seed=seed, client=client)
     table = markdown_table(list(Fig2Result.HEADERS), res.rows())
     data = {"runs": res.runs, "rows": res.rows(), "headers": list(Fig2Result.HEADERS)}
     finish(out_dir, "toa-fig2", "TOA paper, Fig. 2", table, data,
