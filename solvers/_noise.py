@@ -7,7 +7,13 @@ import numpy as np
 __all__ = ["free_parameters", "robust_sigma"]
 
 
-def robust_sigma(res: np.ndarray, M: np.ndarray, n_params: int = 0, floor: float = 1e-10) -> float:
+def robust_sigma(
+    res: np.ndarray,
+    M: np.ndarray,
+    n_params: int = 0,
+    floor: float = 1e-10,
+    observed: np.ndarray | None = None,
+) -> float:
     """Noise standard deviation (metres) from the residuals of a fit.
 
     ``1.4826 * median |res|`` over the finite residuals, times ``sqrt(N / (N - n_params))``
@@ -25,20 +31,31 @@ def robust_sigma(res: np.ndarray, M: np.ndarray, n_params: int = 0, floor: float
         Free parameters of the fit (0: no correction).
     floor : float
         Relative floor (exact data).
+    observed : ndarray of bool, optional
+        Entries that a fit should explain. Those whose residual is not finite (their node
+        was not placed) then count as unexplained (infinitely large) instead of being left
+        out, so the scale cannot collapse onto a mutually consistent subset of the nodes;
+        when more than half of them are unexplained the result is ``inf``.
 
     Returns
     -------
     float
         Metres.
     """
-    a = np.abs(res[np.isfinite(res)])
+    if observed is not None:
+        a = np.abs(np.where(np.isfinite(res), res, np.inf)[np.asarray(observed, dtype=bool)])
+    else:
+        a = np.abs(res[np.isfinite(res)])
     low = floor * max(float(np.nanmax(np.abs(M))), 1.0)
     if not a.size:
         return low
     # at most a factor 2 (a quarter of the entries spare): beyond, the fit has too few
     # spare equations for its residuals to say much about the noise
     dof = max(a.size - n_params, a.size / 4)
-    return max(float(1.4826 * np.median(a) * np.sqrt(a.size / dof)), low)
+    med = float(np.median(a))
+    if not np.isfinite(med):
+        return float("inf")
+    return max(float(1.4826 * med * np.sqrt(a.size / dof)), low)
 
 
 def free_parameters(

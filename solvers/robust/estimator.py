@@ -1,0 +1,299 @@
+"""The robust estimator: RANSAC over a model's minimal problems, extension, refinement.
+
+1. **Sampling** (:class:`.sampler.BlockSampler`): complete blocks of the observation pattern
+   for every minimal problem the model can solve, solved once each (block cache), every
+   real solution extended to all nodes (:meth:`NodeModel.extend`) and scored with MSAC
+   (:func:`solvers.ransac.ransac`, local optimisation by a short soft-L1 bundle adjustment).
+2. **Polish** of the best ``keep`` hypotheses: every node placed again robustly, a soft-L1
+   bundle adjustment, nodes that too few entries explain placed again, a Huber bundle
+   adjustment; the lowest robust cost wins.
+3. **Decisions**: the noise scale over *every* usable entry (entries of unplaced nodes count
+   as unexplained, so it cannot collapse onto a consistent subset), the two-level inlier
+   classification (:func:`.scoring.classify`), nodes reported NaN only when fewer inliers
+   than their unknowns remain, covariances for every placed node and per-node flags.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._noise import robust_sigma
+from ..errors import DegenerateError, InputError, SolveError
+from ..geometry import Geometry
+from ..ransac import ransac
+from . import scoring
+from .model import Hypothesis, MinimalProblem, NodeModel
+from .sampler import BlockSampler
+
+__all__ = ["Options", "robust_calibrate"]
+
+#: Default RANSAC threshold (metres) when neither ``sigma`` nor ``threshold`` is given.
+DEFAULT_THRESHOLD = 0.05
+#: Levenberg–Marquardt iterations of the LO-RANSAC local optimisation.
+LO_ITER = 10
+#: Noise estimates are floored at this fraction of the largest |M| (exact data).
+SIGMA_FLOOR = 1e-10
+#: Huber scale of the bundle adjustment, in units of the (raw) noise scale.
+HUBER_K = 4.0
+#: A node with fewer inliers than this fraction of its entries is placed again ...
+WEAK_FRACTION = 0.75
+#: ... and, after the Huber fit, the new place is kept when it explains this fraction.
+STRONG_FRACTION = 0.9
+#: Entries of a re-placed node beyond DROP_K inlier thresholds leave the Huber fit.
+DROP_K = 8.0
+#: Entries beyond GROSS_K inlier thresholds leave the final Huber fit (a single gross
+#: entry then moves nothing: the result equals the one with that entry missing).
+GROSS_K = 25.0
+
+
+@dataclass
+class Options:
+    """Settings of :func:`robust_calibrate` (see ``toa.calibrate`` / ``tdoa.calibrate``)."""
+
+    sigma: float | None = None
+    threshold: float | None = None
+    max_iter: int = 200
+    confidence: float = 0.999
+    seed: int | np.random.Generator | None = 0
+    keep: int = 3
+
+
+def _noise(model: NodeModel, res: np.ndarray, n_params: int = 0) -> float:
+    """Noise scale over every usable entry; unexplained entries count as infinitely large."""
+    return robust_sigma(res, model.M, n_params, SIGMA_FLOOR, observed=model.obs)
+
+
+def _huber_cost(a: np.ndarray, obs: np.ndarray, c: float) -> float:
+    fin = np.isfinite(a) & obs
+    v = a[fin]
+    cost = float(np.sum(np.where(v <= c, v**2, 2 * c * v - c**2)))
+    return cost + 9 * c**2 * float(np.sum(obs & ~np.isfinite(a)))
+
+
+def _replace_weak(model: NodeModel, h: Hypothesis, thr: float, rng, accept: float):
+    """Place again the nodes whose entries are poorly explained (probably a wrong branch).
+
+    A node is weak when fewer than ``WEAK_FRACTION`` of its usable entries (or fewer than
+    the model's minimum) are inliers. It is placed again from the other nodes by a per-node
+    RANSAC and the new place kept when it explains at least two more entries and at least
+    ``accept`` of them; its entries beyond ``DROP_K`` thresholds are returned in ``drop``.
+    """
+    obs = model.obs
+    changed = False
+    drop = np.zeros(obs.shape, dtype=bool)
+
+    def inliers(hh):
+        return obs & (np.abs(model.residuals(hh)) <= thr)
+
+    inl = inliers(h)
+    nobs_s = obs.sum(axis=0)
+    weak_s = ~h.placed_senders | (
+        inl.sum(axis=0) < np.maximum(model.weak_sender, WEAK_FRACTION * nobs_s)
+    )
+    if weak_s.any() and h.placed_receivers.sum() >= model.weak_sender + 1:
+        h2, placed, nused = model.place_senders(h, weak_s, thr, rng, samples=50)
+        better = placed & (nused >= inl.sum(axis=0) + 2) & (nused >= accept * nobs_s)
+        if better.any():
+            h.S[better] = h2.S[better]
+            if h.o is not None:
+                h.o[better] = h2.o[better]
+            changed = True
+            inl = inliers(h)
+            drop[:, better] |= (obs & (np.abs(model.residuals(h)) > DROP_K * thr))[:, better]
+    nobs_r = obs.sum(axis=1)
+    weak_r = ~h.placed_receivers | (
+        inl.sum(axis=1) < np.maximum(model.weak_receiver, WEAK_FRACTION * nobs_r)
+    )
+    if weak_r.any() and h.placed_senders.sum() >= model.weak_receiver:
+        h2, placed, nused = model.place_receivers(h, weak_r, thr, rng, samples=50)
+        better = placed & (nused >= inl.sum(axis=1) + 2) & (nused >= accept * nobs_r)
+        if better.any():
+            h.R[better] = h2.R[better]
+            changed = True
+            drop[better] |= (obs & (np.abs(model.residuals(h)) > DROP_K * thr))[better]
+    return h, changed, drop
+
+
+def _polish(model: NodeModel, h: Hypothesis, thr: float, opt: Options, rng):
+    """Robust bundle adjustment of one hypothesis: (cost, hypothesis, noise, thr_in, c)."""
+    obs = model.obs
+    h = model.refine(h, obs, "soft_l1", thr / 3)
+    res = model.residuals(h)
+    if opt.sigma:
+        noise = raw = float(opt.sigma)
+    else:
+        noise = _noise(model, res, model.free_parameters(h))
+        raw = _noise(model, res)
+        if not np.isfinite(noise):  # most entries unexplained: keep the RANSAC scale
+            noise = raw = thr / 3
+    thr_in = float(opt.threshold) if (opt.threshold is not None and opt.sigma) else scoring.INLIER_K * noise
+    h, _, _ = _replace_weak(model, h, thr_in, rng, WEAK_FRACTION)
+    c = HUBER_K * raw
+    drop = np.zeros(obs.shape, dtype=bool)
+    h = model.refine(h, obs, "huber", c)
+    for _ in range(2):
+        h, changed, d2 = _replace_weak(model, h, thr_in, rng, STRONG_FRACTION)
+        if not changed:
+            break
+        drop |= d2
+        h = model.refine(h, obs & ~drop, "huber", c)
+    a = np.abs(model.residuals(h))
+    return _huber_cost(a, obs, c), h, noise, thr_in, c
+
+
+def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
+    """Robust calibration of the model's measurements (see the module docstring).
+
+    Parameters
+    ----------
+    model : NodeModel
+        The measurement model holding the matrix (TOA, TDOA, ...).
+    opt : Options
+        Noise, threshold, RANSAC limits, randomness, hypotheses polished.
+    solver : str
+        Name recorded in ``metadata["solver"]`` (e.g. ``"tdoa.calibrate"``).
+
+    Returns
+    -------
+    Geometry
+        Receivers, senders (offsets), residuals, inliers, ``noise_m``, covariances
+        (``receiver_cov``, ``sender_cov``, ``offset_std``), ``receiver_flags`` /
+        ``sender_flags`` and ``metadata``. Nodes their inliers do not determine are NaN
+        (with the reason in the flags and ``metadata["undetermined"]``).
+
+    Raises
+    ------
+    SolveError
+        No minimal problem has a complete block (the message says what is missing), or no
+        sample gave a model.
+    """
+    t0 = time.perf_counter()
+    if opt.sigma is not None and (not np.isfinite(opt.sigma) or opt.sigma <= 0):
+        raise InputError(f"sigma must be a positive number of metres, got {opt.sigma!r}")
+    rng = opt.seed if isinstance(opt.seed, np.random.Generator) else np.random.default_rng(opt.seed)
+    probe_seed = int(opt.seed) if isinstance(opt.seed, (int, np.integer)) else 0
+    sampler = BlockSampler(model.obs, model.problems(), seed=probe_seed)
+    thr = (
+        float(opt.threshold)
+        if opt.threshold is not None
+        else (3 * opt.sigma if opt.sigma else DEFAULT_THRESHOLD)
+    )
+    obs = model.obs
+    cache: dict[tuple, list[Hypothesis]] = {}
+
+    def solve(smp: tuple[MinimalProblem, np.ndarray, np.ndarray]) -> list[Hypothesis]:
+        pb, rows, cols = smp
+        key = (pb.name, tuple(rows), tuple(cols))
+        if key not in cache:  # few senders repeat the blocks: each is solved once
+            cache[key] = [model.extend(h, pb, thr, rng) for h in model.solve(pb, rows, cols)]
+        return cache[key]
+
+    def score(h: Hypothesis) -> tuple[float, np.ndarray]:
+        return scoring.msac(model.residuals(h), obs, thr)
+
+    def local(h: Hypothesis) -> Hypothesis:
+        res = np.abs(model.residuals(h))
+        return model.refine(h, obs & (res <= 3 * thr), "soft_l1", thr / 3, LO_ITER)
+
+    try:
+        rs = ransac(
+            sampler.draw,
+            solve,
+            score,
+            sample_size=sampler.sample_size,
+            max_iter=opt.max_iter,
+            confidence=opt.confidence,
+            seed=rng,
+            keep=opt.keep,
+            local=local,
+        )
+    except DegenerateError as exc:
+        cause = f"; the last block failed with: {model.last_error}" if model.last_error else ""
+        raise DegenerateError(f"{exc}{cause}") from exc
+    t_ransac = time.perf_counter() - t0
+    best = None
+    for h in [rs.model] + [c[1] for c in rs.runners_up]:
+        cand = _polish(model, model.reextend(h, thr, rng), thr, opt, rng)
+        if best is None or cand[0] < best[0]:
+            best = cand
+    _, h, noise, thr_in, huber_c = best
+    # final fit without the gross entries: a single gross entry then moves nothing
+    res = model.residuals(h)
+    gross = obs & (np.abs(np.nan_to_num(res, nan=0.0)) > GROSS_K * thr_in)
+    if gross.any():
+        h = model.refine(h, obs & ~gross, "huber", huber_c)
+        res = model.residuals(h)
+    if not opt.sigma:
+        noise = _noise(model, res, model.free_parameters(h))
+        if not np.isfinite(noise):
+            noise = thr_in / scoring.INLIER_K
+    fixed = float(opt.threshold) if (opt.threshold is not None and opt.sigma) else None
+    inl, s_r, s_s = scoring.classify(res, obs, noise, fixed)
+    und_r, flags_r = scoring.node_flags(
+        inl, model.observed, h.placed_receivers, model.receiver_unknowns, s_r, noise, axis=1
+    )
+    und_s, flags_s = scoring.node_flags(
+        inl, model.observed, h.placed_senders, model.sender_unknowns, s_s, noise, axis=0
+    )
+    if und_r.any() or und_s.any():
+        h.R[und_r], h.S[und_s] = np.nan, np.nan
+        if h.o is not None:
+            h.o[und_s] = np.nan
+        res = model.residuals(h)
+        inl &= np.isfinite(res)
+    if not inl.any():
+        raise SolveError("no inliers left after bundle adjustment")
+    if model.planar:
+        h.R[:, -1] = np.where(h.placed_receivers, h.R[:, -1].copy(), np.nan)
+    rc, sc, ostd = scoring.node_covariances(h.R, h.S, h.o, inl, noise, model.p)
+    far = scoring.range_undetermined(h.R, h.S, sc)
+    for j in np.nonzero(far)[0]:
+        flags_s[j] = "range undetermined, direction only" + (
+            f"; {flags_s[j]}" if flags_s[j] else ""
+        )
+    h = model.restore(h)
+    used = np.abs(res[inl])
+    undetermined = {
+        "receivers": {int(i): flags_r[i] for i in np.nonzero(~h.placed_receivers)[0]},
+        "senders": {int(j): flags_s[j] for j in np.nonzero(~h.placed_senders)[0]},
+    }
+    return Geometry(
+        receivers=h.R,
+        senders=h.S,
+        offsets=h.o,
+        receiver_dim=model.p,
+        residuals=res,  # the model's normalisation leaves residuals unchanged
+        inliers=inl,
+        receiver_cov=rc,
+        sender_cov=sc,
+        offset_std=ostd,
+        noise_m=float(noise),
+        receiver_flags=flags_r,
+        sender_flags=flags_s,
+        metadata={
+            "solver": solver,
+            "minimal_problem": h.problem,
+            "minimal_problems_drawn": dict(sampler.drawn),
+            "ransac_iterations": rs.iterations,
+            "ransac_solved": rs.solved,
+            "ransac_threshold_m": thr,
+            "inlier_threshold_m": scoring.INLIER_K * noise if fixed is None else fixed,
+            "sigma_m": float(noise),
+            "huber_scale_m": huber_c,
+            "sigma_estimated": not opt.sigma,
+            "rms_inlier_residual_m": float(np.sqrt(np.mean(used**2))),
+            "inlier_fraction": float(inl.sum() / max(model.observed.sum(), 1)),
+            "screened_entries": int(model.screened.sum()),
+            "gross_entries": int(gross.sum()),
+            "undetermined": undetermined,
+            "weak_nodes": {
+                "receivers": {i: f for i, f in enumerate(flags_r) if f},
+                "senders": {j: f for j, f in enumerate(flags_s) if f},
+            },
+            "time_ransac_s": t_ransac,
+            "time_s": time.perf_counter() - t0,
+        },
+    )
