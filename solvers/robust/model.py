@@ -236,10 +236,13 @@ class NodeModel:
         thr: float,
         rng: np.random.Generator,
         anchors: np.ndarray | None = None,
+        fallback: bool = False,
         **kw,
     ) -> tuple[Hypothesis, np.ndarray, np.ndarray]:
         """Place the senders ``which`` from the placed receivers (``anchors``).
 
+        With ``fallback``, targets without a consistent subset of entries are placed by
+        least squares on all their entries (the final classification then judges them).
         Returns the hypothesis (senders that could not be placed keep their old value),
         the senders placed (bool, n) and the entries consistent with them (n, m-anchors
         count per sender: ``used`` summed, (n,) int).
@@ -263,6 +266,13 @@ class NodeModel:
             **kw,
         )
         ok = np.isfinite(X).all(axis=1)
+        if fallback and not ok.all():  # no consistent subset: least squares on all entries
+            X2, used2 = locate(
+                h.R[vr], self.M[vr][:, which][:, ~ok].T, self.obs[vr][:, which][:, ~ok].T,
+                tdoa=self.tdoa, plane=self.planar, rounds=0, redundant=False,
+            )
+            X[~ok], used[~ok] = X2, used2
+            ok = np.isfinite(X).all(axis=1)
         idx = np.nonzero(which)[0]
         h.S[idx[ok]] = X[ok, : self.K]
         if self.tdoa:
@@ -272,7 +282,13 @@ class NodeModel:
         return h, placed, nused
 
     def place_receivers(
-        self, h: Hypothesis, which: np.ndarray, thr: float, rng: np.random.Generator, **kw
+        self,
+        h: Hypothesis,
+        which: np.ndarray,
+        thr: float,
+        rng: np.random.Generator,
+        fallback: bool = False,
+        **kw,
     ) -> tuple[Hypothesis, np.ndarray, np.ndarray]:
         """Place the receivers ``which`` from the placed senders (see :meth:`place_senders`)."""
         from ..tdoa._extend import locate
@@ -294,6 +310,13 @@ class NodeModel:
             **kw,
         )
         ok = np.isfinite(Y).all(axis=1)
+        if fallback and not ok.all():  # no consistent subset: least squares on all entries
+            Y2, used2 = locate(
+                h.S[vs], D[which][:, vs][~ok], self.obs[which][:, vs][~ok],
+                target_in_plane=self.planar, rounds=0, redundant=False,
+            )
+            Y[~ok], used[~ok] = Y2, used2
+            ok = np.isfinite(Y).all(axis=1)
         idx = np.nonzero(which)[0]
         h.R[idx[ok]] = Y[ok]
         placed[idx[ok]] = True
@@ -315,10 +338,12 @@ class NodeModel:
         return h
 
     def reextend(self, h: Hypothesis, thr: float, rng: np.random.Generator) -> Hypothesis:
-        """Place every sender again from the receivers, then every receiver (robustly)."""
+        """Place every sender again from the receivers, then every receiver (robustly; a
+        node without a consistent subset of entries by least squares on all of them)."""
         allS = np.ones(self.n, dtype=bool)
-        h, _, _ = self.place_senders(h, allS, thr, rng, samples=30)
-        h, _, _ = self.place_receivers(h, np.ones(self.m, dtype=bool), thr, rng, samples=30)
+        h, _, _ = self.place_senders(h, allS, thr, rng, samples=30, fallback=True)
+        allR = np.ones(self.m, dtype=bool)
+        h, _, _ = self.place_receivers(h, allR, thr, rng, samples=30, fallback=True)
         return h
 
     def empty(self, problem: str = "") -> Hypothesis:

@@ -19,11 +19,14 @@ from __future__ import annotations
 import numpy as np
 
 
-def _lstsq(A: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Batched least squares over the rows with ``w``: A (T, k, q), b (T, k) -> (T, q)."""
+def _lstsq(A: np.ndarray, b: np.ndarray, w: np.ndarray, extra: int = 1) -> np.ndarray:
+    """Batched least squares over the rows with ``w``: A (T, k, q), b (T, k) -> (T, q).
+
+    Targets with fewer than ``q + extra`` rows get NaN.
+    """
     Aw = A * w[..., None]
     x = np.einsum("tqk,tk->tq", np.linalg.pinv(Aw), b * w)
-    bad = w.sum(axis=1) < A.shape[2] + 1
+    bad = w.sum(axis=1) < A.shape[2] + extra
     x[bad] = np.nan
     return x
 
@@ -73,6 +76,7 @@ def locate(
     samples: int = 0,
     iters: int = 5,
     seed: int | np.random.Generator | None = 0,
+    redundant: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Place targets from anchors robustly.
 
@@ -103,6 +107,10 @@ def locate(
         Gauss–Newton iterations per round.
     seed : int or Generator
         Randomness of the subsets.
+    redundant : bool
+        Require one entry more than the unknowns of the linear start and of the result
+        (False: a target with exactly as many entries as the linear start has unknowns is
+        placed too; its entries are then fitted, not checked).
 
     Returns
     -------
@@ -137,7 +145,7 @@ def locate(
             [np.broadcast_to(-2.0 * Pa, (T, k, Pa.shape[1])), np.ones((T, k, 1))], axis=2
         )
     b = M0**2 - nP2[None]
-    sol = _lstsq(A, b, w.astype(float))
+    sol = _lstsq(A, b, w.astype(float), extra=1 if redundant else 0)
     q = Pa.shape[1]
     X = np.zeros((T, d + (1 if tdoa else 0)))
     X[:, :q] = sol[:, :q]
@@ -170,7 +178,7 @@ def locate(
         if rnd < rounds:
             wf = (w & (res <= threshold)).astype(float)
     used = w & (res <= threshold)
-    need = free + (1 if tdoa else 0) + 1
+    need = free + (1 if tdoa else 0) + (1 if redundant else 0)
     finite &= used.sum(axis=1) >= need
     X[:, :d] += c
     X[~finite] = np.nan
