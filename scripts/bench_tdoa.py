@@ -88,9 +88,9 @@ def run(quick: bool = False) -> str:
     # calibrate on data1
     with np.load(DATA1) as d:
         Z, rgt = d["z"], d["rgt"].T
-    calibrate(Z[:, :20], 3)  # warm-up
+    calibrate(Z[:, :20], dim=3)  # warm-up
     t0 = time.perf_counter()
-    g0 = calibrate(Z, 3)
+    g0 = calibrate(Z, dim=3)
     t_cal = time.perf_counter() - t0
     crow = []
 

@@ -66,7 +66,7 @@ def test_matrix_csv_with_labels_and_missing_cells(tmp_path):
         ("1,2\n1\n", [], 2, "different numbers of columns"),
         ("1,2,3\n" * 6, ["--receiver-dim", "3"], 2, "must be 1 or 2"),
         ("1,2,3\n" * 5, [], 2, "too few receivers"),
-        ("1,,3\n" * 6, [], 2, "no complete minimal sub-block"),
+        ("1,,3\n" * 6, [], 1, "no solvable minimal problem"),
     ],
 )
 def test_solve_toa_bad_input_one_line_no_output(tmp_path, capsys, content, args, code, message):

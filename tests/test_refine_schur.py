@@ -178,15 +178,16 @@ def test_calibrations_refine_through_solvers_refine(rng, monkeypatch):
     assert importlib.util.find_spec("soundgeom.solvers.tdoa._refine") is None  # no private BA left
     tdoa_cal = importlib.import_module("soundgeom.solvers.tdoa.calibrate")
     toa_cal = importlib.import_module("soundgeom.solvers.toa.calibrate")
-    assert tdoa_cal.refine_nodes is refine_nodes and toa_cal.refine_nodes is refine_nodes
+    # both calibrations are models of the one robust estimator, which refines through it
+    assert importlib.import_module("soundgeom.solvers.robust.model").refine_nodes is refine_nodes
     calls = _counting(monkeypatch)
     g = _scene(rng, 12, 30, True)
-    out = tdoa_cal.calibrate(g.tdoa() + 1e-3 * rng.normal(size=(12, 30)), 3)
+    out = tdoa_cal.calibrate(g.tdoa() + 1e-3 * rng.normal(size=(12, 30)), dim=3)
     assert compare(out, g).receiver_rmse < 1e-2  # measured 5.2 mm
     assert {"soft_l1", "huber"} <= set(calls)
     calls.clear()
     h = _scene(rng, 12, 20, False)
-    out = toa_cal.calibrate(h.distances() + 1e-3 * rng.normal(size=(12, 20)), 3)
+    out = toa_cal.calibrate(h.distances() + 1e-3 * rng.normal(size=(12, 20)), dim=3)
     assert compare(out, h).receiver_rmse < 5e-3
     assert {"soft_l1", "huber"} <= set(calls)
 
@@ -197,9 +198,9 @@ def test_real_chirps_data1_regression():
 
     with np.load(DATA1) as d:
         Z, rgt = d["z"], d["rgt"].T
-    calibrate(Z[:, :20], 3)  # warm-up
+    calibrate(Z[:, :20], dim=3)  # warm-up
     t0 = time.perf_counter()
-    g = calibrate(Z, 3, seed=0)
+    g = calibrate(Z, dim=3, seed=0)
     elapsed = time.perf_counter() - t0
     T = procrustes(g.receivers, rgt, reflection=True)
     err = rmse(T.apply(g.receivers), rgt)

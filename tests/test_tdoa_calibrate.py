@@ -10,6 +10,7 @@ import scipy.io as sio
 from conftest import FULL, shared_path
 
 from soundgeom.solvers import DegenerateError, Geometry, InputError
+from soundgeom.solvers.errors import SolveError
 from soundgeom.solvers.align import compare, procrustes, rmse
 from soundgeom.solvers.tdoa import calibrate
 from soundgeom.solvers.tdoa._extend import locate
@@ -39,9 +40,9 @@ def synthetic(seed: int, m=15, n=30, sigma=0.01, miss=0.02, outl=0.02, planar=Fa
 def test_real_chirps_data1():
     d = sio.loadmat(shared_path("data", "tdoa-chirps", "data1.mat"))
     Z, rgt = d["z"], d["rgt"].T
-    calibrate(Z[:, :20], 3)  # warm-up (imports)
+    calibrate(Z[:, :20], dim=3)  # warm-up (imports)
     t0 = time.perf_counter()
-    g = calibrate(Z, 3)
+    g = calibrate(Z, dim=3)
     elapsed = time.perf_counter() - t0
     T = procrustes(g.receivers, rgt, reflection=True)  # rigid, no rescaling
     err = rmse(T.apply(g.receivers), rgt)
@@ -59,7 +60,7 @@ def test_real_chirps_data1():
 @pytest.mark.parametrize("seed", range(6 if FULL else 3))
 def test_synthetic_15x30_noise_missing_outliers(seed):
     truth, Z, out = synthetic(seed)
-    g = calibrate(Z, 3)
+    g = calibrate(Z, dim=3)
     c = compare(g, truth)
     assert c.receiver_rmse <= 0.02
     assert not (g.inliers & out).any()  # no outlier kept
@@ -73,7 +74,7 @@ def test_exact_data_with_missing_entries():
     truth = Geometry(rng.uniform(0, 4, (12, 3)), rng.uniform(0, 4, (30, 3)), rng.uniform(-1, 1, 30))
     Z = truth.tdoa()
     Z[rng.random(Z.shape) < 0.05] = np.nan
-    g = calibrate(Z, 3)
+    g = calibrate(Z, dim=3)
     assert compare(g, truth).rmse < 1e-8
     assert np.abs(g.offsets - truth.offsets).max() < 1e-8  # the offsets are absolute
     assert g.inliers.sum() == np.isfinite(Z).sum()
@@ -83,35 +84,35 @@ def test_noise_error_grows():
     errs = []
     for sigma in (1e-3, 1e-2):
         truth, Z, _ = synthetic(3, sigma=sigma, outl=0.0)
-        errs.append(compare(calibrate(Z, 3, sigma=sigma), truth).receiver_rmse)
+        errs.append(compare(calibrate(Z, dim=3, sigma=sigma), truth).receiver_rmse)
     assert errs[0] < errs[1] < 0.03
 
 
 def test_planar_receivers():
     truth, Z, out = synthetic(2, m=12, n=40, sigma=0.002, planar=True)
-    g = calibrate(Z, 3, receiver_dim=2)
+    g = calibrate(Z, dim=3, receiver_dim=2)
     assert g.receiver_dim == 2 and np.all(g.receivers[:, 2] == 0)
     c = compare(g, truth)
     assert c.receiver_rmse < 0.05
     assert not (g.inliers & out).any()
-    exact = calibrate(truth.tdoa(), 3, receiver_dim=2)
+    exact = calibrate(truth.tdoa(), dim=3, receiver_dim=2)
     assert compare(exact, truth).rmse < 1e-8
 
 
 def test_bad_input():
     _, Z, _ = synthetic(0)
     with pytest.raises(InputError, match="too few"):
-        calibrate(Z[:5], 3)
+        calibrate(Z[:5], dim=3)
     with pytest.raises(InputError, match="sigma"):
-        calibrate(Z, 3, sigma=-1.0)
+        calibrate(Z, dim=3, sigma=-1.0)
     with pytest.raises(InputError, match="shape"):
-        calibrate(Z[0], 3)
+        calibrate(Z[0], dim=3)
     with pytest.raises(InputError, match="receiver_dim"):
-        calibrate(Z, 3, receiver_dim=1)
+        calibrate(Z, dim=3, receiver_dim=1)
     Zm = Z.copy()
     Zm[:, 4:] = np.nan
-    with pytest.raises(InputError, match="sub-block"):
-        calibrate(Zm, 3)
+    with pytest.raises(SolveError, match="no solvable minimal problem.*only 4 senders"):
+        calibrate(Zm, dim=3)
 
 
 def test_two_dimensional():
@@ -120,14 +121,14 @@ def test_two_dimensional():
     Z = truth.tdoa() + 0.005 * rng.normal(size=(10, 30))
     out = rng.random(Z.shape) < 0.02
     Z[out] += 1.0
-    g = calibrate(Z, 2)
+    g = calibrate(Z, dim=2)
     assert g.metadata["minimal_problem"] == "7r/4s"
     assert compare(g, truth).receiver_rmse < 0.03
     assert not (g.inliers & out).any()
-    assert compare(calibrate(truth.tdoa(), 2), truth).rmse < 1e-8
+    assert compare(calibrate(truth.tdoa(), dim=2), truth).rmse < 1e-8
 
 
 def test_coplanar_microphones_without_receiver_dim_name_the_cause():
     truth, _, _ = synthetic(4, m=10, n=30, planar=True)
     with pytest.raises(DegenerateError, match=r"coplanar.*receiver_dim=2"):
-        calibrate(truth.tdoa(), 3)
+        calibrate(truth.tdoa(), dim=3)

@@ -58,7 +58,7 @@ def test_offset_extension_is_exact():
 @pytest.mark.parametrize("m", [8, 7])
 def test_exact(m):
     g, Z, _ = small_case(1, m=m, noise=0.0)
-    e = calibrate(Z, 3)
+    e = calibrate(Z, dim=3)
     assert e.metadata["minimal_problem"] == "7r/6s"
     assert mic_rmse(e, g) <= 1e-6
     assert np.abs(e.residuals).max() < 1e-6
@@ -68,20 +68,20 @@ def test_exact(m):
 def test_noise_8x30(seed):
     g, Z, _ = small_case(seed, noise=1e-3)
     t0 = time.perf_counter()
-    e = calibrate(Z, 3)
+    e = calibrate(Z, dim=3)
     elapsed = time.perf_counter() - t0
     err = mic_rmse(e, g)
     assert err <= 0.01, err  # measured 1.5-6 mm
     assert elapsed < 10, elapsed  # measured ~0.7 s
     # error grows with the noise, no blow-up
     _, Z2, _ = small_case(seed, noise=1e-4)
-    assert mic_rmse(calibrate(Z2, 3), g) < err
+    assert mic_rmse(calibrate(Z2, dim=3), g) < err
 
 
 @pytest.mark.parametrize("seed", range(4 if FULL else 2))
 def test_outliers_8x30(seed):
     g, Z, out = small_case(seed, noise=1e-3, outl=0.03)
-    e = calibrate(Z, 3)
+    e = calibrate(Z, dim=3)
     err = mic_rmse(e, g)
     assert err <= 0.02, err
     assert not (e.inliers & out).any()
@@ -91,25 +91,19 @@ def test_outliers_8x30(seed):
 def test_too_few_receivers_or_senders():
     _, Z, _ = small_case(0, m=8, n=30, noise=0.0)
     with pytest.raises(InputError, match="7 receivers and 6 senders, or 6 receivers and 8"):
-        calibrate(Z[:5], 3)
+        calibrate(Z[:5], dim=3)
     with pytest.raises(InputError, match="need at least"):
-        calibrate(Z[:, :5], 3)
+        calibrate(Z[:, :5], dim=3)
     with pytest.raises(InputError, match="need at least"):
-        calibrate(Z[:6, :7], 3)  # 6 receivers need 8 senders
+        calibrate(Z[:6, :7], dim=3)  # 6 receivers need 8 senders
     with pytest.raises(InputError, match="5 receivers and 6 senders"):
-        calibrate(
-            Z[
-                :4,
-                :10,
-            ],
-            2,
-        )
+        calibrate(Z[:4, :10], dim=2)
 
 
 @pytest.mark.parametrize("noise", [0.0, 1e-3])
 def test_six_receivers_6r8s(noise):
     g, Z, _ = small_case(1, m=6, n=24, noise=noise)
-    e = calibrate(Z, 3)
+    e = calibrate(Z, dim=3)
     assert e.metadata["minimal_problem"] == "6r/8s"
     err = mic_rmse(e, g)
     if noise == 0:
@@ -135,8 +129,8 @@ def test_few_senders_solve_each_block_once(size, monkeypatch):
     monkeypatch.setattr(cal, "small_hypotheses", lambda *a: calls.append(1) or real(*a))
     m, n = size
     g, Z, _ = small_case(2, m=m, n=n, noise=1e-3)
-    e = calibrate(Z, 3)
-    mr, ns = cal.small_size(m, 3)
+    e = calibrate(Z, dim=3)
+    mr, ns = importlib.import_module("soundgeom.solvers.tdoa._small").small_size(m, 3)
     blocks = math.comb(m, mr) * math.comb(n, ns)
     assert 0 < len(calls) <= min(blocks, e.metadata["ransac_iterations"])
     if blocks == 1:  # 7 x 6, 6 x 8: one block, drawn every iteration, solved once
@@ -149,7 +143,7 @@ def test_noise_estimate_counts_the_spare_equations(m):
     # 6 x 24: 144 entries, 108 parameters; the residuals are half the noise, so a raw
     # robust sigma (0.38 mm here) flagged 9 % of clean entries and dropped two senders
     g, Z, _ = small_case(0, m=m, n=24, noise=1e-3)
-    e = calibrate(Z, 3)
+    e = calibrate(Z, dim=3)
     assert mic_rmse(e, g) <= 0.005
     assert 0.6e-3 <= e.metadata["sigma_m"] <= 1.5e-3, e.metadata["sigma_m"]
     assert e.inliers.mean() >= 0.98
@@ -160,7 +154,7 @@ def test_noise_estimate_counts_the_spare_equations(m):
 @pytest.mark.parametrize("seed", range(2 if FULL else 1))
 def test_six_receivers_outliers(seed):
     g, Z, out = small_case(seed, m=6, n=30, noise=1e-3, outl=0.03)
-    e = calibrate(Z, 3)
+    e = calibrate(Z, dim=3)
     assert mic_rmse(e, g) <= 0.02  # measured 2.4-4.8 mm
     assert not (e.inliers & out).any()
 
@@ -171,7 +165,7 @@ def test_plane_5r6s(m, rng):
     g = Geometry(r, rng.uniform(-3, 3, (30, 2)), rng.uniform(-2, 2, 30))
     errs = []
     for noise in (0.0, 1e-4, 1e-3):
-        e = calibrate(g.tdoa() + noise * rng.normal(size=(m, 30)), 2)
+        e = calibrate(g.tdoa() + noise * rng.normal(size=(m, 30)), dim=2)
         assert e.metadata["minimal_problem"] == "5r/6s"
         errs.append(mic_rmse(e, g))
     assert errs[0] < 1e-6

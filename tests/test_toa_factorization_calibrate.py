@@ -31,7 +31,7 @@ def scene(seed: int, planar: bool, m=12, n=30, sigma=0.01, outl=0.03, miss=0.03)
 @pytest.mark.parametrize("seed", [0, 1])
 def test_outliers_missing_noise(seed, planar):
     truth, D, out = scene(seed, planar)
-    g = calibrate(D, 3, receiver_dim=2 if planar else None)
+    g = calibrate(D, dim=3, receiver_dim=2 if planar else None)
     c = compare(g, truth)
     assert c.receiver_rmse < 0.03
     assert not (g.inliers & out).any()
@@ -43,12 +43,12 @@ def test_outliers_missing_noise(seed, planar):
 @pytest.mark.parametrize("planar", [False, True])
 def test_exact(planar):
     truth, _, _ = scene(4, planar)
-    g = calibrate(truth.distances(), 3, receiver_dim=2 if planar else None)
+    g = calibrate(truth.distances(), dim=3, receiver_dim=2 if planar else None)
     assert compare(g, truth).rmse < 1e-8
     # either role: few receivers, many senders
     t2 = Geometry(truth.senders[:4], truth.receivers) if not planar else None
     if t2 is not None:
-        g2 = calibrate(t2.distances(), 3)
+        g2 = calibrate(t2.distances(), dim=3)
         assert g2.metadata["minimal_problem"] == "4r/10s"
         assert compare(g2, t2).rmse < 1e-8
 
@@ -63,7 +63,7 @@ def test_table_experiments():
     )["CV_reconstructedPts"].T
     V1 = (V1[:3] / V1[3]).T
     for D, V, paper in ((D1["D"].T, V1, 0.0235), (D2["D"], V2, 0.0395)):
-        g = calibrate(D, 3, receiver_dim=2)
+        g = calibrate(D, dim=3, receiver_dim=2)
         ref = Geometry(V[:7], V[7:])
         c = compare(g, ref, scale=True, direction="reference_to_estimate")
         assert c.rmse <= 1.05 * paper  # paper's RMSE over all 11 points
@@ -72,16 +72,16 @@ def test_table_experiments():
 def test_bad_input():
     _, D, _ = scene(0, False)
     with pytest.raises(InputError, match="too few"):
-        calibrate(D[:5, :5], 3)
+        calibrate(D[:5, :5], dim=3)
     with pytest.raises(InputError, match="negative"):
-        calibrate(-D, 3)
+        calibrate(-D, dim=3)
     with pytest.raises(InputError, match="receiver_dim"):
-        calibrate(D, 3, receiver_dim=1)
+        calibrate(D, dim=3, receiver_dim=1)
     with pytest.raises(InputError, match="sigma"):
-        calibrate(D, 3, sigma=0.0)
+        calibrate(D, dim=3, sigma=0.0)
 
 
 def test_coplanar_receivers_without_receiver_dim_name_the_cause():
     truth, _, _ = scene(2, True)
     with pytest.raises(DegenerateError, match="coplanar"):
-        calibrate(truth.distances(), 3)
+        calibrate(truth.distances(), dim=3)

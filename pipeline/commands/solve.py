@@ -153,7 +153,7 @@ def run_tdoa(args: argparse.Namespace) -> int:
     p = args.receiver_dim
     if p is not None and (args.dim != 3 or p != 2):
         raise CLIError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")
-    g = calibrate(Z, args.dim, args.sigma, receiver_dim=p).padded(3)
+    g = calibrate(Z, dim=args.dim, sigma=args.sigma, receiver_dim=p).padded(3)
     frac = g.metadata.get("inlier_fraction", 1.0)
     if frac < LOW_INLIERS:
         log.warning(

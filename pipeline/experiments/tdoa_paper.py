@@ -278,9 +278,9 @@ def chirps(seed: int = 0, ablation: bool = True) -> ChirpsResult:
 
     with np.load(DATA1) as d:
         Z, rgt = d["z"], d["rgt"].T
-    calibrate(Z[:, :20], 3)  # warm-up: imports and caches
+    calibrate(Z[:, :20], dim=3)  # warm-up: imports and caches
     t0 = time.perf_counter()
-    g = calibrate(Z, 3, seed=seed)
+    g = calibrate(Z, dim=3, seed=seed)
     elapsed = time.perf_counter() - t0
     T = procrustes(g.receivers, rgt, reflection=True)
     err = rmse(T.apply(g.receivers), rgt)
@@ -293,7 +293,7 @@ def chirps(seed: int = 0, ablation: bool = True) -> ChirpsResult:
                 cal.HUBER_K = k
                 errs = []
                 for s in range(3):
-                    gk = calibrate(Z, 3, seed=s)
+                    gk = calibrate(Z, dim=3, seed=s)
                     Tk = procrustes(gk.receivers, rgt, reflection=True)
                     errs.append(rmse(Tk.apply(gk.receivers), rgt))
                 rows.append([f"{k:g}", ", ".join(f"{100 * e:.2f}" for e in errs)])

@@ -176,7 +176,7 @@ class NodeModel:
 
     def too_few(self) -> str:
         """Message naming the smallest shapes this model needs."""
-        return ", or ".join(f"{p.rows} receivers x {p.cols} senders" for p in self.problems())
+        return ", or ".join(f"{p.rows} receivers and {p.cols} senders" for p in self.problems())
 
     # ------------------------------------------------------------ node counts
     @property
@@ -241,8 +241,9 @@ class NodeModel:
     ) -> tuple[Hypothesis, np.ndarray, np.ndarray]:
         """Place the senders ``which`` from the placed receivers (``anchors``).
 
-        With ``fallback``, targets without a consistent subset of entries are placed by
-        least squares on all their entries (the final classification then judges them).
+        With ``fallback``, targets with too few entries for the robust linear start (no
+        spare entry to check them: e.g. a microphone heard by 4 speakers in 3-D) are placed
+        by least squares on all their entries (the final classification judges them).
         Returns the hypothesis (senders that could not be placed keep their old value),
         the senders placed (bool, n) and the entries consistent with them (n, m-anchors
         count per sender: ``used`` summed, (n,) int).
@@ -266,12 +267,15 @@ class NodeModel:
             **kw,
         )
         ok = np.isfinite(X).all(axis=1)
-        if fallback and not ok.all():  # no consistent subset: least squares on all entries
+        nobs = self.obs[vr][:, which].sum(axis=0)
+        lin = self.K - (1 if self.planar else 0) + (2 if self.tdoa else 1)
+        exact = ~ok & (nobs <= lin)
+        if fallback and exact.any():  # too few entries to check them: fit them all
             X2, used2 = locate(
-                h.R[vr], self.M[vr][:, which][:, ~ok].T, self.obs[vr][:, which][:, ~ok].T,
+                h.R[vr], self.M[vr][:, which][:, exact].T, self.obs[vr][:, which][:, exact].T,
                 tdoa=self.tdoa, plane=self.planar, rounds=0, redundant=False,
             )
-            X[~ok], used[~ok] = X2, used2
+            X[exact], used[exact] = X2, used2
             ok = np.isfinite(X).all(axis=1)
         idx = np.nonzero(which)[0]
         h.S[idx[ok]] = X[ok, : self.K]
@@ -310,12 +314,14 @@ class NodeModel:
             **kw,
         )
         ok = np.isfinite(Y).all(axis=1)
-        if fallback and not ok.all():  # no consistent subset: least squares on all entries
+        nobs = self.obs[which][:, vs].sum(axis=1)
+        exact = ~ok & (nobs <= self.K - (1 if self.planar else 0) + 1)
+        if fallback and exact.any():  # too few entries to check them: fit them all
             Y2, used2 = locate(
-                h.S[vs], D[which][:, vs][~ok], self.obs[which][:, vs][~ok],
+                h.S[vs], D[which][:, vs][exact], self.obs[which][:, vs][exact],
                 target_in_plane=self.planar, rounds=0, redundant=False,
             )
-            Y[~ok], used[~ok] = Y2, used2
+            Y[exact], used[exact] = Y2, used2
             ok = np.isfinite(Y).all(axis=1)
         idx = np.nonzero(which)[0]
         h.R[idx[ok]] = Y[ok]
@@ -339,7 +345,7 @@ class NodeModel:
 
     def reextend(self, h: Hypothesis, thr: float, rng: np.random.Generator) -> Hypothesis:
         """Place every sender again from the receivers, then every receiver (robustly; a
-        node without a consistent subset of entries by least squares on all of them)."""
+        node with too few entries to check them by least squares on all of them)."""
         allS = np.ones(self.n, dtype=bool)
         h, _, _ = self.place_senders(h, allS, thr, rng, samples=30, fallback=True)
         allR = np.ones(self.m, dtype=bool)

@@ -7,9 +7,10 @@ of its 252 five-column subsets with 9 common rows). :class:`BlockSampler` theref
 draws the columns uniformly (the full-matrix case, unchanged), and when they have too few
 common rows grows a block column by column, each new column drawn among those that keep at
 least ``r`` common rows. Before sampling it probes every minimal problem of the model and
-draws among those whose blocks exist: the preferred (first) problem alone when it is found
-in at least :data:`PRIMARY_RATE` of the probes, otherwise all the available ones, in
-proportion to their prior times their probe success rate.
+draws among those whose blocks exist: one problem alone when its blocks are found
+in at least :data:`PRIMARY_RATE` of the probes (the first such one in the model's order
+of preference), otherwise all the available ones, in proportion to their prior times their
+probe success rate.
 """
 
 from __future__ import annotations
@@ -68,23 +69,16 @@ class BlockSampler:
         counts = self.obs.sum(axis=0)
         for pb in self.problems:
             ok = 0
-            best = 0
             if pb.rows <= m and pb.cols <= n and (counts >= pb.rows).sum() >= pb.cols:
                 for _ in range(PROBES):
-                    blk, common = self._grow(pb, g, need=pb.rows)
-                    ok += blk is not None
-                    best = max(best, common)
-            else:
-                best = self._largest(pb, g)
+                    ok += self._grow(pb, g, need=pb.rows)[0] is not None
             self.rates[pb.name] = ok / PROBES
-            self.largest[pb.name] = best
+            self.largest[pb.name] = pb.rows if ok else self._largest(pb, g)
         avail = [pb for pb in self.problems if self.rates[pb.name] > 0]
         if not avail:
             raise SolveError(self._missing())
-        if self.rates[avail[0].name] >= PRIMARY_RATE and avail[0] is self.problems[0]:
-            self.active = [avail[0]]
-        else:
-            self.active = avail
+        common = [pb for pb in avail if self.rates[pb.name] >= PRIMARY_RATE]
+        self.active = common[:1] if common else avail
         w = np.array([pb.prior * self.rates[pb.name] for pb in self.active])
         self.weights = w / w.sum()
         self.drawn = {pb.name: 0 for pb in self.active}
@@ -95,13 +89,22 @@ class BlockSampler:
         return max(pb.size for pb in self.active)
 
     def _largest(self, pb: MinimalProblem, g: np.random.Generator) -> int:
-        """Most common receivers of ``pb.cols`` columns found by growth (for messages)."""
-        if pb.cols > self.obs.shape[1]:
+        """Most common receivers of ``pb.cols`` columns (best-first growth from every column)."""
+        obs = self.obs
+        n = obs.shape[1]
+        if pb.cols > n:
             return 0
         best = 0
-        for _ in range(PROBES):
-            _, common = self._grow(pb, g, need=1)
-            best = max(best, common)
+        for c0 in range(n):
+            rows = obs[:, c0].copy()
+            free = np.ones(n, dtype=bool)
+            free[c0] = False
+            for _ in range(pb.cols - 1):
+                common = np.where(free, obs[rows].sum(axis=0), -1)
+                c = int(np.argmax(common))
+                free[c] = False
+                rows &= obs[:, c]
+            best = max(best, int(rows.sum()))
         return best
 
     def _grow(
@@ -151,9 +154,14 @@ class BlockSampler:
         parts = []
         for pb in self.problems:
             got = self.largest[pb.name]
+            k = int((self.obs.sum(axis=0) >= pb.rows).sum())
+            if k < pb.cols:
+                why = f"only {k} senders have {pb.rows} or more receivers"
+            else:
+                why = f"at most {got} common receivers found"
             parts.append(
-                f"{pb.name} needs {pb.cols} senders observed by the same {pb.rows} receivers"
-                + (f" (at most {got} found)" if pb.cols <= n else f" (only {n} senders)")
+                f"{pb.name} needs {pb.cols} senders observed by the same {pb.rows} receivers "
+                f"({why})"
             )
         return (
             f"no solvable minimal problem in this {m} x {n} observation pattern "

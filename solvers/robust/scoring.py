@@ -2,10 +2,11 @@
 
 - :func:`msac` — the truncated-quadratic RANSAC cost.
 - :func:`classify` — inlier entries at two levels. An entry is an outlier when its residual
-  exceeds ``INLIER_K`` times the larger of the global noise scale and the spread of its
-  node's residuals (capped at ``NODE_CAP`` times the noise): a node whose entries share a
-  systematic error (a channel latency, an acoustic centre a few mm off) is model error of
-  that node, not a set of outliers, while a single gross entry of a node stays an outlier.
+  exceeds ``INLIER_K`` times the global noise scale; but a node that this would strip of
+  most of its entries (fewer than ``RELAX_FRACTION`` kept) is judged on its own residual
+  spread (capped at ``NODE_CAP`` times the noise): a node whose entries share a systematic
+  error (a channel latency, an acoustic centre a few mm off) is model error of that node,
+  not a set of outliers, while a single gross entry of a node stays an outlier.
 - :func:`node_flags` — which nodes their inliers determine (a node is NaN only when fewer
   inliers than its unknowns remain) and a reason string for every node that is not fine.
 - :func:`node_covariances` — per-node covariances at the final fit and the
@@ -26,6 +27,9 @@ __all__ = ["classify", "msac", "node_covariances", "node_flags", "node_spread"]
 INLIER_K = 4.0
 #: A node's own spread raises its entries' threshold at most to NODE_CAP times the noise.
 NODE_CAP = 4.0
+#: A node with fewer global-scale inliers than this fraction of its entries is judged on
+#: its own residual spread.
+RELAX_FRACTION = 0.5
 #: A node whose residual spread exceeds this many noise scales is flagged as systematic.
 SYSTEMATIC_K = 2.0
 #: A sender whose 1-sigma range uncertainty exceeds this fraction of its range (from the
@@ -78,7 +82,16 @@ def classify(
     fin = obs & np.isfinite(res)
     if fixed_threshold is not None:
         return fin & (np.abs(res) <= fixed_threshold), s_r, s_s
-    node = np.fmax(np.nan_to_num(s_r, nan=0.0)[:, None], np.nan_to_num(s_s, nan=0.0)[None])
+    # node level: a node that the global scale would strip of most of its entries is
+    # judged on its own spread (model error of that node) instead
+    inl0 = fin & (np.abs(res) <= INLIER_K * noise)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        relax_r = inl0.sum(axis=1) < RELAX_FRACTION * obs.sum(axis=1)
+        relax_s = inl0.sum(axis=0) < RELAX_FRACTION * obs.sum(axis=0)
+    node = np.fmax(
+        np.where(relax_r, np.nan_to_num(s_r, nan=0.0), 0.0)[:, None],
+        np.where(relax_s, np.nan_to_num(s_s, nan=0.0), 0.0)[None],
+    )
     scale = np.maximum(noise, np.minimum(node, NODE_CAP * noise))
     return fin & (np.abs(res) <= INLIER_K * scale), s_r, s_s
 
