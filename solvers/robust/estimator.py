@@ -8,7 +8,8 @@
    bundle adjustment, nodes that too few entries explain placed again, a Huber bundle
    adjustment; the lowest robust cost wins.
 3. **Decisions**: the noise scale over *every* usable entry (entries of unplaced nodes count
-   as unexplained, so it cannot collapse onto a consistent subset), the two-level inlier
+   as unexplained, so it cannot collapse onto a consistent subset; at most a third of the
+   RANSAC threshold, so model error does not pass for noise), the two-level inlier
    classification (:func:`.scoring.classify`), nodes reported NaN only when fewer inliers
    than their unknowns remain, covariances for every placed node and per-node flags.
 """
@@ -61,9 +62,14 @@ class Options:
     keep: int = 3
 
 
-def _noise(model: NodeModel, res: np.ndarray, n_params: int = 0) -> float:
-    """Noise scale over every usable entry; unexplained entries count as infinitely large."""
-    return robust_sigma(res, model.M, n_params, SIGMA_FLOOR, observed=model.obs)
+def _noise(model: NodeModel, res: np.ndarray, thr: float, n_params: int = 0) -> float:
+    """Noise scale over every usable entry; unexplained entries count as infinitely large.
+
+    At most ``thr / 3`` (the RANSAC threshold is three noise scales): residuals beyond it
+    are model error (e.g. 3-D data solved in 2-D), not noise, and stay outliers.
+    """
+    s = robust_sigma(res, model.M, n_params, SIGMA_FLOOR, observed=model.obs)
+    return min(s, thr / 3)
 
 
 def _huber_cost(a: np.ndarray, obs: np.ndarray, c: float) -> float:
@@ -125,10 +131,8 @@ def _polish(model: NodeModel, h: Hypothesis, thr: float, opt: Options, rng):
     if opt.sigma:
         noise = raw = float(opt.sigma)
     else:
-        noise = _noise(model, res, model.free_parameters(h))
-        raw = _noise(model, res)
-        if not np.isfinite(noise):  # most entries unexplained: keep the RANSAC scale
-            noise = raw = thr / 3
+        noise = _noise(model, res, thr, model.free_parameters(h))
+        raw = _noise(model, res, thr)
     thr_in = float(opt.threshold) if (opt.threshold is not None and opt.sigma) else scoring.INLIER_K * noise
     h, _, _ = _replace_weak(model, h, thr_in, rng, WEAK_FRACTION)
     c = HUBER_K * raw
@@ -227,9 +231,7 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         h = model.refine(h, obs & ~gross, "huber", huber_c)
         res = model.residuals(h)
     if not opt.sigma:
-        noise = _noise(model, res, model.free_parameters(h))
-        if not np.isfinite(noise):
-            noise = thr_in / scoring.INLIER_K
+        noise = _noise(model, res, thr, model.free_parameters(h))
     fixed = float(opt.threshold) if (opt.threshold is not None and opt.sigma) else None
     inl, s_r, s_s = scoring.classify(res, obs, noise, fixed)
     und_r, flags_r = scoring.node_flags(

@@ -30,8 +30,6 @@ NODE_CAP = 4.0
 #: A node with fewer global-scale inliers than this fraction of its entries is judged on
 #: its own residual spread.
 RELAX_FRACTION = 0.5
-#: A node whose residual spread exceeds this many noise scales is flagged as systematic.
-SYSTEMATIC_K = 2.0
 #: A sender whose 1-sigma range uncertainty exceeds this fraction of its range (from the
 #: receivers' centroid) is "range undetermined, direction only".
 RANGE_FRACTION = 0.05
@@ -75,13 +73,15 @@ def classify(
     -------
     inliers : ndarray of bool, shape (m, n)
     receiver_spread, sender_spread : ndarray, shapes (m,), (n,)
-        Each node's robust residual spread (metres).
+        Each node's robust residual spread (metres) where the node was judged on it
+        (systematic error), else NaN.
     """
     s_r = node_spread(res, obs, axis=1)
     s_s = node_spread(res, obs, axis=0)
     fin = obs & np.isfinite(res)
     if fixed_threshold is not None:
-        return fin & (np.abs(res) <= fixed_threshold), s_r, s_s
+        nan_r, nan_s = np.full(len(s_r), np.nan), np.full(len(s_s), np.nan)
+        return fin & (np.abs(res) <= fixed_threshold), nan_r, nan_s
     # node level: a node that the global scale would strip of most of its entries is
     # judged on its own spread (model error of that node) instead
     inl0 = fin & (np.abs(res) <= INLIER_K * noise)
@@ -93,7 +93,9 @@ def classify(
         np.where(relax_s, np.nan_to_num(s_s, nan=0.0), 0.0)[None],
     )
     scale = np.maximum(noise, np.minimum(node, NODE_CAP * noise))
-    return fin & (np.abs(res) <= INLIER_K * scale), s_r, s_s
+    sys_r = np.where(relax_r & (s_r > noise), s_r, np.nan)
+    sys_s = np.where(relax_s & (s_s > noise), s_s, np.nan)
+    return fin & (np.abs(res) <= INLIER_K * scale), sys_r, sys_s
 
 
 def node_flags(
@@ -116,7 +118,8 @@ def node_flags(
     need : int
         Unknowns of one node: fewer inliers leave it undetermined.
     spread : ndarray
-        The nodes' residual spreads (metres).
+        Residual spread (metres) of the nodes judged on their own spread (systematic
+        error, flagged), NaN for the others.
     noise : float
         Noise scale, metres.
     axis : int
@@ -142,7 +145,7 @@ def node_flags(
                 if nobs[i]
                 else "undetermined: no entries"
             )
-        elif np.isfinite(spread[i]) and spread[i] > SYSTEMATIC_K * noise:
+        elif np.isfinite(spread[i]):
             flags.append(
                 f"systematic error: residual spread {1e3 * spread[i]:.1f} mm = "
                 f"{spread[i] / noise:.1f} x the noise (model error of this node, kept)"
