@@ -39,12 +39,19 @@ LO_ITER = 10
 SIGMA_FLOOR = 1e-10
 #: Huber scale of the bundle adjustment, in units of the (raw) noise scale.
 HUBER_K = 4.0
+#: Loss of the final bundle adjustment (scale ``HUBER_K`` noise scales).
+FINAL_LOSS = "huber"
+#: The noise scale is at most this fraction of the RANSAC threshold.
+NOISE_CEILING = 1 / 3
 #: A node with fewer inliers than this fraction of its entries is placed again ...
 WEAK_FRACTION = 0.75
 #: ... and, after the Huber fit, the new place is kept when it explains this fraction.
 STRONG_FRACTION = 0.9
 #: Entries of a re-placed node beyond DROP_K inlier thresholds leave the Huber fit.
 DROP_K = 8.0
+#: Finish with the maximum-likelihood (least-squares) fit to the final inliers. Measured
+#: across the real sets (docs/real-sets.md): the Huber estimate is kept.
+POLISH = False
 #: Entries beyond GROSS_K inlier thresholds leave the final Huber fit (a single gross
 #: entry then moves nothing: the result equals the one with that entry missing).
 GROSS_K = 25.0
@@ -69,7 +76,7 @@ def _noise(model: NodeModel, res: np.ndarray, thr: float, n_params: int = 0) -> 
     are model error (e.g. 3-D data solved in 2-D), not noise, and stay outliers.
     """
     s = robust_sigma(res, model.M, n_params, SIGMA_FLOOR, observed=model.obs)
-    return min(s, thr / 3)
+    return min(s, NOISE_CEILING * thr)
 
 
 def _huber_cost(a: np.ndarray, obs: np.ndarray, c: float) -> float:
@@ -137,13 +144,13 @@ def _polish(model: NodeModel, h: Hypothesis, thr: float, opt: Options, rng):
     h, _, _ = _replace_weak(model, h, thr_in, rng, WEAK_FRACTION)
     c = HUBER_K * raw
     drop = np.zeros(obs.shape, dtype=bool)
-    h = model.refine(h, obs, "huber", c)
+    h = model.refine(h, obs, FINAL_LOSS, c)
     for _ in range(2):
         h, changed, d2 = _replace_weak(model, h, thr_in, rng, STRONG_FRACTION)
         if not changed:
             break
         drop |= d2
-        h = model.refine(h, obs & ~drop, "huber", c)
+        h = model.refine(h, obs & ~drop, FINAL_LOSS, c)
     a = np.abs(model.residuals(h))
     return _huber_cost(a, obs, c), h, noise, thr_in, c
 
@@ -228,12 +235,16 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
     res = model.residuals(h)
     gross = obs & (np.abs(np.nan_to_num(res, nan=0.0)) > GROSS_K * thr_in)
     if gross.any():
-        h = model.refine(h, obs & ~gross, "huber", huber_c)
+        h = model.refine(h, obs & ~gross, FINAL_LOSS, huber_c)
         res = model.residuals(h)
     if not opt.sigma:
         noise = _noise(model, res, thr, model.free_parameters(h))
     fixed = float(opt.threshold) if (opt.threshold is not None and opt.sigma) else None
     inl, s_r, s_s = scoring.classify(res, obs, noise, fixed)
+    if POLISH:
+        h = model.refine(h, inl, "linear", 1.0)
+        res = model.residuals(h)
+        inl, s_r, s_s = scoring.classify(res, obs, noise, fixed)
     und_r, flags_r = scoring.node_flags(
         inl, model.observed, h.placed_receivers, model.receiver_unknowns, s_r, noise, axis=1
     )
