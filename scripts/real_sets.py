@@ -60,7 +60,9 @@ def load_sets() -> list[dict]:
     p = _find("tdoa-chirps", "data1.npz")
     if p is not None:
         with np.load(p) as d:
-            sets.append(dict(name="tdoa-chirps data1", M=d["z"], model="tdoa", kw={}, ref=d["rgt"].T))
+            sets.append(
+                dict(name="tdoa-chirps data1", M=d["z"], model="tdoa", kw={}, ref=d["rgt"].T)
+            )
     p = _find("dechorate", "echo_pickpeaking.csv")
     q = _find("dechorate", "mic_positions_30.csv")
     if p is not None and q is not None:
@@ -69,7 +71,9 @@ def load_sets() -> list[dict]:
             for r in csv.DictReader(f):
                 D[int(float(r["mic"])), int(float(r["src"]))] = float(r["direct"]) * C_DECHORATE
         with open(q) as f:
-            mics = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in csv.DictReader(f)])
+            mics = np.array(
+                [[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in csv.DictReader(f)]
+            )
         sets.append(dict(name="dechorate direct 30×4", M=D, model="toa", kw={}, ref=mics))
     p = _find("pyramic", "pyramic_tdoa.json")
     q = _find("pyramic", "calibrated_locations.json")
@@ -77,10 +81,14 @@ def load_sets() -> list[dict]:
         with open(p) as f:
             d = json.load(f)
         delays = np.asarray(d["delays"], float)[:, ::3, :]
-        Z = np.vstack([np.zeros((1, delays[0].size)), float(d["sound_speed_mps"]) * delays.reshape(47, -1)])
+        Z = np.vstack(
+            [np.zeros((1, delays[0].size)), float(d["sound_speed_mps"]) * delays.reshape(47, -1)]
+        )
         with open(q) as f:
             cal = np.asarray(json.load(f)["microphones"], float)
-        sets.append(dict(name="pyramic 48×180 (every 3rd angle)", M=Z, model="tdoa", kw={}, ref=cal))
+        sets.append(
+            dict(name="pyramic 48×180 (every 3rd angle)", M=Z, model="tdoa", kw={}, ref=cal)
+        )
     for k in (1, 2):
         p = ROOT / "fixtures" / "table-experiment" / f"experiment{k}.npz"
         if p.exists():
@@ -114,8 +122,11 @@ def row(s: dict) -> tuple[str, object]:
     t0 = time.perf_counter()
     try:
         g = calibrate(M, s["model"], **s["kw"])
-    except Exception as e:  # noqa: BLE001 - a measurement table reports every failure
-        return f"| {s['name']} | {M.shape[0]}×{M.shape[1]} | error: {type(e).__name__}: {e} | | | | |", None
+    except Exception as e:
+        return (
+            f"| {s['name']} | {M.shape[0]}×{M.shape[1]} | error: {type(e).__name__}: {e} | | | | |",
+            None,
+        )
     dt = time.perf_counter() - t0
     P = np.asarray(g.receivers, float)
     if s.get("all_points"):
@@ -151,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         warm(np.random.default_rng(0).uniform(0, 3, (10, 8)))
-    except Exception:  # noqa: BLE001 - only a warm-up
+    except Exception:
         pass  # imports and caches out of the timings
     for s in load_sets():
         line, _ = row(s)

@@ -10,8 +10,8 @@ import scipy.io as sio
 from conftest import FULL, shared_path
 
 from soundgeom.solvers import DegenerateError, Geometry, InputError
-from soundgeom.solvers.errors import SolveError
 from soundgeom.solvers.align import compare, procrustes, rmse
+from soundgeom.solvers.errors import SolveError
 from soundgeom.solvers.tdoa import calibrate
 from soundgeom.solvers.tdoa._extend import locate
 
@@ -111,7 +111,7 @@ def test_bad_input():
         calibrate(Z, dim=3, receiver_dim=1)
     Zm = Z.copy()
     Zm[:, 4:] = np.nan
-    with pytest.raises(SolveError, match="no solvable minimal problem.*only 4 senders"):
+    with pytest.raises(SolveError, match=r"no solvable minimal problem.*only 4 senders"):
         calibrate(Zm, dim=3)
 
 

@@ -140,7 +140,11 @@ def _polish(model: NodeModel, h: Hypothesis, thr: float, opt: Options, rng):
     else:
         noise = _noise(model, res, thr, model.free_parameters(h))
         raw = _noise(model, res, thr)
-    thr_in = float(opt.threshold) if (opt.threshold is not None and opt.sigma) else scoring.INLIER_K * noise
+    thr_in = (
+        float(opt.threshold)
+        if (opt.threshold is not None and opt.sigma)
+        else scoring.INLIER_K * noise
+    )
     h, _, _ = _replace_weak(model, h, thr_in, rng, WEAK_FRACTION)
     c = HUBER_K * raw
     drop = np.zeros(obs.shape, dtype=bool)

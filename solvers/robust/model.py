@@ -152,7 +152,9 @@ class NodeModel:
         self.M = self.prepare(M)
         a = np.abs(self.M[self.observed])
         scale = float(np.percentile(a, 90)) if a.size else 0.0
-        self.screened = self.observed & (np.abs(np.where(self.observed, self.M, 0.0)) > SCREEN_K * max(scale, 1e-300))
+        self.screened = self.observed & (
+            np.abs(np.where(self.observed, self.M, 0.0)) > SCREEN_K * max(scale, 1e-300)
+        )
         self.obs = self.observed & ~self.screened
         self.m, self.n = M.shape
         self.last_error = ""
@@ -170,7 +172,9 @@ class NodeModel:
         """The minimal problems of this model for its shape, preferred first."""
         raise NotImplementedError
 
-    def solve(self, problem: MinimalProblem, rows: np.ndarray, cols: np.ndarray) -> list[Hypothesis]:
+    def solve(
+        self, problem: MinimalProblem, rows: np.ndarray, cols: np.ndarray
+    ) -> list[Hypothesis]:
         """Partial hypotheses from the complete block ``rows x cols`` ([] when degenerate)."""
         raise NotImplementedError
 
@@ -272,8 +276,13 @@ class NodeModel:
         exact = ~ok & (nobs <= lin)
         if fallback and exact.any():  # too few entries to check them: fit them all
             X2, used2 = locate(
-                h.R[vr], self.M[vr][:, which][:, exact].T, self.obs[vr][:, which][:, exact].T,
-                tdoa=self.tdoa, plane=self.planar, rounds=0, redundant=False,
+                h.R[vr],
+                self.M[vr][:, which][:, exact].T,
+                self.obs[vr][:, which][:, exact].T,
+                tdoa=self.tdoa,
+                plane=self.planar,
+                rounds=0,
+                redundant=False,
             )
             X[exact], used[exact] = X2, used2
             ok = np.isfinite(X).all(axis=1)
@@ -318,8 +327,12 @@ class NodeModel:
         exact = ~ok & (nobs <= self.K - (1 if self.planar else 0) + 1)
         if fallback and exact.any():  # too few entries to check them: fit them all
             Y2, used2 = locate(
-                h.S[vs], D[which][:, vs][exact], self.obs[which][:, vs][exact],
-                target_in_plane=self.planar, rounds=0, redundant=False,
+                h.S[vs],
+                D[which][:, vs][exact],
+                self.obs[which][:, vs][exact],
+                target_in_plane=self.planar,
+                rounds=0,
+                redundant=False,
             )
             Y[exact], used[exact] = Y2, used2
             ok = np.isfinite(Y).all(axis=1)

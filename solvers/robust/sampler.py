@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import SolveError
 from .model import MinimalProblem
 
-__all__ = ["BlockSampler", "PRIMARY_RATE", "PROBES"]
+__all__ = ["PRIMARY_RATE", "PROBES", "BlockSampler"]
 
 #: Block-growth probes per minimal problem before sampling.
 PROBES = 40
@@ -136,7 +136,11 @@ class BlockSampler:
 
     def draw(self, g: np.random.Generator) -> tuple[MinimalProblem, np.ndarray, np.ndarray] | None:
         """One sample ``(problem, rows, cols)`` or None when none was found this time."""
-        pb = self.active[0] if len(self.active) == 1 else self.active[g.choice(len(self.active), p=self.weights)]
+        pb = (
+            self.active[0]
+            if len(self.active) == 1
+            else self.active[g.choice(len(self.active), p=self.weights)]
+        )
         cand = np.nonzero(self.obs.sum(axis=0) >= pb.rows)[0]
         cols = g.choice(cand, pb.cols, replace=False)
         rows = np.nonzero(self.obs[:, cols].all(axis=1))[0]

@@ -137,13 +137,17 @@ def node_flags(
     und = placed & (k < need)
     flags = []
     for i in range(len(k)):
-        if not placed[i] or und[i]:
-            rej = int(nobs[i] - k[i]) if placed[i] else int(nobs[i])
+        if not nobs[i]:
+            flags.append("undetermined: no entries")
+        elif not placed[i]:
             flags.append(
-                f"undetermined: {rej} of {int(nobs[i])} entries rejected "
+                f"undetermined: its {int(nobs[i])} entries do not place it consistently "
+                f"({need} unknowns)"
+            )
+        elif und[i]:
+            flags.append(
+                f"undetermined: {int(nobs[i] - k[i])} of {int(nobs[i])} entries rejected "
                 f"(needs {need} consistent entries)"
-                if nobs[i]
-                else "undetermined: no entries"
             )
         elif np.isfinite(spread[i]):
             flags.append(

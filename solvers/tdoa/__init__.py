@@ -10,7 +10,7 @@
 """
 
 from .baseline_pollefeys import solve_offsets_pollefeys
-from .calibrate import calibrate
+from .calibrate import TdoaModel, calibrate
 from .offsets import solve_offsets
 from .offsets_linear import solve_offsets_linear
 from .offsets_poly import solve_offsets_poly, solve_offsets_poly_batch
@@ -18,6 +18,7 @@ from .planar import solve_tdoa_planar
 from .upgrade import positions_from_offsets, solve_tdoa
 
 __all__ = [
+    "TdoaModel",
     "calibrate",
     "positions_from_offsets",
     "solve_offsets",

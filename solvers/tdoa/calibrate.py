@@ -84,11 +84,15 @@ class TdoaModel(NodeModel):
         if not self.planar:
             for r, c in sorted({v for (k, _), v in SMALL_SIZES.items() if k == K}, reverse=True):
                 out.append(
-                    MinimalProblem(f"{r}r/{c}s", r, c, SMALL_PRIOR, extend=EXTEND_SMALL, kind="small")
+                    MinimalProblem(
+                        f"{r}r/{c}s", r, c, SMALL_PRIOR, extend=EXTEND_SMALL, kind="small"
+                    )
                 )
         return out
 
-    def solve(self, problem: MinimalProblem, rows: np.ndarray, cols: np.ndarray) -> list[Hypothesis]:
+    def solve(
+        self, problem: MinimalProblem, rows: np.ndarray, cols: np.ndarray
+    ) -> list[Hypothesis]:
         """Partial hypotheses of one complete block; [] when it is degenerate."""
         try:
             if problem.kind == "small":

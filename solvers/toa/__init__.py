@@ -9,7 +9,7 @@
   robust bundle adjustment) for any matrix with missing entries and outliers.
 """
 
-from .calibrate import calibrate
+from .calibrate import ToaModel, calibrate
 from .factorization import solve_factorization
 from .lower_dim import (
     LowerDimBatch,
@@ -21,6 +21,7 @@ from .lower_dim import (
 
 __all__ = [
     "LowerDimBatch",
+    "ToaModel",
     "calibrate",
     "diagnose_lower_dim",
     "min_receivers",

@@ -54,7 +54,9 @@ class ToaModel(NodeModel):
             for r, c in fits + rest
         ]
 
-    def solve(self, problem: MinimalProblem, rows: np.ndarray, cols: np.ndarray) -> list[Hypothesis]:
+    def solve(
+        self, problem: MinimalProblem, rows: np.ndarray, cols: np.ndarray
+    ) -> list[Hypothesis]:
         """Solve the complete block (first solution); [] when it is degenerate."""
         B = self.M[np.ix_(rows, cols)]
         try:
