@@ -233,6 +233,40 @@ class NodeModel:
         )
         return Hypothesis(fit.receivers, fit.senders, fit.offsets, h.problem)
 
+    def _locate(
+        self,
+        P: np.ndarray,
+        Mt: np.ndarray,
+        mask: np.ndarray,
+        thr: float,
+        rng: np.random.Generator,
+        fallback: bool,
+        senders: bool,
+        **kw,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Robust trilateration of targets (rows of ``Mt``) from anchors ``P``.
+
+        With ``fallback``, targets with too few entries for the robust linear start (no
+        spare entry to check them: e.g. a microphone heard by 4 speakers in 3-D) are placed
+        by least squares on all their entries (the final classification judges them).
+        """
+        from ..tdoa._extend import locate  # (the tdoa package imports this module)
+
+        geo = (
+            {"tdoa": self.tdoa, "plane": self.planar}
+            if senders
+            else {"target_in_plane": self.planar}
+        )
+        X, used = locate(P, Mt, mask, threshold=thr, seed=rng, **geo, **kw)
+        ok = np.isfinite(X).all(axis=1)
+        lin = self.K - (1 if self.planar else 0) + (2 if senders and self.tdoa else 1)
+        exact = ~ok & (mask.sum(axis=1) <= lin)
+        if fallback and exact.any():  # too few entries to check them: fit them all
+            X[exact], used[exact] = locate(
+                P, Mt[exact], mask[exact], rounds=0, redundant=False, **geo
+            )
+        return X, used
+
     def place_senders(
         self,
         h: Hypothesis,
@@ -245,47 +279,19 @@ class NodeModel:
     ) -> tuple[Hypothesis, np.ndarray, np.ndarray]:
         """Place the senders ``which`` from the placed receivers (``anchors``).
 
-        With ``fallback``, targets with too few entries for the robust linear start (no
-        spare entry to check them: e.g. a microphone heard by 4 speakers in 3-D) are placed
-        by least squares on all their entries (the final classification judges them).
-        Returns the hypothesis (senders that could not be placed keep their old value),
-        the senders placed (bool, n) and the entries consistent with them (n, m-anchors
-        count per sender: ``used`` summed, (n,) int).
+        Returns the hypothesis (senders that could not be placed keep their old value), the
+        senders placed (bool, n) and the number of entries consistent with each (n,).
+        ``fallback``: see :meth:`_locate`; ``kw`` go to :func:`solvers.tdoa._extend.locate`.
         """
-        from ..tdoa._extend import locate  # (the tdoa package imports this module)
-
         h = h.copy()
         vr = h.placed_receivers if anchors is None else anchors
         placed = np.zeros(self.n, dtype=bool)
         nused = np.zeros(self.n, dtype=int)
         if not which.any() or not vr.any():
             return h, placed, nused
-        X, used = locate(
-            h.R[vr],
-            self.M[vr][:, which].T,
-            self.obs[vr][:, which].T,
-            tdoa=self.tdoa,
-            plane=self.planar,
-            threshold=thr,
-            seed=rng,
-            **kw,
-        )
+        Mt, mask = self.M[vr][:, which].T, self.obs[vr][:, which].T
+        X, used = self._locate(h.R[vr], Mt, mask, thr, rng, fallback, True, **kw)
         ok = np.isfinite(X).all(axis=1)
-        nobs = self.obs[vr][:, which].sum(axis=0)
-        lin = self.K - (1 if self.planar else 0) + (2 if self.tdoa else 1)
-        exact = ~ok & (nobs <= lin)
-        if fallback and exact.any():  # too few entries to check them: fit them all
-            X2, used2 = locate(
-                h.R[vr],
-                self.M[vr][:, which][:, exact].T,
-                self.obs[vr][:, which][:, exact].T,
-                tdoa=self.tdoa,
-                plane=self.planar,
-                rounds=0,
-                redundant=False,
-            )
-            X[exact], used[exact] = X2, used2
-            ok = np.isfinite(X).all(axis=1)
         idx = np.nonzero(which)[0]
         h.S[idx[ok]] = X[ok, : self.K]
         if self.tdoa:
@@ -304,8 +310,6 @@ class NodeModel:
         **kw,
     ) -> tuple[Hypothesis, np.ndarray, np.ndarray]:
         """Place the receivers ``which`` from the placed senders (see :meth:`place_senders`)."""
-        from ..tdoa._extend import locate
-
         h = h.copy()
         vs = h.placed_senders
         placed = np.zeros(self.m, dtype=bool)
@@ -313,29 +317,9 @@ class NodeModel:
         if not which.any() or not vs.any():
             return h, placed, nused
         D = self.M - h.o[None] if self.tdoa else self.M
-        Y, used = locate(
-            h.S[vs],
-            D[which][:, vs],
-            self.obs[which][:, vs],
-            target_in_plane=self.planar,
-            threshold=thr,
-            seed=rng,
-            **kw,
-        )
+        Mt, mask = D[which][:, vs], self.obs[which][:, vs]
+        Y, used = self._locate(h.S[vs], Mt, mask, thr, rng, fallback, False, **kw)
         ok = np.isfinite(Y).all(axis=1)
-        nobs = self.obs[which][:, vs].sum(axis=1)
-        exact = ~ok & (nobs <= self.K - (1 if self.planar else 0) + 1)
-        if fallback and exact.any():  # too few entries to check them: fit them all
-            Y2, used2 = locate(
-                h.S[vs],
-                D[which][:, vs][exact],
-                self.obs[which][:, vs][exact],
-                target_in_plane=self.planar,
-                rounds=0,
-                redundant=False,
-            )
-            Y[exact], used[exact] = Y2, used2
-            ok = np.isfinite(Y).all(axis=1)
         idx = np.nonzero(which)[0]
         h.R[idx[ok]] = Y[ok]
         placed[idx[ok]] = True
