@@ -36,3 +36,19 @@ def test_floor_nan_and_parameter_count():
     assert free_parameters(R[:, :2], S, None, 3, receiver_dim=2) == 6 * 2 + 24 * 3 - 3
     S[0] = np.nan  # undetermined nodes do not count
     assert free_parameters(R, S, o, 3) == 6 * 3 + 23 * 4 - 6
+
+
+def test_unexplained_entries_keep_the_scale_from_collapsing():
+    # 8 consistent nodes fit to 0.1 mm, the entries of 22 unplaced ones are NaN residuals:
+    # left out, the scale would collapse onto the consistent subset
+    res = np.full((30, 4), np.nan)
+    res[:8] = 1e-4 * np.random.default_rng(0).normal(size=(8, 4))
+    M = np.ones((30, 4))
+    obs = np.ones((30, 4), bool)
+    assert robust_sigma(res, M) < 2e-4
+    assert robust_sigma(res, M, observed=obs) == np.inf
+    res[8:20] = 0.01  # 20 of 30 nodes explained: the median is one of theirs
+    assert robust_sigma(res, M, observed=obs) > 0.005
+    # entries that are not observed do not count
+    res[20:] = np.nan
+    assert robust_sigma(res, M, observed=obs & np.isfinite(res)) == robust_sigma(res, M)

@@ -263,8 +263,8 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         inl &= np.isfinite(res)
     if not inl.any():
         raise SolveError("no inliers left after bundle adjustment")
-    if model.planar:
-        h.R[:, -1] = np.where(h.placed_receivers, h.R[:, -1].copy(), np.nan)
+    if model.planar:  # the receivers' plane is x_d = 0 from the solvers on
+        h.R[h.placed_receivers, -1] = 0.0
     rc, sc, ostd = scoring.node_covariances(h.R, h.S, h.o, inl, noise, model.p)
     far = scoring.range_undetermined(h.R, h.S, sc)
     for j in np.nonzero(far)[0]:
