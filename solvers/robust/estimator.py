@@ -265,7 +265,7 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         raise SolveError("no inliers left after bundle adjustment")
     if model.planar:  # the receivers' plane is x_d = 0 from the solvers on
         h.R[h.placed_receivers, -1] = 0.0
-    rc, sc, ostd = scoring.node_covariances(h.R, h.S, h.o, inl, noise, model.p)
+    rc, sc, ostd = model.covariances(h, inl, noise)
     far = scoring.range_undetermined(h.R, h.S, sc)
     for j in np.nonzero(far)[0]:
         flags_s[j] = "range undetermined, direction only" + (

@@ -7,8 +7,8 @@ shared node machinery of the receiver–sender models: residuals, robust placeme
 from the others (extension), refinement by the Schur-complement bundle adjustment of
 :mod:`solvers.refine`, and parameter counts. The TOA model (no offsets) and the TDOA model
 (one offset per sender) differ only in :attr:`NodeModel.tdoa` and their minimal problems; a
-model with more parameters per node (devices with offsets and drift) overrides the
-residual / placement / refinement methods.
+model with more parameters per node (devices with offsets and drift, issue 13) overrides
+the residual, placement, refinement, parameter-count and covariance methods.
 """
 
 from __future__ import annotations
@@ -325,6 +325,15 @@ class NodeModel:
         placed[idx[ok]] = True
         nused[idx] = used.sum(axis=1)
         return h, placed, nused
+
+    def covariances(
+        self, h: Hypothesis, inliers: np.ndarray, noise: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Receiver (m, d, d) and sender (n, d, d) covariances (m^2) and offset 1-sigma (n,)
+        of the placed nodes at a final fit (:func:`.scoring.node_covariances`)."""
+        from .scoring import node_covariances
+
+        return node_covariances(h.R, h.S, h.o, inliers, noise, self.p)
 
     def extend(
         self, h: Hypothesis, problem: MinimalProblem, thr: float, rng: np.random.Generator
