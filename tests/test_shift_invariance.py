@@ -162,8 +162,8 @@ def test_calibrate_gives_the_same_geometry_after_a_shift(case, seed, shifts):
     noise = sigma * np.random.default_rng(seed).normal(size=(m, n))
     Z = exact_tdoa(g) + np.round(noise / Q_Z) * Q_Z
     c = shifts[:n]
-    base = calibrate(Z, 3, sigma=sigma)
-    moved = calibrate(Z + c, 3, sigma=sigma)
+    base = calibrate(Z, dim=3, sigma=sigma)
+    moved = calibrate(Z + c, dim=3, sigma=sigma)
     # the same estimate (far within the noise), offsets moved by exactly c (measured:
     # differences <= 4e-7 m; the extension and the bundle adjustment see the raw matrix)
     assert compare(moved, base).rmse <= 0.01 * sigma
