@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from soundgeom import detectors
+from soundgeom._resources import fixture
 from soundgeom.solvers import DegenerateError, Geometry, InputError
 from soundgeom.solvers.align import compare, procrustes
 
@@ -42,7 +43,8 @@ __all__ = ["DEMO", "Result", "estimate_receiver_dim", "process"]
 
 log = logging.getLogger("soundgeom")
 
-DEMO = Path(__file__).resolve().parents[1] / "fixtures" / "demo"
+#: The bundled demo recording (package data ``fixtures/demo``).
+DEMO = fixture("demo")
 #: Smallest number of microphones any solver accepts (TOA: 4 with >= 10 speakers; TDOA: 6
 #: with >= 8 events in 3-D).
 MIN_MICS = {"toa": 4, "tdoa": 6}

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.io as sio
-from conftest import FULL, shared_path
+from conftest import FULL, table_experiment
 
 from soundgeom.pipeline.cli import main
 from soundgeom.pipeline.experiments import toa_paper
@@ -21,19 +20,16 @@ def test_table_experiment_reproduces_published_rmse(k, published):
     assert res.estimate.receiver_dim == 2
 
 
-def test_bundled_fixture_matches_the_authors_files():
-    base = "data", "table-experiment"
-    D1 = sio.loadmat(shared_path(*base, "TOAmeasurements4sounds7micsInPlane_experiment1.mat"))
-    v = sio.loadmat(shared_path(*base, "cvReconPoints.mat"))["visPoints"]
-    D, ref = toa_paper.load_table_experiment(1)
-    np.testing.assert_array_equal(D, D1["D"].T)
-    np.testing.assert_allclose(ref.points, (v[:3] / v[3]).T)
-    # straight from the authors' experiment-2 files, without the fixture
-    D2 = sio.loadmat(shared_path(*base, "DMatrix_7mics2D_4sounds3D_20140415.mat"))["D"]
-    name = "CVReconstructedCoords_First7Mics2D_Last4SOunds3D_20140415.mat"
-    R2 = sio.loadmat(shared_path(*base, name))["CV_reconstructedPts"].T
-    [g] = solve_lower_dim(D2, 2)
-    c = compare(g, Geometry(R2[:7], R2[7:]), scale=True, direction="reference_to_estimate")
+def test_loader_reads_the_bundled_files():
+    """toa_paper.load_table_experiment returns the bundled arrays (checked against the
+    authors' files in tests/test_fixtures.py); solved directly, experiment 2 gives 3.95 cm."""
+    for k in (1, 2):
+        D, ref = toa_paper.load_table_experiment(k)
+        D0, R0 = table_experiment(k)
+        np.testing.assert_array_equal(D, D0)
+        np.testing.assert_array_equal(ref.points, R0)
+    [g] = solve_lower_dim(D0, 2)
+    c = compare(g, Geometry(R0[:7], R0[7:]), scale=True, direction="reference_to_estimate")
     assert c.rmse == pytest.approx(0.0395, abs=0.0005)
 
 

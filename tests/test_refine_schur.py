@@ -10,10 +10,10 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import chirps_data1
 
 import soundgeom.solvers.refine.schur as schur_mod
 from soundgeom.solvers import Geometry, InputError
@@ -21,8 +21,6 @@ from soundgeom.solvers.align import compare, procrustes, rmse
 from soundgeom.solvers.refine import bundle_adjust
 from soundgeom.solvers.refine.bundle import ROBUST_C
 from soundgeom.solvers.refine.schur import refine_nodes, robust_cost
-
-DATA1 = Path(__file__).resolve().parents[1] / "fixtures" / "tdoa-chirps" / "data1.npz"
 
 
 def _scene(rng, m, n, tdoa):
@@ -195,8 +193,7 @@ def test_real_chirps_data1_regression():
     """data1 (12 x 89): the shared refinement keeps calibrate at 3.65-3.68 cm (seed 0)."""
     from soundgeom.solvers.tdoa import calibrate
 
-    with np.load(DATA1) as d:
-        Z, rgt = d["z"], d["rgt"].T
+    Z, rgt = chirps_data1()
     calibrate(Z[:, :20], 3)  # warm-up
     t0 = time.perf_counter()
     g = calibrate(Z, 3, seed=0)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, shared_path
+from conftest import table_experiment
 
 from soundgeom.solvers import Geometry, InputError
 from soundgeom.solvers.align import compare
@@ -19,24 +19,8 @@ LINEAR = {1: 0.0235, 2: 0.0395}
 
 
 def _load(k: int) -> tuple[np.ndarray, Geometry]:
-    fx = ROOT / "fixtures" / "table-experiment" / f"experiment{k}.npz"
-    if fx.exists():
-        with np.load(fx) as z:
-            D, P = z["D"], z["reference"]
-    else:  # read the authors' files from ../shared
-        from scipy.io import loadmat
-
-        base = "table-experiment"
-        if k == 1:
-            D = loadmat(shared_path(base, "TOAmeasurements4sounds7micsInPlane_experiment1.mat"))
-            D = D["D"].T
-            V = loadmat(shared_path(base, "cvReconPoints.mat"))["visPoints"]
-            P = (V[:3] / V[3]).T
-        else:
-            D = loadmat(shared_path(base, "DMatrix_7mics2D_4sounds3D_20140415.mat"))["D"]
-            name = "CVReconstructedCoords_First7Mics2D_Last4SOunds3D_20140415.mat"
-            P = loadmat(shared_path(base, name))["CV_reconstructedPts"].T
-    return np.asarray(D, float), Geometry(P[:7], P[7:])
+    D, P = table_experiment(k)
+    return D, Geometry(P[:7], P[7:])
 
 
 @pytest.mark.parametrize("k", [1, 2])

@@ -455,8 +455,10 @@ def test_demo_fixture_is_valid_and_reproducible(tmp_path):
     import importlib.util
     from pathlib import Path
 
+    from soundgeom._resources import fixture
+
     ROOT = Path(__file__).resolve().parents[1]
-    demo = ROOT / "fixtures" / "demo"
+    demo = fixture("demo")
     size = sum(f.stat().st_size for f in demo.rglob("*") if f.is_file())
     assert size < 1.5e6
     r = read_folder(demo)

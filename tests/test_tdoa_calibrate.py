@@ -6,8 +6,7 @@ import time
 
 import numpy as np
 import pytest
-import scipy.io as sio
-from conftest import FULL, shared_path
+from conftest import FULL, chirps_data1
 
 from soundgeom.solvers import DegenerateError, Geometry, InputError
 from soundgeom.solvers.align import compare, procrustes, rmse
@@ -37,8 +36,7 @@ def synthetic(seed: int, m=15, n=30, sigma=0.01, miss=0.02, outl=0.02, planar=Fa
 
 
 def test_real_chirps_data1():
-    d = sio.loadmat(shared_path("data", "tdoa-chirps", "data1.mat"))
-    Z, rgt = d["z"], d["rgt"].T
+    Z, rgt = chirps_data1()
     calibrate(Z[:, :20], 3)  # warm-up (imports)
     t0 = time.perf_counter()
     g = calibrate(Z, 3)

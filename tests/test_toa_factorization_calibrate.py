@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.io as sio
-from conftest import shared_path
+from conftest import table_experiment
 
 from soundgeom.solvers import DegenerateError, Geometry, InputError
 from soundgeom.solvers.align import compare
@@ -54,15 +53,8 @@ def test_exact(planar):
 
 
 def test_table_experiments():
-    base = ("data", "table-experiment")
-    D1 = sio.loadmat(shared_path(*base, "TOAmeasurements4sounds7micsInPlane_experiment1.mat"))
-    V1 = sio.loadmat(shared_path(*base, "cvReconPoints.mat"))["visPoints"]
-    D2 = sio.loadmat(shared_path(*base, "DMatrix_7mics2D_4sounds3D_20140415.mat"))
-    V2 = sio.loadmat(
-        shared_path(*base, "CVReconstructedCoords_First7Mics2D_Last4SOunds3D_20140415.mat")
-    )["CV_reconstructedPts"].T
-    V1 = (V1[:3] / V1[3]).T
-    for D, V, paper in ((D1["D"].T, V1, 0.0235), (D2["D"], V2, 0.0395)):
+    for k, paper in ((1, 0.0235), (2, 0.0395)):
+        D, V = table_experiment(k)
         g = calibrate(D, 3, receiver_dim=2)
         ref = Geometry(V[:7], V[7:])
         c = compare(g, ref, scale=True, direction="reference_to_estimate")

@@ -25,7 +25,6 @@ from ..atomic import staged_dir, write_text
 from ..plots_refine import plot_residuals, plot_uncertainty
 from . import experiment
 
-FIXTURES = Path(__file__).resolve().parents[2] / "fixtures" / "table-experiment"
 #: Linear solution as published, and the issue-4 targets after bundle adjustment (metres).
 PUBLISHED_LINEAR_M = {1: 0.0235, 2: 0.0395}
 TARGET_BA_M = {1: 0.0105, 2: 0.0395}

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from soundgeom._resources import fixture
 from soundgeom.solvers import DegenerateError, Geometry, InputError
 from soundgeom.solvers.align import compare, procrustes, rmse
 from soundgeom.solvers.refine.schur import refine_nodes
@@ -41,7 +42,7 @@ SOLVERS = {  # name: (receivers, senders, offset solver kind)
 NOISE = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 #: The real chirp recording's TDOA matrix and motion-capture microphones (bundled copy of
 #: ``../shared/data/tdoa-chirps/data1.mat``, see fixtures/tdoa-chirps/ATTRIBUTION.md).
-DATA1 = Path(__file__).resolve().parents[2] / "fixtures" / "tdoa-chirps" / "data1.npz"
+DATA1 = fixture("tdoa-chirps", "data1.npz")
 
 
 def _scene(rng: np.random.Generator, m: int, n: int) -> Geometry:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from soundgeom._resources import fixture
 from soundgeom.solvers import Geometry
 from soundgeom.solvers.align import compare, relative_errors
 from soundgeom.solvers.synthetic import lower_dim_scene, rng_from
@@ -23,7 +24,6 @@ from ..progress import progress
 from ..tables import markdown_table
 from . import experiment, finish
 
-FIXTURES = Path(__file__).resolve().parents[2] / "fixtures"
 PUBLISHED_RMSE_M = {1: 0.0235, 2: 0.0395}
 
 
@@ -277,7 +277,7 @@ def load_table_experiment(k: int) -> tuple[np.ndarray, Geometry]:
 
     The reference is a computer-vision reconstruction known only up to scale.
     """
-    path = FIXTURES / "table-experiment" / f"experiment{k}.npz"
+    path = fixture("table-experiment", f"experiment{k}.npz")
     with np.load(path) as z:
         D, ref = z["D"], z["reference"]
     return D, Geometry(receivers=ref[:7], senders=ref[7:])

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from soundgeom._resources import fixture
+
 from .. import recording as rec
 from . import rooms, signals
 from .catalog import DEFAULTS, LAYOUTS, SCENARIOS
@@ -98,7 +100,7 @@ def _spread(rng, n, low, high, ok, tries=20000) -> np.ndarray:
     raise RuntimeError("could not place the points (constraints too tight)")  # pragma: no cover
 
 
-TABLE_FIXTURES = Path(__file__).resolve().parents[2] / "fixtures" / "table-experiment"
+TABLE_FIXTURES = fixture("table-experiment")
 
 
 def table_experiment_layout(name: str) -> tuple[np.ndarray, np.ndarray]:
