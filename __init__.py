@@ -12,3 +12,6 @@ soundgeom.solvers
 soundgeom.pipeline
     Recording folders, the command line, experiments, synthetic rooms, plots and reports.
 """
+
+#: The one version source (pyproject.toml reads it: ``dynamic = ["version"]``).
+__version__ = "0.1.0"

@@ -158,10 +158,22 @@ class StreamingDetector:
 
     Examples
     --------
-    >>> det = StreamingDetector(48000, 8, max_delay=0.01)       # doctest: +SKIP
-    >>> for block in sf.blocks(path, blocksize=48000):          # doctest: +SKIP
-    ...     det.feed(block.T)                                   # (channels, samples)
-    >>> times, confidence = det.finish()                        # doctest: +SKIP
+    One clap reaching 4 microphones 7 samples apart, fed in blocks of 8192 samples (from a
+    file: ``sf.blocks(path, blocksize=8192, always_2d=True)``, each block transposed to
+    (channels, samples)):
+
+    >>> fs, rng = 48000, np.random.default_rng(0)
+    >>> clap = rng.normal(size=2400) * np.exp(-np.arange(2400) / 144)
+    >>> x = 1e-3 * rng.normal(size=(4, fs))
+    >>> for i in range(4):
+    ...     x[i, 12000 + 7 * i : 14400 + 7 * i] += clap
+    >>> det = StreamingDetector(fs, 4, max_delay=0.005)
+    >>> found = [det.feed(x[:, k : k + 8192]) for k in range(0, fs, 8192)] + [det.finish()]
+    >>> [e.n for e in found]  # the event is complete once the block after it is seen
+    [0, 1, 0, 0, 0, 0, 0]
+    >>> ev = found[1]
+    >>> np.round((ev.times[:, 0] - ev.times[0, 0]) * fs, 2)  # arrival delays, samples
+    array([ 0.,  7., 14., 21.])
     """
 
     def __init__(

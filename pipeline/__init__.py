@@ -3,4 +3,6 @@
 The pipeline composes :mod:`detectors` and :mod:`solvers` and owns all I/O and plotting.
 """
 
-__version__ = "0.1.0"
+from soundgeom import __version__
+
+__all__ = ["__version__"]

@@ -15,9 +15,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from soundgeom import __version__
+from soundgeom.errors import MissingDependencyError
 from soundgeom.solvers.errors import DegenerateError, InputError
 
-from . import __version__
 from .errors import CLIError
 from .recording import RecordingError
 
@@ -99,6 +100,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(rc or 0)
     except CLIError as exc:
         code, msg, err = exc.code, str(exc), exc
+    except MissingDependencyError as exc:  # an optional extra is not installed
+        code, msg, err = 2, str(exc), exc
     except DegenerateError as exc:
         code, msg, err = 1, f"cannot solve: {exc}", exc
     except (InputError, RecordingError) as exc:

@@ -27,12 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from soundgeom import detectors
+from soundgeom import __version__, detectors
 from soundgeom._resources import fixture
 from soundgeom.solvers import DegenerateError, Geometry, InputError
 from soundgeom.solvers.align import compare, procrustes
 
-from . import __version__
 from .atomic import staged_dir, write_text
 from .errors import CLIError
 from .progress import Steps

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from soundgeom import __version__
 from soundgeom.solvers import Geometry
 from soundgeom.solvers.toa import diagnose_lower_dim, solve_lower_dim
 
-from .. import __version__
 from ..atomic import staged_dir, write_text
 from ..errors import CLIError
 from ..tables import read_matrix, write_positions

@@ -13,8 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import pyroomacoustics as pra
 from scipy.signal import oaconvolve
+
+from soundgeom._optional import require
+
+pra = require("pyroomacoustics", extra="synth", purpose="room simulation (soundgeom synth)")
 
 __all__ = [
     "Emission",
