@@ -23,7 +23,10 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__all__ = ["Geometry", "calibrate", "detect", "process", "solve"]
+__all__ = ["Geometry", "__version__", "calibrate", "detect", "process", "solve"]
+
+#: The one version source (pyproject.toml reads it: ``dynamic = ["version"]``).
+__version__ = "0.1.0"
 
 #: The main entry points, imported on first use so that ``import soundgeom`` stays cheap.
 _LAZY = {

@@ -3,7 +3,7 @@
 The pipeline composes :mod:`detectors` and :mod:`solvers` and owns all I/O and plotting.
 """
 
-__version__ = "0.1.0"
+from soundgeom import __version__
 
 # (``process`` and ``detect`` are at the top: ``soundgeom.process``; here ``process`` is
 # the module of that name)

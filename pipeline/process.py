@@ -27,12 +27,12 @@ from typing import Any
 
 import numpy as np
 
-from soundgeom import detectors
+from soundgeom import __version__, detectors
+from soundgeom._resources import fixture
 from soundgeom.errors import InputError, SolveError
 from soundgeom.solvers import Geometry
 from soundgeom.solvers.align import compare, procrustes
 
-from . import __version__
 from .atomic import staged_dir, write_text
 from .progress import Steps
 from .recording import (
@@ -51,7 +51,8 @@ __all__ = ["DEMO", "Result", "Summary", "detect", "from_arrays", "process"]
 
 log = logging.getLogger("soundgeom")
 
-DEMO = Path(__file__).resolve().parents[1] / "fixtures" / "demo"
+#: The bundled demo recording (package data ``fixtures/demo``).
+DEMO = fixture("demo")
 #: Smallest number of microphones any solver accepts (TOA: 4 with >= 10 speakers; TDOA: 6
 #: with >= 8 events in 3-D).
 MIN_MICS = {"toa": 4, "tdoa": 6}

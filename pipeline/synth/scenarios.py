@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from soundgeom._resources import fixture
 from soundgeom.errors import InputError
 
 from .. import recording as rec
@@ -100,7 +101,7 @@ def _spread(rng, n, low, high, ok, tries=20000) -> np.ndarray:
     raise RuntimeError("could not place the points (constraints too tight)")  # pragma: no cover
 
 
-TABLE_FIXTURES = Path(__file__).resolve().parents[2] / "fixtures" / "table-experiment"
+TABLE_FIXTURES = fixture("table-experiment")
 
 
 def table_experiment_layout(name: str) -> tuple[np.ndarray, np.ndarray]:
