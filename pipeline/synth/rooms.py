@@ -10,6 +10,7 @@ samples early, so a sound emitted at sample ``n0`` from distance ``d`` arrives e
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,6 +25,7 @@ __all__ = [
     "arrival_times",
     "fd_offset",
     "render",
+    "render_blocks",
 ]
 
 
@@ -131,6 +133,140 @@ def _check_inside(name: str, pts: np.ndarray, dims: np.ndarray) -> None:
         raise ValueError(f"{name} {int(bad[0])} at {pts[bad[0]].tolist()} m is outside the room")
 
 
+def _simulation(room: RoomSpec, fs: int) -> tuple[float, float, int, dict]:
+    """Speed of sound, wall absorption, image order and ShoeBox keywords for ``room``."""
+    kw: dict = {}
+    if room.temperature_c is not None:
+        kw["temperature"] = room.temperature_c
+    probe = pra.ShoeBox(list(room.dims), fs=fs, max_order=0, **kw)
+    c = float(probe.c)
+    absorption, order = acoustics(room.dims, room.rt60, c)
+    if room.ray_tracing and room.rt60 > 0:
+        order = 3
+    if room.max_order is not None:
+        order = room.max_order
+    elif order > MAX_IMAGE_ORDER:
+        raise ValueError(
+            f"rt60 = {room.rt60} s needs image order {order} in this room (more than "
+            f"{MAX_IMAGE_ORDER}, too slow): use ray tracing or set max_order"
+        )
+    return c, absorption, order, kw
+
+
+def _emission_response(
+    room: RoomSpec, mics: np.ndarray, e: Emission, fs: int, order: int, absorption: float, kw
+) -> tuple[np.ndarray, int]:
+    """What every microphone hears of one emission, shape (m, samples), and the RIR length."""
+    tracing = room.ray_tracing and room.rt60 > 0
+    sim = pra.ShoeBox(
+        list(room.dims),
+        fs=fs,
+        materials=pra.Material(absorption),
+        max_order=order,
+        air_absorption=room.air_absorption,
+        ray_tracing=tracing,
+        **kw,
+    )
+    if tracing:
+        sim.set_ray_tracing(receiver_radius=0.5, n_rays=2000, energy_thres=1e-5)
+    sim.add_source(np.asarray(e.position, dtype=float))
+    sim.add_microphone_array(mics.T)
+    sim.compute_rir()
+    sig = e.gain * np.asarray(e.signal, dtype=float)
+    rirs = [np.asarray(sim.rir[i][0], dtype=float) for i in range(mics.shape[0])]
+    n = max(len(h) for h in rirs)
+    y = np.zeros((mics.shape[0], n + len(sig) - 1))
+    for i, h in enumerate(rirs):
+        y[i, : len(h) + len(sig) - 1] = oaconvolve(h, sig)
+    return y, n
+
+
+def render_blocks(
+    room: RoomSpec,
+    mics: np.ndarray,
+    emissions: list[Emission],
+    fs: int,
+    *,
+    length: int | None = None,
+    seed: int = 0,
+    block: int = 1 << 18,
+    info: dict | None = None,
+) -> Iterator[tuple[int, np.ndarray]]:
+    """Noise-free microphone signals of ``emissions``, block by block in time order.
+
+    Each emission's room impulse responses are computed once, when the first block it
+    reaches is built (one simulation per emission, so memory holds only the emissions
+    that overlap the current block, never every response at once), convolved with its
+    signal and added into the blocks it overlaps, in emission order. The concatenated
+    blocks are what :func:`render` returns.
+
+    Parameters
+    ----------
+    room, mics, emissions, fs, length, seed
+        As for :func:`render`; the ray tracer is seeded with ``seed + j`` for emission j.
+    block : int
+        Samples per block (the last one may be shorter).
+    info : dict, optional
+        Filled with ``c``, ``absorption``, ``max_order``, ``fd_offset`` at once and
+        ``rir_samples`` (the longest response, samples) when the iterator is exhausted.
+
+    Yields
+    ------
+    start : int
+        First sample of the block.
+    clean : ndarray, shape (m, samples)
+        Float64, arbitrary scale.
+    """
+    mics = np.asarray(mics, dtype=float).reshape(-1, 3)
+    dims = np.asarray(room.dims, dtype=float)
+    if not emissions:
+        raise ValueError("render needs at least one emission")
+    if fs <= 0:
+        raise ValueError(f"fs must be a positive sample rate, got {fs}")
+    if block < 1:
+        raise ValueError(f"block must be >= 1 sample, got {block}")
+    _check_inside("microphone", mics, dims)
+    _check_inside("source", np.array([e.position for e in emissions], dtype=float), dims)
+    c, absorption, order, kw = _simulation(room, fs)
+    off = fd_offset()
+    info = {} if info is None else info
+    info.update({"c": c, "absorption": absorption, "max_order": int(order), "fd_offset": off})
+    return _blocks(room, mics, emissions, fs, length, seed, block, info, (order, absorption, kw))
+
+
+def _blocks(room, mics, emissions, fs, length, seed, block, info, sim):
+    off = info["fd_offset"]
+    order = sorted(range(len(emissions)), key=lambda j: emissions[j].start)
+    last = max(e.start + len(e.signal) for e in emissions)
+    live: dict[int, tuple[int, np.ndarray]] = {}  # emission -> (first sample, response)
+    rir_len, nxt, a = 0, 0, 0
+    total = None if length is None else int(length)
+    while total is None or a < total:
+        b = a + block if total is None else min(a + block, total)
+        while nxt < len(order) and emissions[order[nxt]].start - off < b:
+            j = order[nxt]
+            if room.ray_tracing and room.rt60 > 0:  # its generators (numpy and C++)
+                pra.random.seed(numpy=int(seed) + j, libroom=(int(seed) + j) % 2**63)
+            y, n = _emission_response(room, mics, emissions[j], fs, *sim)
+            live[j] = (int(emissions[j].start) - off, y)
+            rir_len = max(rir_len, n)
+            nxt += 1
+        if nxt == len(order) and total is None:
+            total = last + rir_len - off
+            b = min(b, total)
+        out = np.zeros((mics.shape[0], b - a))
+        for j in sorted(live):
+            at, y = live[j]
+            lo, hi = max(a, at), min(b, at + y.shape[1])
+            if lo < hi:
+                out[:, lo - a : hi - a] += y[:, lo - at : hi - at]
+            if at + y.shape[1] <= b:
+                del live[j]
+        yield a, out
+        a = b
+    info["rir_samples"] = int(rir_len)
+
+
 def render(
     room: RoomSpec,
     mics: np.ndarray,
@@ -162,69 +298,16 @@ def render(
         What each microphone hears (float64, arbitrary scale).
     info : dict
         ``c`` (m/s), ``absorption``, ``max_order``, ``fd_offset`` (samples), ``rir_samples``.
+
+    See Also
+    --------
+    render_blocks : the same, block by block, for recordings too long to hold.
     """
-    mics = np.asarray(mics, dtype=float).reshape(-1, 3)
-    dims = np.asarray(room.dims, dtype=float)
-    if not emissions:
-        raise ValueError("render needs at least one emission")
-    if fs <= 0:
-        raise ValueError(f"fs must be a positive sample rate, got {fs}")
-    _check_inside("microphone", mics, dims)
-    _check_inside("source", np.array([e.position for e in emissions], dtype=float), dims)
-    kw = {}
-    if room.temperature_c is not None:
-        kw["temperature"] = room.temperature_c
-    probe = pra.ShoeBox(list(dims), fs=fs, max_order=0, **kw)
-    c = float(probe.c)
-    absorption, order = acoustics(room.dims, room.rt60, c)
-    if room.ray_tracing and room.rt60 > 0:
-        order = 3
-    if room.max_order is not None:
-        order = room.max_order
-    elif order > MAX_IMAGE_ORDER:
-        raise ValueError(
-            f"rt60 = {room.rt60} s needs image order {order} in this room (more than "
-            f"{MAX_IMAGE_ORDER}, too slow): use ray tracing or set max_order"
-        )
-    sim = pra.ShoeBox(
-        list(dims),
-        fs=fs,
-        materials=pra.Material(absorption),
-        max_order=order,
-        air_absorption=room.air_absorption,
-        ray_tracing=room.ray_tracing and room.rt60 > 0,
-        **kw,
-    )
-    if room.ray_tracing and room.rt60 > 0:
-        sim.set_ray_tracing(receiver_radius=0.5, n_rays=2000, energy_thres=1e-5)
-    # the ray tracer draws from the library's global generators (numpy and C++): seed both
-    pra.random.seed(numpy=int(seed), libroom=int(seed) % 2**63)
-    for e in emissions:
-        sim.add_source(np.asarray(e.position, dtype=float))
-    sim.add_microphone_array(mics.T)
-    sim.compute_rir()
-    off = fd_offset()
-    rir_len = max(len(h) for row in sim.rir for h in row)
-    if length is None:
-        length = max(e.start + len(e.signal) for e in emissions) + rir_len - off
-    out = np.zeros((mics.shape[0], int(length)))
-    for s, e in enumerate(emissions):
-        sig = e.gain * np.asarray(e.signal, dtype=float)
-        for m in range(mics.shape[0]):
-            y = oaconvolve(np.asarray(sim.rir[m][s], dtype=float), sig)
-            at = int(e.start) - off
-            if at < 0:
-                y, at = y[-at:], 0
-            y = y[: max(0, length - at)]
-            out[m, at : at + len(y)] += y
-    info = {
-        "c": c,
-        "absorption": absorption,
-        "max_order": int(order),
-        "fd_offset": off,
-        "rir_samples": int(rir_len),
-    }
-    return out, info
+    info: dict = {}
+    parts = [
+        x for _, x in render_blocks(room, mics, emissions, fs, length=length, seed=seed, info=info)
+    ]
+    return np.concatenate(parts, axis=1), info
 
 
 def add_sensor_noise(
