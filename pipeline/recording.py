@@ -52,6 +52,7 @@ from . import atomic
 __all__ = [
     "AUDIO_SUFFIXES",
     "KINDS",
+    "AudioWriter",
     "Recording",
     "RecordingError",
     "Reference",
@@ -633,6 +634,61 @@ def write_audio(f: Path, x: np.ndarray, fs: int, subtype: str) -> None:
         raise RecordingError(f"cannot write {f.name}: {exc}") from None
 
 
+class AudioWriter:
+    """Recording audio written block by block: one file, or one mono file per channel.
+
+    Opened by :func:`write_folder` for audio that comes in blocks (an object with
+    ``n_channels`` and ``write(writer)``, e.g. ``synth.StreamedAudio``). The files are
+    named as :func:`write_folder` names them; PCM blocks are clipped as
+    :func:`write_audio` clips them, and FLOAT wav files carry no time-stamped PEAK chunk.
+    """
+
+    def __init__(
+        self, folder: Path, n_channels: int, fs: int, suffix: str, subtype: str, per_channel: bool
+    ) -> None:
+        _check_subtype(suffix, subtype)
+        if suffix == ".flac" and n_channels > FLAC_MAX_CHANNELS:
+            per_channel = True
+        self.per_channel, self.subtype = per_channel, subtype
+        width = max(2, len(str(n_channels)))
+        names = (
+            [f"ch{k + 1:0{width}d}{suffix}" for k in range(n_channels)]
+            if per_channel
+            else [f"audio{suffix}"]
+        )
+        self._files: list[sf.SoundFile] = []
+        try:
+            for name in names:
+                f = sf.SoundFile(
+                    str(folder / name), "w", int(fs), 1 if per_channel else n_channels,
+                    subtype=subtype,
+                )  # fmt: skip
+                if subtype == "FLOAT":  # SFC_SET_ADD_PEAK_CHUNK off: reproducible bytes
+                    sf._snd.sf_command(f._file, 0x1050, sf._ffi.NULL, 0)
+                self._files.append(f)
+        except (sf.LibsndfileError, RuntimeError) as exc:
+            self.close()
+            raise RecordingError(f"cannot write audio: {exc}") from None
+
+    def write(self, block: np.ndarray) -> None:
+        """Append ``block``, shape (channels, samples), to the (one) recording file."""
+        if self.per_channel:
+            for k, ch in enumerate(np.asarray(block)):
+                self.write_channel(k, ch)
+        else:
+            self._files[0].write(_pcm_ready(np.asarray(block, dtype=float).T, self.subtype))
+
+    def write_channel(self, k: int, x: np.ndarray) -> None:
+        """Append samples ``x``, shape (samples,), to channel ``k``'s own file."""
+        if not self.per_channel:
+            raise RecordingError("write_channel needs one file per channel")
+        self._files[k].write(_pcm_ready(np.asarray(x, dtype=float), self.subtype))
+
+    def close(self) -> None:
+        for f in self._files:
+            f.close()
+
+
 def write_folder(
     out: str | Path,
     audio: np.ndarray,
@@ -654,8 +710,10 @@ def write_folder(
     ----------
     out : str or Path
         The folder; it must be empty or absent unless ``force``.
-    audio : ndarray, shape (channels, samples)
-        Samples in [-1, 1]; values outside are clipped for PCM subtypes.
+    audio : ndarray, shape (channels, samples), or streamed audio
+        Samples in [-1, 1]; values outside are clipped for PCM subtypes. Audio too long
+        to hold is an object with ``n_channels`` and ``write(writer)`` that writes its
+        blocks through an :class:`AudioWriter` (``synth.StreamedAudio``).
     fs : int
         Sample rate, Hz.
     session, reference, truth : optional
@@ -684,11 +742,13 @@ def write_folder(
     out = Path(out)
     suffix = "." + audio_format.lower().lstrip(".")
     _check_subtype(suffix, subtype)
-    audio = np.asarray(audio, dtype=float)
-    if audio.ndim != 2 or audio.shape[1] == 0:
-        raise RecordingError(f"audio must have shape (channels, samples), got {audio.shape}")
-    if not np.all(np.isfinite(audio)):
-        raise RecordingError("audio contains NaN or infinite samples")
+    streamed = hasattr(audio, "n_channels") and hasattr(audio, "write")
+    if not streamed:
+        audio = np.asarray(audio, dtype=float)
+        if audio.ndim != 2 or audio.shape[1] == 0:
+            raise RecordingError(f"audio must have shape (channels, samples), got {audio.shape}")
+        if not np.all(np.isfinite(audio)):
+            raise RecordingError("audio contains NaN or infinite samples")
     if out.exists() and not out.is_dir():
         raise RecordingError(f"output {out} exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
@@ -696,10 +756,16 @@ def write_folder(
     for rel in [*(signals or {}), *(extra_files or {})]:
         if Path(rel).is_absolute() or ".." in Path(rel).parts:
             raise RecordingError(f"file name must be relative to the folder, got {rel!r}")
-    if suffix == ".flac" and audio.shape[0] > FLAC_MAX_CHANNELS:
+    if not streamed and suffix == ".flac" and audio.shape[0] > FLAC_MAX_CHANNELS:
         per_channel = True
     with atomic.staged_dir(out) as tmp:
-        if per_channel:
+        if streamed:
+            writer = AudioWriter(tmp, audio.n_channels, fs, suffix, subtype, per_channel)
+            try:
+                audio.write(writer)
+            finally:
+                writer.close()
+        elif per_channel:
             width = max(2, len(str(audio.shape[0])))
             for k, ch in enumerate(audio):
                 write_audio(tmp / f"ch{k + 1:0{width}d}{suffix}", ch, fs, subtype)

@@ -59,6 +59,23 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="random",
         help="table: seeded random layout or the real experiment's geometry",
     )
+    p.add_argument(
+        "--mics", type=int, default=None, help="claps, chirps: microphones, >= 6 (8, 12)"
+    )
+    p.add_argument(
+        "--sounds",
+        "--claps",
+        dest="sounds",
+        type=int,
+        default=None,
+        help="claps, chirps: number of claps or chirps (30, 40)",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="claps, chirps: recording length, s (sounds spread over it; default ~20 s, ~10 s)",
+    )
     p.add_argument("--per-channel", action="store_true", help="one mono file per channel")
     p.add_argument("--level", type=float, default=-6.0, help="peak level, dBFS (>0 clips)")
     p.add_argument("--loopback", action="store_true", help="table: record the loopback channel")
@@ -82,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--max-order must be >= 0, got {args.max_order}")
     if args.take < 0:
         raise CLIError(f"--take must be >= 0, got {args.take}")
+    if args.scenario == "table" and any(
+        v is not None for v in (args.mics, args.sounds, args.duration)
+    ):
+        raise CLIError("--mics, --sounds/--claps and --duration are for claps and chirps")
     subtype = {"16": "PCM_16", "24": "PCM_24", "float": "FLOAT"}[args.bit_depth]
     if subtype == "FLOAT" and args.format == "flac":
         raise CLIError("--bit-depth float needs --format wav (FLAC stores integers)")
@@ -103,6 +124,9 @@ def run(args: argparse.Namespace) -> int:
         ray_tracing=args.ray_tracing,
         air_absorption=args.air_absorption,
         layout=args.layout,
+        mics=args.mics,
+        sounds=args.sounds,
+        duration=args.duration,
     )
     print(f"wrote {args.scenario} recording to {out}")
     return 0

@@ -9,6 +9,7 @@ reproducible bit for bit, and the ``claps`` takes share their microphones.
 
 from __future__ import annotations
 
+import tempfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ...errors import InputError
 from .. import recording as rec
 from . import rooms, signals
 from .catalog import DEFAULTS, LAYOUTS, SCENARIOS
@@ -23,8 +25,10 @@ from .catalog import DEFAULTS, LAYOUTS, SCENARIOS
 __all__ = [
     "DEFAULTS",
     "SCENARIOS",
+    "STREAM_SAMPLES",
     "Scene",
     "SceneSource",
+    "StreamedAudio",
     "Synthesis",
     "build_scene",
     "make_scenario",
@@ -47,7 +51,11 @@ class SceneSource:
 
 @dataclass
 class Scene:
-    """A scenario's geometry and sounds (metres, seconds), before rendering."""
+    """A scenario's geometry and sounds (metres, seconds), before rendering.
+
+    ``n_samples`` fixes the recording's length (default: until the last reverberation
+    tail ends).
+    """
 
     name: str
     room: rooms.RoomSpec
@@ -58,6 +66,7 @@ class Scene:
     mode: str
     receiver_dim: int | None = None
     params: dict[str, Any] = field(default_factory=dict)
+    n_samples: int | None = None
 
     @property
     def mic_names(self) -> list[str]:
@@ -68,7 +77,7 @@ class Scene:
 class Synthesis:
     """A rendered scenario: the audio plus the folder's session, reference and truth."""
 
-    audio: np.ndarray
+    audio: np.ndarray | StreamedAudio
     fs: int
     session: rec.Session
     reference: rec.Reference
@@ -97,6 +106,9 @@ def _spread(rng, n, low, high, ok, tries=20000) -> np.ndarray:
                 return np.array(pts)
     raise RuntimeError("could not place the points (constraints too tight)")  # pragma: no cover
 
+
+STREAM_SAMPLES = 1 << 25
+"""Beyond this many samples (over all channels, ~87 s of 8 x 48 kHz) scenarios stream."""
 
 TABLE_FIXTURES = Path(__file__).resolve().parents[2] / "fixtures" / "table-experiment"
 
@@ -178,43 +190,101 @@ def _table_scene(room, mics, speakers, fs, layout) -> Scene:
     )
 
 
-def _claps(seed: int, take: int, fs: int, room: rooms.RoomSpec, n_claps: int = 30) -> Scene:
+def _check_counts(name: str, n_mics: int, n_sounds: int, duration: float | None, gap: float):
+    if n_mics < 6:
+        raise InputError(f"{name}: need at least 6 microphones for 3-D geometry, got {n_mics}")
+    if n_sounds < 1:
+        raise InputError(f"{name}: need at least one sound, got {n_sounds}")
+    if duration is not None:
+        if not np.isfinite(duration) or duration <= 0:
+            raise InputError(f"{name}: duration must be positive seconds, got {duration}")
+        if duration / n_sounds < gap:
+            raise InputError(
+                f"{name}: {n_sounds} sounds in {duration} s are closer than {gap} s apart; "
+                "use fewer sounds or a longer duration"
+            )
+
+
+def _claps(
+    seed: int,
+    take: int,
+    fs: int,
+    room: rooms.RoomSpec,
+    n_mics: int = 8,
+    n_sounds: int = 30,
+    duration: float | None = None,
+) -> Scene:
+    """Microphones in a 3-D cluster near the room centre, claps around them at 1-2 m.
+
+    With more than 8 microphones the cluster (and the clap distances) grow as
+    ``(n_mics / 8) ** (1/3)`` so that the spacing stays 0.3 m or more. Claps are spread
+    evenly over ``duration`` seconds (default: 19 s of claps and the last reverberation
+    tail, about 20 s), each jittered by up to 80 ms.
+    """
+    _check_counts("claps", n_mics, n_sounds, duration, 0.3)
     dims = np.asarray(room.dims)
     centre = np.array([dims[0] / 2, dims[1] / 2, 1.3])
     rng = _rng("claps", seed, 0)  # microphones: shared by every take
+    grow = max(1.0, (n_mics / 8) ** (1 / 3))
 
     def spaced(pts, p):
         if pts.size == 0:
             return True
         d = np.linalg.norm(pts - p, axis=1)
-        return bool(np.all((d >= 0.3) & (d <= 1.5)))
+        return bool(np.all((d >= 0.3) & (d <= 1.5 * grow)))
 
     while True:
-        half = np.array([0.7, 0.7, 0.45])
-        mics = _spread(rng, 8, centre - half, centre + half, spaced)
+        half = np.minimum(
+            np.array([0.7, 0.7, 0.45]) * grow, [dims[0] / 2 - 0.4, dims[1] / 2 - 0.4, 0.8]
+        )
+        mics = _spread(rng, n_mics, centre - half, centre + half, spaced)
         if np.linalg.svd(mics - mics.mean(0), compute_uv=False)[-1] > 0.25:  # non-planar
             break
     rng = _rng("claps", seed, 1, take)
     mid = mics.mean(0)
     claps, times = [], []
     t = 0.5
-    while len(claps) < n_claps:
+    step = (19.0 if duration is None else duration - 1.0) / n_sounds
+    for _ in range(1000 * n_sounds):
+        if len(claps) == n_sounds:
+            break
         v = rng.standard_normal(3)
         v[2] *= 0.4
-        p = mid + rng.uniform(1.0, 2.0) * v / np.linalg.norm(v)
+        p = mid + rng.uniform(1.0, 2.0) * min(grow, 1.3) * v / np.linalg.norm(v)
         if np.all(p > 0.3) and np.all(p < dims - 0.3) and 0.5 < p[2] < 2.3:
             claps.append(p)
             times.append(_on_grid(t + rng.uniform(-0.08, 0.08), fs))
-            t += 19.0 / n_claps
-    sig = {f"clap{j + 1:02d}": signals.clap(rng, fs) for j in range(n_claps)}
+            t += step
+    else:  # pragma: no cover - the room always has room for claps at 1-2.6 m
+        raise RuntimeError("could not place the claps in the room")
+    sig = {f"clap{j + 1:02d}": signals.clap(rng, fs) for j in range(n_sounds)}
     sources = [
         SceneSource(f"clap{j + 1:02d}", "clap", p, t, f"clap{j + 1:02d}", rng.uniform(0.5, 1.0))
         for j, (p, t) in enumerate(zip(claps, times, strict=True))
     ]
-    return Scene("claps", room, mics, sources, sig, fs, "tdoa", params={"take": take})
+    params = {"take": take, "mics": n_mics, "sounds": n_sounds, "duration_s": duration}
+    n = None if duration is None else round(duration * fs)
+    return Scene("claps", room, mics, sources, sig, fs, "tdoa", params=params, n_samples=n)
 
 
-def _chirps(seed: int, take: int, fs: int, room: rooms.RoomSpec, n_chirps: int = 40) -> Scene:
+def _chirps(
+    seed: int,
+    take: int,
+    fs: int,
+    room: rooms.RoomSpec,
+    n_mics: int = 12,
+    n_sounds: int = 40,
+    duration: float | None = None,
+) -> Scene:
+    """Microphones over a 4 x 4.6 x 1.5 m volume, a speaker carried through it emitting chirps.
+
+    The first 12 microphones are a jittered structured layout (low corners, high corners,
+    mid-height edge midpoints; fewer microphones take the first ones of that list); more
+    are drawn uniformly in the volume at least 0.3 m from the others. Chirps are 0.25 s
+    apart (up to 20 ms later) or, with ``duration``, spread evenly over it, the path
+    sweeping the volume about 1.5 times per 10 s.
+    """
+    _check_counts("chirps", n_mics, n_sounds, duration, 0.1)
     dims = np.asarray(room.dims)
     rng = _rng("chirps", seed, 0)
     low = np.array([(dims[0] - 4.0) / 2, (dims[1] - 4.6) / 2, 0.4])
@@ -228,17 +298,31 @@ def _chirps(seed: int, take: int, fs: int, room: rooms.RoomSpec, n_chirps: int =
     mids = np.column_stack([(u + np.roll(u, -1, axis=0)) / 2, np.full(4, 0.5)]) * span
     mics = low + np.vstack([low_ring, high_ring, mids])
     mics += rng.uniform(-0.1, 0.1, size=mics.shape) * np.array([1.0, 1.0, 0.5])
-    mics = np.clip(mics, 0.2, dims - 0.2)
+    mics = np.clip(mics, 0.2, dims - 0.2)[:n_mics]
+    if n_mics > len(mics):
+        extra = _rng("chirps", seed, 3)
+
+        def far(pts, p):
+            return bool(np.min(np.linalg.norm(pts - p, axis=1)) >= 0.3)
+
+        more = _spread(
+            extra, n_mics, low, low + span, lambda pts, p: far(np.vstack([mics, pts]), p)
+        )
+        mics = np.vstack([mics, more[: n_mics - len(mics)]])
     rng = _rng("chirps", seed, 1, take)
     inset_lo, inset_hi = np.array([0.6, 0.6, 0.5]), np.array([0.6, 0.6, 0.2])
-    path = signals.moving_path(rng, n_chirps, low + inset_lo, low + span - inset_hi)
-    times = [_on_grid(0.3 + 0.25 * j + rng.uniform(0, 0.02), fs) for j in range(n_chirps)]
+    turns = 1.5 if duration is None else 1.5 * max(1.0, duration / 10.0)
+    path = signals.moving_path(rng, n_sounds, low + inset_lo, low + span - inset_hi, turns=turns)
+    gap = 0.25 if duration is None else (duration - 0.6) / n_sounds
+    times = [_on_grid(0.3 + gap * j + rng.uniform(0, 0.02), fs) for j in range(n_sounds)]
     sources = [
         SceneSource(f"chirp{j + 1:02d}", "speaker", p, t, "chirp")
         for j, (p, t) in enumerate(zip(path, times, strict=True))
     ]
     sig = {"chirp": signals.chirp(fs, 0.05, 2000.0, 10000.0)}
-    return Scene("chirps", room, mics, sources, sig, fs, "tdoa", params={"take": take})
+    params = {"take": take, "mics": n_mics, "sounds": n_sounds, "duration_s": duration}
+    n = None if duration is None else round(duration * fs)
+    return Scene("chirps", room, mics, sources, sig, fs, "tdoa", params=params, n_samples=n)
 
 
 ROOMS = {"table": (6.0, 5.0, 2.8), "claps": (7.0, 6.0, 3.0), "chirps": (6.0, 6.6, 2.7)}
@@ -256,6 +340,9 @@ def build_scene(
     ray_tracing: bool = False,
     air_absorption: bool = False,
     layout: str = "random",
+    mics: int | None = None,
+    sounds: int | None = None,
+    duration: float | None = None,
 ) -> Scene:
     """Draw a scenario's geometry and sounds.
 
@@ -276,6 +363,20 @@ def build_scene(
     layout : {"random", "experiment1", "experiment2"}
         ``table`` only: a seeded random layout, or the geometry of the real table
         experiment (see :func:`table_experiment_layout`).
+    mics : int, optional
+        ``claps``, ``chirps``: number of microphones, >= 6 (8 and 12); the cluster is
+        3-D (never coplanar).
+    sounds : int, optional
+        ``claps``, ``chirps``: number of claps or chirps (30 and 40).
+    duration : float, optional
+        ``claps``, ``chirps``: recording length, seconds, the sounds spread evenly over
+        it; default about 20 s of claps, or chirps every 0.25 s. With a duration the
+        file is exactly ``round(duration * fs)`` samples long.
+
+    Raises
+    ------
+    InputError
+        For an unknown scenario or out-of-range options.
     """
     if name not in BUILDERS:
         raise ValueError(f"unknown scenario {name!r} (choose from {', '.join(SCENARIOS)})")
@@ -295,10 +396,134 @@ def build_scene(
         raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     if layout != "random" and name != "table":
         raise ValueError(f"layout {layout!r} is for the table scenario only")
-    extra = {"layout": layout} if name == "table" else {}
+    extra: dict[str, Any] = {"layout": layout} if name == "table" else {}
+    sized = {"n_mics": mics, "n_sounds": sounds, "duration": duration}
+    if name == "table" and any(v is not None for v in sized.values()):
+        raise InputError("mics, sounds and duration are for the claps and chirps scenarios")
+    extra.update({k: v for k, v in sized.items() if v is not None})
     scene = BUILDERS[name](int(seed), int(take), fs, room, **extra)
     scene.params.update({"seed": int(seed), "take": int(take)})
     return scene
+
+
+def _active(arrival: np.ndarray, emissions: list[rooms.Emission], fs: int, a: int, b: int):
+    """Where the direct sound arrives in samples ``[a, b)``: bool, shape (m, b - a)."""
+    active = np.zeros((arrival.shape[0], b - a), dtype=bool)
+    for j, e in enumerate(emissions):
+        for i in range(arrival.shape[0]):
+            lo = int(np.floor(arrival[i, j] * fs))
+            lo, hi = max(lo, a), min(lo + len(e.signal), b)
+            if lo < hi:
+                active[i, lo - a : hi - a] = True
+    return active
+
+
+class StreamedAudio:
+    """A rendered recording too long to hold: clean audio spooled to disk, noise at write.
+
+    Built by :func:`synthesize` with ``stream=True``: the constructor renders the clean
+    signal block by block (:func:`rooms.render_blocks`) into one float64 spool file per
+    channel and measures its peak and direct-sound power; :meth:`write` scales, adds the
+    sensor noise (drawn channel after channel, as :func:`rooms.add_sensor_noise` draws
+    it) and clips, block by block. Memory stays at a few blocks whatever the length; the
+    spool takes ``8 * channels * samples`` bytes of disk until written.
+
+    Attributes
+    ----------
+    n_channels, n_samples : int
+    info : dict
+        The render's ``c``, ``absorption``, ``max_order``, ``fd_offset``, ``rir_samples``.
+    noise : dict
+        ``gain``, ``noise_rms`` and, after :meth:`write`, ``clipped_fraction``.
+    """
+
+    BLOCK = 1 << 18
+
+    def __init__(self, scene, emissions, seed, rng, snr_db, level_dbfs) -> None:
+        self._dir = tempfile.TemporaryDirectory(prefix="soundgeom-synth-")
+        spool = Path(self._dir.name)
+        m, fs = len(scene.mics), scene.fs
+        self.n_channels, self._rng = m, rng
+        self.info: dict = {}
+        pos = np.array([s.position for s in scene.sources])
+        emit = np.array([s.emit_s for s in scene.sources])
+        blocks = rooms.render_blocks(
+            scene.room, scene.mics, emissions, fs, length=scene.n_samples, seed=seed,
+            block=self.BLOCK, info=self.info,
+        )  # fmt: skip
+        arrival = rooms.arrival_times(scene.mics, pos, emit, self.info["c"])
+        self._files = [spool / f"clean{i}.f64" for i in range(m)]
+        handles = [open(f, "wb") for f in self._files]
+        peak, power, count, everything, n = 0.0, 0.0, 0, 0.0, 0
+        try:
+            for a, x in blocks:
+                peak = max(peak, float(np.max(np.abs(x))))
+                act = _active(arrival, emissions, fs, a, a + x.shape[1])
+                power += float(np.sum(x[act] ** 2))
+                count += int(act.sum())
+                everything += float(np.sum(x**2))
+                for i in range(m):
+                    x[i].tofile(handles[i])
+                n += x.shape[1]
+        finally:
+            for h in handles:
+                h.close()
+        if peak == 0:
+            raise ValueError("the clean signal is silent")
+        self.n_samples = n
+        gain = 10 ** (level_dbfs / 20) / peak
+        noise_rms = 0.0
+        if snr_db is not None and np.isfinite(snr_db):
+            p = gain**2 * (power / count if count else everything / (m * n))
+            noise_rms = float(np.sqrt(p / 10 ** (snr_db / 10)))
+        self.noise = {"gain": gain, "noise_rms": noise_rms, "clipped_fraction": None}
+        self.sensor: dict | None = None
+
+    def _noisy(self, i: int):
+        """Channel ``i``'s final samples, block by block (draws its noise: call in order)."""
+        with open(self._files[i], "rb") as fh:
+            while True:
+                x = np.fromfile(fh, dtype=np.float64, count=self.BLOCK)
+                if x.size == 0:
+                    return
+                x = x * self.noise["gain"]
+                if self.noise["noise_rms"] > 0:
+                    x = x + self._rng.normal(0.0, self.noise["noise_rms"], size=x.shape)
+                self._clipped += int(np.count_nonzero(np.abs(x) > 1.0))
+                yield np.clip(x, -1.0, 1.0)
+
+    def write(self, writer: rec.AudioWriter) -> None:
+        """Write the recording through ``writer`` (once), then delete the spool."""
+        if self.noise["clipped_fraction"] is not None:
+            raise RuntimeError("this streamed recording has been written already")
+        self._clipped = 0
+        try:
+            if writer.per_channel:
+                for i in range(self.n_channels):
+                    for x in self._noisy(i):
+                        writer.write_channel(i, x)
+            else:  # noise channel after channel into a second spool, then interleave
+                final = [f.with_suffix(".out") for f in self._files]
+                for i in range(self.n_channels):
+                    with open(final[i], "wb") as fh:
+                        for x in self._noisy(i):
+                            x.tofile(fh)
+                    self._files[i].unlink()
+                handles = [open(f, "rb") for f in final]
+                try:
+                    while True:
+                        parts = [np.fromfile(h, np.float64, count=self.BLOCK) for h in handles]
+                        if parts[0].size == 0:
+                            break
+                        writer.write(np.vstack(parts))
+                finally:
+                    for h in handles:
+                        h.close()
+            self.noise["clipped_fraction"] = self._clipped / (self.n_channels * self.n_samples)
+            if self.sensor is not None:  # the truth's sensor record
+                self.sensor["clipped_fraction"] = self.noise["clipped_fraction"]
+        finally:
+            self._dir.cleanup()
 
 
 def synthesize(
@@ -308,6 +533,7 @@ def synthesize(
     level_dbfs: float = -6.0,
     subtype: str = "PCM_24",
     loopback: bool = False,
+    stream: bool = False,
 ) -> Synthesis:
     """Render a scene: room acoustics, sensor noise, level and clipping; build the folder.
 
@@ -323,6 +549,12 @@ def synthesize(
     loopback : bool
         TOA scenarios: add a last channel carrying the emitted signal (the sound card's
         loopback), listed in ``session.toml`` as ``loopback``.
+    stream : bool
+        Render block by block into a temporary spool (one float64 file per channel, in
+        the system's temporary folder) instead of memory: ``Synthesis.audio`` is then a
+        :class:`StreamedAudio` that :func:`pipeline.recording.write_folder` writes block
+        by block; ``truth["sensor"]["clipped_fraction"]`` is filled when it is written.
+        The audio equals the in-memory render to within rounding of the noise level.
     """
     fs = scene.fs
     snr_db = float(DEFAULTS["snr_db"] if snr_db is None else snr_db)
@@ -335,20 +567,27 @@ def synthesize(
     if not np.isfinite(level_dbfs):
         raise ValueError(f"level_dbfs must be finite, got {level_dbfs}")
     seed = int(scene.params.get("seed", 0)) * 1000 + int(scene.params.get("take", 0))
-    clean, info = rooms.render(scene.room, scene.mics, emissions, fs, seed=seed)
-    c = info["c"]
+    rng = _rng(scene.name, scene.params.get("seed", 0), 2, scene.params.get("take", 0))
     pos = np.array([s.position for s in scene.sources])
     emit = np.array([s.emit_s for s in scene.sources])
-    arrival = rooms.arrival_times(scene.mics, pos, emit, c)
-    active = np.zeros(clean.shape, dtype=bool)
-    for j, e in enumerate(emissions):
-        for i in range(len(scene.mics)):
-            a = int(np.floor(arrival[i, j] * fs))
-            active[i, a : a + len(e.signal)] = True
-    rng = _rng(scene.name, scene.params.get("seed", 0), 2, scene.params.get("take", 0))
-    audio, noise = rooms.add_sensor_noise(
-        clean, rng, snr_db=snr_db, active=active, level_dbfs=level_dbfs
-    )
+    if stream:
+        if loopback:
+            raise InputError("a streamed recording has no loopback channel")
+        audio = StreamedAudio(scene, emissions, seed, rng, snr_db, level_dbfs)
+        info, noise, n_samples = audio.info, audio.noise, audio.n_samples
+        c = info["c"]
+        arrival = rooms.arrival_times(scene.mics, pos, emit, c)
+    else:
+        clean, info = rooms.render(
+            scene.room, scene.mics, emissions, fs, length=scene.n_samples, seed=seed
+        )
+        c = info["c"]
+        arrival = rooms.arrival_times(scene.mics, pos, emit, c)
+        active = _active(arrival, emissions, fs, 0, clean.shape[1])
+        audio, noise = rooms.add_sensor_noise(
+            clean, rng, snr_db=snr_db, active=active, level_dbfs=level_dbfs
+        )
+        n_samples = audio.shape[1]
     m = len(scene.mics)
     session = rec.Session(speed_of_sound=c)
     if scene.receiver_dim is not None and scene.receiver_dim < 3:
@@ -394,7 +633,7 @@ def synthesize(
         "params": {k: v for k, v in scene.params.items() if k not in ("seed", "take")},
         "fs": fs,
         "speed_of_sound": c,
-        "n_samples": int(audio.shape[1]),
+        "n_samples": int(n_samples),
         "room": {
             "dims": list(scene.room.dims),
             "rt60": scene.room.rt60,
@@ -436,6 +675,8 @@ def synthesize(
             f"simulator's {info['fd_offset']}-sample fractional-delay offset is compensated."
         ),
     }
+    if isinstance(audio, StreamedAudio):
+        audio.sensor = truth["sensor"]
     return Synthesis(audio, fs, session, reference, truth, signal_files)
 
 
@@ -458,13 +699,20 @@ def make_scenario(
     ray_tracing: bool = False,
     air_absorption: bool = False,
     layout: str = "random",
+    mics: int | None = None,
+    sounds: int | None = None,
+    duration: float | None = None,
+    stream: bool | None = None,
     extra_files: dict[str, str] | None = None,
 ) -> Path:
     """Render scenario ``name`` and write it as a recording folder at ``out_dir``.
 
     See :func:`build_scene` and :func:`synthesize` for the parameters and
     :func:`pipeline.recording.write_folder` for the output options. Refuses a non-empty
-    ``out_dir`` unless ``force``.
+    ``out_dir`` unless ``force``. ``stream`` renders block by block (see
+    :func:`synthesize`); by default it does so when the recording has more than
+    :data:`STREAM_SAMPLES` samples over all channels, so a 10-minute 16-channel 48 kHz
+    recording is written in a few hundred MB.
 
     Returns
     -------
@@ -485,9 +733,21 @@ def make_scenario(
         ray_tracing=ray_tracing,
         air_absorption=air_absorption,
         layout=layout,
+        mics=mics,
+        sounds=sounds,
+        duration=duration,
     )
+    if stream is None:
+        last = max(s.emit_s for s in scene.sources) + 1.0  # a reverberation tail or so
+        n = scene.n_samples or round(last * scene.fs)
+        stream = not loopback and len(scene.mics) * n > STREAM_SAMPLES
     syn = synthesize(
-        scene, snr_db=snr_db, level_dbfs=level_dbfs, subtype=subtype, loopback=loopback
+        scene,
+        snr_db=snr_db,
+        level_dbfs=level_dbfs,
+        subtype=subtype,
+        loopback=loopback,
+        stream=stream,
     )
     return rec.write_folder(
         out_dir,
