@@ -1,6 +1,9 @@
 """Benchmark ``soundgeom process`` on a long recording: memory and time, streamed vs whole.
 
-Usage: ``python scripts/bench_long.py [--quick] [--minutes M]``. Renders the ``claps``
+Usage: ``python scripts/bench_long.py [--quick] [--minutes M]``, or
+``python scripts/bench_long.py --sized [--seconds 60 600]`` for the second table.
+
+**Takes (default).** Renders the ``claps``
 scenario (8 microphones, 48 kHz) for a few takes with the same microphones, writes them
 one after the other (each followed by as much near-silence) into one long 8-channel FLAC
 recording, and processes it twice, each in a fresh Python process:
@@ -12,6 +15,13 @@ recording, and processes it twice, each in a fresh Python process:
 Prints peak resident memory (``VmHWM`` of the child, Linux), wall time and the microphone RMSE
 against the rendered truth (rigid alignment), and writes the ``pipeline-long`` section of
 ``docs/benchmarks.md``. Target: memory bounded independently of the length.
+
+**Sized (``--sized``).** ``soundgeom synth claps --mics 16 --claps S --duration S`` (one
+clap a second, 48 kHz, streamed to 16 FLAC files) and ``soundgeom process`` on it with
+its default (automatic) streaming, each in a fresh process: wall and CPU time, peak RSS,
+real-time factor and microphone RMSE, written to the ``pipeline-long-16`` section. Targets
+(issue 15): processing a 10-minute recording in <= 500 MB at >= 50x real time with a
+microphone RMSE <= 1 cm.
 """
 
 from __future__ import annotations
@@ -40,18 +50,92 @@ import json, re, sys, time
 import numpy as np
 import soundgeom.pipeline.process as P
 from soundgeom.solvers.align import procrustes, rmse
-P.STREAM_SAMPLES = 1 << 62 if sys.argv[2] == "whole" else 0
-t0 = time.perf_counter()
-res = P.process(sys.argv[1], out=sys.argv[3], plots=True)
-t = time.perf_counter() - t0
-truth = np.array(json.loads(sys.argv[4]))
-R = res.geometry.receivers
-T = procrustes(R, truth, reflection=True)
+if sys.argv[2] != "auto":
+    P.STREAM_SAMPLES = 1 << 62 if sys.argv[2] == "whole" else 0
+t0, c0 = time.perf_counter(), time.process_time()
+try:
+    res = P.process(sys.argv[1], out=sys.argv[3], plots=sys.argv[2] != "auto")
+    truth = np.array(json.loads(sys.argv[4]))
+    R = res.geometry.receivers
+    T = procrustes(R, truth, reflection=True)
+    r = {"mic_rmse_cm": 100 * rmse(T.apply(R), truth), "events": int(res.geometry.n),
+         "model": res.geometry.model}
+except Exception as exc:  # report the failure in the table
+    r = {"error": f"{type(exc).__name__}: {exc}"}
+t, cpu = time.perf_counter() - t0, time.process_time() - c0
 # VmHWM: peak RSS of this program (ru_maxrss would include the parent's before exec)
 hwm = int(re.search(r"VmHWM:\s+(\d+)", open("/proc/self/status").read()).group(1))
-print(json.dumps({"time_s": t, "maxrss_mb": hwm / 1024,
-                  "mic_rmse_cm": 100 * rmse(T.apply(R), truth), "events": int(res.geometry.n)}))
+print(json.dumps({"time_s": t, "cpu_s": cpu, "maxrss_mb": hwm / 1024, **r}))
 """
+
+SYNTH = r"""
+import json, re, sys, time
+from soundgeom.pipeline.synth import make_scenario
+s = float(sys.argv[2])
+t0, c0 = time.perf_counter(), time.process_time()
+make_scenario("claps", sys.argv[1], mics=int(sys.argv[3]), sounds=round(s), duration=s, fs=48000)
+t, cpu = time.perf_counter() - t0, time.process_time() - c0
+hwm = int(re.search(r"VmHWM:\s+(\d+)", open("/proc/self/status").read()).group(1))
+print(json.dumps({"time_s": t, "cpu_s": cpu, "maxrss_mb": hwm / 1024}))
+"""
+
+
+def _child(code: str, *args: str) -> dict:
+    p = subprocess.run(
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, check=True
+    )
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def sized(seconds: list[float], n_mics: int = 16) -> None:
+    """The ``pipeline-long-16`` table: synthesis and processing of sized clap recordings."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for s in seconds:
+            folder = Path(tmp) / f"claps-{s:g}"
+            syn = _child(SYNTH, str(folder), str(s), str(n_mics))
+            truth = json.loads((folder / "truth.json").read_text())
+            mics = truth["geometry"]["receivers"]
+            r = _child(CHILD, str(folder), "auto", str(Path(tmp) / "out"), json.dumps(mics))
+            shutil.rmtree(folder)
+            for stage, x in (("synth", syn), ("process", r)):
+                result = x.get("error", "")[:90] or (
+                    f"{x['mic_rmse_cm']:.3f}" if "mic_rmse_cm" in x else ""
+                )
+                rows.append(
+                    [
+                        stage,
+                        f"{s:g}",
+                        f"{n_mics} x {round(s)}",
+                        f"{x['maxrss_mb']:,.0f}",
+                        f"{x['time_s']:.1f}",
+                        f"{x['cpu_s']:.1f}",
+                        f"{s / x['cpu_s']:.0f}x",
+                        result,
+                    ]
+                )
+            print(rows[-2], rows[-1], flush=True)
+    headers = [
+        "stage",
+        "audio (s)",
+        "mics x claps",
+        "peak RSS (MB)",
+        "wall (s)",
+        "CPU (s)",
+        "real-time factor (CPU)",
+        "mic RMSE (cm) / error",
+    ]
+    body = (
+        "## Long 16-microphone clap recordings (`scripts/bench_long.py --sized`)\n\n"
+        f"{machine()}; BLAS threads = 1; `synth claps --mics {n_mics} --claps S --duration S`"
+        "\n(48 kHz, RT60 0.3 s, streamed to one FLAC file per channel), then `process` with its\n"
+        "defaults (no plots), each in a fresh process. Real-time factor = audio / CPU time\n"
+        "(wall times on this shared machine are noisy). Targets (issue 15) for processing\n"
+        "10 minutes: <= 500 MB, >= 50x real time, microphone RMSE <= 1 cm.\n\n"
+        + table(headers, rows)
+    )
+    print(body)
+    write_section("pipeline-long-16", body)
 
 
 def build(tmp: Path, minutes: float, takes: int) -> tuple[Path, np.ndarray, float]:
@@ -86,19 +170,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="2 minutes, 2 takes")
     ap.add_argument("--minutes", type=float, default=None, help="length (default 10)")
+    ap.add_argument("--sized", action="store_true", help="16-mic claps: synth and process")
+    ap.add_argument("--seconds", type=float, nargs="+", default=[60.0, 600.0])
     args = ap.parse_args()
+    if args.sized:
+        sized(args.seconds)
+        return
     minutes = args.minutes or (2.0 if args.quick else 10.0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         folder, mics, seconds = build(Path(tmp), minutes, 2 if args.quick else 5)
         for mode, name in (("whole", "whole file in memory (baseline)"), ("stream", "streamed")):
             out = Path(tmp) / f"out-{mode}"
-            p = subprocess.run(
-                [sys.executable, "-c", CHILD, str(folder), mode, str(out),
-                 json.dumps(mics.tolist())],
-                capture_output=True, text=True, check=True,
-            )  # fmt: skip
-            r = json.loads(p.stdout.strip().splitlines()[-1])
+            r = _child(CHILD, str(folder), mode, str(out), json.dumps(mics.tolist()))
             rows.append(
                 [
                     name,
@@ -106,8 +190,8 @@ def main() -> None:
                     f"{r['maxrss_mb']:,.0f}",
                     f"{r['time_s']:.1f}",
                     f"{seconds / r['time_s']:.0f}x",
-                    r["events"],
-                    f"{r['mic_rmse_cm']:.3f}",
+                    r.get("events", ""),
+                    f"{r['mic_rmse_cm']:.3f}" if "mic_rmse_cm" in r else r["error"][:90],
                 ]
             )
     headers = [

@@ -9,6 +9,6 @@ DEFAULTS: dict[str, Any] = {"fs": 48000, "rt60": 0.3, "snr_db": 30.0}
 LAYOUTS = ("random", "experiment1", "experiment2")
 HELP = {
     "table": "7 microphones on a table plane, 4 speakers on one sound card (TOA)",
-    "claps": "8 non-planar microphones, 30 hand claps at 1-2 m over 20 s (TDOA)",
+    "claps": "8 non-planar microphones, 30 hand claps at 1-2 m over 20 s (TDOA; --mics, --claps)",
     "chirps": "12 microphones over 4 x 4.6 x 1.5 m, a moving speaker emitting chirps (TDOA)",
 }
