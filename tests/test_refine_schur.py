@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
-import time
 
 import numpy as np
 import pytest
@@ -195,14 +194,11 @@ def test_real_chirps_data1_regression():
     from soundgeom.solvers.tdoa import calibrate
 
     Z, rgt = chirps_data1()
-    calibrate(Z[:, :20], dim=3)  # warm-up
-    t0 = time.perf_counter()
     g = calibrate(Z, dim=3, seed=0)
-    elapsed = time.perf_counter() - t0
     T = procrustes(g.receivers, rgt, reflection=True)
     err = rmse(T.apply(g.receivers), rgt)
     assert err <= 0.0385, err  # measured 3.649 cm before and after the merge, now 3.680
-    assert elapsed <= 3.0, elapsed  # measured 0.5 s (shared CI machine: margin)
+    # (its time is measured by scripts/bench_solvers.py against a baseline, not here)
     # the public bundle_adjust from calibrate's output: the robust (unpolished) Huber
     # estimate stays close; the Gaussian inlier polish is worse on this data
     sigma = g.metadata["huber_scale_m"] / ROBUST_C["huber"]  # calibrate's own Huber scale

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import json
-import time
 from itertools import combinations
 from pathlib import Path
 
@@ -110,10 +109,10 @@ def test_overflowing_value_is_rejected_quickly(calibrate):
     g = room(3, 12, 20)
     M = g.distances()
     M[2, 2] = 1e160  # its square overflows: the SVD would never return
-    t0 = time.perf_counter()
-    with pytest.raises(InputError, match=r"\(2, 2\).*overflows"):
+    # rejected at the boundary, before any factorization (tests/test_solver_input.py
+    # checks that no LAPACK call is reached)
+    with pytest.raises(InputError, match=r"calibrate: M\[2, 2\] = 1e\+160 m is beyond"):
         calibrate(M)
-    assert time.perf_counter() - t0 < 1.0
 
 
 @pytest.mark.parametrize("model", ["toa", "tdoa"])

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from conftest import FULL, chirps_data1
@@ -38,14 +36,11 @@ def synthetic(seed: int, m=15, n=30, sigma=0.01, miss=0.02, outl=0.02, planar=Fa
 
 def test_real_chirps_data1():
     Z, rgt = chirps_data1()
-    calibrate(Z[:, :20], dim=3)  # warm-up (imports)
-    t0 = time.perf_counter()
     g = calibrate(Z, dim=3)
-    elapsed = time.perf_counter() - t0
     T = procrustes(g.receivers, rgt, reflection=True)  # rigid, no rescaling
     err = rmse(T.apply(g.receivers), rgt)
     assert err <= 0.045, err  # acceptance: 5 cm; measured 3.7 cm
-    assert elapsed <= 4.0, elapsed  # acceptance 2 s on an idle machine (shared CI: margin)
+    # (its time, 0.5-0.8 s, is measured by scripts/bench_solvers.py against a baseline)
     # the entries far off even with the true microphones are mostly flagged
     X, _ = locate(rgt, Z.T, np.ones(Z.T.shape, bool), tdoa=True, threshold=0.03, samples=50)
     r_gt = np.abs(Z - (np.linalg.norm(rgt[:, None] - X[None, :, :3], axis=2) + X[:, 3]))

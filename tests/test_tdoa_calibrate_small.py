@@ -5,8 +5,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from conftest import FULL
@@ -67,12 +65,9 @@ def test_exact(m):
 @pytest.mark.parametrize("seed", range(4 if FULL else 2))
 def test_noise_8x30(seed):
     g, Z, _ = small_case(seed, noise=1e-3)
-    t0 = time.perf_counter()
     e = calibrate(Z, dim=3)
-    elapsed = time.perf_counter() - t0
     err = mic_rmse(e, g)
     assert err <= 0.01, err  # measured 1.5-6 mm
-    assert elapsed < 10, elapsed  # measured ~0.7 s
     # error grows with the noise, no blow-up
     _, Z2, _ = small_case(seed, noise=1e-4)
     assert mic_rmse(calibrate(Z2, dim=3), g) < err

@@ -17,15 +17,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._input import check_matrix
 from .._noise import free_parameters
-from ..errors import InputError
 from ..refine.schur import refine_nodes
 
 __all__ = ["Hypothesis", "MinimalProblem", "NodeModel"]
 
-#: Entries larger than this (metres) are rejected: their squares overflow double precision
-#: inside the solvers (an SVD of such a matrix does not return).
-MAX_ABS = 1e150
 #: Entries beyond SCREEN_K times the matrix's 90th-percentile magnitude (after the model's
 #: own normalisation, e.g. column centring for TDOA) cannot be distances in the same scene:
 #: they are gross outliers from the start (placeholders such as 9999, overflowing timings)
@@ -136,15 +133,8 @@ class NodeModel:
     tdoa = False
 
     def __init__(self, M: np.ndarray, dim: int, receiver_dim: int | None = None) -> None:
-        M = np.asarray(M, dtype=float)
-        big = np.abs(np.where(np.isfinite(M), M, 0.0)) > MAX_ABS
-        if big.any():
-            i, j = np.argwhere(big)[0]
-            raise InputError(
-                f"entry ({i}, {j}) = {M[i, j]:.3g} m is too large to be a measurement in "
-                f"metres (its square overflows double precision); {int(big.sum())} such "
-                "entries: use NaN for missing values"
-            )
+        # the one boundary check of every solver (values that could hang LAPACK, inf)
+        M = check_matrix(M, f"{self.name}.calibrate", name="M", missing=True)
         self.K = int(dim)
         self.p = receiver_dim
         self.planar = receiver_dim is not None
