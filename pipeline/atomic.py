@@ -186,22 +186,12 @@ def staged_dir(out: Path, *, owned: tuple[str, ...] = ()) -> Iterator[Path]:
     try:
         with _lock(out), _terminate_as_interrupt():
             previous = written_files(out)
-            foreign = [n for n in owned if (out / n).is_file() and n not in previous]
-            if foreign:
-                raise OutputError(
-                    f"{out / foreign[0]} exists and was not written by soundgeom: "
-                    "remove it or choose another --out"
-                )
+            _refuse_foreign(out, owned, previous)  # before any work
             tmp = Path(tempfile.mkdtemp(dir=out, prefix=_STAGE_PREFIX))
             try:
                 yield tmp
                 new = _files(tmp)
-                clash = [n for n in new if (out / n).is_file() and n not in previous]
-                if clash:
-                    raise OutputError(
-                        f"{out / clash[0]} exists and was not written by soundgeom: "
-                        "remove it or choose another --out"
-                    )
+                _refuse_foreign(out, new, previous)
                 with _signals_held():
                     for rel in sorted(previous - set(new)):
                         with contextlib.suppress(FileNotFoundError, IsADirectoryError):
@@ -221,6 +211,16 @@ def staged_dir(out: Path, *, owned: tuple[str, ...] = ()) -> Iterator[Path]:
             with contextlib.suppress(OSError):
                 out.rmdir()  # only when empty: nothing of a failed first run stays
         raise
+
+
+def _refuse_foreign(out: Path, names, previous: set[str]) -> None:
+    """Refuse to replace a file of ``names`` in ``out`` that no soundgeom run wrote."""
+    foreign = [n for n in names if (out / n).is_file() and n not in previous]
+    if foreign:
+        raise OutputError(
+            f"{out / foreign[0]} exists and was not written by soundgeom: "
+            "remove it or choose another --out"
+        )
 
 
 def _remove_empty_dirs(out: Path, removed: set[str]) -> None:
