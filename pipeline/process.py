@@ -45,6 +45,7 @@ from .recording import (
     parse_session,
     read_folder,
 )
+from .solving import undetermined_nodes, undetermined_warnings
 from .tables import geometry_json, write_matrix, write_positions
 
 __all__ = ["DEMO", "Result", "Summary", "detect", "from_arrays", "process"]
@@ -793,8 +794,12 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         raise InputError(
             f"cannot solve {len(mics)} microphones x {M.shape[1]} {what}: {exc}"
         ) from exc
-    if not np.isfinite(g.points).all():
-        raise SolveError("the solution has non-finite coordinates")
+    placed = np.isfinite(g.receivers).all(axis=1)
+    if placed.sum() < 3 or not np.isfinite(g.senders).all(axis=1).any():
+        raise SolveError(
+            f"only {int(placed.sum())} of {g.m} microphones could be placed: the data do not "
+            "determine the geometry"
+        )
     steps.done("solve + refine")
     g = g.padded(3)
     g.receiver_names = det.receiver_names
@@ -805,6 +810,8 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     ref_r, ref_s = _reference_arrays(rec, g, mode)
     cmp_ = None
     notes = list(det.settings.get("warnings", []))
+    for w in undetermined_warnings(g):
+        _note(notes, w)
     if ref_r is not None and np.isfinite(ref_r).all(axis=1).sum() < 3:
         notes.append(
             "reference.csv is not used: fewer than 3 of its rows are named like the "
@@ -870,22 +877,6 @@ def _median_sigma(cov: np.ndarray | None) -> float | None:
     return float(np.median(sd)) if sd.size else None
 
 
-def _undetermined(g: Geometry) -> tuple[str, ...]:
-    """``"name: reason"`` per node that is NaN or flagged."""
-    out = []
-    for pts, names, flags in (
-        (g.receivers, g.receiver_names, g.receiver_flags),
-        (g.senders, g.sender_names, g.sender_flags),
-    ):
-        for i in range(len(pts)):
-            flag = flags[i] if flags else ""
-            nan = not np.isfinite(pts[i]).all()
-            if flag or nan:
-                name = names[i] if names else str(i + 1)
-                out.append(f"{name}: {flag or 'undetermined (no position)'}")
-    return tuple(out)
-
-
 def _summary(
     g: Geometry, M: np.ndarray, mode: str, p: int | None, cmp_, c: float, c_source: str
 ) -> Summary:
@@ -917,7 +908,7 @@ def _summary(
         rmse_mics_m=rmse["mics"],
         rmse_sources_m=rmse["sources"],
         rmse_all_m=rmse["all"],
-        undetermined=_undetermined(g),
+        undetermined=undetermined_nodes(g),
     )
 
 

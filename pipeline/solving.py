@@ -23,7 +23,7 @@ from . import __version__
 from .atomic import staged_dir, write_text
 from .tables import geometry_json, read_matrix, write_positions
 
-__all__ = ["LOW_INLIERS", "SolveResult", "solve"]
+__all__ = ["LOW_INLIERS", "SolveResult", "solve", "undetermined_nodes", "undetermined_warnings"]
 
 log = logging.getLogger("soundgeom")
 #: Inlier fraction below which the fit is reported as doubtful.
@@ -210,6 +210,9 @@ def solve(
     g.receiver_names = rows if rows and len(rows) == g.m else [f"mic{i + 1}" for i in range(g.m)]
     kind = "spk" if model == "toa" else "event"
     g.sender_names = cols if cols and len(cols) == g.n else [f"{kind}{j + 1}" for j in range(g.n)]
+    for n in undetermined_warnings(g):
+        log.warning("warning: %s", n)
+        notes.append(n)
     g.metadata.update({"input": source, "soundgeom": __version__, "warnings": notes})
     if model == "toa":
         g.metadata["note"] = (
@@ -230,3 +233,33 @@ def solve(
             write_text(tmp / "geometry.json", geometry_json(g, **extra))
         res.out = out
     return res
+
+
+def undetermined_nodes(g: Geometry) -> tuple[str, ...]:
+    """``"name: reason"`` per node that is NaN or flagged."""
+    out = []
+    for pts, names, flags in (
+        (g.receivers, g.receiver_names, g.receiver_flags),
+        (g.senders, g.sender_names, g.sender_flags),
+    ):
+        for i in range(len(pts)):
+            flag = flags[i] if flags else ""
+            nan = not np.isfinite(pts[i]).all()
+            if flag or nan:
+                name = names[i] if names else str(i + 1)
+                out.append(f"{name}: {flag or 'undetermined (no position)'}")
+    return tuple(out)
+
+
+def undetermined_warnings(g: Geometry) -> list[str]:
+    """One warning per node without a position (NaN), naming it and why."""
+    out = []
+    for pts, names, flags, kind in (
+        (g.receivers, g.receiver_names, g.receiver_flags, "receiver"),
+        (g.senders, g.sender_names, g.sender_flags, "sender"),
+    ):
+        for i in np.flatnonzero(~np.isfinite(pts).all(axis=1)):
+            name = names[i] if names else f"{kind} {i + 1}"
+            why = flags[i] if flags and flags[i] else "its observations do not determine it"
+            out.append(f"{name} has no position ({why})")
+    return out

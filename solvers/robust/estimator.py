@@ -33,6 +33,14 @@ __all__ = ["Options", "robust_calibrate"]
 
 #: Default RANSAC threshold (metres) when neither ``sigma`` nor ``threshold`` is given.
 DEFAULT_THRESHOLD = 0.05
+#: RANSAC passes at most (the threshold is re-estimated from the data between them), the
+#: factor by which it must shrink to be worth a pass, and its floor (metres).
+THRESHOLD_PASSES = 3
+THRESHOLD_SHRINK = 0.5
+MIN_THRESHOLD = 1e-6
+#: The re-estimated RANSAC threshold in noise scales: hypotheses from noisy minimal
+#: samples of a sparse pattern carry more than three noise scales of extension error.
+RERUN_K = 10.0
 #: Levenberg–Marquardt iterations of the LO-RANSAC local optimisation.
 LO_ITER = 10
 #: Noise estimates are floored at this fraction of the largest |M| (exact data).
@@ -197,13 +205,16 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         else (3 * opt.sigma if opt.sigma else DEFAULT_THRESHOLD)
     )
     obs = model.obs
-    cache: dict[tuple, list[Hypothesis]] = {}
+    solved: dict[tuple, list[Hypothesis]] = {}  # minimal solutions: any threshold
+    cache: dict[tuple, list[Hypothesis]] = {}  # extended at the current threshold
 
     def solve(smp: tuple[MinimalProblem, np.ndarray, np.ndarray]) -> list[Hypothesis]:
         pb, rows, cols = smp
         key = (pb.name, tuple(rows), tuple(cols))
-        if key not in cache:  # few senders repeat the blocks: each is solved once
-            cache[key] = [model.extend(h, pb, thr, rng) for h in model.solve(pb, rows, cols)]
+        if key not in solved:  # few senders repeat the blocks: each is solved once
+            solved[key] = model.solve(pb, rows, cols)
+        if key not in cache:
+            cache[key] = [model.extend(h.copy(), pb, thr, rng) for h in solved[key]]
         return cache[key]
 
     def score(h: Hypothesis) -> tuple[float, np.ndarray]:
@@ -213,24 +224,49 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         res = np.abs(model.residuals(h))
         return model.refine(h, obs & (res <= 3 * thr), "soft_l1", thr / 3, LO_ITER)
 
-    try:
-        rs = ransac(
-            sampler.draw,
-            solve,
-            score,
-            sample_size=sampler.sample_size,
-            max_iter=opt.max_iter,
-            confidence=opt.confidence,
-            seed=rng,
-            keep=opt.keep,
-            local=local,
+    thr0 = thr
+    pool: list[Hypothesis] = []  # the best hypotheses of every pass compete at the end
+    iterations = solved_samples = passes = 0
+    for _ in range(THRESHOLD_PASSES):
+        try:
+            rs = ransac(
+                sampler.draw,
+                solve,
+                score,
+                sample_size=sampler.sample_size,
+                max_iter=opt.max_iter,
+                confidence=opt.confidence,
+                seed=rng,
+                keep=opt.keep,
+                local=local,
+            )
+        except DegenerateError as exc:
+            cause = f"; the last block failed with: {model.last_error}" if model.last_error else ""
+            raise DegenerateError(f"{exc}{cause}") from exc
+        pool += [rs.model] + [c[1] for c in rs.runners_up]
+        iterations, solved_samples, passes = (
+            iterations + rs.iterations,
+            solved_samples + rs.solved,
+            passes + 1,
         )
-    except DegenerateError as exc:
-        cause = f"; the last block failed with: {model.last_error}" if model.last_error else ""
-        raise DegenerateError(f"{exc}{cause}") from exc
+        if opt.threshold is not None or opt.sigma:
+            break
+        # The default threshold assumes centimetre noise. Where the data are far more
+        # precise, MSAC at it cannot tell a hypothesis that fits every good entry to the
+        # noise from one that fits a few gross entries exactly at the price of millimetres
+        # elsewhere (a dead channel's stray picks): sample again at RERUN_K noise scales
+        # of the best hypothesis until the threshold settles.
+        res = model.residuals(rs.model)
+        sig = _noise(model, res, thr, model.free_parameters(rs.model))
+        new = max(RERUN_K * sig, MIN_THRESHOLD)
+        if new > THRESHOLD_SHRINK * thr:
+            break
+        thr = new
+        cache.clear()
+    thr_ransac, thr = thr, thr0  # the selection used the data's threshold; the polish as before
     t_ransac = time.perf_counter() - t0
     best = None
-    for h in [rs.model] + [c[1] for c in rs.runners_up]:
+    for h in pool:
         cand = _polish(model, model.reextend(h, thr, rng), thr, opt, rng)
         if best is None or cand[0] < best[0]:
             best = cand
@@ -294,9 +330,10 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
             "solver": solver,
             "minimal_problem": h.problem,
             "minimal_problems_drawn": dict(sampler.drawn),
-            "ransac_iterations": rs.iterations,
-            "ransac_solved": rs.solved,
-            "ransac_threshold_m": thr,
+            "ransac_iterations": iterations,
+            "ransac_solved": solved_samples,
+            "ransac_passes": passes,
+            "ransac_threshold_m": thr_ransac,
             "inlier_threshold_m": scoring.INLIER_K * noise if fixed is None else fixed,
             "sigma_m": float(noise),
             "huber_scale_m": huber_c,
