@@ -81,9 +81,11 @@ def write_text(path: Path, text: str) -> None:
             fh.write(text)
         _chmod_default(Path(tmp))
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.filename is None:
+            exc.filename = str(path)  # a full disk fails in write(): name the file
         raise
 
 

@@ -11,15 +11,20 @@ the error's type (:func:`exit_code`): 2 bad input, 1 cannot solve or internal er
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
+import os
+import re
 import sys
+import warnings
 from collections.abc import Sequence
+from pathlib import Path
 
 from soundgeom.errors import InputError, MissingDependencyError, SolveError
 
 from . import __version__
-from .atomic import Terminated
+from .atomic import _STAGE_PREFIX, Terminated
 
 #: command name -> (module defining ``register(subparsers)``, help of ``soundgeom --help``);
 #: each module registers its command with the same help (tests/test_cli_startup.py).
@@ -127,22 +132,97 @@ def exit_code(exc: BaseException) -> tuple[int, str]:
 
     By type only: :class:`~soundgeom.errors.InputError`,
     :class:`~soundgeom.errors.MissingDependencyError` and :class:`OSError` (a file that
-    cannot be read or written) are bad input, 2; :class:`~soundgeom.errors.SolveError`
-    (including :class:`~soundgeom.errors.DegenerateError`) is "cannot solve: ...", 1;
-    anything else, e.g. a plain ``ValueError`` from inside numpy, is a bug of soundgeom:
+    cannot be read or written: a plain sentence naming the path, :func:`os_error_message`)
+    are bad input, 2; :class:`~soundgeom.errors.SolveError` (including
+    :class:`~soundgeom.errors.DegenerateError`) is "cannot solve: ...", 1; anything else,
+    e.g. a plain ``ValueError`` from inside numpy, is a bug of soundgeom:
     "internal error: ...", 1.
     """
     if isinstance(exc, SolveError):
         code, msg = 1, f"cannot solve: {exc}"
     elif isinstance(exc, (InputError, MissingDependencyError)):
         code, msg = 2, str(exc)
-    elif isinstance(exc, FileNotFoundError):
-        code, msg = 2, f"not found: {exc.filename or exc}"
     elif isinstance(exc, OSError):
-        code, msg = 2, str(exc)
+        code, msg = 2, os_error_message(exc)
     else:
         code, msg = 1, f"internal error: {type(exc).__name__}: {exc} (run with -v for details)"
     return code, " ".join(str(msg).split())  # always one line
+
+
+def _shown_path(name: object) -> str:
+    """A path as the user gave it: without the staging folder a run writes into first."""
+    text = os.fsdecode(name) if isinstance(name, (str, bytes, os.PathLike)) else str(name)
+    return re.sub(rf"/?{re.escape(_STAGE_PREFIX)}[^/]*", "", text) or "."
+
+
+def os_error_message(exc: OSError) -> str:
+    """A plain sentence for an :class:`OSError`, naming the path, instead of "[Errno N] ...".
+
+    The path is ``exc.filename`` (and ``exc.filename2`` for a rename), without the staging
+    folder of :func:`pipeline.atomic.staged_dir`; where the cause is where the results go
+    (no permission, read-only or full disk), the sentence says to choose another ``--out``.
+    """
+    if exc.filename is None:
+        p = "a file"
+    else:
+        p = _shown_path(exc.filename)
+    where = "choose another output folder with --out"
+    num = exc.errno
+    if num == errno.ENOENT:
+        return f"not found: {p}"
+    if num == errno.EISDIR:
+        return f"{p} is a folder, not a file"
+    if num == errno.ENOTDIR:
+        return f"{p}: a part of this path is a file, not a folder"
+    if num == errno.EEXIST:
+        return f"{p} already exists"
+    if num in (errno.EACCES, errno.EPERM):
+        if exc.filename is None:
+            return f"permission denied: {where}"
+        if Path(p).is_file() and not os.access(p, os.R_OK):
+            return f"no permission to read {p}"
+        parent = Path(p).parent
+        here = "the current folder" if parent == Path(".") else str(parent)
+        return f"no permission to write {p} (in {here}): {where}"
+    if num == errno.EROFS:
+        return f"{p} is on a read-only file system: {where}"
+    if num in (errno.ENOSPC, errno.EDQUOT):
+        full = "no space left on the disk" if num == errno.ENOSPC else "disk quota exceeded"
+        return f"{full} while writing {p}: free some space or {where}"
+    if num == errno.ENAMETOOLONG:
+        return f"the path is too long: {p}"
+    if num == errno.EXDEV:
+        q = _shown_path(exc.filename2) if exc.filename2 else "its destination"
+        return f"cannot move {p} to {q} (another file system): {where}"
+    reason = exc.strerror or str(exc)
+    return f"{reason}: {p}" if exc.filename is not None else reason
+
+
+#: Where soundgeom's own modules live: a warning raised from there is one of its own.
+_PACKAGE = str(Path(__file__).resolve().parent.parent)
+
+
+def _is_ours(category: type[Warning], filename: str) -> bool:
+    """A soundgeom warning: its class is defined in soundgeom (the detectors'
+    ``DetectorWarning``...), or a plain ``UserWarning`` raised from a soundgeom module."""
+    if any(c.__module__.split(".")[0] == "soundgeom" for c in category.__mro__):
+        return True
+    if category is not UserWarning:
+        return False
+    try:
+        return str(Path(filename).resolve()).startswith(_PACKAGE + os.sep)
+    except (OSError, ValueError):
+        return False
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """``warnings.showwarning`` of the command line: soundgeom's warnings are one
+    "warning: ..." line; any other (a library's RuntimeWarning) shows only with ``-v``."""
+    text = " ".join(str(message).split())
+    if _is_ours(category, filename):
+        log.warning("warning: %s", text)
+    else:
+        log.info("warning (%s at %s:%s): %s", category.__name__, filename, lineno, text)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -159,7 +239,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        rc = args.func(args)
+        with warnings.catch_warnings():  # the caller's warning state is restored on return
+            warnings.showwarning = _show_warning
+            rc = args.func(args)
         return int(rc or 0)
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM while writing (staged files removed)
         terminated = isinstance(exc, Terminated)

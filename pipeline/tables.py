@@ -4,6 +4,8 @@ Matrix CSV: rows = receivers, columns = senders, values in metres, an empty cell
 ``nan``) = missing. An optional header row and an optional first column of labels are
 recognised when they are not numbers; :func:`write_matrix` writes them (microphone names
 in the first column, sender names in the header). ``-`` as the path reads standard input.
+Columns are separated by commas, or semicolons (then a decimal comma is allowed), tabs or
+spaces: the separator is recognised.
 
 ``positions.csv``: ``name,kind,x,y,z`` and, where known, ``offset`` (TDOA, metres),
 ``emission_s`` (when each source emitted, seconds on the recording's clock) and the
@@ -46,6 +48,29 @@ def _num(cell: str) -> float | None:
         return None
 
 
+_SEPARATORS = "commas, semicolons, tabs or spaces"
+
+
+def _split(text: str) -> list[list[str]]:
+    """The non-empty rows of a matrix text, cells split at its column separator.
+
+    The separator is the first of ``;``, tab and ``,`` found on every line (a semicolon
+    first: with it a comma is a decimal comma, ``1,5;2,25``, read as ``1.5;2.25``), else
+    runs of spaces, else a comma (one column).
+    """
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    sep = next((d for d in (";", "\t", ",") if lines and all(d in ln for ln in lines)), None)
+    if sep is None and any(len(ln.split()) > 1 for ln in lines):
+        return [ln.split() for ln in lines]
+    rows = csv.reader(io.StringIO("\n".join(lines)), delimiter=sep or ",")
+    rows = [r for r in rows if any(c.strip() for c in r)]
+    if sep == ";":  # decimal commas
+        dot = lambda c: c.replace(",", ".")  # noqa: E731
+        rows = [[dot(c) if _num(c) is None and _num(dot(c)) is not None else c for c in r]
+                for r in rows]  # fmt: skip
+    return rows
+
+
 def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[str] | None]:
     """Read a measurement matrix CSV (``"-"``: from standard input).
 
@@ -61,13 +86,15 @@ def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[st
         text = sys.stdin.read().lstrip("\ufeff")
     else:
         path = Path(path)
+        if path.is_dir():
+            raise InputError(f"{path} is a folder: give the matrix CSV file")
         if not path.is_file():
             raise InputError(f"no such file: {path}")
         try:
             text = path.read_text(encoding="utf-8-sig")
         except UnicodeDecodeError as exc:
             raise InputError(f"{path} is not a text CSV file") from exc
-    rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
+    rows = _split(text)
     if not rows:
         raise InputError(f"{path} is empty")
     col_names = None
@@ -90,12 +117,17 @@ def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[st
         for j, c in enumerate(r):
             v = _num(c)
             if v is None:
-                raise InputError(f"{path}: row {i + 1}, column {j + 1}: {c!r} is not a number")
+                hint = "" if len(r) > 1 else f" (columns are separated by {_SEPARATORS})"
+                raise InputError(
+                    f"{path}: row {i + 1}, column {j + 1}: {c!r} is not a number{hint}"
+                )
             out.append(v)
         vals.append(out)
     M = np.array(vals, dtype=float)
     if M.size == 0:
-        raise InputError(f"{path} holds no values")
+        raise InputError(
+            f"{path} holds no numbers, only labels (columns are separated by {_SEPARATORS})"
+        )
     if col_names is not None and len(col_names) != M.shape[1]:
         col_names = None
     return M, row_names, col_names
