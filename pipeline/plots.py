@@ -7,6 +7,9 @@ when one is given. ``ax=`` draws into an existing axes instead of a new figure.
 
 from __future__ import annotations
 
+import contextlib
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,7 +21,15 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["MIC_COLOR", "REF_COLOR", "SOURCE_COLOR", "new_figure", "plot_geometry", "plot_timeline"]
+__all__ = [
+    "MIC_COLOR",
+    "REF_COLOR",
+    "SOURCE_COLOR",
+    "new_figure",
+    "plot_geometry",
+    "plot_timeline",
+    "quiet_glyphs",
+]
 
 #: Marker colours shared by the figures, the report and the interactive 3-D view.
 MIC_COLOR = "#d62728"
@@ -26,6 +37,19 @@ SOURCE_COLOR = "#1f77b4"
 REF_COLOR = "#222222"
 #: Thickness (smallest / largest principal spread) below which points count as planar.
 PLANAR_TOL = 0.02
+
+
+@contextlib.contextmanager
+def quiet_glyphs() -> Iterator[None]:
+    """Silence matplotlib's "Glyph ... missing from font(s)" while laying out or drawing.
+
+    A label with a name in a script the default font lacks (a CJK folder name) is drawn
+    with boxes for those characters; that is no reason for a warning on the terminal.
+    Also a decorator.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", r"Glyph \d+ .*missing from font", UserWarning)
+        yield
 
 
 def new_figure(**kw: Any) -> Figure:
@@ -38,7 +62,8 @@ def new_figure(**kw: Any) -> Figure:
 def save(fig: Figure, path: str | Path | None, dpi: int = 110) -> None:
     """Write ``fig`` to ``path`` (format from the suffix) when ``path`` is given."""
     if path is not None:
-        fig.savefig(path, dpi=dpi)
+        with quiet_glyphs():
+            fig.savefig(path, dpi=dpi)
 
 
 def _pad3(x: np.ndarray) -> np.ndarray:
@@ -123,6 +148,7 @@ def _draw(
                             textcoords="offset points")  # fmt: skip
 
 
+@quiet_glyphs()
 def plot_geometry(
     g: Geometry,
     path: str | Path | None = None,
@@ -203,6 +229,7 @@ def plot_geometry(
     return fig
 
 
+@quiet_glyphs()
 def plot_timeline(
     audio: np.ndarray,
     fs: float,

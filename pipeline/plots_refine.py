@@ -19,7 +19,7 @@ import numpy as np
 from soundgeom.solvers import Geometry, InputError
 from soundgeom.solvers.refine import ellipsoids
 
-from .plots import MIC_COLOR, SOURCE_COLOR, new_figure, save
+from .plots import MIC_COLOR, SOURCE_COLOR, new_figure, quiet_glyphs, save
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -28,6 +28,7 @@ if TYPE_CHECKING:
 __all__ = ["plot_residuals", "plot_uncertainty"]
 
 
+@quiet_glyphs()
 def plot_residuals(
     geometry: Geometry, path: str | Path | None = None, *, title: str = ""
 ) -> Figure:
@@ -104,6 +105,7 @@ def _ellipse_xy(cov: np.ndarray, k: float, n: int = 60) -> np.ndarray:
     return (axes[0] @ (k * radii[0][:, None] * circ)).T
 
 
+@quiet_glyphs()
 def plot_uncertainty(
     geometry: Geometry,
     path: str | Path | None = None,
