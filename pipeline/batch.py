@@ -239,6 +239,7 @@ def process_many(
     workers: int | None = None,
     force: bool = False,
     plots: bool = True,
+    seed: int = 0,
 ) -> list[dict[str, Any]]:
     """Process many recording folders, each as a task on Dask distributed.
 
@@ -258,6 +259,8 @@ def process_many(
         Process folders whose outputs are already complete and up to date.
     plots : bool
         Write each recording's figures and ``report.html``.
+    seed : int
+        Randomness of each run's robust estimator (:func:`pipeline.process.process`).
 
     Returns
     -------
@@ -279,7 +282,9 @@ def process_many(
     if workers is not None and (isinstance(workers, bool) or workers < 1):
         raise InputError(f"the number of workers must be >= 1, got {workers}")
     recordings = find_recordings(folders, exclude=out)
-    options = {"plots": bool(plots)}
+    options: dict[str, Any] = {"plots": bool(plots)}
+    if seed:  # the default seed keeps the options of earlier batches (still up to date)
+        options["seed"] = int(seed)
     rows: list[dict[str, Any] | None] = []
     todo: list[int] = []
     for k, (folder, name) in enumerate(recordings):

@@ -387,11 +387,11 @@ def _envelope(rec: Recording, mics: list[int], max_points: int = 4000):
 
 
 # ------------------------------------------------------------------------ solving
-def _solve(M: np.ndarray, mode: str, hint: int | None, chain: list[str]) -> Geometry:
+def _solve(M: np.ndarray, mode: str, hint: int | None, chain: list[str], seed: int = 0) -> Geometry:
     """Geometry of the matrix: :func:`soundgeom.solvers.calibrate` chooses the sub-model."""
     from soundgeom.solvers import calibrate
 
-    g = calibrate(M, mode, dim=3, receiver_dim=hint)
+    g = calibrate(M, mode, dim=3, receiver_dim=hint, seed=seed)
     choice = g.metadata["model_choice"]
     how = "given" if choice["forced"] else "chosen by the information criterion"
     chain.append(f"solvers.calibrate: {g.model} ({how})")
@@ -694,6 +694,7 @@ def process(
     max_delay: float | None = None,
     plots: bool = True,
     command: str | None = None,
+    seed: int = 0,
 ) -> Result:
     """Geometry of a recording folder, end to end.
 
@@ -721,6 +722,9 @@ def process(
     command : str, optional
         How the run was asked for, recorded in the report's provenance (the command line
         passes its own); default: this Python call.
+    seed : int
+        Randomness of the robust estimator (RANSAC sampling of
+        :func:`soundgeom.solvers.calibrate`).
 
     Returns
     -------
@@ -755,22 +759,23 @@ def process(
     try:
         res = _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
                        command or _python_call(folder, out, receiver_dim, speed_of_sound,
-                                               max_delay, plots))  # fmt: skip
+                                               max_delay, plots, seed), seed=seed)  # fmt: skip
         return res
     finally:
         steps.close()
 
 
-def _python_call(folder, out, receiver_dim, speed_of_sound, max_delay, plots) -> str:
+def _python_call(folder, out, receiver_dim, speed_of_sound, max_delay, plots, seed=0) -> str:
     """The Python call that :func:`process` was given, as text (report provenance)."""
     kw = {"receiver_dim": receiver_dim, "speed_of_sound": speed_of_sound,
-          "max_delay": max_delay, "plots": plots}  # fmt: skip
+          "max_delay": max_delay, "plots": plots, "seed": seed or None}  # fmt: skip
     args = [repr(str(folder)), repr(None if out is None else str(out))]
     args += [f"{k}={v!r}" for k, v in kw.items() if v is not None and not (k == "plots" and v)]
     return f"soundgeom.pipeline.process.process({', '.join(args)})"
 
 
-def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots, command) -> Result:
+def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots, command,
+             seed=0) -> Result:  # fmt: skip
     det = detect(folder, speed_of_sound=speed_of_sound, max_delay=max_delay)
     steps.done("read + detect")
     rec, mics, mode, c = det.recording, det.mics, det.mode, det.c
@@ -787,12 +792,10 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     chain: list[str] = []
     what = "speakers" if mode == "toa" else "events"
     try:
-        g = _solve(M, mode, hint, chain)
+        g = _solve(M, mode, hint, chain, seed)
         p = g.receiver_dim
     except InputError as exc:
-        raise InputError(
-            f"cannot solve {len(mics)} microphones x {M.shape[1]} {what}: {exc}"
-        ) from exc
+        raise InputError(f"{len(mics)} microphones x {M.shape[1]} {what}: {exc}") from exc
     if not np.isfinite(g.points).all():
         raise SolveError("the solution has non-finite coordinates")
     steps.done("solve + refine")

@@ -179,7 +179,8 @@ def calibrate(
         Dimension of the space (3: a room, 2: a plane).
     receiver_dim : int, optional
         The receivers' dimension when known: ``dim`` (general position), ``dim - 1``
-        (coplanar in 3-D), ``1`` (collinear; TOA only). Obeyed: only that model is fitted.
+        (coplanar in 3-D), ``1`` (collinear; TOA only: TDOA has no solver for collinear
+        receivers, nor for planar ones in 2-D). Obeyed: only that model is fitted.
         Default: every sub-model the matrix size allows is fitted and the criterion of
         :mod:`soundgeom.solvers.calibrate` chooses.
     sigma : float, optional
@@ -232,11 +233,17 @@ def calibrate(
         raise InputError(f"dim must be 2 or 3, got {dim!r}")
     dim = int(dim)
     if receiver_dim is not None:
-        ok = (1, dim) if model == "toa" else (dim - 1, dim)
-        if isinstance(receiver_dim, bool) or receiver_dim not in range(ok[0], ok[1] + 1):
+        ok = range(1, dim + 1) if model == "toa" else ((2, 3) if dim == 3 else (2,))
+        if isinstance(receiver_dim, bool) or receiver_dim not in range(1, dim + 1):
             raise InputError(
-                f"receiver_dim must be an integer in [{ok[0]}, {dim}] for {model.upper()} in "
-                f"{dim}-D, got {receiver_dim!r}"
+                f"receiver_dim must be an integer in [1, {dim}] in {dim}-D "
+                f"(1: receivers on a line, 2: in a plane, 3: neither), got {receiver_dim!r}"
+            )
+        if receiver_dim not in ok:  # TDOA: no solver for collinear receivers
+            raise InputError(
+                f"there is no TDOA solver for receivers on a line in {dim}-D "
+                f"(receiver_dim={receiver_dim}): use receiver_dim="
+                f"{' or '.join(map(str, ok))}, or leave it unset"
             )
         receiver_dim = int(receiver_dim)
     if sigma is not None and (not np.isfinite(sigma) or sigma <= 0):

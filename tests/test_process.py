@@ -243,7 +243,7 @@ def test_stale_outputs_of_an_earlier_run_are_removed(tmp_path):
 def test_receiver_dim_hint_3_is_honoured(tmp_path, capsys):
     # 7 x 4 is too small for the 3-D solver: the hint must not be replaced by a guess
     rc, _, err = run(["process", "--receiver-dim", "3", "--out", str(tmp_path / "o")], capsys)
-    assert rc == 2 and "cannot solve 7 microphones x 4 speakers" in err
+    assert rc == 2 and "7 microphones x 4 speakers: " in err and "cannot solve" not in err
 
 
 def test_process_records_the_model_choice(demo_result):

@@ -15,6 +15,8 @@ from pathlib import Path
 
 from soundgeom.errors import InputError
 
+from . import add_seed_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -36,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--force", action="store_true", help="also redo up-to-date folders")
     p.add_argument("--no-plots", action="store_true", help="skip figures and report.html")
+    add_seed_option(p)
     p.set_defaults(func=run)
 
 
@@ -45,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
-    kw = {"force": args.force, "plots": not args.no_plots}
+    kw = {"force": args.force, "plots": not args.no_plots, "seed": args.seed}
     if args.scheduler is not None:
         with cluster(scheduler=args.scheduler) as client:
             rows = process_many(args.folders, args.out, client=client, **kw)

@@ -6,7 +6,7 @@ import argparse
 import shlex
 from pathlib import Path
 
-from . import out_path
+from . import add_receiver_dim_option, add_seed_option, out_path
 from .solve import add_json_option
 
 
@@ -21,14 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("folder", nargs="?", type=Path, help="recording folder (default: demo)")
     p.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
-    p.add_argument(
-        "--receiver-dim",
-        type=int,
-        choices=(1, 2, 3),
-        default=None,
-        help="1: microphones on a line, 2: in a plane, 3: neither (default: session hint, "
-        "else chosen from the data)",
-    )
+    add_receiver_dim_option(p, "the session's hint, else chosen from the data")
     p.add_argument("--speed-of-sound", type=float, default=None, metavar="M_PER_S")
     p.add_argument(
         "--max-delay",
@@ -37,6 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="largest inter-microphone delay for event association (seconds)",
     )
+    add_seed_option(p)
     p.add_argument("--no-plots", action="store_true", help="skip figures and report.html")
     add_json_option(p)
     p.set_defaults(func=run)
@@ -52,6 +46,8 @@ def _command_line(args: argparse.Namespace) -> str:
                    ("--max-delay", args.max_delay)):  # fmt: skip
         if v is not None:
             parts += [opt, str(v)]
+    if args.seed:
+        parts += ["--seed", str(args.seed)]
     if args.no_plots:
         parts.append("--no-plots")
     return shlex.join(parts)
@@ -69,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         max_delay=args.max_delay,
         plots=not args.no_plots,
         command=_command_line(args),
+        seed=args.seed,
     )
     if args.json:
         from ..process import summary_json

@@ -11,11 +11,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from soundgeom.errors import InputError
-
 from ..recording import json_text
 from ..solving import solve
-from . import out_path
+from . import add_receiver_dim_option, add_seed_option, out_path
 
 
 def add_json_option(p: argparse.ArgumentParser) -> None:
@@ -51,17 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     toa.add_argument("matrix", type=Path, help="CSV distance matrix, rows = receivers (- = stdin)")
-    toa.add_argument(
-        "--receiver-dim",
-        type=int,
-        default=None,
-        metavar="P",
-        help="receivers lie in a P-dimensional affine subspace (2: on a table, 1: on a line); "
-        "senders are then solved in P+1 dimensions (default: chosen from the data)",
-    )
+    add_receiver_dim_option(toa)
     toa.add_argument(
         "--transpose", action="store_true", help="the CSV has one row per sender instead"
     )
+    add_seed_option(toa)
     toa.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     add_json_option(toa)
     toa.set_defaults(func=run_toa, parser=toa)
@@ -76,13 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     tdoa.add_argument("matrix", type=Path, help="CSV TDOA matrix, rows = receivers (- = stdin)")
     tdoa.add_argument("--dim", type=int, default=3, choices=(2, 3), help="space dimension")
-    tdoa.add_argument(
-        "--receiver-dim",
-        type=int,
-        default=None,
-        metavar="P",
-        help="2: the receivers lie in a plane (microphones on a table), senders in 3-D",
-    )
+    add_receiver_dim_option(tdoa)
     tdoa.add_argument("--sigma", type=float, default=None, help="noise std (m), optional")
     tdoa.add_argument(
         "--speed-of-sound",
@@ -95,6 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     tdoa.add_argument(
         "--transpose", action="store_true", help="the CSV has one row per sender instead"
     )
+    add_seed_option(tdoa)
     tdoa.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     add_json_option(tdoa)
     tdoa.set_defaults(func=run_tdoa, parser=tdoa)
@@ -102,27 +89,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_toa(args: argparse.Namespace) -> int:
-    p = args.receiver_dim
-    if p is not None and p not in (1, 2):
-        raise InputError(f"--receiver-dim must be 1 or 2 for positions in 3-D space, got {p}")
-    res = solve(args.matrix, "toa", receiver_dim=p, transpose=args.transpose, out=args.out)
+    res = solve(args.matrix, "toa", receiver_dim=args.receiver_dim, transpose=args.transpose,
+                out=args.out, seed=args.seed)  # fmt: skip
     print_summary(res.summary_dict(), args.json, res.summary().splitlines())
     return 0
 
 
 def run_tdoa(args: argparse.Namespace) -> int:
-    p = args.receiver_dim
-    if p is not None and (args.dim != 3 or p != 2):
-        raise InputError(f"--receiver-dim must be 2 (with --dim 3) for TDOA, got {p}")
     res = solve(
         args.matrix,
         "tdoa",
         dim=args.dim,
-        receiver_dim=p,
+        receiver_dim=args.receiver_dim,
         sigma=args.sigma,
         transpose=args.transpose,
         speed_of_sound=args.speed_of_sound,
         out=args.out,
+        seed=args.seed,
     )
     print_summary(res.summary_dict(), args.json, res.summary().splitlines())
     return 0
