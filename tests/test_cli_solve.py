@@ -64,7 +64,7 @@ def test_matrix_csv_with_labels_and_missing_cells(tmp_path):
         ("", [], 2, "is empty"),
         ("1,2,x\n", [], 2, "not a number"),
         ("1,2\n1\n", [], 2, "different numbers of columns"),
-        ("1,2,3\n" * 6, ["--receiver-dim", "3"], 2, "must be 1 or 2"),
+        ("1,2,3\n" * 6, ["--receiver-dim", "3"], 2, "TOA calibration in 3-D"),
         ("1,2,3\n" * 5, [], 2, "too few receivers"),
         ("1,,3\n" * 6, [], 1, "no solvable minimal problem"),
     ],
