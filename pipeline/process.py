@@ -65,6 +65,11 @@ STREAM_BLOCK = 1 << 16
 KNOWN_MAX_TOF = 0.05
 #: Samples read before and after a known signal's window (streamed TOA detection).
 KNOWN_PAD = 64
+#: How long before a speaker's ``start_s`` its sound is searched (seconds): a ``start_s``
+#: up to this much too late gives negative times of flight rather than a reflection.
+LATE_SEARCH = 0.25
+#: Times of flight below minus this many samples are negative (not detection noise).
+NEGATIVE_TOL_SAMPLES = 2.0
 #: Everything ``process`` / ``detect`` may write (stale copies are removed from OUT).
 OUTPUTS = (
     "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "tdoa.csv",
@@ -286,11 +291,24 @@ def _streamed(rec: Recording, channels: int) -> bool:
     return not rec.loaded and channels * rec.n_samples > STREAM_SAMPLES
 
 
+def _early(sess: Session, j: int) -> float:
+    """How long before speaker ``j``'s ``start_s`` its sound is searched, seconds.
+
+    :data:`LATE_SEARCH`, less when another speaker started shortly before (at most half
+    the gap, so that speaker's sound is not taken for this one's), never before 0.
+    """
+    t = sess.speakers[j].start_s
+    gaps = [t - s.start_s for s in sess.speakers if s.start_s < t]
+    return max(0.0, min([LATE_SEARCH, t, *(0.5 * g for g in gaps)]))
+
+
 def _detect_toa(rec: Recording, mics: list[int]) -> tuple[np.ndarray, np.ndarray, dict]:
     """Times of flight (m, n) in seconds and a confidence, per listed speaker.
 
     A long recording is read only around each emission (the detector looks at most
-    ``len(signal) + max_tof`` past the start), so it never has to fit in memory.
+    ``len(signal) + max_tof`` past the start), so it never has to fit in memory. The
+    search starts up to :data:`LATE_SEARCH` before each ``start_s`` (:func:`_early`), so a
+    ``start_s`` that is too late shows as negative times of flight, not as a reflection.
     """
     sess = rec.session
     cols, conf = [], []
@@ -298,29 +316,31 @@ def _detect_toa(rec: Recording, mics: list[int]) -> tuple[np.ndarray, np.ndarray
     chans = mics if loop is None else [*mics, loop]
     streamed = _streamed(rec, len(chans))
     settings = {"method": "known-signal matched filter", "loopback": loop}
-    for spk in sess.speakers:
+    for j, spk in enumerate(sess.speakers):
         if not 0 <= spk.start_s < rec.duration:
             raise InputError(
                 f"speaker {spk.name}: start_s = {spk.start_s:g} s lies outside the recording "
                 f"(0 .. {rec.duration:.4g} s): check its start_s in session.toml"
             )
+        pre = _early(sess, j)
+        t0 = spk.start_s - pre
         if streamed:
-            s0 = int(np.floor(spk.start_s * rec.fs))
+            s0 = int(np.floor(t0 * rec.fs))
             w0 = max(s0 - KNOWN_PAD, 0)
-            w1 = s0 + len(spk.audio) + int(np.ceil(KNOWN_MAX_TOF * rec.fs)) + KNOWN_PAD
-            audio, start = rec.read(w0, w1, chans), spk.start_s - w0 / rec.fs
+            w1 = s0 + len(spk.audio) + int(np.ceil((KNOWN_MAX_TOF + pre) * rec.fs)) + KNOWN_PAD
+            audio, start = rec.read(w0, w1, chans), t0 - w0 / rec.fs
         else:
-            audio, start = rec.audio[chans], spk.start_s
+            audio, start = rec.audio[chans], t0
         k = detectors.detect_known(
             audio,
             rec.fs,
             spk.audio,
             np.array([start]),
-            max_tof=KNOWN_MAX_TOF,
+            max_tof=KNOWN_MAX_TOF + pre,
             loopback=None if loop is None else len(mics),
             full_output=True,
         )
-        cols.append(k.tof[:, 0])
+        cols.append(k.tof[:, 0] - (pre if loop is None else 0.0))
         conf.append(np.clip(k.peak[:, 0], 0.0, 1.0))
     return np.column_stack(cols), np.column_stack(conf), settings
 
@@ -451,6 +471,108 @@ def _reference_arrays(
         if cost[i, j] < 0.5:
             S[i] = cand[j]
     return R, S
+
+
+# ------------------------------------------------------------- speaker consistency
+def _negative_times(
+    rec: Recording, mics: list[int], tof: np.ndarray, conf: np.ndarray, notes: list[str]
+) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Speakers whose times of flight are negative: named with the likely cause.
+
+    Before any solver runs. Most (or every) speaker negative is an error: with a loopback
+    channel it is probably the wrong channel, else the start times are late together.
+    Otherwise those speakers are returned (and named); :func:`_process` estimates and
+    removes their offsets (:mod:`soundgeom.pipeline.consistency`).
+    """
+    sess = rec.session
+    tol = NEGATIVE_TOL_SAMPLES / rec.fs
+    neg = (np.nan_to_num(tof, nan=0.0) < -tol).any(axis=0)
+    if not neg.any():
+        return tof, conf, []
+    cols = [int(j) for j in np.flatnonzero(neg)]
+    names = ", ".join(sess.speakers[j].name for j in cols)
+    n, loop = tof.shape[1], sess.loopback
+    lowest = -1000 * float(np.nanmin(tof))
+    if loop is not None and len(cols) >= max(2, n / 2):
+        raise InputError(
+            f"times of flight are negative for speaker(s) {names} (down to -{lowest:.1f} "
+            f"ms): the sound reaches microphones before it reaches the loopback channel "
+            f"{loop} ({rec.channel_names[loop]}), so loopback = {loop} in session.toml is "
+            "probably not the channel that records the speaker output"
+        )
+    if n - len(cols) < 3:
+        every = "every speaker" if len(cols) == n else f"speaker(s) {names}"
+        raise InputError(
+            f"times of flight are negative for {every} (down to -{lowest:.1f} ms): the "
+            "sounds arrive before their start_s, so the start_s in session.toml are too "
+            "late (or the output latency was counted twice"
+            + (", or the loopback channel is wrong)" if loop is not None else ")")
+            + f"; too few other speakers ({n - len(cols)}) to estimate the error"
+        )
+    for j in cols:
+        t = tof[:, j]
+        k = int((t < -tol).sum())
+        _note(
+            notes,
+            f"{sess.speakers[j].name}: times of flight are negative (down to "
+            f"{1000 * float(np.nanmin(t)):.1f} ms on {k} of {int(np.isfinite(t).sum())} "
+            "microphones): it sounded before its start_s (start_s too late, or an output "
+            "latency or loopback error)",
+        )
+    return tof, conf, cols
+
+
+def _speaker_note(name: str, o, c: float, start: float, corrected: bool) -> str:
+    ms = 1000 * o.offset_m / c
+    what = "later" if ms > 0 else "earlier"
+    cause = "early" if ms > 0 else "late"
+    msg = (
+        f"{name} sounded {abs(ms):.2f} ms {what} than its start_s = {start:g} s says "
+        f"(its times of flight disagree with the other speakers by {100 * o.offset_m:+.1f} "
+        f"cm, {abs(o.offset_m) / max(o.sigma_m, 1e-12):.0f} sigma): start_s {cause}, an "
+        "output latency of that speaker, or a wrong loopback channel"
+    )
+    if corrected:
+        msg += f"; corrected: taken as emitted at {start + ms / 1000:.4f} s"
+    return msg
+
+
+def _check_speakers(det: Detection, M: np.ndarray, g: Geometry | None, hint, notes):
+    """Per-speaker consistency (TOA): offsets estimated and, when large, removed.
+
+    With ``g`` None (before the first solve) only the speakers with negative times of
+    flight are estimated. Returns the corrected matrix and the offsets removed (metres).
+    """
+    from .consistency import speaker_offsets
+
+    sess, c = det.recording.session, det.c
+    shifts = np.zeros(M.shape[1])
+    if g is None:
+        late = det.settings.get("late_speakers", [])
+        if not late:
+            return M, shifts
+        found = speaker_offsets(M, receiver_dim=hint, forced=late)
+        if len(found) < len(late):
+            names = ", ".join(sess.speakers[j].name for j in late)
+            raise InputError(
+                f"speaker(s) {names}: negative times of flight, and their error cannot be "
+                "estimated from the other speakers: check their start_s in session.toml"
+            )
+    else:
+        if g.residuals is None or M.shape[1] < 4:
+            return M, shifts
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            col = np.sqrt(np.nanmean(g.residuals**2, axis=0))
+        S = g.senders if g.dim == 3 else None
+        found = speaker_offsets(M, receiver_dim=hint, column_rms=col, senders=S)
+    for o in found:
+        fix = g is None or o.large
+        spk = sess.speakers[o.index]
+        _note(notes, _speaker_note(spk.name, o, c, spk.start_s, fix))
+        if fix:
+            shifts[o.index] = o.offset_m
+    return M - shifts, shifts
 
 
 # ------------------------------------------------------------------------ detect
@@ -664,11 +786,15 @@ def detect(
     if arrivals.shape[1] == 0 or not np.isfinite(arrivals).any():
         what = "no events detected" if mode == "tdoa" else "no speaker arrivals detected"
         raise SolveError(f"{what} in {folder}")
+    late: list[int] = []
+    if mode == "toa":
+        arrivals, conf, late = _negative_times(rec, mics, arrivals, conf, notes)
     settings["speed_of_sound"] = c
     settings["speed_of_sound_source"] = (
         "command line" if speed_of_sound is not None else sess.c_source
     )
     settings["warnings"] = notes
+    settings["late_speakers"] = late
     det = Detection(rec, mics, mode, c, arrivals, conf, settings)
     if out is not None:
         with staged_dir(Path(out), owned=OUTPUTS) as tmp:
@@ -785,9 +911,19 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         hint = sess.receiver_dim
     M = c * arrivals
     chain: list[str] = []
+    notes = list(det.settings.get("warnings", []))
     what = "speakers" if mode == "toa" else "events"
+    shifts = np.zeros(M.shape[1])
     try:
+        if mode == "toa":
+            M, shifts = _check_speakers(det, M, None, hint, notes)
         g = _solve(M, mode, hint, chain)
+        if mode == "toa":
+            M, more = _check_speakers(det, M, g, hint, notes)
+            if more.any():
+                shifts = shifts + more
+                chain.clear()
+                g = _solve(M, mode, hint, chain)
         p = g.receiver_dim
     except InputError as exc:
         raise InputError(
@@ -804,7 +940,6 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         g.sender_names = [f"event{j + 1}" for j in range(g.n)]
     ref_r, ref_s = _reference_arrays(rec, g, mode)
     cmp_ = None
-    notes = list(det.settings.get("warnings", []))
     if ref_r is not None and np.isfinite(ref_r).all(axis=1).sum() < 3:
         notes.append(
             "reference.csv is not used: fewer than 3 of its rows are named like the "
@@ -845,6 +980,8 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     res = Result(g, mode, arrivals, M, conf, p, chain, summary, ref_r, ref_s, det.settings,
                  command=command)  # fmt: skip
     res.emission_s = _emission_times(g, mode, sess, c)
+    if mode == "toa":
+        res.emission_s = res.emission_s + shifts / c
     steps.done("align")
     if out is not None:
         _write_outputs(res, rec, mics, Path(out), plots)
@@ -1018,7 +1155,7 @@ def _write_figures(res: Result, rec: Recording, mics: list[int], tmp: Path) -> N
     if res.mode == "toa":  # draw absolute arrival times on the recording clock
         starts = np.array([s.start_s for s in rec.session.speakers])
         arr = arr + starts[None, :]
-        emis = starts
+        emis = starts if res.emission_s is None else res.emission_s
     env, env_fs = _envelope(rec, mics)
     plot_timeline(env, env_fs, arr, tmp / "timeline.png", channel_names=g.receiver_names,
                   emissions=emis)  # fmt: skip
