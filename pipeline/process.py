@@ -70,6 +70,10 @@ KNOWN_PAD = 64
 LATE_SEARCH = 0.25
 #: Times of flight below minus this many samples are negative (not detection noise).
 NEGATIVE_TOL_SAMPLES = 2.0
+#: Speeds of sound (m/s) outside this range are implausible for air (a warning).
+PLAUSIBLE_SPEED = (300.0, 400.0)
+#: Air temperatures (°C) outside this range are implausible for a recording (a warning).
+PLAUSIBLE_TEMP = (-30.0, 50.0)
 #: Everything ``process`` / ``detect`` may write (stale copies are removed from OUT).
 OUTPUTS = (
     "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "tdoa.csv",
@@ -620,6 +624,20 @@ def _aperture_delay(rec: Recording, c: float) -> float | None:
     return 1.2 * span / c + 1e-3
 
 
+def _implausible_speed(c: float) -> bool:
+    """Outside :data:`PLAUSIBLE_SPEED` (sound in air, about -50 to 125 °C)."""
+    return not PLAUSIBLE_SPEED[0] <= c <= PLAUSIBLE_SPEED[1]
+
+
+def _speed_fix(source: str) -> str:
+    """Where to correct the speed of sound, by where it came from."""
+    return {
+        "command line": "check --speed-of-sound (the speed_of_sound argument)",
+        "temperature": "check temperature_c in session.toml",
+        "temperature+humidity": "check temperature_c in session.toml",
+    }.get(source, "check speed_of_sound in session.toml")
+
+
 def _speed_words(source: str, sess) -> str:
     """Where the speed of sound came from (the ``speed_of_sound_source`` code), in words."""
     words = {
@@ -740,6 +758,16 @@ def detect(
     mics = rec.mic_channels
     _enough_mics(mics, mode)
     notes: list[str] = []
+    source = "command line" if speed_of_sound is not None else sess.c_source
+    if _implausible_speed(c):
+        _note(notes, f"speed of sound {c:g} m/s is implausible for air "
+              f"({PLAUSIBLE_SPEED[0]:g}-{PLAUSIBLE_SPEED[1]:g} m/s) and positions scale with "
+              f"it: {_speed_fix(source)}")  # fmt: skip
+    t = sess.temperature_c
+    if speed_of_sound is None and t is not None and not PLAUSIBLE_TEMP[0] <= t <= PLAUSIBLE_TEMP[1]:
+        _note(notes, f"temperature_c = {t:g} °C in session.toml is implausible for a "
+              f"recording ({PLAUSIBLE_TEMP[0]:g}...{PLAUSIBLE_TEMP[1]:g} °C): a typo, or "
+              "Fahrenheit?")  # fmt: skip
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", detectors.DetectorWarning)
         while True:  # a silent channel is left out (named), not fatal
@@ -790,9 +818,7 @@ def detect(
     if mode == "toa":
         arrivals, conf, late = _negative_times(rec, mics, arrivals, conf, notes)
     settings["speed_of_sound"] = c
-    settings["speed_of_sound_source"] = (
-        "command line" if speed_of_sound is not None else sess.c_source
-    )
+    settings["speed_of_sound_source"] = source
     settings["warnings"] = notes
     settings["late_speakers"] = late
     det = Detection(rec, mics, mode, c, arrivals, conf, settings)
@@ -925,7 +951,15 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
                 chain.clear()
                 g = _solve(M, mode, hint, chain)
         p = g.receiver_dim
-    except InputError as exc:
+    except (InputError, SolveError) as exc:
+        if _implausible_speed(c):  # the solver's own advice would mislead
+            raise SolveError(
+                f"no geometry fits {len(mics)} microphones x {M.shape[1]} {what} with a speed "
+                f"of sound of {c:g} m/s, which is implausible for air ({PLAUSIBLE_SPEED[0]:g}-"
+                f"{PLAUSIBLE_SPEED[1]:g} m/s): {_speed_fix(det.settings['speed_of_sound_source'])}"
+            ) from exc
+        if isinstance(exc, SolveError):
+            raise
         raise InputError(
             f"cannot solve {len(mics)} microphones x {M.shape[1]} {what}: {exc}"
         ) from exc
