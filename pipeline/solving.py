@@ -210,6 +210,12 @@ def solve(
     g.receiver_names = rows if rows and len(rows) == g.m else [f"mic{i + 1}" for i in range(g.m)]
     kind = "spk" if model == "toa" else "event"
     g.sender_names = cols if cols and len(cols) == g.n else [f"{kind}{j + 1}" for j in range(g.n)]
+    for names, flags, pts in ((g.receiver_names, g.receiver_flags, g.receivers),
+                              (g.sender_names, g.sender_flags, g.senders)):  # fmt: skip
+        for name, flag, x in zip(names, flags or [""] * len(names), pts, strict=True):
+            if flag or not np.isfinite(x).all():  # e.g. a dead microphone's empty row
+                notes.append(f"{name}: {flag or 'undetermined'} (its position is left empty)")
+                log.warning("warning: %s", notes[-1])
     g.metadata.update({"input": source, "soundgeom": __version__, "warnings": notes})
     if model == "toa":
         g.metadata["note"] = (

@@ -49,6 +49,9 @@ def _num(cell: str) -> float | None:
 def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[str] | None]:
     """Read a measurement matrix CSV (``"-"``: from standard input).
 
+    Empty cells are missing entries (NaN); a row of empty cells is a node without entries
+    (kept, so the nodes keep their numbers); blank lines are skipped.
+
     Returns
     -------
     M : ndarray, shape (m, n)
@@ -67,7 +70,9 @@ def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[st
             text = path.read_text(encoding="utf-8-sig")
         except UnicodeDecodeError as exc:
             raise InputError(f"{path} is not a text CSV file") from exc
-    rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
+    # a blank line is no row, but a row of separators (",,,") is a node with no entries
+    # (a dead microphone): kept, so that the nodes after it keep their numbers
+    rows = [r for r in csv.reader(io.StringIO(text)) if len(r) > 1 or any(c.strip() for c in r)]
     if not rows:
         raise InputError(f"{path} is empty")
     col_names = None
