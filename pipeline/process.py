@@ -31,7 +31,7 @@ from soundgeom import __version__, detectors
 from soundgeom._resources import fixture
 from soundgeom.errors import InputError, SolveError
 from soundgeom.solvers import Geometry
-from soundgeom.solvers.align import compare, procrustes
+from soundgeom.solvers.align import compare, robust_procrustes
 
 from .atomic import staged_dir, write_text
 from .progress import Steps
@@ -222,7 +222,8 @@ class Result:
     summary : Summary
         The numbers of the printed summary table, as named fields.
     reference_receivers, reference_senders : ndarray, shape (m, 3) / (n, 3), optional
-        Reference positions in the estimate's node order (NaN where unknown), metres.
+        Reference positions in the estimate's node order (NaN where unknown or where the
+        row disagrees and was left out of the alignment), metres.
     detector : dict
         Detector settings (method, speed of sound and where it came from, warnings).
     out : Path or None
@@ -454,7 +455,7 @@ def _reference_arrays(
         return R, S
     from scipy.optimize import linear_sum_assignment
 
-    T = procrustes(g.receivers[ok], R[ok], reflection=True)
+    T = robust_procrustes(g.receivers[ok], R[ok], reflection=True).transform
     best = None
     # coplanar microphones leave the mirror image across their plane undetermined: try both
     for flip in (False, True):
@@ -577,6 +578,34 @@ def _check_speakers(det: Detection, M: np.ndarray, g: Geometry | None, hint, not
         if fix:
             shifts[o.index] = o.offset_m
     return M - shifts, shifts
+
+
+def _reference_notes(cmp_, g: Geometry, notes: list[str]) -> bool:
+    """Name the reference rows the robust alignment left out; False: do not use it."""
+    rows = [(g.receiver_names[i], e) for i, e in enumerate(cmp_.receiver_errors)
+            if cmp_.receiver_outliers is not None and cmp_.receiver_outliers[i]]  # fmt: skip
+    rows += [(g.sender_names[j], e) for j, e in enumerate(cmp_.sender_errors)
+             if cmp_.sender_outliers is not None and cmp_.sender_outliers[j]]  # fmt: skip
+    n_ref = int((~np.isnan(cmp_.receiver_errors)).sum() + (~np.isnan(cmp_.sender_errors)).sum())
+    t = cmp_.threshold or 0.0
+    listed = ", ".join(f"{name} (off by {e:.3g} m)" if np.isfinite(e) else
+                       f"{name} (off by more than 1e300 m)" for name, e in rows[:4])  # fmt: skip
+    if len(rows) > 4:
+        listed += f" and {len(rows) - 4} more"
+    if not cmp_.trusted:
+        _note(notes, f"reference.csv is not used: only {n_ref - len(rows)} of its {n_ref} rows "
+              f"agree with the estimate within {100 * t:.0f} cm (disagreeing: {listed}): "
+              "positions stay in the solver's frame")  # fmt: skip
+        return False
+    if rows:
+        msg = (f"reference.csv row(s) {listed} disagree with the other {n_ref - len(rows)} "
+               f"rows (by more than {100 * t:.0f} cm): left out of the alignment")  # fmt: skip
+        for kind, a, b in cmp_.swapped:
+            names = g.receiver_names if kind == "receiver" else g.sender_names
+            msg += (f"; {names[a]} and {names[b]} look swapped (exchanging their reference "
+                    "rows makes both agree: two channels or cables exchanged?)")  # fmt: skip
+        _note(notes, msg)
+    return True
 
 
 # ------------------------------------------------------------------------ detect
@@ -982,7 +1011,13 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         log.warning("warning: %s", notes[-1])
         ref_r = ref_s = None
     if ref_r is not None:
-        cmp_ = compare(g, Geometry(ref_r, ref_s), reflection=True)
+        cmp_ = compare(g, Geometry(ref_r, ref_s), reflection=True, robust=True)
+        if not _reference_notes(cmp_, g, notes):
+            cmp_ = ref_r = ref_s = None
+        else:  # the rows left out are not drawn or compared
+            ref_r = np.where(cmp_.receiver_outliers[:, None], np.nan, ref_r)
+            ref_s = np.where(cmp_.sender_outliers[:, None], np.nan, ref_s)
+    if cmp_ is not None:
         meta = g.metadata
         g = cmp_.estimate
         g.metadata = meta

@@ -5,6 +5,12 @@ mirroring, plus scale when the speed of sound is uncertain. Before an estimate i
 with a reference, the gauge is removed here. When the receivers span a lower-dimensional
 subspace (``Geometry.receiver_dim``), every sender can in addition be mirrored in that
 subspace independently; :func:`compare` resolves that per-sender sign explicitly.
+
+A reference may hold wrong rows (a coordinate in centimetres instead of metres, two
+channels exchanged): :func:`robust_procrustes` fits the transform to the rows that agree
+(the best minimal ``d``-point sample by the median error, through the generic
+:func:`soundgeom.solvers.ransac.ransac`, refitted on its inliers) and names the others;
+``compare(..., robust=True)`` leaves them out.
 """
 
 from __future__ import annotations
@@ -19,12 +25,14 @@ from .geometry import Geometry
 
 __all__ = [
     "Comparison",
+    "RobustFit",
     "Similarity",
     "compare",
     "node_errors",
     "procrustes",
     "relative_errors",
     "rmse",
+    "robust_procrustes",
 ]
 
 
@@ -136,6 +144,174 @@ def procrustes(
     return Similarity(rotation=R, translation=my - s * R @ mx, scale=s)
 
 
+@dataclass(frozen=True)
+class RobustFit:
+    """Outcome of :func:`robust_procrustes`.
+
+    Attributes
+    ----------
+    transform : Similarity
+        Fitted on the agreeing rows; maps ``source`` onto ``target``.
+    inliers : ndarray of bool, shape (k,)
+        Rows that agree with the transform (error below ``threshold``).
+    errors : ndarray, shape (k,)
+        ``||T(source_k) - target_k||`` for every row, metres (NaN where a row is not
+        finite, inf where it overflows).
+    threshold : float
+        Metres: ``factor`` robust standard deviations of the agreeing rows' errors,
+        clipped to ``[min_threshold, max_threshold]``.
+    swapped : tuple of (int, int)
+        Pairs of disagreeing rows that both agree once their targets are exchanged.
+    """
+
+    transform: Similarity
+    inliers: np.ndarray
+    errors: np.ndarray
+    threshold: float
+    swapped: tuple[tuple[int, int], ...] = ()
+
+    @property
+    def trusted(self) -> bool:
+        """At least ``d`` (and 3) agreeing rows, and more agreeing than disagreeing."""
+        finite = ~np.isnan(self.errors)
+        n_in = int(self.inliers.sum())
+        d = self.transform.rotation.shape[0]
+        return n_in >= max(d, 3) and n_in > int(finite.sum()) - n_in
+
+
+def _errors(T: Similarity, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore", invalid="ignore"):
+        e = np.linalg.norm(T.apply(X) - Y, axis=1)
+    e[~(np.isfinite(X).all(1) & np.isfinite(Y).all(1))] = np.nan
+    return e
+
+
+def _threshold(e: np.ndarray, mask: np.ndarray, lo: float, hi: float, factor: float) -> float:
+    ok = mask & np.isfinite(e)
+    if not ok.any():
+        return float(lo)
+    return float(np.clip(factor * 1.4826 * np.median(e[ok]), lo, hi))
+
+
+def robust_procrustes(
+    source: np.ndarray,
+    target: np.ndarray,
+    *,
+    scale: bool = False,
+    reflection: bool = False,
+    min_threshold: float = 0.05,
+    max_threshold: float = 0.5,
+    factor: float = 5.0,
+    seed: int | np.random.Generator | None = 0,
+) -> RobustFit:
+    """Rigid (or similarity) alignment that ignores the rows that disagree.
+
+    Minimal samples of ``d`` rows (both the proper and, with ``reflection``, the mirrored
+    fit) are scored by their median error (least median of squares: up to half the rows
+    may be wrong) with :func:`soundgeom.solvers.ransac.ransac`; the best is refitted with
+    :func:`procrustes` on its agreeing rows until they no longer change.
+
+    Parameters
+    ----------
+    source, target : ndarray, shape (k, d)
+        Corresponding points, metres; rows with a NaN in either are ignored.
+    scale, reflection : bool
+        As in :func:`procrustes`.
+    min_threshold : float
+        Metres: rows closer than this always agree.
+    max_threshold : float
+        Metres: rows farther than this never agree (however poor the fit is overall).
+    factor : float
+        A row disagrees when its error exceeds ``factor`` robust standard deviations
+        (``1.4826 * median``) of the agreeing rows' errors (and ``min_threshold``).
+    seed : int or Generator, optional
+        Randomness of the sampling.
+
+    Returns
+    -------
+    RobustFit
+
+    Raises
+    ------
+    InputError
+        Fewer than ``d + 1`` finite row pairs.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(1)
+    >>> X = rng.uniform(-1, 1, size=(8, 3))
+    >>> Y = X + [1.0, 2.0, 3.0]
+    >>> Y[2, 0] *= 100                                  # one row in centimetres
+    >>> fit = robust_procrustes(X, Y)
+    >>> T = fit.transform
+    >>> np.flatnonzero(~fit.inliers).tolist(), bool(np.allclose(T.translation, [1, 2, 3]))
+    ([2], True)
+    """
+    from .ransac import ransac
+
+    X, Y = _check_pair(source, target)
+    k, d = X.shape
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite = np.isfinite(X).all(1) & np.isfinite(Y).all(1)
+        finite &= np.isfinite(np.sum(Y**2, axis=1)) & np.isfinite(np.sum(X**2, axis=1))
+    idx = np.flatnonzero(finite)
+    if idx.size < d + 1:
+        raise InputError(f"need at least {d + 1} finite point pairs for a robust alignment")
+    flip = np.ones(d)
+    flip[-1] = -1.0
+
+    def fit(rows: np.ndarray) -> list[Similarity]:
+        out = [procrustes(X[rows], Y[rows], scale=scale)]
+        if reflection:
+            T = procrustes(X[rows] * flip, Y[rows], scale=scale)
+            out.append(Similarity(T.rotation * flip, T.translation, T.scale))
+        return out
+
+    def score(T: Similarity) -> tuple[float, np.ndarray]:
+        e = _errors(T, X, Y)
+        e_f = np.where(np.isfinite(e), e, np.inf)[idx]
+        med = float(np.median(e_f))
+        t = float(np.clip(factor * 1.4826 * med, min_threshold, max_threshold))
+        inl = np.zeros(k, dtype=bool)
+        inl[idx] = e_f < t
+        return med, inl
+
+    res = ransac(
+        lambda rng: rng.choice(idx, d, replace=False),
+        fit,
+        score,
+        sample_size=d,
+        max_iter=500,
+        min_iter=min(50, 4 * idx.size),
+        seed=seed,
+    )
+    inl = res.inliers
+    T = res.model
+    for _ in range(5):
+        if inl.sum() < d:
+            break
+        T = min(fit(np.flatnonzero(inl)), key=lambda S: score(S)[0])
+        e = _errors(T, X, Y)
+        t = _threshold(e, inl, min_threshold, max_threshold, factor)
+        new = np.isfinite(e) & (e < t)
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    e = _errors(T, X, Y)
+    t = _threshold(e, inl, min_threshold, max_threshold, factor)
+    inl = np.isfinite(e) & (e < t)
+    e[~np.isnan(e) & ~finite] = np.inf  # a row that overflows (1e300) is as far as can be
+    out = [int(i) for i in idx if not inl[i]]
+    swapped = []
+    for a, b in itertools.combinations(out, 2):
+        ea = _errors(T, X[[a]], Y[[b]])[0]
+        eb = _errors(T, X[[b]], Y[[a]])[0]
+        if ea < t and eb < t:
+            swapped.append((a, b))
+    return RobustFit(T, inl, e, t, tuple(swapped))
+
+
 def node_errors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Euclidean distance between corresponding points, shape (k,), metres."""
     A, B = _check_pair(a, b)
@@ -174,6 +350,17 @@ class Comparison:
         +1, or -1 where the estimate's sender was mirrored in the receiver subspace.
     estimate, reference : Geometry
         Both geometries expressed in the target frame, with the mirror signs applied.
+    receiver_outliers, sender_outliers : ndarray of bool, shape (m,) / (n,), optional
+        With ``robust=True``: reference rows that disagree and were left out of the fit
+        (their errors are still given; the RMS values are over the agreeing rows only).
+    swapped : tuple of (str, int, int)
+        Pairs of disagreeing rows of one kind (``"receiver"`` or ``"sender"``, two
+        indices) that agree once exchanged: two channels or reference rows swapped.
+    threshold : float or None
+        Metres: the disagreement threshold of the robust fit.
+    trusted : bool
+        False when the robust fit found fewer than 3 agreeing rows or more disagreeing
+        than agreeing ones: the reference cannot be trusted (see :class:`RobustFit`).
     """
 
     rmse: float
@@ -185,6 +372,11 @@ class Comparison:
     sender_signs: np.ndarray
     estimate: Geometry
     reference: Geometry
+    receiver_outliers: np.ndarray | None = None
+    sender_outliers: np.ndarray | None = None
+    swapped: tuple[tuple[str, int, int], ...] = ()
+    threshold: float | None = None
+    trusted: bool = True
 
 
 def _mirror(senders: np.ndarray, signs: np.ndarray, p: int) -> np.ndarray:
@@ -201,6 +393,10 @@ def compare(
     reflection: bool = True,
     direction: str = "estimate_to_reference",
     mirror_senders: bool | None = None,
+    robust: bool = False,
+    min_threshold: float = 0.05,
+    max_threshold: float = 0.5,
+    seed: int | np.random.Generator | None = 0,
 ) -> Comparison:
     """Align an estimate with a reference geometry and measure the errors.
 
@@ -222,6 +418,16 @@ def compare(
     mirror_senders : bool, optional
         Resolve the per-sender mirror ambiguity in the receiver subspace. Defaults to True
         when ``estimate.receiver_dim == d - 1``.
+    robust : bool
+        Leave out the reference rows that disagree (:func:`robust_procrustes`: on the
+        receivers when the senders' mirror images are resolved separately, else on all
+        rows); they are reported in ``receiver_outliers`` / ``sender_outliers`` and
+        ``swapped``.
+    min_threshold, max_threshold : float
+        Metres: with ``robust``, rows closer than ``min_threshold`` always agree, rows
+        farther than ``max_threshold`` never do.
+    seed : int or Generator, optional
+        Randomness of the robust fit.
 
     Returns
     -------
@@ -252,6 +458,20 @@ def compare(
     if mirror_senders and (p is None or p >= d):
         raise InputError("mirror_senders needs an estimate with receiver_dim < dim")
     est_r, est_s = estimate.receivers, estimate.senders
+    full_reference = reference
+    out_r = out_s = None
+    swapped: list[tuple[str, int, int]] = []
+    threshold = None
+    trusted = True
+    if robust:
+        out_r, out_s, swapped, threshold, trusted = _robust_rows(
+            estimate, reference, mirror_senders, p, scale, reflection,
+            (min_threshold, max_threshold), seed,
+        )  # fmt: skip
+        if trusted:
+            reference = reference.copy()
+            reference.receivers = np.where(out_r[:, None], np.nan, reference.receivers)
+            reference.senders = np.where(out_s[:, None], np.nan, reference.senders)
     ref_pts = reference.points
     to_ref = direction == "estimate_to_reference"
 
@@ -305,19 +525,63 @@ def compare(
     est_m = estimate.copy()
     if mirror_senders:
         est_m.senders = _mirror(est_s, signs, p)
+    reference = full_reference
     if to_ref:
         est_out, ref_out = T.apply_geometry(est_m), reference.copy()
     else:
         est_out, ref_out = est_m, T.apply_geometry(reference)
+    used = np.isfinite(err)
+    if robust:  # the errors of the rows left out, measured with the agreeing rows' fit
+        e_pts = est_m.points
+        with np.errstate(over="ignore", invalid="ignore"):
+            d_all = (T.apply(e_pts) - reference.points) if to_ref else (
+                T.apply(reference.points) - e_pts)  # fmt: skip
+            err = np.linalg.norm(d_all, axis=1)
     rms = lambda e: float(np.sqrt(np.nanmean(e**2))) if e.size else float("nan")  # noqa: E731
+    e_used = np.where(used, err, np.nan)
     return Comparison(
-        rmse=rms(err),
-        receiver_rmse=rms(err[:m]),
-        sender_rmse=rms(err[m:]),
+        rmse=rms(e_used),
+        receiver_rmse=rms(e_used[:m]),
+        sender_rmse=rms(e_used[m:]),
         receiver_errors=err[:m],
         sender_errors=err[m:],
         transform=T,
         sender_signs=signs,
         estimate=est_out,
         reference=ref_out,
+        receiver_outliers=out_r,
+        sender_outliers=out_s,
+        swapped=tuple(swapped),
+        threshold=threshold,
+        trusted=trusted,
     )
+
+
+def _robust_rows(estimate, reference, mirror_senders, p, scale, reflection, limits, seed):
+    """Reference rows that disagree: (receiver mask, sender mask, swaps, threshold, trusted)."""
+    m, n = estimate.m, estimate.n
+    est_r, est_s = estimate.receivers, estimate.senders
+    nr = int((np.isfinite(est_r).all(1) & np.isfinite(reference.receivers).all(1)).sum())
+    on_receivers = mirror_senders and nr >= estimate.dim + 1
+    if on_receivers:  # senders' mirror images are free: fit on the receivers
+        fit = robust_procrustes(est_r, reference.receivers, scale=scale, reflection=reflection,
+                                min_threshold=limits[0], max_threshold=limits[1],
+                                seed=seed)  # fmt: skip
+        T, t = fit.transform, fit.threshold
+        e_s = np.full(n, np.nan)
+        for sign in (1.0, -1.0):
+            e_s = np.fmin(e_s, _errors(T, _mirror(est_s, np.full(n, sign), p), reference.senders))
+        out_r = ~np.isnan(fit.errors) & ~fit.inliers
+        out_s = ~np.isnan(e_s) & ~(e_s < t)
+        swaps = [("receiver", a, b) for a, b in fit.swapped]
+        trusted = fit.trusted
+    else:
+        fit = robust_procrustes(np.vstack([est_r, est_s]), reference.points, scale=scale,
+                                reflection=reflection, min_threshold=limits[0],
+                                max_threshold=limits[1], seed=seed)  # fmt: skip
+        bad = ~np.isnan(fit.errors) & ~fit.inliers
+        out_r, out_s, t = bad[:m], bad[m:], fit.threshold
+        swaps = [("receiver" if a < m else "sender", a if a < m else a - m, b if b < m else b - m)
+                 for a, b in fit.swapped if (a < m) == (b < m)]  # fmt: skip
+        trusted = fit.trusted
+    return out_r, out_s, swaps, t, trusted
