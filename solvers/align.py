@@ -537,7 +537,8 @@ def compare(
             d_all = (T.apply(e_pts) - reference.points) if to_ref else (
                 T.apply(reference.points) - e_pts)  # fmt: skip
             err = np.linalg.norm(d_all, axis=1)
-    rms = lambda e: float(np.sqrt(np.nanmean(e**2))) if e.size else float("nan")  # noqa: E731
+    rms = lambda e: (float(np.sqrt(np.nanmean(e**2)))  # noqa: E731
+                     if np.isfinite(e).any() else float("nan"))  # fmt: skip
     e_used = np.where(used, err, np.nan)
     return Comparison(
         rmse=rms(e_used),

@@ -175,3 +175,172 @@ def test_signal_file_at_the_top_level_is_explained(tmp_path, capsys):
     rc = main(["process", str(rec), "--out", str(tmp_path / "o"), "-q"])
     err = capsys.readouterr().err
     assert rc == 2 and "a speaker signal belongs in signals/" in err and "sweep.wav" in err
+
+
+# ------------------------------------------- TOA speakers, physics, reference, solve
+def _demo(tmp_path, name, session=None, reference=None):
+    """A copy of the bundled demo (7 table microphones, 4 speakers, 16 kHz) with a fault."""
+    from soundgeom.pipeline.process import DEMO
+
+    rec = tmp_path / name
+    shutil.copytree(DEMO, rec)
+    if session is not None:
+        (rec / "session.toml").write_text(session((rec / "session.toml").read_text()))
+    if reference is not None:
+        rows = list(csv.DictReader(open(rec / "reference.csv")))
+        reference(rows)
+        with open(rec / "reference.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    return rec
+
+
+def _positions(out):
+    return {r["name"]: r for r in csv.DictReader(open(out / "positions.csv"))}
+
+
+def _start(old, new):
+    return lambda t: t.replace(f"start_s = {old}", f"start_s = {new}", 1)
+
+
+def test_speaker_offsets_recover_one_offset_column():
+    from soundgeom.pipeline.consistency import speaker_offsets
+    from soundgeom.solvers.synthetic import lower_dim_scene
+
+    g = lower_dim_scene(7, 5, 2, seed=3)
+    D = g.distances()
+    assert speaker_offsets(D, receiver_dim=2) == []  # exact, consistent data
+    D[:, 3] += 0.5
+    (o,) = speaker_offsets(D, receiver_dim=2)
+    assert o.index == 3 and abs(o.offset_m - 0.5) < 1e-6 and o.large
+    rng = np.random.default_rng(0)
+    noisy = g.distances() + 1e-4 * rng.standard_normal(D.shape)
+    assert speaker_offsets(noisy, receiver_dim=2) == []  # noise alone is not an offset
+
+
+def test_start_s_early_is_named_and_corrected(tmp_path, capsys, caplog):
+    rec = _demo(tmp_path, "early", session=_start(1.9, 1.89))  # was: exit 0, 34 cm off
+    rc, out, err = _process(rec, tmp_path / "o", capsys, caplog)
+    assert rc == 0, err
+    assert "spk2 sounded 10.00 ms later than its start_s = 1.89 s" in err
+    assert "start_s early" in err and "corrected" in err
+    assert _rmse(out) <= 0.5
+    assert abs(float(_positions(tmp_path / "o")["spk2"]["emission_s"]) - 1.9) < 1e-4
+
+
+def test_start_s_late_names_the_speaker_before_solving(tmp_path, capsys, caplog):
+    rec = _demo(tmp_path, "late", session=_start(1.9, 1.95))  # was: "D has negative distances"
+    rc, out, err = _process(rec, tmp_path / "o", capsys, caplog)
+    assert rc == 0, err
+    assert "spk2: times of flight are negative" in err and "start_s too late" in err
+    assert "spk2 sounded 50.00 ms earlier" in err
+    assert _rmse(out) <= 0.5
+
+
+def test_wrong_loopback_channel_is_named(tmp_path, capsys, caplog):
+    rec = _demo(tmp_path, "loop", session=lambda t: "loopback = 6\n" + t)
+    rc, _out, err = _process(rec, tmp_path / "o", capsys, caplog)
+    assert rc == 2 and err.count("\n") == 1
+    assert "negative for speaker(s) spk" in err and "loopback = 6 in session.toml" in err
+
+
+def test_implausible_speed_of_sound(tmp_path, capsys, caplog):
+    rec = _demo(tmp_path, "c9", session=lambda t: t.replace("343.0", "1e9"))
+    rc, _, err = _process(rec, tmp_path / "o", capsys, caplog)
+    assert rc == 1 and "1e+09 m/s, which is implausible for air" in err
+    assert "conic" not in err and "move one receiver" not in err
+    rec = _demo(tmp_path, "c1", session=lambda t: t.replace("343.0", "1"))
+    rc, _, err = _process(rec, tmp_path / "o1", capsys, caplog)
+    assert rc == 0 and "speed of sound 1 m/s is implausible for air (300-400 m/s)" in err
+    rec = _demo(
+        tmp_path, "t", session=lambda t: t.replace("speed_of_sound = 343.0", "temperature_c = 68")
+    )
+    rc, _out, err = _process(rec, tmp_path / "o2", capsys, caplog)
+    assert rc == 0 and "temperature_c = 68 °C in session.toml is implausible" in err
+
+
+def test_robust_procrustes_names_wrong_and_swapped_rows():
+    from soundgeom.solvers.align import robust_procrustes
+
+    rng = np.random.default_rng(2)
+    X = rng.uniform(-1, 1, (9, 3))
+    Q = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    Y = X @ Q.T + [1.0, 2.0, 0.5]
+    fit = robust_procrustes(X, Y, reflection=True)
+    assert fit.inliers.all() and np.abs(fit.transform.apply(X) - Y).max() < 1e-9
+    Y2 = Y.copy()
+    Y2[4, 0] *= 100  # centimetres
+    Y2[[1, 6]] = Y2[[6, 1]]  # swapped
+    fit = robust_procrustes(X, Y2 + 1e-3 * rng.standard_normal(Y.shape), reflection=True)
+    assert np.flatnonzero(~fit.inliers).tolist() == [1, 4, 6] and fit.swapped == ((1, 6),)
+    assert fit.trusted and np.abs(fit.transform.apply(X[0]) - Y[0]).max() < 5e-3
+    assert not robust_procrustes(X, 100 * Y, reflection=True).trusted
+
+
+def _ref_x(name, value):
+    def change(rows):
+        for r in rows:
+            if r["name"] == name:
+                r["x"] = value(float(r["x"]))
+
+    return change
+
+
+def test_reference_row_in_centimetres_is_left_out(tmp_path, capsys, caplog):
+    rec = _demo(tmp_path, "cm", reference=_ref_x("mic3", lambda x: 100 * x))
+    rc, out, err = _process(rec, tmp_path / "o", capsys, caplog)
+    assert rc == 0, err  # was: every position ~23 m off
+    assert "reference.csv row(s) mic3 (off by 296 m) disagree" in err and "left out" in err
+    assert _rmse(out) <= 0.5
+    assert abs(float(_positions(tmp_path / "o")["mic3"]["x"]) - 2.9857) < 0.01
+
+
+def test_reference_coordinate_1e300_is_left_out(tmp_path, capsys, caplog):
+    rec = _demo(tmp_path, "huge", reference=_ref_x("mic1", lambda x: 1e300))
+    rc, _out, err = _process(rec, tmp_path / "o", capsys, caplog)
+    assert rc == 0, err  # was: every x 9e298
+    assert "mic1 (off by more than 1e300 m)" in err
+    assert abs(float(_positions(tmp_path / "o")["mic1"]["x"]) - 2.8382) < 0.01
+
+
+def test_swapped_reference_rows_are_named(tmp_path, capsys, caplog):
+    def swap(rows):
+        a, b = rows[2], rows[4]
+        for k in "xyz":
+            a[k], b[k] = b[k], a[k]
+
+    rec = _demo(tmp_path, "swap", reference=swap)
+    rc, out, err = _process(rec, tmp_path / "o", capsys, caplog)
+    assert rc == 0, err
+    assert "mic3 and mic5 look swapped" in err and _rmse(out) <= 0.5
+
+
+def test_untrusted_reference_leaves_the_solver_frame(tmp_path, capsys, caplog):
+    def scale(rows):
+        for r in rows[:7]:
+            r["x"] = str(100 * float(r["x"]))
+
+    rec = _demo(tmp_path, "bad", reference=scale)
+    rc, out, err = _process(rec, tmp_path / "o", capsys, caplog)
+    assert rc == 0, err
+    assert "reference.csv is not used: only" in err and "solver's frame" in err
+    assert "RMSE vs reference" not in out
+    assert abs(float(_positions(tmp_path / "o")["mic1"]["x"])) < 1e-3  # solver's gauge
+
+
+def test_solve_keeps_an_empty_row_and_its_label(tmp_path, capsys, caplog):
+    from soundgeom.solvers.synthetic import lower_dim_scene
+
+    D = lower_dim_scene(7, 5, 2, seed=1).distances()
+    lines = [",".join(f"{v:.9f}" for v in row) for row in D]
+    lines[3] = ",,,,"  # what a dead microphone leaves
+    (tmp_path / "toa.csv").write_text("\n".join(lines) + "\n")
+    caplog.clear()
+    rc = main(["solve", "toa", str(tmp_path / "toa.csv"), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err + "".join(r.getMessage() for r in caplog.records)
+    assert rc == 0, err
+    pos = _positions(tmp_path / "o")
+    assert [n for n in pos if n.startswith("mic")] == [f"mic{i}" for i in range(1, 8)]
+    assert pos["mic4"]["x"] == "" and pos["mic5"]["x"] != ""
+    assert "mic4: undetermined: no entries" in err
