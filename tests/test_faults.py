@@ -344,3 +344,15 @@ def test_solve_keeps_an_empty_row_and_its_label(tmp_path, capsys, caplog):
     assert [n for n in pos if n.startswith("mic")] == [f"mic{i}" for i in range(1, 8)]
     assert pos["mic4"]["x"] == "" and pos["mic5"]["x"] != ""
     assert "mic4: undetermined: no entries" in err
+
+
+def test_swapped_channels_are_named(baseline, tmp_path, capsys, caplog):
+    def swap(x):
+        x[:, [2, 4]] = x[:, [4, 2]]
+        return x
+
+    rec = _with_audio(baseline, tmp_path / "swapch", swap)
+    rc, out, err = _process(rec, tmp_path / "o", capsys, caplog)
+    assert rc == 0, err  # was: 28-45 cm error and no hint
+    assert "mic3 and mic5 look swapped" in err
+    assert _rmse(out) <= 1.0  # the other microphones, aligned without the two rows
