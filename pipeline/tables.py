@@ -63,7 +63,9 @@ def _split(text: str) -> list[list[str]]:
     if sep is None and any(len(ln.split()) > 1 for ln in lines):
         return [ln.split() for ln in lines]
     rows = csv.reader(io.StringIO("\n".join(lines)), delimiter=sep or ",")
-    rows = [r for r in rows if any(c.strip() for c in r)]
+    # a row of separators (",,,") is a node with no entries (a dead microphone): kept, so
+    # that the nodes after it keep their numbers
+    rows = [r for r in rows if len(r) > 1 or any(c.strip() for c in r)]
     if sep == ";":  # decimal commas
         dot = lambda c: c.replace(",", ".")  # noqa: E731
         rows = [[dot(c) if _num(c) is None and _num(dot(c)) is not None else c for c in r]
@@ -73,6 +75,9 @@ def _split(text: str) -> list[list[str]]:
 
 def read_matrix(path: str | Path) -> tuple[np.ndarray, list[str] | None, list[str] | None]:
     """Read a measurement matrix CSV (``"-"``: from standard input).
+
+    Empty cells are missing entries (NaN); a row of empty cells is a node without entries
+    (kept, so the nodes keep their numbers); blank lines are skipped.
 
     Returns
     -------
