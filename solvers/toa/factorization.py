@@ -160,7 +160,9 @@ def _solve_receiver_side(
     M = _design(X)
     D2 = D * D
     rhs = D2[1:, 0] - D2[0, 0]
-    Um, sm, Vtm = np.linalg.svd(M, full_matrices=True)
+    # full V (N x N) is needed below only when M is wide; U stays (m - 1) x min(m - 1, N)
+    # (with the roles exchanged m - 1 is the number of senders: a full U is m^2)
+    Um, sm, Vtm = np.linalg.svd(M, full_matrices=m - 1 < N)
     if m - 1 >= N:
         if sm[-1] <= COND_TOL * sm[0]:
             raise DegenerateError(
