@@ -25,6 +25,7 @@ from .._noise import robust_sigma
 from ..errors import DegenerateError, InputError, SolveError
 from ..geometry import Geometry
 from ..ransac import ransac
+from ..refine._threads import single_thread
 from . import scoring
 from .model import Hypothesis, MinimalProblem, NodeModel
 from .sampler import BlockSampler
@@ -185,6 +186,13 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         No minimal problem has a complete block (the message says what is missing), or no
         sample gave a model.
     """
+    # thousands of small dense factorizations (one per hypothesis and per placed node): a
+    # multi-threaded BLAS gains nothing there and busy-waits 10-50x slower on a loaded machine
+    with single_thread():
+        return _robust_calibrate(model, opt, solver)
+
+
+def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
     t0 = time.perf_counter()
     if opt.sigma is not None and (not np.isfinite(opt.sigma) or opt.sigma <= 0):
         raise InputError(f"sigma must be a positive number of metres, got {opt.sigma!r}")

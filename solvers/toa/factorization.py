@@ -30,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._input import check_dim, check_matrix
+from .._linalg import thin_svd
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 
@@ -68,7 +69,7 @@ def _compact(D: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     """Rank-K factorization ``D~ = -2 X Y`` and the singular values of ``D~``."""
     D2 = D * D
     Dt = D2[1:, 1:] - D2[:1, 1:] - D2[1:, :1] + D2[0, 0]
-    U, sv, Vt = np.linalg.svd(Dt, full_matrices=False)
+    U, sv, Vt = thin_svd(Dt)
     X = U[:, :K]
     Y = -0.5 * sv[:K, None] * Vt[:K]
     return X, Y, sv
@@ -160,9 +161,9 @@ def _solve_receiver_side(
     M = _design(X)
     D2 = D * D
     rhs = D2[1:, 0] - D2[0, 0]
-    # full V (N x N) is needed below only when M is wide; U stays (m - 1) x min(m - 1, N)
-    # (with the roles exchanged m - 1 is the number of senders: a full U is m^2)
-    Um, sm, Vtm = np.linalg.svd(M, full_matrices=m - 1 < N)
+    # a full V (N x N) is needed below only when M is wide; with the roles exchanged
+    # m - 1 is the number of senders, so U stays economy (a full U is (m - 1)^2)
+    Um, sm, Vtm = np.linalg.svd(M, full_matrices=True) if m - 1 < N else thin_svd(M)
     if m - 1 >= N:
         if sm[-1] <= COND_TOL * sm[0]:
             raise DegenerateError(
