@@ -1,0 +1,329 @@
+"""Scale benchmark (issue 15): calibration and bundle adjustment growth, batch throughput.
+
+**Calibration.** TDOA, ``m`` microphones in a 6 x 5 x 3 m room, ``n`` senders,
+sigma = 1 cm, 5 % of the entries gross outliers (+0.2 to +2 m). For every (m, n) in a
+fresh subprocess on one BLAS thread (so the peak RSS is that case's alone):
+
+- ``calibrate``: :func:`soundgeom.solvers.tdoa.calibrate` from scratch;
+- ``bundle adjustment``: :func:`soundgeom.solvers.refine.bundle_adjust` (huber,
+  ``method="schur"``) from the truth perturbed by 5 cm.
+
+Baselines in the same run: ``calibrate`` with the code path before issue 15 (full SVD of
+the long factorization matrices, multi-threaded BLAS) and ``bundle_adjust`` with
+``method="trf"``, each at the smallest sender count. A case still running after
+``--timeout`` seconds is stopped and shown as ``> T``. The growth exponent is
+``log(t(n_max) / t(n_min)) / log(n_max / n_min)`` per microphone count.
+
+**Batch.** ``pipeline.batch.process_many`` on copies of ``fixtures/demo`` at 1 and 2
+workers (a ``LocalCluster``) against the serial in-process loop of ``process_one``:
+folders per minute. Long recordings: see the ``pipeline-long`` and ``pipeline-long-16``
+sections (``scripts/bench_long.py``).
+
+Usage::
+
+    python scripts/bench_scale.py            # the tables, written to docs/benchmarks.md
+    python scripts/bench_scale.py --quick    # tiny sizes, printed only (smoke test)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+SIGMA = 0.01
+OUTLIERS = 0.05
+PERTURB = 0.05
+MICS = (8, 16, 32)
+SENDERS = (1000, 3000, 10000)
+QUICK_MICS = (8,)
+QUICK_SENDERS = (60, 120)
+
+
+def _problem(m: int, n: int, seed: int = 0):
+    import numpy as np
+
+    from soundgeom.solvers import Geometry
+
+    rng = np.random.default_rng(seed)
+    room = np.array([6.0, 5.0, 3.0])
+    r = rng.uniform(0, 1, (m, 3)) * room
+    s = rng.uniform(0.1, 0.9, (n, 3)) * room
+    o = rng.uniform(-1, 1, n)
+    truth = Geometry(r, s, offsets=o)
+    Z = truth.tdoa() + SIGMA * rng.normal(size=(m, n))
+    bad = rng.random(Z.shape) < OUTLIERS
+    Z[bad] += rng.uniform(0.2, 2.0, int(bad.sum()))
+    start = Geometry(
+        r + PERTURB * rng.normal(size=r.shape),
+        s + PERTURB * rng.normal(size=s.shape),
+        offsets=o + PERTURB * rng.normal(size=n),
+    )
+    return truth, Z, start
+
+
+def _old_path() -> None:
+    """The calibration's code path before issue 15 (full SVDs, threaded BLAS)."""
+    import contextlib
+
+    import numpy as np
+
+    import soundgeom.solvers.robust.estimator as est
+    import soundgeom.solvers.toa.factorization as fac
+
+    def full_svd(A):
+        U, s, Vt = np.linalg.svd(A, full_matrices=True)
+        k = len(s)
+        return U[:, :k], s, Vt[:k]
+
+    fac.thin_svd = full_svd
+    est.single_thread = contextlib.nullcontext
+
+
+def _one(kind: str, m: int, n: int) -> dict:
+    """One case in this process: time, peak RSS, accuracy."""
+    import resource
+
+    import numpy as np
+
+    from soundgeom.solvers.align import procrustes, rmse
+
+    truth, Z, start = _problem(m, n)
+    if kind in ("calibrate", "calibrate-old"):
+        from soundgeom.solvers.tdoa import calibrate
+
+        if kind == "calibrate-old":
+            _old_path()
+        t0 = time.perf_counter()
+        g = calibrate(Z, sigma=SIGMA, seed=0)
+        dt = time.perf_counter() - t0
+    else:
+        from soundgeom.solvers.refine import bundle_adjust
+
+        method = "trf" if kind == "ba-trf" else "schur"
+        t0 = time.perf_counter()
+        g = bundle_adjust(Z, start, model="tdoa", loss="huber", method=method).geometry
+        dt = time.perf_counter() - t0
+    ok = np.isfinite(g.receivers).all(1)
+    err = None
+    if ok.sum() >= 4:
+        est, ref = g.receivers[ok], truth.receivers[ok]
+        err = 100 * rmse(procrustes(est, ref, reflection=True).apply(est), ref)
+    return {
+        "time": dt,
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "mic_rmse_cm": err,
+    }
+
+
+def _spawn(kind: str, m: int, n: int, timeout: float) -> dict:
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    if kind == "calibrate-old":  # the old path ran on the default BLAS threads
+        for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            env.pop(k, None)
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--one", kind, str(m), str(n)]
+    try:
+        out = subprocess.run(
+            cmd, capture_output=True, text=True, env=env, check=True, timeout=timeout
+        )
+    except subprocess.TimeoutExpired:
+        return {"time": None, "timeout": timeout, "peak_mb": None, "mic_rmse_cm": None}
+    except subprocess.CalledProcessError as exc:
+        return {"time": None, "error": exc.stderr.strip().splitlines()[-1:], "peak_mb": None}
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _fmt_time(r: dict) -> str:
+    if r.get("time") is not None:
+        return f"{r['time']:.2f}"
+    if r.get("timeout") is not None:
+        return f"> {r['timeout']:.0f}"
+    return "error"
+
+
+def _fmt(v: float | None, digits: int) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def _exponent(t0: float | None, t1: float | None, n0: int, n1: int) -> str:
+    if t0 is None or t1 is None or t0 <= 0:
+        return "–"
+    return f"{math.log(t1 / t0) / math.log(n1 / n0):.2f}"
+
+
+def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
+    """The calibration / bundle-adjustment table and the raw results."""
+    from _bench import table
+
+    res: dict = {}
+    for kind in ("calibrate", "ba"):
+        for m in mics:
+            for n in senders:
+                res[kind, m, n] = _spawn(kind, m, n, timeout)
+                print(kind, m, n, res[kind, m, n], file=sys.stderr, flush=True)
+    n0 = senders[0]
+    for m in mics:
+        res["calibrate-old", m, n0] = _spawn("calibrate-old", m, n0, timeout)
+        res["ba-trf", m, n0] = _spawn("ba-trf", m, n0, timeout)
+    rows = []
+    for kind, base, label in (
+        ("calibrate", "calibrate-old", "calibrate"),
+        ("ba", "ba-trf", "bundle adjustment (schur)"),
+    ):
+        for m in mics:
+            for n in senders:
+                r = res[kind, m, n]
+                b = res.get((base, m, n))
+                ratio = "–"
+                if b is not None:
+                    if b.get("time") and r.get("time"):
+                        ratio = f"{b['time'] / r['time']:.1f}x"
+                    elif b.get("timeout") and r.get("time"):
+                        ratio = f"> {b['timeout'] / r['time']:.1f}x"
+                rows.append(
+                    [
+                        label,
+                        m,
+                        n,
+                        _fmt_time(r),
+                        _fmt(r.get("peak_mb"), 0),
+                        _fmt(r.get("mic_rmse_cm"), 2),
+                        "–" if b is None else _fmt_time(b),
+                        ratio,
+                    ]
+                )
+    body = table(
+        [
+            "solver",
+            "mics",
+            "senders",
+            "time (s)",
+            "peak RSS (MB)",
+            "mic RMSE (cm)",
+            "baseline (s)",
+            "speed-up",
+        ],
+        rows,
+    )
+    grow = []
+    for m in mics:
+        t = {
+            k: [res[k, m, n].get("time") for n in (senders[0], senders[-1])]
+            for k in ("calibrate", "ba")
+        }
+        grow.append(
+            [
+                m,
+                _exponent(*t["calibrate"], senders[0], senders[-1]),
+                _exponent(*t["ba"], senders[0], senders[-1]),
+            ]
+        )
+    body += f"\n\nGrowth exponents from {senders[0]:,} to {senders[-1]:,} senders:\n\n"
+    body += table(["mics", "calibrate", "bundle adjustment"], grow)
+    return body, res
+
+
+def _demo_copies(root: Path, k: int) -> list[Path]:
+    from soundgeom._resources import fixture
+
+    demo = fixture("demo")
+    out = []
+    for i in range(k):
+        dst = root / f"take{i:02d}"
+        shutil.copytree(demo, dst)
+        out.append(dst)
+    return out
+
+
+def batch_table(copies: int, workers: tuple[int, ...]) -> str:
+    """Folders per minute: serial ``process_one`` loop vs ``process_many`` on N workers."""
+    from _bench import table
+
+    from soundgeom.pipeline import progress
+    from soundgeom.pipeline.batch import process_many
+    from soundgeom.pipeline.process import process
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
+        folders = _demo_copies(Path(tmp) / "in", copies)
+        t0 = time.perf_counter()
+        progress.QUIET = True
+        for i, f in enumerate(folders):
+            process(f, Path(tmp) / "serial" / f"r{i}")
+        serial = time.perf_counter() - t0
+        rows.append(
+            [
+                "serial loop (baseline)",
+                "–",
+                copies,
+                f"{serial:.1f}",
+                f"{60 * copies / serial:.1f}",
+                "1.0x",
+            ]
+        )
+        for w in workers:
+            t0 = time.perf_counter()
+            got = process_many(folders, Path(tmp) / f"w{w}", workers=w, force=True)
+            dt = time.perf_counter() - t0
+            ok = sum(r["status"] == "ok" for r in got)
+            rows.append(
+                [
+                    "process_many",
+                    w,
+                    f"{ok}/{copies}",
+                    f"{dt:.1f}",
+                    f"{60 * copies / dt:.1f}",
+                    f"{serial / dt:.1f}x",
+                ]
+            )
+    return table(["batch", "workers", "folders ok", "wall (s)", "folders / min", "vs serial"], rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="tiny sizes, no doc update")
+    ap.add_argument("--timeout", type=float, default=60.0, help="seconds per case")
+    ap.add_argument("--copies", type=int, default=4, help="demo copies of the batch table")
+    ap.add_argument("--no-batch", action="store_true", help="skip the batch table")
+    ap.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        kind, m, n = args.one
+        print(json.dumps(_one(kind, int(m), int(n))))
+        return 0
+    from _bench import machine, write_section
+
+    mics, senders = (QUICK_MICS, QUICK_SENDERS) if args.quick else (MICS, SENDERS)
+    body, _ = solver_tables(mics, senders, args.timeout)
+    text = "## Scale: calibration and bundle adjustment (issue 15)\n\n" + body
+    if not args.no_batch:
+        copies = 1 if args.quick else args.copies
+        workers = (1,) if args.quick else (1, 2)
+        text += "\n\n## Scale: batch throughput on copies of fixtures/demo\n\n"
+        text += batch_table(copies, workers)
+    text += (
+        "\n\nLong recordings: see the `pipeline-long` and `pipeline-long-16` sections "
+        "(`scripts/bench_long.py`).\n\n"
+        f"TDOA, sigma = {100 * SIGMA:.0f} cm, {100 * OUTLIERS:.0f} % gross outliers; one BLAS "
+        f"thread per case, timeout {args.timeout:.0f} s; baselines: `calibrate` before "
+        "issue 15 (full SVDs, threaded BLAS), `bundle_adjust(method='trf')`. "
+        f"Measured on {machine()}."
+    )
+    print(text)
+    if not args.quick:
+        write_section("scale", text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
