@@ -51,6 +51,8 @@ MODELS = (
     "tdoa",
     "tdoa-receivers-planar",
     "tdoa-receivers-collinear",
+    "tdoa-async",
+    "tdoa-async-receivers-planar",
 )
 #: Truncation of the squared normalized residual, in noise standard deviations.
 TRUNCATION = 3.0
@@ -164,6 +166,8 @@ def calibrate(
     seed: int | np.random.Generator | None = 0,
     keep: int = 3,
     covariances: bool = True,
+    devices: Any = None,
+    drift: bool = False,
 ) -> Geometry:
     """Robust self-calibration of a TOA or TDOA matrix, the sub-model chosen by evidence.
 
@@ -192,6 +196,16 @@ def calibrate(
     covariances : bool
         Fill ``receiver_cov`` / ``sender_cov`` (m^2) from the Gauss–Newton information at
         the estimate (noise ``noise_m``, inlier entries) when the solver did not.
+    devices : sequence, length m, optional
+        TDOA only: the device (recorder) of each receiver when the receivers are on
+        devices with their own clocks (unknown start offsets, optionally drift; receiver
+        0's device is the time reference). Fitted by
+        :func:`soundgeom.solvers.tdoa.devices.calibrate_devices` (model ``"tdoa-async"``;
+        see there for how many microphones, devices and sounds are needed). The result
+        carries ``device_names``, ``device_offsets`` (metres), ``device_drift`` and their
+        1-sigma.
+    drift : bool
+        With ``devices``: estimate each device's clock drift too.
 
     Returns
     -------
@@ -248,6 +262,18 @@ def calibrate(
     kw: dict[str, Any] = dict(sigma=sigma, threshold=threshold, max_iter=max_iter)
     kw.update(confidence=confidence, seed=seed, keep=keep)
     cands = _candidates(model, dim, receiver_dim, *M.shape)
+    n_device_params = 0
+    if devices is not None:
+        if model != "tdoa":
+            raise InputError("devices (asynchronous recorders) need model='tdoa'")
+        from .tdoa.devices import calibrate_devices
+
+        solver = calibrate_devices
+        kw.update(devices=devices, drift=bool(drift))
+        cands = [c for c in cands if c.receiver_dim in (None, dim - 1)]
+        for c in cands:
+            c.name = c.name.replace("tdoa", "tdoa-async", 1)
+        n_device_params = (len(set(np.asarray(devices).tolist())) - 1) * (2 if drift else 1)
     if model == "tdoa" and len(cands) > 1:  # full model first: the gate needs it
         cands = cands[-1:] + cands[:-1]
 
@@ -273,6 +299,7 @@ def calibrate(
             continue
         rows_p = c.receiver_dim if c.receiver_dim is not None else c.fit_dim
         k = free_parameters(g.receivers, g.senders, g.offsets, c.fit_dim, rows_p)
+        k += n_device_params
         fits.append((c, g, k))
     if not fits:
         if len(errors) == 1:

@@ -65,6 +65,20 @@ class Geometry:
         reason, e.g. ``"undetermined: 8 of 8 entries rejected"`` (the position is NaN) or
         ``"range undetermined, direction only"`` (placed, but weakly determined along one
         direction).
+    receiver_devices : ndarray of int, shape (m,), optional
+        Asynchronous devices (``model="tdoa-async"``): the device of each receiver, an
+        index into ``device_names`` / ``device_offsets``; device 0 is the time reference.
+    device_names : list of str, optional
+        Label of each of the ``K`` devices.
+    device_offsets : ndarray, shape (K,), optional
+        Start offset ``u_d`` of each device's clock against the reference, metres (times
+        the speed of sound), in the model ``z_ij = (1 + eps_d) (||r_i - s_j|| + o_j) + u_d``;
+        0 for the reference.
+    device_drift : ndarray, shape (K,), optional
+        Clock drift ``eps_d`` of each device against the reference (dimensionless; 1e-6 is
+        1 ppm); 0 for the reference.
+    device_offset_std, device_drift_std : ndarray, shape (K,), optional
+        Their 1-sigma uncertainties (metres, dimensionless).
     metadata : dict
         Free-form provenance: solver chain, settings, stopping reasons.
 
@@ -94,6 +108,12 @@ class Geometry:
     noise_m: float | None = None
     receiver_flags: list[str] | None = None
     sender_flags: list[str] | None = None
+    receiver_devices: np.ndarray | None = None
+    device_names: list[str] | None = None
+    device_offsets: np.ndarray | None = None
+    device_drift: np.ndarray | None = None
+    device_offset_std: np.ndarray | None = None
+    device_drift_std: np.ndarray | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -122,6 +142,34 @@ class Geometry:
                 if len(names) != want:
                     raise InputError(f"{name} must have {want} entries, got {len(names)}")
                 setattr(self, name, names)
+        self._check_devices()
+
+    def _check_devices(self) -> None:
+        if self.receiver_devices is not None:
+            dev = np.array(self.receiver_devices, dtype=int).reshape(-1)
+            if dev.shape != (self.m,) or (dev.size and dev.min() < 0):
+                raise InputError(
+                    f"receiver_devices must be {self.m} non-negative device indices, got "
+                    f"shape {dev.shape}"
+                )
+            self.receiver_devices = dev
+        k = None
+        for name in _DEVICE_ARRAYS:
+            v = getattr(self, name)
+            if v is not None:
+                v = np.array(v, dtype=float).reshape(-1)
+                if k is not None and v.size != k:
+                    raise InputError(f"{name} must have {k} entries (one per device)")
+                k = v.size
+                setattr(self, name, v)
+        if self.device_names is not None:
+            self.device_names = [str(s) for s in self.device_names]
+            if k is not None and len(self.device_names) != k:
+                raise InputError(f"device_names must have {k} entries (one per device)")
+            k = len(self.device_names)
+        if self.receiver_devices is not None and k is not None and self.m:
+            if self.receiver_devices.max() >= k:
+                raise InputError(f"receiver_devices refers to device >= {k} devices")
 
     # ------------------------------------------------------------------ shape
     @property
@@ -195,6 +243,10 @@ class Geometry:
             out.offsets = scale * self.offsets
         if self.offset_std is not None:
             out.offset_std = abs(scale) * self.offset_std
+        if self.device_offsets is not None:  # metres; drifts are dimensionless
+            out.device_offsets = scale * self.device_offsets
+        if self.device_offset_std is not None:
+            out.device_offset_std = abs(scale) * self.device_offset_std
         for name in ("receiver_cov", "sender_cov"):
             cov = getattr(self, name)
             if cov is not None:
@@ -272,6 +324,8 @@ class Geometry:
                     rows.append((f"{side} 1-sigma, median", _mm(float(np.median(sd)))))
         if self.offsets is not None:
             rows.append(("offsets", f"{int(np.isfinite(self.offsets).sum())} (TDOA)"))
+        if self.device_offsets is not None:
+            rows.append(("devices", f"{self.device_offsets.size} (own clocks)"))
         for side, flags in (("receiver", self.receiver_flags), ("sender", self.sender_flags)):
             names = self.receiver_names if side == "receiver" else self.sender_names
             noted = [(i, f) for i, f in enumerate(flags or []) if f]
@@ -301,10 +355,16 @@ class Geometry:
 
     # ------------------------------------------------------------ serialize
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dictionary (arrays as nested lists, NaN as ``None``)."""
+        """JSON-ready dictionary (arrays as nested lists, NaN as ``None``).
+
+        The device fields appear only when set (a synchronous geometry's dictionary is
+        unchanged by them).
+        """
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if v is None and (f.name in _DEVICE_ARRAYS or f.name in _DEVICE_OTHER):
+                continue
             out[f.name] = _jsonable(v)
         return out
 
@@ -321,6 +381,7 @@ class Geometry:
             "receiver_cov",
             "sender_cov",
             "offset_std",
+            *_DEVICE_ARRAYS,
         }
         for f in dataclasses.fields(cls):
             if f.name not in data or data[f.name] is None:
@@ -331,6 +392,11 @@ class Geometry:
                 v = np.array(_unnull(v), dtype=dtype)
             kw[f.name] = v
         return cls(**kw)
+
+
+#: Per-device arrays (float) and the other device fields, written only when set.
+_DEVICE_ARRAYS = ("device_offsets", "device_drift", "device_offset_std", "device_drift_std")
+_DEVICE_OTHER = ("receiver_devices", "device_names")
 
 
 def _mm(x: float) -> str:

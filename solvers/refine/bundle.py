@@ -36,7 +36,7 @@ from ..geometry import Geometry
 from ._threads import single_thread
 from .crlb import covariance
 from .gauge import Layout, gauge_basis
-from .model import evaluate, jacobian, sparsity
+from .model import evaluate, evaluate_devices, jacobian, sparsity
 from .schur import rho1, robust_cost, schur_lm
 
 __all__ = ["LOSSES", "Refinement", "bundle_adjust"]
@@ -45,6 +45,8 @@ __all__ = ["LOSSES", "Refinement", "bundle_adjust"]
 #: efficiency at Gaussian noise for huber and cauchy; soft_l1 uses huber's transition).
 ROBUST_C = {"huber": 1.345, "soft_l1": 1.345, "cauchy": 2.385}
 LOSSES = ("linear", *ROBUST_C)
+#: Measurement models of :func:`bundle_adjust`.
+MODELS = ("toa", "tdoa", "tdoa-async")
 #: Optimizers of :func:`bundle_adjust` (see its ``method``).
 METHODS = ("trf", "schur")
 #: ``method="schur"``: stop when the relative cost decrease of a step falls below it.
@@ -204,6 +206,8 @@ def bundle_adjust(
     fixed: Mapping[str, Iterable[int] | np.ndarray] | None = None,
     method: str = "trf",
     polish: bool = True,
+    devices: np.ndarray | None = None,
+    drift: bool = False,
 ) -> Refinement:
     """Refine a TOA or TDOA geometry to the (robust) maximum-likelihood estimate.
 
@@ -220,7 +224,15 @@ def bundle_adjust(
         place) are left out together with their measurements and come back as NaN, with
         NaN covariances and ``inliers`` False; ``Refinement.covariance`` and ``layout``
         then refer to the kept nodes (``info["kept_receivers"]``, ``["kept_senders"]``).
-    model : {"toa", "tdoa"}
+    model : {"toa", "tdoa", "tdoa-async"}
+        ``"tdoa-async"``: receivers on asynchronous devices,
+        ``z_ij = (1 + eps_d) (||r_i - s_j|| + o_j) + u_d`` with ``d`` the device of
+        receiver ``i``, a start offset ``u_d`` (metres) and a clock drift ``eps_d``
+        (dimensionless) per device; device 0 is the time reference (``u_0 = eps_0 = 0``).
+        Starting values from ``init.device_offsets`` / ``init.device_drift`` (zeros when
+        absent). The result carries ``device_offsets``, ``device_drift`` and their
+        1-sigma ``device_offset_std`` / ``device_drift_std`` (``info["device_cov"]``: their
+        joint covariance, offsets then drifts, reference left out).
     receiver_dim : int, optional
         ``p = d - 1``: the receivers are kept in a ``p``-dimensional affine subspace (table
         case: microphones coplanar, senders free in ``p + 1``); they are parametrized by
@@ -289,7 +301,7 @@ def bundle_adjust(
     """
     M = check_matrix(M, "bundle_adjust", name="M", missing=True)
     kw = {"model": model, "receiver_dim": receiver_dim, "loss": loss, "sigma": sigma}
-    kw.update(method=method, polish=polish)
+    kw.update(method=method, polish=polish, devices=devices, drift=drift)
     with single_thread():
         if not isinstance(init, Geometry):
             raise InputError("init must be a solvers.Geometry")
@@ -330,6 +342,8 @@ def _without_unplaced(
             sub_fixed[key] = _index_set(key, v, size)[good]
     names_r = None if init.receiver_names is None else list(np.array(init.receiver_names)[good_r])
     names_s = None if init.sender_names is None else list(np.array(init.sender_names)[good_s])
+    if kw.get("devices") is not None:
+        kw = dict(kw, devices=np.asarray(kw["devices"], dtype=int)[good_r])
     sub = Geometry(
         init.receivers[good_r],
         init.senders[good_s],
@@ -337,6 +351,10 @@ def _without_unplaced(
         receiver_dim=init.receiver_dim,
         receiver_names=names_r,
         sender_names=names_s,
+        receiver_devices=None if init.receiver_devices is None else init.receiver_devices[good_r],
+        device_names=init.device_names,
+        device_offsets=init.device_offsets,
+        device_drift=init.device_drift,
         metadata=init.metadata,
     )
     r = _bundle_adjust(M[np.ix_(good_r, good_s)], sub, fixed=sub_fixed, **kw)
@@ -370,6 +388,14 @@ def _without_unplaced(
         offset_std=spread(g.offset_std, good_s, n),
         receiver_names=init.receiver_names,
         sender_names=init.sender_names,
+        receiver_devices=None
+        if g.receiver_devices is None
+        else spread(g.receiver_devices, good_r, m, 0),
+        device_names=g.device_names,
+        device_offsets=g.device_offsets,
+        device_drift=g.device_drift,
+        device_offset_std=g.device_offset_std,
+        device_drift_std=g.device_drift_std,
         metadata=meta,
     )
     info = dict(r.info)
@@ -403,9 +429,11 @@ def _bundle_adjust(
     fixed: Mapping[str, Iterable[int] | np.ndarray] | None = None,
     method: str = "trf",
     polish: bool = True,
+    devices: np.ndarray | None = None,
+    drift: bool = False,
 ) -> Refinement:
-    if model not in ("toa", "tdoa"):
-        raise InputError(f"model must be 'toa' or 'tdoa', got {model!r}")
+    if model not in MODELS:
+        raise InputError(f"model must be one of {MODELS}, got {model!r}")
     if loss not in LOSSES:
         raise InputError(f"loss must be one of {LOSSES}, got {loss!r}")
     if method not in METHODS:
@@ -437,20 +465,30 @@ def _bundle_adjust(
                 f"receiver_dim={p} needs senders in {p + 1}-D, but init is {d}-D: "
                 f"express the geometry in {p + 1} coordinates"
             )
-    tdoa = model == "tdoa"
-    layout = Layout(init.m, init.n, d, pr, tdoa)
+    tdoa = model != "toa"
+    if model == "tdoa-async":
+        dev, u0, e0 = _device_start(init, devices)
+        layout = Layout(init.m, init.n, d, pr, True, tuple(dev.tolist()), bool(drift), len(u0))
+        Mc = (M - u0[dev][:, None]) / (1 + e0[dev])[:, None]
+    else:
+        if devices is not None:
+            raise InputError("devices need model='tdoa-async'")
+        layout = Layout(init.m, init.n, d, pr, tdoa)
+        u0 = e0 = None
+        Mc = M
     obs = np.isfinite(M)
     J, I = np.nonzero(obs.T)  # sender-major order: sequential memory access in the Jacobian
     z = M[I, J]
     _check_counts(obs, layout)
     if tdoa:
-        off = np.nanmedian(M - g0.distances(), axis=0)
+        with np.errstate(all="ignore"):
+            off = np.nanmedian(Mc - g0.distances(), axis=0)
         if g0.offsets is not None:
             known = np.isfinite(g0.offsets)
             off[known] = g0.offsets[known]
     else:
         off = None
-    x0 = layout.pack(g0.receivers, g0.senders, off)
+    x0 = layout.pack(g0.receivers, g0.senders, off, u0, e0)
     free, anchored = _parse_fixed(fixed, layout)
     schur = method == "schur"
     if schur:  # x = x0 + theta; fixed parameters by the mask, gauge free (damped)
@@ -467,7 +505,7 @@ def _bundle_adjust(
     if nth == 0:
         raise InputError("everything is fixed: nothing to refine")
     dense = schur or (nth <= DENSE_PARAMS and len(I) * nth <= DENSE_ENTRIES)
-    if not dense and PRECONDITION and free[layout.nr :].all():
+    if not dense and PRECONDITION and not layout.nq and free[layout.nr :].all():
         T = T @ _sender_preconditioner(x0, layout, I, J, nth)
     Tcsc = T.tocsc()
 
@@ -482,8 +520,10 @@ def _bundle_adjust(
             return v - zr
 
         def jac(th: np.ndarray) -> Any:
-            _, gr, gs = evaluate(xof(th), layout, Ir, Jr)
-            Jt = jacobian(layout, Ir, Jr, gr, gs) @ Tcsc
+            xx = xof(th)
+            _, gr, gs = evaluate(xx, layout, Ir, Jr)
+            gg = evaluate_devices(xx, layout, Ir, Jr)
+            Jt = jacobian(layout, Ir, Jr, gr, gs, grad_g=gg) @ Tcsc
             return Jt.toarray() if dense else Jt.tocsr()
 
         opts: dict[str, Any] = {"method": "trf", "x_scale": 1.0, "max_nfev": MAX_NFEV}
@@ -636,6 +676,24 @@ def _bundle_adjust(
         fix_gauge=not anchored,
     )
     R, S, o = layout.unpack(x)
+    dev_fields: dict[str, Any] = {}
+    if layout.devices:
+        du, de = layout.unpack_devices(x)
+        k = layout.ndev
+        ustd, estd = np.zeros(k), np.zeros(k)
+        dc = cov["device_cov"]
+        sd = np.sqrt(np.maximum(np.diag(dc), 0.0))
+        ustd[1:] = sd[: k - 1]
+        if layout.drift:
+            estd[1:] = sd[k - 1 :]
+        dev_fields = {
+            "receiver_devices": layout.device_array,
+            "device_names": init.device_names,
+            "device_offsets": du,
+            "device_drift": de,
+            "device_offset_std": ustd,
+            "device_drift_std": estd,
+        }
     residuals = np.full(M.shape, np.nan)
     residuals[I, J] = -f
     inliers = np.zeros(M.shape, dtype=bool)
@@ -671,6 +729,7 @@ def _bundle_adjust(
         receiver_names=init.receiver_names,
         sender_names=init.sender_names,
         metadata=meta,
+        **dev_fields,
     )
     if geom.receiver_dim is not None and geom.receiver_dim < d and pr == d:
         geom.receiver_dim = None  # free receivers no longer satisfy the subspace tag
@@ -688,7 +747,11 @@ def _bundle_adjust(
         sigma_estimated=sigma is None,
         covariance=cov["full"],
         layout=layout,
-        info={"passes": passes, "position_trace": cov["position_trace"]},
+        info={
+            "passes": passes,
+            "position_trace": cov["position_trace"],
+            "device_cov": cov["device_cov"],
+        },
     )
 
 
@@ -717,6 +780,35 @@ def _sender_preconditioner(
     cols = np.concatenate([np.arange(nthr), cols_s])
     vals = np.concatenate([np.ones(nthr), B.ravel()])
     return sp.csr_matrix((vals, (rows, cols)), shape=(nth, nth))
+
+
+def _device_start(
+    init: Geometry, devices: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Device of each receiver and the start of the device offsets and drifts."""
+    dev = init.receiver_devices if devices is None else devices
+    if dev is None:
+        raise InputError("model='tdoa-async' needs devices (or init.receiver_devices)")
+    dev = np.asarray(dev)
+    if dev.shape != (init.m,) or dev.dtype.kind not in "iu" or (dev.size and dev.min() < 0):
+        raise InputError(
+            f"devices must be {init.m} non-negative integer device indices (0 = the "
+            f"reference device), got shape {dev.shape}"
+        )
+    dev = dev.astype(int)
+    k = int(dev.max()) + 1
+    for name in ("device_offsets", "device_drift"):
+        v = getattr(init, name)
+        if v is not None and (v.size < k or not np.isfinite(v).all()):
+            raise InputError(f"init.{name} must have {k} finite entries")
+    if (np.bincount(dev, minlength=k) == 0).any():
+        raise InputError(f"devices must use every index 0..{k - 1}")
+    u0 = np.zeros(k) if init.device_offsets is None else init.device_offsets[:k] - 0.0
+    e0 = np.zeros(k) if init.device_drift is None else init.device_drift[:k] - 0.0
+    # device 0 is the reference: put the others on its clock
+    e0 = (1 + e0) / (1 + e0[0]) - 1
+    u0 = u0 - u0[0]
+    return dev, u0, e0
 
 
 def _check_counts(obs: np.ndarray, layout: Layout) -> None:

@@ -23,7 +23,7 @@ from ..errors import InputError
 from ..geometry import Geometry
 from ._threads import single_thread
 from .gauge import Layout, gauge_basis, rigid_nullspace
-from .model import evaluate, jacobian
+from .model import evaluate, evaluate_devices, jacobian
 
 __all__ = ["CRLB", "covariance", "crlb"]
 
@@ -80,19 +80,24 @@ def covariance(
     dict
         ``receiver_cov`` (m, d, d), ``sender_cov`` (n, d, d), ``offset_std`` (n,) or None,
         ``position_trace`` (float, m^2: expected sum of squared position errors),
-        ``full`` (layout.size, layout.size) or None, all in metres / m^2.
+        ``full`` (layout.size, layout.size) or None, all in metres / m^2, and
+        ``device_cov`` (nq, nq) or None: covariance of the device parameters (offsets in
+        m^2, drifts dimensionless, in the order of :mod:`.gauge`).
     """
     m, n, d, pr, ps, nr = layout.m, layout.n, layout.d, layout.pr, layout.ps, layout.nr
     if dense is None:
         dense = layout.size <= DENSE_LIMIT
     _, gr, gs = evaluate(x, layout, I, J)
+    nq, ng = layout.nq, layout.ng
+    gg = evaluate_devices(x, layout, I, J)
     w = np.asarray(weights, dtype=float)
     T, _ = gauge_basis(x, layout, free, fix_gauge=fix_gauge)
     Q = rigid_nullspace(x, layout) if fix_gauge else None
     Tr = T[:nr].tocsc()
     nthr = int(Tr.indices.max()) + 1 if Tr.nnz else 0
     Tr = Tr[:, :nthr].toarray()  # (nr, nthr)
-    fs = free[nr:].reshape(n, ps)
+    fs = free[nr:ng].reshape(n, ps)
+    fg = free[ng:]
     # information blocks
     Hrr = _group_sum(w[:, None, None] * gr[:, :, None] * gr[:, None, :], I, m)  # (m, pr, pr)
     Hss = _group_sum(w[:, None, None] * gs[:, :, None] * gs[:, None, :], J, n)  # (n, ps, ps)
@@ -101,6 +106,18 @@ def covariance(
     Hrr_full = sla.block_diag(*Hrr) if m else np.zeros((0, 0))
     A = Tr.T @ Hrr_full @ Tr
     B = (Tr.T @ Hrs.transpose(0, 2, 1, 3).reshape(nr, n * ps)).reshape(nthr, n, ps)
+    if nq:  # device parameters join the receivers' side of the Schur complement
+        wg = w[:, None] * gg * fg[None]
+        Hrg = _group_sum(gr[:, :, None] * wg[:, None, :], I, m).reshape(nr, nq)
+        Hgg = (gg * fg[None]).T @ wg + np.diag((~fg).astype(float))
+        Bg = _group_sum(wg[:, :, None] * gs[:, None, :], J, n).transpose(1, 0, 2)
+        TH = Tr.T @ Hrg
+        A = np.block([[A, TH], [TH.T, Hgg]])
+        B = np.concatenate([B, Bg], axis=0)
+        nthr_x = nthr
+        nthr = nthr + nq
+    else:
+        nthr_x = nthr
     B = B * fs[None]
     ff = fs[:, :, None] & fs[:, None, :]
     Hss = np.where(ff, Hss, 0.0) + np.eye(ps)[None] * (~fs)[:, :, None]
@@ -110,16 +127,16 @@ def covariance(
     Crr = sla.pinvh(S) if nthr else np.zeros((0, 0))
     F = (Crr @ E.reshape(nthr, -1)).reshape(nthr, n, ps)
     Css = Dinv + np.einsum("anp,anq->npq", E, F, optimize=True)
-    Cr_x = Tr @ Crr @ Tr.T  # (nr, nr)
+    Cr_x = Tr @ Crr[:nthr_x, :nthr_x] @ Tr.T  # (nr, nr)
     rec_blocks = np.stack([Cr_x[i * pr : (i + 1) * pr, i * pr : (i + 1) * pr] for i in range(m)])
     if Q is not None:
         Qr = Q[:nr]
-        Qs = Q[nr:].reshape(n, ps, -1)
-        Yr = Tr.T @ Qr
+        Qs = Q[nr:ng].reshape(n, ps, -1)
+        Yr = np.vstack([Tr.T @ Qr, np.zeros((nq, Q.shape[1]))])
         Ys = Qs * fs[:, :, None]
         xr = Crr @ (Yr - np.einsum("anp,npg->ag", E, Ys))
         xs = np.einsum("npq,nqg->npg", Dinv, Ys - np.einsum("anq,ag->nqg", B, xr))
-        Wr = Tr @ xr
+        Wr = Tr @ xr[:nthr_x]
         M = Qr.T @ Wr + np.einsum("npg,nph->gh", Qs, xs)
         Qrb = Qr.reshape(m, pr, -1)
         Wrb = Wr.reshape(m, pr, -1)
@@ -140,11 +157,14 @@ def covariance(
     receiver_cov[:, :pr, :pr] = s2 * rec_blocks
     sender_cov = s2 * Css[:, :d, :d]
     offset_std = np.sqrt(np.maximum(s2 * Css[:, d, d], 0.0)) if layout.tdoa else None
+    device_cov = None
+    if nq:  # device parameters do not move with the gauge: their block needs no projection
+        device_cov = s2 * Crr[nthr_x:, nthr_x:] * (fg[:, None] & fg[None, :])
     trace = float(np.trace(receiver_cov, axis1=1, axis2=2).sum())
     trace += float(np.trace(sender_cov, axis1=1, axis2=2).sum())
     full = None
     if dense:
-        Jx = jacobian(layout, I, J, gr, gs, np.sqrt(w))
+        Jx = jacobian(layout, I, J, gr, gs, np.sqrt(w), grad_g=gg)
         Jt = (Jx @ T).toarray()
         Ct = sla.pinvh(Jt.T @ Jt)
         Td = T.toarray()
@@ -159,6 +179,7 @@ def covariance(
         "offset_std": offset_std,
         "position_trace": trace,
         "full": full,
+        "device_cov": device_cov,
     }
 
 
@@ -186,6 +207,9 @@ class CRLB:
     covariance : ndarray, shape (P, P) or None
         Full bound over the packed parameters (see :mod:`solvers.refine.gauge`) when the
         problem is small (P <= ``DENSE_LIMIT``), m^2.
+    device_offset_std, device_drift_std : ndarray, shape (K,) or None
+        ``model="tdoa-async"``: bound on the 1-sigma error of each device's offset
+        (metres) and drift (dimensionless; zeros without ``drift``), 0 for the reference.
     """
 
     receiver_cov: np.ndarray
@@ -195,11 +219,13 @@ class CRLB:
     receiver_rms: float
     sender_rms: float
     covariance: np.ndarray | None
+    device_offset_std: np.ndarray | None = None
+    device_drift_std: np.ndarray | None = None
 
 
-def _layout_for(geometry: Geometry, model: str) -> Layout:
-    if model not in ("toa", "tdoa"):
-        raise InputError(f"model must be 'toa' or 'tdoa', got {model!r}")
+def _layout_for(geometry: Geometry, model: str, drift: bool = False) -> Layout:
+    if model not in ("toa", "tdoa", "tdoa-async"):
+        raise InputError(f"model must be 'toa', 'tdoa' or 'tdoa-async', got {model!r}")
     d = geometry.dim
     p = geometry.receiver_dim
     pr = d if p is None or p >= d else p
@@ -213,10 +239,25 @@ def _layout_for(geometry: Geometry, model: str) -> Layout:
                 f"geometry has receiver_dim={p} but the receivers' last coordinate is not "
                 f"zero (max |z| = {last:.3g} m)"
             )
+    if model == "tdoa-async":
+        if geometry.receiver_devices is None:
+            raise InputError("model='tdoa-async' needs geometry.receiver_devices")
+        dev = tuple(int(v) for v in geometry.receiver_devices)
+        k = max(dev) + 1 if dev else 1
+        if geometry.device_offsets is not None:
+            k = max(k, geometry.device_offsets.size)
+        return Layout(geometry.m, geometry.n, d, pr, True, dev, bool(drift), k)
     return Layout(geometry.m, geometry.n, d, pr, model == "tdoa")
 
 
-def crlb(geometry: Geometry, model: str, *, sigma: float, mask: np.ndarray | None = None) -> CRLB:
+def crlb(
+    geometry: Geometry,
+    model: str,
+    *,
+    sigma: float,
+    mask: np.ndarray | None = None,
+    drift: bool = False,
+) -> CRLB:
     """Cramér–Rao bound on the positions for a geometry, noise level and missing data.
 
     Parameters
@@ -225,13 +266,17 @@ def crlb(geometry: Geometry, model: str, *, sigma: float, mask: np.ndarray | Non
         True receivers (m, d) and senders (n, d), metres; with ``receiver_dim = d - 1`` the
         receivers are taken to be known to lie in the plane of the first ``d - 1``
         coordinates (the bound then uses the in-plane parametrization).
-    model : {"toa", "tdoa"}
-        ``d_ij = ||r_i - s_j||`` or ``z_ij = ||r_i - s_j|| + o_j`` (offsets are nuisance
-        parameters; their values do not affect the bound).
+    model : {"toa", "tdoa", "tdoa-async"}
+        ``d_ij = ||r_i - s_j||``, ``z_ij = ||r_i - s_j|| + o_j`` (offsets are nuisance
+        parameters; their values do not affect the bound) or the asynchronous-device model
+        ``z_ij = (1 + eps_d) (||r_i - s_j|| + o_j) + u_d`` (needs
+        ``geometry.receiver_devices``; ``device_offsets`` / ``device_drift`` default to 0).
     sigma : float
         Standard deviation of every measurement, metres (i.i.d. Gaussian).
     mask : ndarray of bool, shape (m, n), optional
         True where an entry is observed (default: all).
+    drift : bool
+        ``model="tdoa-async"``: the drifts are unknown too.
 
     Returns
     -------
@@ -253,7 +298,7 @@ def crlb(geometry: Geometry, model: str, *, sigma: float, mask: np.ndarray | Non
     >>> b.receiver_cov.shape, bool(0 < b.rms < 1e-2)
     ((8, 3, 3), True)
     """
-    layout = _layout_for(geometry, model)
+    layout = _layout_for(geometry, model, drift)
     if not np.isfinite(sigma) or sigma <= 0:
         raise InputError(f"sigma must be a positive number of metres, got {sigma!r}")
     if mask is None:
@@ -263,7 +308,13 @@ def crlb(geometry: Geometry, model: str, *, sigma: float, mask: np.ndarray | Non
         raise InputError(f"mask must have shape ({layout.m}, {layout.n}), got {mask.shape}")
     I, J = np.nonzero(mask)
     offsets = geometry.offsets if geometry.offsets is not None else np.zeros(layout.n)
-    x = layout.pack(geometry.receivers, geometry.senders, offsets)
+    x = layout.pack(
+        geometry.receivers,
+        geometry.senders,
+        offsets,
+        geometry.device_offsets,
+        geometry.device_drift,
+    )
     free = np.ones(layout.size, dtype=bool)
     with single_thread():
         w = np.ones(len(I))
@@ -278,4 +329,18 @@ def crlb(geometry: Geometry, model: str, *, sigma: float, mask: np.ndarray | Non
         receiver_rms=float(np.sqrt(rtr.mean())),
         sender_rms=float(np.sqrt(st.mean())),
         covariance=out["full"],
+        **_device_std(layout, out["device_cov"], float(sigma)),
     )
+
+
+def _device_std(layout: Layout, dc: np.ndarray | None, sigma: float) -> dict[str, np.ndarray]:
+    """1-sigma of the device offsets and drifts (reference 0) from their covariance."""
+    if dc is None:
+        return {}
+    k = layout.ndev
+    sd = np.sqrt(np.maximum(np.diag(dc), 0.0))
+    u, e = np.zeros(k), np.zeros(k)
+    u[1:] = sd[: k - 1]
+    if layout.drift:
+        e[1:] = sd[k - 1 :]
+    return {"device_offset_std": u, "device_drift_std": e}

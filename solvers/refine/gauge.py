@@ -4,8 +4,12 @@ The unknowns of a TOA / TDOA problem are packed into one vector ``x``::
 
     x = [receiver 0 (pr), ..., receiver m-1 (pr), sender 0 (ps), ..., sender n-1 (ps)]
 
-with ``pr = d`` (free receivers) or ``pr = p`` (receivers in the p-dimensional subspace
-spanned by the first ``p`` coordinates; their last ``d - p`` coordinates are zero), and
+followed, for the asynchronous-device model (``model="tdoa-async"``), by the device
+parameters ``[u_1, ..., u_{K-1}, eps_1, ..., eps_{K-1}]`` (offsets in metres, drifts
+dimensionless; device 0 is the time reference with ``u_0 = eps_0 = 0``; the drifts only
+with ``drift=True``), with ``pr = d`` (free receivers) or ``pr = p`` (receivers in the
+p-dimensional subspace spanned by the first ``p`` coordinates; their last ``d - p``
+coordinates are zero), and
 ``ps = d`` (TOA) or ``ps = d + 1`` (TDOA: the sender position followed by its offset).
 
 Distances are invariant to rigid motions of all points (and to a mirror), so the normal
@@ -41,6 +45,13 @@ class Layout:
         Coordinates per receiver (``d``, or ``p`` with ``receiver_dim=p``).
     tdoa : bool
         Senders carry an offset (``ps = d + 1``).
+    devices : tuple of int, optional
+        Device of each receiver (0 = the reference device), for the asynchronous-device
+        model ``z_ij = (1 + eps_d) (||r_i - s_j|| + o_j) + u_d`` (needs ``tdoa``).
+    drift : bool
+        The devices' drifts ``eps_d`` are unknowns (else fixed at 0).
+    n_devices : int
+        Number of devices (default: one more than the largest of ``devices``).
     """
 
     m: int
@@ -48,6 +59,35 @@ class Layout:
     d: int
     pr: int
     tdoa: bool
+    devices: tuple[int, ...] | None = None
+    drift: bool = False
+    n_devices: int = 0
+
+    @property
+    def ndev(self) -> int:
+        """Number of devices (1 without the device model)."""
+        if not self.devices:
+            return 1
+        return max(self.n_devices, 1 + max(self.devices))
+
+    @property
+    def nq(self) -> int:
+        """Number of device parameters (offsets, then drifts), after the senders."""
+        if not self.devices:
+            return 0
+        return (self.ndev - 1) * (2 if self.drift else 1)
+
+    @property
+    def ng(self) -> int:
+        """Index of the first device parameter in ``x``."""
+        return self.nr + self.n * self.ps
+
+    @property
+    def device_array(self) -> np.ndarray:
+        """Device of each receiver, (m,) int (zeros without the device model)."""
+        if not self.devices:
+            return np.zeros(self.m, dtype=int)
+        return np.asarray(self.devices, dtype=int)
 
     @property
     def ps(self) -> int:
@@ -62,22 +102,50 @@ class Layout:
     @property
     def size(self) -> int:
         """Length of the packed vector."""
-        return self.nr + self.n * self.ps
+        return self.nr + self.n * self.ps + self.nq
 
     def pack(
-        self, receivers: np.ndarray, senders: np.ndarray, offsets: np.ndarray | None
+        self,
+        receivers: np.ndarray,
+        senders: np.ndarray,
+        offsets: np.ndarray | None,
+        device_offsets: np.ndarray | None = None,
+        device_drift: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Pack positions (metres) and offsets (metres) into ``x``."""
+        """Pack positions (metres), offsets (metres) and device parameters into ``x``.
+
+        ``device_offsets`` / ``device_drift`` have shape (ndev,) (entry 0, the reference,
+        is not packed); zeros when omitted.
+        """
         s = senders
         if self.tdoa:
             s = np.column_stack([senders, offsets])
-        return np.concatenate([receivers[:, : self.pr].ravel(), s.ravel()])
+        parts = [receivers[:, : self.pr].ravel(), s.ravel()]
+        if self.nq:
+            k = self.ndev
+            u = np.zeros(k) if device_offsets is None else np.asarray(device_offsets, float)
+            parts.append(u[1:])
+            if self.drift:
+                e = np.zeros(k) if device_drift is None else np.asarray(device_drift, float)
+                parts.append(e[1:])
+        return np.concatenate(parts)
+
+    def unpack_devices(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Device offsets (ndev,) in metres and drifts (ndev,), reference device zero."""
+        k = self.ndev
+        u, e = np.zeros(k), np.zeros(k)
+        if self.nq:
+            g = x[self.ng :]
+            u[1:] = g[: k - 1]
+            if self.drift:
+                e[1:] = g[k - 1 : 2 * (k - 1)]
+        return u, e
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Receivers (m, d) (zero-padded), senders (n, d) and offsets (n,) or None."""
         R = np.zeros((self.m, self.d))
         R[:, : self.pr] = x[: self.nr].reshape(self.m, self.pr)
-        S = x[self.nr :].reshape(self.n, self.ps)
+        S = x[self.nr : self.ng].reshape(self.n, self.ps)
         if self.tdoa:
             return R, S[:, : self.d].copy(), S[:, self.d].copy()
         return R, S.copy(), None

@@ -1,4 +1,8 @@
-"""The TOA / TDOA measurement model and its analytic, sparse Jacobian."""
+"""The TOA / TDOA measurement model and its analytic, sparse Jacobian.
+
+With device parameters in the layout (``model="tdoa-async"``) the model is
+``z_ij = (1 + eps_d) (||r_i - s_j|| + o_j) + u_d`` with ``d`` the device of receiver ``i``.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +11,7 @@ import scipy.sparse as sp
 
 from .gauge import Layout
 
-__all__ = ["evaluate", "jacobian"]
+__all__ = ["evaluate", "evaluate_devices", "jacobian"]
 
 
 def evaluate(
@@ -43,7 +47,36 @@ def evaluate(
     if layout.tdoa:
         value = dist + o[J]
         grad_s = np.column_stack([grad_s, np.ones(len(I))])
-    return value, u[:, : layout.pr], grad_s
+    grad_r = u[:, : layout.pr]
+    if layout.nq:
+        dev = layout.device_array[I]
+        du, de = layout.unpack_devices(x)
+        f = 1.0 + de[dev]
+        value = f * value + du[dev]
+        grad_r = grad_r * f[:, None]
+        grad_s = grad_s * f[:, None]
+    return value, grad_r, grad_s
+
+
+def evaluate_devices(x: np.ndarray, layout: Layout, I: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """Derivatives of the model values with respect to the device parameters, (K, nq).
+
+    Column ``d - 1`` is ``dz / du_d`` (1 on the rows of device ``d``), column
+    ``ndev - 1 + d - 1`` (with drift) is ``dz / d eps_d = ||r_i - s_j|| + o_j``.
+    """
+    K = len(I)
+    G = np.zeros((K, layout.nq))
+    if not layout.nq:
+        return G
+    dev = layout.device_array[I]
+    rows = np.flatnonzero(dev > 0)
+    G[rows, dev[rows] - 1] = 1.0
+    if layout.drift:
+        R, S, o = layout.unpack(x)
+        diff = R[I[rows]] - S[J[rows]]
+        base = np.sqrt(np.einsum("kd,kd->k", diff, diff)) + o[J[rows]]
+        G[rows, layout.ndev - 2 + dev[rows]] = base
+    return G
 
 
 def jacobian(
@@ -53,15 +86,22 @@ def jacobian(
     grad_r: np.ndarray,
     grad_s: np.ndarray,
     weights: np.ndarray | None = None,
+    grad_g: np.ndarray | None = None,
 ) -> sp.csr_matrix:
     """Sparse Jacobian (K, layout.size) of the model, rows optionally scaled by ``weights``.
 
-    Every row has ``pr`` receiver and ``ps`` sender entries; the column order of each row is
-    increasing, so the CSR arrays are built directly.
+    Every row has ``pr`` receiver and ``ps`` sender entries (and, with device parameters,
+    all ``nq`` device columns, ``grad_g`` of :func:`evaluate_devices`); the column order of
+    each row is increasing, so the CSR arrays are built directly.
     """
     K = len(I)
     cols = np.concatenate([layout.receiver_index(I), layout.sender_index(J)], axis=1)
     data = np.concatenate([grad_r, grad_s], axis=1)
+    if layout.nq:
+        g = np.zeros((K, layout.nq)) if grad_g is None else grad_g
+        gcols = np.broadcast_to(layout.ng + np.arange(layout.nq), (K, layout.nq))
+        cols = np.concatenate([cols, gcols], axis=1)
+        data = np.concatenate([data, g], axis=1)
     if weights is not None:
         data = data * weights[:, None]
     w = cols.shape[1]
@@ -74,4 +114,4 @@ def sparsity(layout: Layout, I: np.ndarray, J: np.ndarray) -> sp.csr_matrix:
     K = len(I)
     ones_r = np.ones((K, layout.pr))
     ones_s = np.ones((K, layout.ps))
-    return jacobian(layout, I, J, ones_r, ones_s)
+    return jacobian(layout, I, J, ones_r, ones_s, grad_g=np.ones((K, layout.nq)))

@@ -36,7 +36,7 @@ import scipy.sparse as sp
 from ..errors import InputError
 from ._threads import single_thread
 from .gauge import Layout
-from .model import evaluate
+from .model import evaluate, evaluate_devices
 
 __all__ = ["LMResult", "NodeFit", "refine_nodes", "rho", "rho1", "robust_cost", "schur_lm"]
 
@@ -158,21 +158,25 @@ def schur_lm(
     LMResult
     """
     m, n, pr, ps = layout.m, layout.n, layout.pr, layout.ps
-    nr = layout.nr
+    nr, nq, ng = layout.nr, layout.nq, layout.ng
     x = np.array(x0, dtype=float)
     fr = np.ones((m, pr)) if free is None else free[:nr].reshape(m, pr).astype(float)
-    fs = np.ones((n, ps)) if free is None else free[nr:].reshape(n, ps).astype(float)
-    fixed_r, fixed_s = fr == 0, fs == 0
+    fs = np.ones((n, ps)) if free is None else free[nr:ng].reshape(n, ps).astype(float)
+    fg = np.ones(nq) if free is None else free[ng:].astype(float)
+    fixed_r, fixed_s, fixed_g = fr == 0, fs == 0, fg == 0
 
-    def residual(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def residual(
+        x: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         v, gr, gs = evaluate(x, layout, I, J)
+        gg = evaluate_devices(x, layout, I, J) * fg[None] if nq else None
         e = v - z
         w = rho1((e / f_scale) ** 2, loss)
         if free is None:
-            return e, gr, gs, w
-        return e, gr * fr[I], gs * fs[J], w
+            return e, gr, gs, w, gg
+        return e, gr * fr[I], gs * fs[J], w, gg
 
-    e, gr, gs, w = residual(x)
+    e, gr, gs, w, gg = residual(x)
     cost = robust_cost(e, loss, f_scale)
     K = len(z)
     ones = np.ones(K)
@@ -182,6 +186,7 @@ def schur_lm(
     nfev, it, status = 1, 0, 0
     lam = LAMBDA0
     eye_r, eye_s = np.eye(pr), np.eye(ps)
+    mr = m * pr
     if not len(z):
         return LMResult(x, e, cost, 0, nfev, 3, _MESSAGES[3])
     while it < max_iter:
@@ -195,8 +200,16 @@ def schur_lm(
         g_s = Ps @ (ws * e[:, None])
         A = np.zeros((n * m, pr, ps))  # couplings, sender-major
         A[flat] = wr[:, :, None] * gs[:, None, :]
-        A = A.reshape(n, m * pr, ps)
-        Af = A.transpose(1, 0, 2).reshape(m * pr, n * ps)
+        A = A.reshape(n, mr, ps)
+        if nq:  # device parameters join the receivers in the reduced system
+            wg = w[:, None] * gg
+            Hrg = (Pr @ (wr[:, :, None] * gg[:, None, :]).reshape(K, -1)).reshape(mr, nq)
+            Hgg = gg.T @ wg + np.diag(fixed_g.astype(float))
+            g_g = wg.T @ e
+            Ags = (Ps @ (wg[:, :, None] * gs[:, None, :]).reshape(K, -1)).reshape(n, nq, ps)
+            A = np.concatenate([A, Ags], axis=1)
+        ny = mr + nq
+        Af = A.transpose(1, 0, 2).reshape(ny, n * ps)
         # fixed parameters (zero Jacobian columns): unit diagonal, zero step
         Hrr[:, np.arange(pr), np.arange(pr)] += fixed_r
         Hss[:, np.arange(ps), np.arange(ps)] += fixed_s
@@ -205,26 +218,32 @@ def schur_lm(
         accepted = False
         for _try in range(MAX_TRIES):
             Hss_inv = np.linalg.inv(Hss + (lam * d_s + 1e-12)[:, :, None] * eye_s)
-            HW = A @ Hss_inv  # (n, m pr, ps)
-            HWf = HW.transpose(1, 0, 2).reshape(m * pr, n * ps)
+            HW = A @ Hss_inv  # (n, ny, ps)
+            HWf = HW.transpose(1, 0, 2).reshape(ny, n * ps)
             Sch = -(HWf @ Af.T)
             Hd = Hrr + (lam * d_r + 1e-12)[:, :, None] * eye_r
             for i in range(m):
                 Sch[i * pr : (i + 1) * pr, i * pr : (i + 1) * pr] += Hd[i]
-            rhs = -g_r.reshape(-1) + HWf @ g_s.reshape(-1)
+            g_y = g_r.reshape(-1)
+            if nq:
+                Sch[:mr, mr:] += Hrg
+                Sch[mr:, :mr] += Hrg.T
+                Sch[mr:, mr:] += Hgg + np.diag(lam * np.diag(Hgg) + 1e-12)
+                g_y = np.concatenate([g_y, g_g])
+            rhs = -g_y + HWf @ g_s.reshape(-1)
             try:
-                dr = np.linalg.solve(Sch, rhs)
+                dy = np.linalg.solve(Sch, rhs)
             except np.linalg.LinAlgError:
-                dr = np.linalg.lstsq(Sch, rhs, rcond=None)[0]
-            t = -g_s - (Af.T @ dr).reshape(n, ps)
+                dy = np.linalg.lstsq(Sch, rhs, rcond=None)[0]
+            t = -g_s - (Af.T @ dy).reshape(n, ps)
             dsx = np.einsum("jcb,jb->jc", Hss_inv, t)
-            x1 = x + np.concatenate([dr, dsx.reshape(-1)])
-            e1, gr1, gs1, w1 = residual(x1)
+            x1 = x + np.concatenate([dy[:mr], dsx.reshape(-1), dy[mr:]])
+            e1, gr1, gs1, w1, gg1 = residual(x1)
             nfev += 1
             cost1 = robust_cost(e1, loss, f_scale)
             if cost1 < cost:
                 rel = (cost - cost1) / max(cost, 1e-300)
-                x, e, gr, gs, w, cost = x1, e1, gr1, gs1, w1, cost1
+                x, e, gr, gs, w, gg, cost = x1, e1, gr1, gs1, w1, gg1, cost1
                 lam = max(lam / 3, LAMBDA_MIN)
                 accepted = True
                 break
@@ -247,6 +266,8 @@ class NodeFit:
     senders: np.ndarray
     offsets: np.ndarray | None
     result: LMResult | None
+    device_offsets: np.ndarray | None = None
+    device_drift: np.ndarray | None = None
 
 
 def refine_nodes(
@@ -261,6 +282,10 @@ def refine_nodes(
     f_scale: float = 1.0,
     max_iter: int = 100,
     tol: float = 1e-10,
+    devices: np.ndarray | None = None,
+    device_offsets: np.ndarray | None = None,
+    device_drift: np.ndarray | None = None,
+    drift: bool = False,
 ) -> NodeFit:
     """Refine positions (and offsets) on the entries ``mask`` of ``M`` (lean, no covariances).
 
@@ -288,12 +313,20 @@ def refine_nodes(
         Robust loss and its scale (metres), as in :func:`scipy.optimize.least_squares`.
     max_iter, tol : int, float
         See :func:`schur_lm`.
+    devices : ndarray of int, shape (m,), optional
+        Device of each receiver (0 = the time reference): the asynchronous-device model
+        ``z_ij = (1 + eps_d) (||r_i - s_j|| + o_j) + u_d`` (needs ``offsets``).
+    device_offsets, device_drift : ndarray, shape (ndev,), optional
+        Start of ``u_d`` (metres) and ``eps_d`` (zeros when omitted; entry 0 stays 0).
+    drift : bool
+        Estimate the drifts too (else they stay at ``device_drift``).
 
     Returns
     -------
     NodeFit
-        ``receivers`` (m, d), ``senders`` (n, d), ``offsets`` (n,) or None, and the
-        :class:`LMResult` (None when no entry was fitted).
+        ``receivers`` (m, d), ``senders`` (n, d), ``offsets`` (n,) or None, the
+        :class:`LMResult` (None when no entry was fitted) and, with ``devices``,
+        ``device_offsets`` / ``device_drift`` (ndev,).
     """
     M = np.asarray(M, dtype=float)
     R = np.array(receivers, dtype=float)
@@ -307,10 +340,23 @@ def refine_nodes(
     if mask is not None:
         use &= np.asarray(mask, dtype=bool)
     rows, cols = use.any(axis=1), use.any(axis=0)
+    dev = None if devices is None else np.asarray(devices, dtype=int)
+    if dev is not None:
+        if not tdoa:
+            raise InputError("devices need the TDOA model (offsets)")
+        k = int(dev.max()) + 1
+        du = np.zeros(k) if device_offsets is None else np.array(device_offsets, float)
+        de = np.zeros(k) if device_drift is None else np.array(device_drift, float)
     if not use.any():
+        if dev is not None:
+            return NodeFit(R, S, o, None, du, de)
         return NodeFit(R, S, o, None)
     pr = receiver_dim if receiver_dim is not None and receiver_dim < d else d
-    layout = Layout(int(rows.sum()), int(cols.sum()), d, pr, tdoa)
+    if dev is not None:
+        sub_dev = tuple(int(v) for v in dev[rows])
+        layout = Layout(int(rows.sum()), int(cols.sum()), d, pr, tdoa, sub_dev, True, k)
+    else:
+        layout = Layout(int(rows.sum()), int(cols.sum()), d, pr, tdoa)
     sub = use[np.ix_(rows, cols)]
     Jk, Ik = np.nonzero(sub.T)
     z = M[np.ix_(rows, cols)][Ik, Jk]
@@ -324,13 +370,35 @@ def refine_nodes(
                 "(lie in a plane x_d = const)"
             )
         shift[pr:] = h.mean(axis=0)
-    x0 = layout.pack(R[rows] - shift, S[cols] - shift, o[cols] if tdoa else None)
+    free = None
+    if dev is not None:
+        x0 = layout.pack(R[rows] - shift, S[cols] - shift, o[cols], du, de)
+        # devices without a fitted entry (and the drifts, unless asked) keep their values
+        seen = np.zeros(k, dtype=bool)
+        seen[list(set(sub_dev))] = True
+        free = np.ones(layout.size, dtype=bool)
+        free[layout.ng : layout.ng + k - 1] = seen[1:]
+        free[layout.ng + k - 1 :] = seen[1:] & bool(drift)
+    else:
+        x0 = layout.pack(R[rows] - shift, S[cols] - shift, o[cols] if tdoa else None)
     with single_thread():  # small dense algebra: threads only contend on a loaded machine
         res = schur_lm(
-            x0, layout, Ik, Jk, z, loss=loss, f_scale=f_scale, max_iter=max_iter, tol=tol
+            x0,
+            layout,
+            Ik,
+            Jk,
+            z,
+            loss=loss,
+            f_scale=f_scale,
+            free=free,
+            max_iter=max_iter,
+            tol=tol,
         )
     R1, S1, o1 = layout.unpack(res.x)
     R[rows], S[cols] = R1 + shift, S1 + shift
     if tdoa:
         o[cols] = o1
+    if dev is not None:
+        du, de = layout.unpack_devices(res.x)
+        return NodeFit(R, S, o, res, du, de)
     return NodeFit(R, S, o, res)

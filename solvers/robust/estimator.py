@@ -271,6 +271,7 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         flags_s[j] = "range undetermined, direction only" + (
             f"; {flags_s[j]}" if flags_s[j] else ""
         )
+    extra = model.extra_fields(h, inl, noise)
     h = model.restore(h)
     used = np.abs(res[inl])
     undetermined = {
@@ -290,6 +291,7 @@ def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         noise_m=float(noise),
         receiver_flags=flags_r,
         sender_flags=flags_s,
+        **extra,
         metadata={
             "solver": solver,
             "minimal_problem": h.problem,

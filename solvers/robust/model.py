@@ -82,17 +82,23 @@ class Hypothesis:
         Sender offsets (TDOA), metres.
     problem : str
         Name of the minimal problem it came from.
+    u, e : ndarray, shape (K,) or None
+        Device offsets (metres) and drifts of the asynchronous-device model.
     """
 
     R: np.ndarray
     S: np.ndarray
     o: np.ndarray | None = None
     problem: str = ""
+    u: np.ndarray | None = None
+    e: np.ndarray | None = None
 
     def copy(self) -> Hypothesis:
         """Deep copy."""
         o = None if self.o is None else self.o.copy()
-        return Hypothesis(self.R.copy(), self.S.copy(), o, self.problem)
+        u = None if self.u is None else self.u.copy()
+        e = None if self.e is None else self.e.copy()
+        return Hypothesis(self.R.copy(), self.S.copy(), o, self.problem, u, e)
 
     @property
     def placed_receivers(self) -> np.ndarray:
@@ -207,6 +213,15 @@ class NodeModel:
         """Free parameters of a fit (:func:`solvers._noise.free_parameters`)."""
         return free_parameters(h.R, h.S, h.o, self.K, self.p)
 
+    def measured(self, h: Hypothesis) -> np.ndarray:
+        """The measurements in the form ``||r_i - s_j|| (+ o_j)`` under ``h`` (``self.M``;
+        a device model removes its devices' offsets and drifts)."""
+        return self.M
+
+    def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
+        """Model-specific :class:`Geometry` fields of a final fit (none)."""
+        return {}
+
     # ------------------------------------------------------------ shared machinery
     def residuals(self, h: Hypothesis, M: np.ndarray | None = None) -> np.ndarray:
         """Measured minus modelled, (m, n) metres (NaN where missing or not placed)."""
@@ -289,7 +304,7 @@ class NodeModel:
         nused = np.zeros(self.n, dtype=int)
         if not which.any() or not vr.any():
             return h, placed, nused
-        Mt, mask = self.M[vr][:, which].T, self.obs[vr][:, which].T
+        Mt, mask = self.measured(h)[vr][:, which].T, self.obs[vr][:, which].T
         X, used = self._locate(h.R[vr], Mt, mask, thr, rng, fallback, True, **kw)
         ok = np.isfinite(X).all(axis=1)
         idx = np.nonzero(which)[0]
@@ -316,7 +331,7 @@ class NodeModel:
         nused = np.zeros(self.m, dtype=int)
         if not which.any() or not vs.any():
             return h, placed, nused
-        D = self.M - h.o[None] if self.tdoa else self.M
+        D = self.measured(h) - h.o[None] if self.tdoa else self.measured(h)
         Mt, mask = D[which][:, vs], self.obs[which][:, vs]
         Y, used = self._locate(h.S[vs], Mt, mask, thr, rng, fallback, False, **kw)
         ok = np.isfinite(Y).all(axis=1)
