@@ -315,6 +315,7 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         flags_s[j] = "range undetermined, direction only" + (
             f"; {flags_s[j]}" if flags_s[j] else ""
         )
+    extra = model.extra_fields(h, inl, noise)
     h = model.restore(h)
     used = np.abs(res[inl])
     undetermined = {
@@ -334,6 +335,7 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         noise_m=float(noise),
         receiver_flags=flags_r,
         sender_flags=flags_s,
+        **extra,
         metadata={
             "solver": solver,
             "minimal_problem": h.problem,
