@@ -132,10 +132,21 @@ def test_concurrent_run_into_the_same_folder_is_refused(tmp_path, capsys):
     assert list(out.iterdir()) == []
 
 
-def _cli(*args: str) -> subprocess.Popen:
+#: The command line in a child process whose staging step lingers 2 s once its files are
+#: staged, so that a signal sent while the staging folder exists lands before the moves
+#: (on a loaded machine the window is otherwise milliseconds wide).
+SLOW_STAGE = (
+    "import sys, time; import soundgeom.pipeline.atomic as a; f = a._files; "
+    "a._files = lambda root: (time.sleep(2), f(root))[1]; "
+    "from soundgeom.pipeline.cli import main; raise SystemExit(main(sys.argv[1:]))"
+)
+
+
+def _cli(*args: str, slow: bool = False) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = ["-c", SLOW_STAGE] if slow else ["-m", "soundgeom"]
     return subprocess.Popen(
-        [sys.executable, "-m", "soundgeom", *args],
+        [sys.executable, *cmd, *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -153,7 +164,7 @@ def test_signal_during_a_run_keeps_the_old_outputs_whole(tmp_path, sig, code, wo
     assert first.wait(120) == 0, first.stderr.read()
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     # a second run, interrupted while it works (its staging folder exists)
-    proc = _cli("process", "-q", "--out", str(out))
+    proc = _cli("process", "-q", "--out", str(out), slow=True)
     deadline = time.monotonic() + 60
     while not _stage_dirs(out) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -165,10 +176,7 @@ def test_signal_during_a_run_keeps_the_old_outputs_whole(tmp_path, sig, code, wo
     assert "Traceback" not in err
     assert not _stage_dirs(out)  # no hidden staging folder left
     after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
-    # one whole run: the old one, or -- when the signal came while the files moved into
-    # place (signals held back then) -- the new one, complete
-    assert set(after) == set(before)
-    assert set(atomic.written_files(out)) == set(after) - {atomic.MANIFEST}
+    assert after == before  # the old run, whole
 
 
 def test_synth_force_never_deletes_a_recording_it_did_not_write(tmp_path, rng):
