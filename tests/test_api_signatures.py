@@ -12,18 +12,10 @@ import inspect
 import types
 
 #: Owned by other work in progress (robust core, offset solvers); checked when they land.
-PENDING = {
-    "soundgeom.solvers.toa.calibrate",
-    "soundgeom.solvers.tdoa.calibrate",
-    "soundgeom.solvers.toa.lower_dim",
-    "soundgeom.solvers.toa.factorization",
-    "soundgeom.solvers.tdoa.offsets",
-    "soundgeom.solvers.tdoa.offsets_linear",
-    "soundgeom.solvers.tdoa.offsets_poly",
-    "soundgeom.solvers.tdoa.baseline_pollefeys",
-    "soundgeom.solvers.tdoa.upgrade",
-    "soundgeom.solvers.tdoa.planar",
-}
+PENDING: set[str] = set()  # every module is checked
+#: The dimension of a minimal problem (the only argument a minimal solver may take
+#: positionally after its matrix).
+PROBLEM = {"dim", "p", "receiver_dim"}
 PACKAGES = [
     "soundgeom.solvers",
     "soundgeom.solvers.toa",
@@ -60,10 +52,14 @@ def positional_options(f):
     if first is None:  # no matrix or array argument (e.g. min_receivers(p))
         return []
     bad = []
-    for p in params[first + 1 :]:
+    rest = params[first + 1 :]
+    for k, p in enumerate(rest):
         is_data = p.default is p.empty and any(t in str(p.annotation) for t in DATA)
         is_model = p.name == "model"  # "toa" / "tdoa" says what the matrix is
-        if not (is_data or is_model):
+        # a minimal solver's one dimension (``solve_lower_dim(D, 2)``) names the problem it
+        # solves; it may stay positional when it is the only argument after the matrix
+        is_problem = p.name in PROBLEM and k == 0 and len(rest) == 1
+        if not (is_data or is_model or is_problem):
             bad.append(p.name)
     return bad
 
@@ -89,8 +85,15 @@ def test_options_are_keyword_only():
 def test_the_check_catches_a_positional_option():
     import numpy as np
 
-    def f(M: np.ndarray, dim: int = 3, *, sigma: float | None = None) -> None: ...
+    def f(M: np.ndarray, dim: int = 3, sigma: float | None = None) -> None: ...
 
     def g(M: np.ndarray, *, dim: int = 3) -> None: ...
 
-    assert positional_options(f) == ["dim"] and positional_options(g) == []
+    def h(M: np.ndarray, dim: int = 3, *, sigma: float | None = None) -> None: ...
+
+    def k(M: np.ndarray, sigma: float | None = None) -> None: ...
+
+    # tdoa.calibrate(Z, 3, 2) meaning sigma = 2 m: caught; a minimal solver's one dimension
+    # alone (solve_lower_dim(D, 2)) is the problem's name, not an option
+    assert positional_options(f) == ["dim", "sigma"] and positional_options(g) == []
+    assert positional_options(h) == [] and positional_options(k) == ["sigma"]
