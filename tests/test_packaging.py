@@ -124,3 +124,18 @@ def test_require():
     with pytest.raises(MissingDependencyError, match=r"pip install 'soundgeom\[x\]'") as e:
         require("no_such_module_soundgeom", extra="x")
     assert isinstance(e.value, ImportError)
+
+
+def test_every_subpackage_is_in_the_wheel():
+    """pyproject lists the packages by hand (the root is the package): none may be missing."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = tomllib.loads((root / "pyproject.toml").read_text())
+    listed = set(cfg["tool"]["setuptools"]["packages"])
+    found = {"soundgeom"} | {
+        "soundgeom." + ".".join(p.parent.relative_to(root).parts)
+        for top in ("detectors", "solvers", "pipeline")
+        for p in (root / top).rglob("__init__.py")
+    }
+    assert found == listed, (found - listed, listed - found)
