@@ -191,9 +191,9 @@ NOT_RUN = [
     (9, '`--out ""`, deleting files a run did not write', SAFETY),
     (10, "atomic runs, locks, SIGINT/SIGTERM", f"{SAFETY} (subprocesses)"),
     (11, "file modes follow the umask", "done on main: tests/test_output_safety.py"),
-    (12, "messages (delimiters, paths, Errno texts)", "another engineer's; not run here"),
-    (13, "Python warnings leaking to the terminal", "another engineer's; not run here"),
-    (14, "one vocabulary across commands", "another engineer's; not run here"),
+    (12, "messages (delimiters, paths, Errno texts)", "done on main: tests/test_messages.py"),
+    (13, "Python warnings leaking to the terminal", "done on main: tests/test_messages.py"),
+    (14, "one vocabulary across commands", "done on main: tests/test_messages.py"),
 ]  # fmt: skip
 
 
