@@ -11,7 +11,6 @@ import shutil
 
 import numpy as np
 import pytest
-import soundfile as sf
 
 from soundgeom import detectors
 from soundgeom.detectors.gcc import channel_polarity
@@ -27,11 +26,23 @@ def claps(tmp_path_factory):
     return folder
 
 
+def _load_field_faults():
+    """``scripts/field_faults.py``: its case builder is the one the docs table uses."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "field_faults.py"
+    spec = importlib.util.spec_from_file_location("field_faults", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+copy_with = _load_field_faults().copy_with
+
+
 def _with_audio(src, dest, change):
-    shutil.copytree(src, dest)
-    x, fs = sf.read(src / "audio.flac")
-    sf.write(dest / "audio.flac", change(x.copy()), fs, subtype="PCM_24")
-    return dest
+    return copy_with(src, dest, audio=change)
 
 
 def _process(folder, out, capsys, caplog):
@@ -182,18 +193,7 @@ def _demo(tmp_path, name, session=None, reference=None):
     """A copy of the bundled demo (7 table microphones, 4 speakers, 16 kHz) with a fault."""
     from soundgeom.pipeline.process import DEMO
 
-    rec = tmp_path / name
-    shutil.copytree(DEMO, rec)
-    if session is not None:
-        (rec / "session.toml").write_text(session((rec / "session.toml").read_text()))
-    if reference is not None:
-        rows = list(csv.DictReader(open(rec / "reference.csv")))
-        reference(rows)
-        with open(rec / "reference.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-    return rec
+    return copy_with(DEMO, tmp_path / name, session=session, reference=reference)
 
 
 def _positions(out):

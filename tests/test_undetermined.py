@@ -39,4 +39,7 @@ def test_dead_microphone_is_named_undetermined_everywhere(dead_channel, tmp_path
     geo = json.loads((out / "geometry.json").read_text())
     assert geo["receivers"][3] == [None, None, None]
     assert geo["receiver_flags"][3].startswith("undetermined")
-    assert "mic4" in (out / "report.html").read_text()
+    html = (out / "report.html").read_text()
+    section = html[html.index("<div id='undetermined'>") :]
+    section = section[: section.index("</div>")]
+    assert "<b>mic4</b>: undetermined" in section  # named in the report's own section
