@@ -136,6 +136,21 @@ def test_fixed_nodes_stay_put(rng):
         bundle_adjust(M, start, model="toa", fixed={"mics": [0]})
 
 
+@pytest.mark.parametrize("method", ["trf", "schur"])
+def test_all_receivers_fixed_localizes_senders(rng, method):
+    # every receiver an anchor: only senders (and offsets) are free; the covariance must
+    # still be computed (it crashed on an empty receiver block)
+    g = _scene(rng, 8, 15, tdoa=True)
+    M = g.tdoa() + 1e-4 * rng.normal(size=(8, 15))
+    start = _perturbed(rng, g)
+    start.receivers[:] = g.receivers
+    ref = bundle_adjust(M, start, model="tdoa", fixed={"receivers": np.arange(8)}, method=method)
+    assert np.array_equal(ref.geometry.receivers, g.receivers)
+    assert np.linalg.norm(ref.geometry.senders - g.senders, axis=1).max() < 5e-3
+    assert np.isfinite(ref.geometry.sender_cov).all()
+    assert np.allclose(ref.geometry.receiver_cov, 0)
+
+
 def test_receiver_dim_keeps_receivers_in_plane(rng):
     r = np.column_stack([rng.uniform(-0.5, 0.5, (7, 2)), np.zeros(7)])
     s = rng.uniform(-1, 1, (5, 3))

@@ -123,9 +123,9 @@ def covariance(
     Hss = np.where(ff, Hss, 0.0) + np.eye(ps)[None] * (~fs)[:, :, None]
     Dinv = np.linalg.pinv(Hss, hermitian=True) * ff
     E = np.einsum("anq,npq->anp", B, Dinv)  # B_j Dinv_j, (nthr, n, ps)
-    S = A - E.reshape(nthr, -1) @ B.reshape(nthr, -1).T
+    S = A - E.reshape(nthr, n * ps) @ B.reshape(nthr, n * ps).T
     Crr = sla.pinvh(S) if nthr else np.zeros((0, 0))
-    F = (Crr @ E.reshape(nthr, -1)).reshape(nthr, n, ps)
+    F = (Crr @ E.reshape(nthr, n * ps)).reshape(nthr, n, ps)
     Css = Dinv + np.einsum("anp,anq->npq", E, F, optimize=True)
     Cr_x = Tr @ Crr[:nthr_x, :nthr_x] @ Tr.T  # (nr, nr)
     rec_blocks = np.stack([Cr_x[i * pr : (i + 1) * pr, i * pr : (i + 1) * pr] for i in range(m)])
