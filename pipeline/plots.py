@@ -158,6 +158,7 @@ def plot_geometry(
     title: str = "",
     sender_label: str = "sources",
     top_view: bool | None = None,
+    view: str | None = None,
     ax: Axes | None = None,
 ) -> Figure:
     """3-D view (equal aspect, nodes labelled) and, for a planar array, a top view.
@@ -181,6 +182,11 @@ def plot_geometry(
     top_view : bool, optional
         Add the x-y view beside the 3-D one. Default: when the microphones are coplanar
         (the view a planar array is read in).
+    view : {"top", "axial"}, optional
+        One 2-D view only: ``"top"`` for a planar scene (every node at z = 0),
+        ``"axial"`` for microphones on a line with sources known up to a rotation about
+        it (x: position along the axis, y: distance from it; ``g`` and the references in
+        that frame, see :func:`soundgeom.pipeline.lowdim.axial_frame`).
     ax : Axes, optional
         Draw only one view into this axes: the 3-D view when it is a 3-D axes
         (``projection="3d"``), else the top view.
@@ -199,6 +205,9 @@ def plot_geometry(
     if ax is not None:
         fig = ax.figure
         axes = [(ax, 3 if getattr(ax, "name", "") == "3d" else 2)]
+    elif view in ("top", "axial"):
+        fig = new_figure(figsize=(8, 6))
+        axes = [(fig.add_subplot(1, 1, 1), 2)]
     else:
         if top_view is None:
             top_view = is_planar(R)
@@ -220,6 +229,10 @@ def plot_geometry(
             a.set_aspect("equal", adjustable="datalim")
             a.grid(True, alpha=0.3)
             a.set_title("top view")
+            if view == "axial":
+                a.set_xlabel("position along the microphone axis (m)")
+                a.set_ylabel("distance from the axis (m)")
+                a.set_title("along and from the axis (the rotation about it is undetermined)")
         a.legend(fontsize=8, loc="best")
     if ax is None:
         if title:

@@ -45,6 +45,7 @@ from .recording import (
     parse_session,
     read_folder,
 )
+from .lowdim import axial_frame, scene_dim
 from .solving import undetermined_nodes, undetermined_warnings
 from .tables import geometry_json, write_matrix, write_positions
 
@@ -117,6 +118,14 @@ class Summary:
     undetermined : tuple of str
         ``"name: reason"`` for each node whose position is not (fully) determined.
     warnings : tuple of str
+    collinear_microphones : bool
+        The microphones lie on a line (model ``*-receivers-collinear``).
+    scene_dim : int
+        2 when every node lies in one plane (session ``dim = 2`` or a ``*-planar-scene``
+        model): the positions have z = 0.
+    latency_s, latency_std_s : float or None
+        TOA: the estimated (or given) delay common to every speaker between the sound
+        card's output and input, seconds, and its 1-sigma (None when given or not used).
     """
 
     mode: str
@@ -138,6 +147,10 @@ class Summary:
     rmse_all_m: float | None = None
     undetermined: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
+    collinear_microphones: bool = False
+    scene_dim: int = 3
+    latency_s: float | None = None
+    latency_std_s: float | None = None
 
     def rows(self) -> list[tuple[str, str]]:
         """(label, formatted value) pairs of the display table (CLI and report)."""
@@ -154,6 +167,10 @@ class Summary:
             ("sources", str(self.sources)),
             ("coplanar microphones", str(self.coplanar_microphones)),
         ]
+        if self.collinear_microphones:
+            out.append(("collinear microphones", "True"))
+        if self.scene_dim == 2:
+            out.append(("scene dimension", "2 (every node in one plane, results at z = 0)"))
         if self.model:
             out.append(("model", self.model))
         out += [
@@ -173,8 +190,15 @@ class Summary:
         ):
             if v is not None:
                 out.append((label, f(v)))
-        if self.undetermined:
-            out.append(("undetermined", "; ".join(self.undetermined)))
+        if self.latency_s is not None:
+            sd = "" if self.latency_std_s is None else f" +- {1000 * self.latency_std_s:.4f}"
+            out.append(("latency (ms)", f"{1000 * self.latency_s:.4f}{sd}"))
+        if self.undetermined:  # nodes with the same reason on one line
+            by: dict[str, list[str]] = {}
+            for item in self.undetermined:
+                name, _, why = item.partition(": ")
+                by.setdefault(why, []).append(name)
+            out.append(("undetermined", "; ".join(f"{', '.join(v)}: {k}" for k, v in by.items())))
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -413,11 +437,15 @@ def _envelope(rec: Recording, mics: list[int], max_points: int = 4000):
 
 
 # ------------------------------------------------------------------------ solving
-def _solve(M: np.ndarray, mode: str, hint: int | None, chain: list[str], seed: int = 0) -> Geometry:
+def _solve(
+    M: np.ndarray, mode: str, hint: int | None, chain: list[str], seed: int = 0, dim: int = 3
+) -> Geometry:
     """Geometry of the matrix: :func:`soundgeom.solvers.calibrate` chooses the sub-model."""
     from soundgeom.solvers import calibrate
 
-    g = calibrate(M, mode, dim=3, receiver_dim=hint, seed=seed)
+    g = calibrate(M, mode, dim=dim, receiver_dim=hint, seed=seed)
+    if dim == 2:  # the session's 2-D scene
+        g.metadata["scene_dim"] = 2
     choice = g.metadata["model_choice"]
     how = "given" if choice["forced"] else "chosen by the information criterion"
     chain.append(f"solvers.calibrate: {g.model} ({how})")
@@ -970,6 +998,9 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
                 "'process' (use 1 for collinear microphones, 2 for coplanar or 3)"
             )
         hint = sess.receiver_dim
+    dim = sess.dim or 3
+    if hint is not None and hint > dim:
+        raise RecordingError(f"receiver_dim = {hint} exceeds the session's dim = {dim}")
     M = c * arrivals
     chain: list[str] = []
     notes = list(det.settings.get("warnings", []))
@@ -978,13 +1009,13 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     try:
         if mode == "toa":
             M, shifts = _check_speakers(det, M, None, hint, notes, seed)
-        g = _solve(M, mode, hint, chain, seed)
+        g = _solve(M, mode, hint, chain, seed, dim)
         if mode == "toa":
             M, more = _check_speakers(det, M, g, hint, notes, seed)
             if more.any():
                 shifts = shifts + more
                 chain.clear()
-                g = _solve(M, mode, hint, chain, seed)
+                g = _solve(M, mode, hint, chain, seed, dim)
         p = g.receiver_dim
     except (InputError, SolveError) as exc:
         if _implausible_speed(c):  # the solver's own advice would mislead
@@ -1004,12 +1035,16 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         )
     steps.done("solve + refine")
     g = g.padded(3)
+    if scene_dim(g) == 2 and (p is None or p >= 2):  # microphones in the scene's plane
+        p = g.receiver_dim = 2
     g.receiver_names = det.receiver_names
     if mode == "toa":
         g.sender_names = [s.name for s in sess.speakers]
     else:
         g.sender_names = [f"event{j + 1}" for j in range(g.n)]
     ref_r, ref_s = _reference_arrays(rec, g, mode)
+    if ref_r is not None and p == 1 and scene_dim(g) == 3:  # known up to a rotation
+        ref_r, ref_s = axial_frame(ref_r, ref_s)
     cmp_ = None
     for w in undetermined_warnings(g):
         _note(notes, w)
@@ -1118,6 +1153,8 @@ def _summary(
         rmse_sources_m=rmse["sources"],
         rmse_all_m=rmse["all"],
         undetermined=undetermined_nodes(g),
+        collinear_microphones=bool(p == 1),
+        scene_dim=scene_dim(g),
     )
 
 
@@ -1208,7 +1245,9 @@ def _write_figures(res: Result, rec: Recording, mics: list[int], tmp: Path) -> N
         reference_senders=res.reference_senders,
         title=f"{rec.path.name}: {res.mode.upper()}, {g.m} microphones, {g.n} sources",
         sender_label=sender_label,
-    )
+        view="top" if res.summary.scene_dim == 2 else (
+            "axial" if res.summary.collinear_microphones else None),
+    )  # fmt: skip
     if g.residuals is not None:
         plot_residuals(g, tmp / "residuals.png", title="residuals (measured - model)")
     if g.receiver_cov is not None and g.sender_cov is not None:

@@ -21,6 +21,8 @@ name comparing numerically (``ch2`` before ``ch10``). Hidden files (``.name``) a
     microphones = [0, 1, 2, 3]      # channel indices that are microphones (default: all)
     loopback = 7                    # channel carrying the emitted signal, if recorded
     receiver_dim = 2                # hint: microphones lie in a plane (1 = on a line)
+    dim = 2                         # every node in one plane (a 2-D scene); default 3
+    latency_s = "estimate"          # TOA: output-to-input delay, seconds, or "estimate"
     [[speakers]]                    # present -> TOA mode (emission times known)
     name = "spk1"
     signal = "signals/sweep.wav"    # what was played, mono, relative to the folder
@@ -100,6 +102,7 @@ KINDS = ("mic", "speaker", "clap")
 POSITION_EXTRAS = ("offset", "emission_s", "sx", "sy", "sz")
 SESSION_KEYS = (
     "speed_of_sound", "temperature_c", "humidity_pct", "microphones", "loopback", "receiver_dim",
+    "dim", "latency_s",
 )  # fmt: skip
 SPEAKER_KEYS = ("name", "signal", "start_s")
 SUBTYPES = {".wav": ("PCM_16", "PCM_24", "FLOAT"), ".flac": ("PCM_16", "PCM_24")}
@@ -224,6 +227,8 @@ class Session:
     microphones: list[int] | None = None
     loopback: int | None = None
     receiver_dim: int | None = None
+    dim: int | None = None
+    latency_s: float | str | None = None
     speakers: list[Speaker] = field(default_factory=list)
 
     @property
@@ -374,6 +379,24 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
         if isinstance(rd, bool) or rd not in (1, 2, 3):
             raise RecordingError(f"{p}receiver_dim must be 1, 2 or 3, got {rd!r}")
         s.receiver_dim = int(rd)
+    if "dim" in data:
+        dm = data["dim"]
+        if isinstance(dm, bool) or dm not in (2, 3):
+            raise RecordingError(
+                f"{p}dim must be 2 (every node in one plane) or 3, got {dm!r}"
+            )
+        s.dim = int(dm)
+        if s.receiver_dim is not None and s.receiver_dim > s.dim:
+            raise RecordingError(
+                f"{p}receiver_dim = {s.receiver_dim} exceeds dim = {s.dim}"
+            )
+    if "latency_s" in data:
+        lat = data["latency_s"]
+        if lat != "estimate":
+            lat = _number(f"{p}latency_s", lat)
+            if abs(lat) > 10:
+                raise RecordingError(f"{p}latency_s must be seconds within +-10, got {lat:g}")
+        s.latency_s = lat
     if n_channels is not None:
         for k, ch in enumerate(s.microphones or []):
             if ch >= n_channels:

@@ -2,7 +2,8 @@
 
 :func:`calibrate` fits every sub-model that the measurement model and the matrix size
 allow — all nodes in ``dim`` dimensions, receivers coplanar (or collinear), senders
-coplanar (TOA is symmetric in its two roles) — with :func:`soundgeom.solvers.toa.calibrate`
+coplanar (TOA is symmetric in its two roles), every node in one plane (a 2-D scene in a
+3-D room) — with :func:`soundgeom.solvers.toa.calibrate`
 or :func:`soundgeom.solvers.tdoa.calibrate`, and keeps the one with the lowest
 information criterion
 
@@ -53,6 +54,15 @@ MODELS = (
     "tdoa-receivers-collinear",
     "tdoa-async",
     "tdoa-async-receivers-planar",
+    "toa-planar-scene",
+    "tdoa-planar-scene",
+)
+#: Flag of every sender of a collinear-receiver fit in 3-D: the data (distances to points
+#: on a line) fix each sender's position along the line and its distance from it, not the
+#: angle about it.
+ROTATION_FLAG = (
+    "rotation about the microphone axis undetermined (position along the axis and distance "
+    "from it only)"
 )
 #: Truncation of the squared normalized residual, in noise standard deviations.
 TRUNCATION = 3.0
@@ -61,6 +71,12 @@ TRUNCATION = 3.0
 #: the choice is made by the criterion; 3-D arrays (data1: 0.42) are far above it.
 TDOA_THIN = 0.15
 _SUFFIX = {1: "collinear", 2: "planar"}
+#: A planar-scene TOA fit whose receivers are all within LINE_K of their 1-sigma of their
+#: best-fit line does not determine its receivers' second coordinate: the collinear model
+#: (fewer parameters, the same data) covers it and the planar scene is not a candidate.
+#: Measured: dEchorate's 5-microphone linear arrays (array 3: 0.8 vs 1.4 mm residual, the
+#: planar fit 62 cm off, its receivers within 1 sigma of a line).
+LINE_K = 3.0
 
 
 @dataclass
@@ -69,6 +85,7 @@ class _Candidate:
     fit_dim: int  # dimension of the fit
     receiver_dim: int | None  # of the fitted rows (None: full)
     swapped: bool  # rows of the fit are the senders
+    scene_dim: int | None = None  # every node in a subspace of this dimension
 
 
 def _candidates(model: str, dim: int, receiver_dim: int | None, m: int, n: int) -> list[_Candidate]:
@@ -85,6 +102,8 @@ def _candidates(model: str, dim: int, receiver_dim: int | None, m: int, n: int) 
             out.append(_Candidate(f"toa-senders-{_SUFFIX[p]}", p + 1, p, True))
     if model == "tdoa":  # no TDOA solver for collinear receivers in 3-D
         out = [c for c in out if c.fit_dim == dim]
+    if dim == 3:  # every node in one plane: the 2-D model, padded
+        out.append(_Candidate(f"{model}-planar-scene", 2, None, False, scene_dim=2))
     return [*out, _Candidate(model, dim, None, False)]
 
 
@@ -290,7 +309,8 @@ def calibrate(
     evidence: list[dict[str, Any]] = []
     errors: list[tuple[_Candidate, SoundgeomError]] = []
     for c in cands:
-        if model == "tdoa" and c.receiver_dim is not None and receiver_dim is None:
+        lower = c.receiver_dim is not None or c.scene_dim is not None
+        if model == "tdoa" and lower and receiver_dim is None:
             full = [g for cc, g, _ in fits if cc.receiver_dim is None]
             if full and _thickness(full[0].receivers) >= TDOA_THIN:
                 evidence.append({"model": c.name, "skipped": "the full fit's receivers are "
@@ -304,6 +324,13 @@ def calibrate(
             errors.append((c, exc))
             evidence.append({"model": c.name, "error": f"{type(exc).__name__}: {exc}"})
             continue
+        if c.scene_dim is not None and model == "toa" and receiver_dim is None:
+            off = _off_line(g)
+            if off is not None and not off:
+                evidence.append({"model": c.name, "skipped": "its receivers lie on a line "
+                                 f"within {LINE_K:g} sigma of their fitted positions: the "
+                                 "collinear model covers it"})  # fmt: skip
+                continue
         rows_p = c.receiver_dim if c.receiver_dim is not None else c.fit_dim
         k = free_parameters(g.receivers, g.senders, g.offsets, c.fit_dim, rows_p)
         k += n_device_params
@@ -352,6 +379,11 @@ def calibrate(
         g = _swap(g)
     if g.dim < dim:
         g = g.padded(dim)
+    if c.scene_dim is not None:  # the receivers lie in the scene's plane (z = 0)
+        g.receiver_dim = c.scene_dim
+        g.metadata["scene_dim"] = c.scene_dim
+    if c.receiver_dim == 1 and dim == 3:
+        _rotation_flags(g)
     g.model = c.name
     if g.noise_m is None and g.metadata.get("sigma_m") is not None:
         g.noise_m = float(g.metadata["sigma_m"])
@@ -365,6 +397,37 @@ def calibrate(
         "candidates": evidence,
     }
     return g
+
+
+def _off_line(g: Geometry) -> bool | None:
+    """Whether some placed receiver of a 2-D fit is off the receivers' best-fit line by more
+    than ``LINE_K`` of its 1-sigma across it (None: no covariances to tell)."""
+    ok = np.isfinite(g.receivers).all(axis=1)
+    if g.receiver_cov is None or ok.sum() < 3:
+        return None
+    X = g.receivers[ok, :2]
+    c0 = X.mean(axis=0)
+    normal = np.linalg.svd(X - c0)[2][-1]
+    dev = np.abs((X - c0) @ normal)
+    cov = g.receiver_cov[ok][:, :2, :2]
+    sd = np.sqrt(np.maximum(np.einsum("i,kij,j->k", normal, cov, normal), 0.0))
+    good = np.isfinite(sd)
+    if not good.any():
+        return None
+    return bool((dev[good] > LINE_K * sd[good]).any())
+
+
+def _rotation_flags(g: Geometry) -> None:
+    """Flag every placed sender of a collinear-receiver fit as known up to a rotation."""
+    flags = list(g.sender_flags) if g.sender_flags else [""] * g.n
+    for j in np.flatnonzero(np.isfinite(g.senders).all(axis=1)):
+        flags[j] = ROTATION_FLAG + (f"; {flags[j]}" if flags[j] else "")
+    g.sender_flags = flags
+    g.metadata["rotation_undetermined"] = (
+        "receivers on a line: every sender is known up to a rotation about it (the result "
+        "has the receivers on the x axis and each sender at its distance from it in the "
+        "x-y plane, y >= 0)"
+    )
 
 
 def _try_covariances(g: Geometry, model: str, noise: float) -> None:

@@ -58,7 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--layout",
         choices=LAYOUTS,
         default="random",
-        help="table: seeded random layout or the real experiment's geometry",
+        help="table: seeded random layout, the real experiment's geometry, 'linear' (8 mics "
+        "on a line, 6 speakers in 3-D) or 'planar' (every node at one height)",
     )
     p.add_argument(
         "--mics", type=int, default=None, help="claps, chirps: microphones, >= 6 (8, 12)"

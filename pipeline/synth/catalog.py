@@ -6,7 +6,7 @@ from typing import Any
 
 SCENARIOS = ("table", "claps", "chirps")
 DEFAULTS: dict[str, Any] = {"fs": 48000, "rt60": 0.3, "snr_db": 30.0}
-LAYOUTS = ("random", "experiment1", "experiment2")
+LAYOUTS = ("random", "experiment1", "experiment2", "linear", "planar")
 HELP = {
     "table": "7 microphones on a table plane, 4 speakers on one sound card (TOA)",
     "claps": "8 non-planar microphones, 30 hand claps at 1-2 m over 20 s (TDOA; --mics, --claps)",

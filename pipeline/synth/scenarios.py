@@ -152,6 +152,8 @@ def _table(seed: int, take: int, fs: int, room: rooms.RoomSpec, layout: str = "r
     rng = _rng("table", seed, 0)
     dims = np.asarray(room.dims)
     centre = np.array([dims[0] / 2, dims[1] / 2, 0.75])
+    if layout in ("linear", "planar"):
+        return _flat_scene(rng, room, centre, fs, layout)
     if layout != "random":
         m, s = table_experiment_layout(layout)
         return _table_scene(room, centre + m, list(centre + s), fs, layout)
@@ -171,6 +173,35 @@ def _table(seed: int, take: int, fs: int, room: rooms.RoomSpec, layout: str = "r
         p[2] = rng.uniform(1.0, 2.2)
         speakers.append(np.clip(p, 0.4, dims - 0.4))
     return _table_scene(room, mics, speakers, fs, layout)
+
+
+def _flat_scene(rng, room: rooms.RoomSpec, centre: np.ndarray, fs: int, layout: str) -> Scene:
+    """``linear``: 8 microphones on a line (0.1 m pitch, 1.2 m high), 6 speakers in 3-D
+    around it at 1.2-2.2 m (0.5-2.2 m high); ``planar``: 7 microphones and 6 speakers all
+    1.2 m high (a 2-D scene). The session carries no dimension hint: the data decide."""
+    dims = np.asarray(room.dims)
+    mid = np.array([centre[0], centre[1], 1.2])
+    if layout == "linear":
+        mics = mid + np.outer(np.arange(8) - 3.5, [0.1, 0.0, 0.0])
+        mics[:, 0] += rng.uniform(-0.002, 0.002, 8)  # placement jitter along the line
+    else:
+        half = np.array([0.8, 0.45, 0.0])
+
+        def far(pts, p):
+            return pts.size == 0 or np.min(np.linalg.norm(pts - p, axis=1)) > 0.25
+
+        mics = _spread(rng, 7, mid - half, mid + half, far)
+        mics[:, 2] = mid[2]
+    speakers = []
+    for k in range(6):
+        ang = k * np.pi / 3 + rng.uniform(-0.3, 0.3)
+        r = rng.uniform(1.2, 2.2)
+        p = mid + np.array([r * np.cos(ang), r * np.sin(ang), 0.0])
+        p[2] = rng.uniform(0.5, 2.2) if layout == "linear" else mid[2]
+        speakers.append(np.clip(p, 0.4, dims - 0.4))
+    scene = _table_scene(room, mics, speakers, fs, layout)
+    scene.receiver_dim = None
+    return scene
 
 
 def _table_scene(room, mics, speakers, fs, layout) -> Scene:
@@ -362,9 +393,10 @@ def build_scene(
         Reverberation time, seconds (0.3); 0 is anechoic.
     max_order, ray_tracing, air_absorption
         Room simulation options, see :class:`rooms.RoomSpec`.
-    layout : {"random", "experiment1", "experiment2"}
-        ``table`` only: a seeded random layout, or the geometry of the real table
-        experiment (see :func:`table_experiment_layout`).
+    layout : {"random", "experiment1", "experiment2", "linear", "planar"}
+        ``table`` only: a seeded random layout, the geometry of the real table
+        experiment (see :func:`table_experiment_layout`), a linear array with speakers in
+        3-D, or a planar scene (every node at one height).
     mics : int, optional
         ``claps``, ``chirps``: number of microphones, >= 6 (8 and 12); the cluster is
         3-D (never coplanar).
