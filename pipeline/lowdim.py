@@ -24,9 +24,7 @@ def scene_dim(g) -> int:
     return int(g.metadata.get("scene_dim", 3))
 
 
-def axial_frame(
-    receivers: np.ndarray, senders: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def axial_frame(receivers: np.ndarray, senders: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Reference positions in the coordinates a collinear array determines.
 
     Parameters

@@ -34,6 +34,7 @@ from soundgeom.solvers import Geometry
 from soundgeom.solvers.align import compare, robust_procrustes
 
 from .atomic import staged_dir, write_text
+from .lowdim import axial_frame, scene_dim
 from .progress import Steps
 from .recording import (
     Recording,
@@ -45,7 +46,6 @@ from .recording import (
     parse_session,
     read_folder,
 )
-from .lowdim import axial_frame, scene_dim
 from .solving import undetermined_nodes, undetermined_warnings
 from .tables import geometry_json, write_matrix, write_positions
 
@@ -438,12 +438,18 @@ def _envelope(rec: Recording, mics: list[int], max_points: int = 4000):
 
 # ------------------------------------------------------------------------ solving
 def _solve(
-    M: np.ndarray, mode: str, hint: int | None, chain: list[str], seed: int = 0, dim: int = 3
+    M: np.ndarray,
+    mode: str,
+    hint: int | None,
+    chain: list[str],
+    seed: int = 0,
+    dim: int = 3,
+    latency: bool = False,
 ) -> Geometry:
     """Geometry of the matrix: :func:`soundgeom.solvers.calibrate` chooses the sub-model."""
     from soundgeom.solvers import calibrate
 
-    g = calibrate(M, mode, dim=dim, receiver_dim=hint, seed=seed)
+    g = calibrate(M, mode, dim=dim, receiver_dim=hint, seed=seed, latency=latency)
     if dim == 2:  # the session's 2-D scene
         g.metadata["scene_dim"] = 2
     choice = g.metadata["model_choice"]
@@ -1002,6 +1008,13 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     if hint is not None and hint > dim:
         raise RecordingError(f"receiver_dim = {hint} exceeds the session's dim = {dim}")
     M = c * arrivals
+    lat = sess.latency_s if mode == "toa" else None
+    # not yet the default without a loopback: the per-speaker consistency check
+    # (pipeline.consistency) has no latency parameter, and a common delay would pass for
+    # offsets of every speaker; with an estimated latency that check is left out
+    estimate_latency = lat == "estimate"
+    if mode == "toa" and not estimate_latency and lat:  # a known latency: removed
+        M = M - c * float(lat)
     chain: list[str] = []
     notes = list(det.settings.get("warnings", []))
     what = "speakers" if mode == "toa" else "events"
@@ -1009,13 +1022,13 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     try:
         if mode == "toa":
             M, shifts = _check_speakers(det, M, None, hint, notes, seed)
-        g = _solve(M, mode, hint, chain, seed, dim)
-        if mode == "toa":
+        g = _solve(M, mode, hint, chain, seed, dim, estimate_latency)
+        if mode == "toa" and not estimate_latency:
             M, more = _check_speakers(det, M, g, hint, notes, seed)
             if more.any():
                 shifts = shifts + more
                 chain.clear()
-                g = _solve(M, mode, hint, chain, seed, dim)
+                g = _solve(M, mode, hint, chain, seed, dim, estimate_latency)
         p = g.receiver_dim
     except (InputError, SolveError) as exc:
         if _implausible_speed(c):  # the solver's own advice would mislead
@@ -1068,6 +1081,13 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         g.metadata = meta
     c_words = _speed_words(det.settings.get("speed_of_sound_source", ""), sess)
     summary = _summary(g, M, mode, p, cmp_, c, c_words)
+    if mode == "toa" and (estimate_latency or lat):
+        std = g.latency_std_m
+        summary = dataclasses.replace(
+            summary,
+            latency_s=float(g.latency_m) / c if estimate_latency else float(lat),
+            latency_std_s=float(std) / c if estimate_latency and std is not None else None,
+        )
     if summary.residual_rms_m > RESIDUAL_WARN:
         notes.append(
             f"residual RMS {1000 * summary.residual_rms_m:.1f} mm is large for the chosen model "

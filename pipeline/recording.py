@@ -382,14 +382,10 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
     if "dim" in data:
         dm = data["dim"]
         if isinstance(dm, bool) or dm not in (2, 3):
-            raise RecordingError(
-                f"{p}dim must be 2 (every node in one plane) or 3, got {dm!r}"
-            )
+            raise RecordingError(f"{p}dim must be 2 (every node in one plane) or 3, got {dm!r}")
         s.dim = int(dm)
         if s.receiver_dim is not None and s.receiver_dim > s.dim:
-            raise RecordingError(
-                f"{p}receiver_dim = {s.receiver_dim} exceeds dim = {s.dim}"
-            )
+            raise RecordingError(f"{p}receiver_dim = {s.receiver_dim} exceeds dim = {s.dim}")
     if "latency_s" in data:
         lat = data["latency_s"]
         if lat != "estimate":

@@ -62,7 +62,7 @@ class SolveResult:
 
     def _residual_mm(self) -> tuple[np.ndarray, np.ndarray]:
         g, M = self.geometry, self.matrix
-        res = M - (g.distances() if self.model == "toa" else g.tdoa())
+        res = M - (g.distances() if self.model == "toa" else g.tdoa()) - (g.latency_m or 0.0)
         ok = np.isfinite(res)
         inl = ok if g.inliers is None else ok & g.inliers
         return 1000 * res, inl
@@ -85,6 +85,9 @@ class SolveResult:
             "noise (mm)": None if g.noise_m is None else 1000 * g.noise_m,
             "warnings": list(self.warnings),
         }
+        if g.latency_m is not None:
+            d["latency (m)"] = float(g.latency_m)
+            d["latency 1-sigma (m)"] = g.latency_std_m
         if self.emission_s is not None:
             names = g.sender_names or [f"event{j + 1}" for j in range(g.n)]
             d["emission_s"] = dict(zip(names, self.emission_s.tolist(), strict=True))
@@ -95,7 +98,7 @@ class SolveResult:
     def summary(self) -> str:
         """The lines ``soundgeom solve`` prints."""
         g, M = self.geometry, self.matrix
-        res = M - (g.distances() if self.model == "toa" else g.tdoa())
+        res = M - (g.distances() if self.model == "toa" else g.tdoa()) - (g.latency_m or 0.0)
         ok = np.isfinite(res)
         inl = ok if g.inliers is None else ok & g.inliers
         rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("nan")
@@ -107,6 +110,9 @@ class SolveResult:
                 f"entries       {int(ok.sum())} of {M.size}",
                 f"residual RMS  {1000 * rms:.3f} mm (max {1000 * mx:.3f} mm)",
             ]
+            if g.latency_m is not None:
+                sd = 1000 * (g.latency_std_m or float("nan"))
+                lines.append(f"latency       {1000 * g.latency_m:.3f} mm (1-sigma {sd:.3f} mm)")
         else:
             lines += [
                 f"senders       {g.n} ({int(np.isnan(g.offsets).sum())} undetermined)",
@@ -130,6 +136,7 @@ def solve(
     speed_of_sound: float = 343.0,
     out: str | Path | None = None,
     seed: int = 0,
+    latency: bool = False,
 ) -> SolveResult:
     """Solve a TOA or TDOA matrix for receiver and sender positions (``soundgeom solve``).
 
@@ -155,6 +162,8 @@ def solve(
         Write ``positions.csv`` and ``geometry.json`` there (atomically).
     seed : int
         Randomness of the robust estimator.
+    latency : bool
+        TOA: estimate one delay common to every entry (metres; ``geometry.latency_m``).
 
     Returns
     -------
@@ -186,12 +195,15 @@ def solve(
     c = float(speed_of_sound)
     if not (math.isfinite(c) and c > 0):
         raise InputError(f"speed of sound must be a positive number of m/s, got {c}")
-    g = calibrate(M, model, dim=dim, receiver_dim=receiver_dim, sigma=sigma, seed=seed)
+    g = calibrate(M, model, dim=dim, receiver_dim=receiver_dim, sigma=sigma, seed=seed,
+                  latency=latency)  # fmt: skip
     notes: list[str] = []
     if model == "toa" and g.receiver_dim == 2 and dim == 3 and np.isfinite(M).all():
         hint = diagnose_lower_dim(M, 2)  # e.g. a near-degenerate receiver plane
         if hint:
             notes.append(hint)
+    if g.metadata.get("rotation_undetermined"):
+        notes.append(g.metadata["rotation_undetermined"])
     frac = g.metadata.get("inlier_fraction", 1.0)
     if frac < LOW_INLIERS:
         notes.append(
@@ -215,7 +227,7 @@ def solve(
         notes.append(n)
     g.metadata.update({"input": source, "soundgeom": __version__, "warnings": notes})
     if model == "toa":
-        g.metadata["note"] = (
+        g.metadata["note"] = g.metadata.get("rotation_undetermined") or (
             "each sender is determined up to its mirror image in the receiver subspace"
         )
     emission = None if g.offsets is None else g.offsets / c

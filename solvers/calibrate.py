@@ -187,6 +187,7 @@ def calibrate(
     covariances: bool = True,
     devices: Any = None,
     drift: bool = False,
+    latency: bool = False,
 ) -> Geometry:
     """Robust self-calibration of a TOA or TDOA matrix, the sub-model chosen by evidence.
 
@@ -226,6 +227,12 @@ def calibrate(
         1-sigma.
     drift : bool
         With ``devices``: estimate each device's clock drift too.
+    latency : bool
+        TOA only: estimate one delay common to every entry,
+        ``M_ij = ||r_i - s_j|| + l`` (a sound card's output-to-input latency times the
+        speed of sound; :mod:`soundgeom.solvers.toa.latency`), in every candidate (one more
+        free parameter). The result carries ``latency_m`` and ``latency_std_m`` (metres).
+        Default False: the plain TOA model.
 
     Returns
     -------
@@ -289,6 +296,13 @@ def calibrate(
     kw.update(confidence=confidence, seed=seed, keep=keep)
     cands = _candidates(model, dim, receiver_dim, *M.shape)
     n_device_params = 0
+    if latency:
+        if model != "toa":
+            raise InputError(
+                "latency is a parameter of the TOA model (TDOA offsets absorb any delay)"
+            )
+        kw["latency"] = True
+        n_device_params = 1
     if devices is not None:
         if model != "tdoa":
             raise InputError("devices (asynchronous recorders) need model='tdoa'")

@@ -79,6 +79,10 @@ class Geometry:
         1 ppm); 0 for the reference.
     device_offset_std, device_drift_std : ndarray, shape (K,), optional
         Their 1-sigma uncertainties (metres, dimensionless).
+    latency_m, latency_std_m : float, optional
+        TOA with a latency (``calibrate(..., latency=True)``): the delay common to every
+        entry, ``D_ij = ||r_i - s_j|| + latency_m`` (metres: seconds times the speed of
+        sound), and its 1-sigma.
     metadata : dict
         Free-form provenance: solver chain, settings, stopping reasons.
 
@@ -114,6 +118,8 @@ class Geometry:
     device_drift: np.ndarray | None = None
     device_offset_std: np.ndarray | None = None
     device_drift_std: np.ndarray | None = None
+    latency_m: float | None = None
+    latency_std_m: float | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -247,6 +253,10 @@ class Geometry:
             out.device_offsets = scale * self.device_offsets
         if self.device_offset_std is not None:
             out.device_offset_std = abs(scale) * self.device_offset_std
+        if self.latency_m is not None:
+            out.latency_m = scale * self.latency_m
+        if self.latency_std_m is not None:
+            out.latency_std_m = abs(scale) * self.latency_std_m
         for name in ("receiver_cov", "sender_cov"):
             cov = getattr(self, name)
             if cov is not None:
@@ -396,7 +406,7 @@ class Geometry:
 
 #: Per-device arrays (float) and the other device fields, written only when set.
 _DEVICE_ARRAYS = ("device_offsets", "device_drift", "device_offset_std", "device_drift_std")
-_DEVICE_OTHER = ("receiver_devices", "device_names")
+_DEVICE_OTHER = ("receiver_devices", "device_names", "latency_m", "latency_std_m")
 
 
 def _mm(x: float) -> str:

@@ -53,6 +53,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     toa.add_argument(
         "--transpose", action="store_true", help="the CSV has one row per sender instead"
     )
+    toa.add_argument(
+        "--latency",
+        action="store_true",
+        help="estimate one delay common to every entry (a sound card's latency), metres",
+    )
     add_seed_option(toa)
     toa.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     add_json_option(toa)
@@ -90,7 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_toa(args: argparse.Namespace) -> int:
     res = solve(args.matrix, "toa", receiver_dim=args.receiver_dim, transpose=args.transpose,
-                out=args.out, seed=args.seed)  # fmt: skip
+                out=args.out, seed=args.seed, latency=args.latency)  # fmt: skip
     print_summary(res.summary_dict(), args.json, res.summary().splitlines())
     return 0
 

@@ -268,6 +268,7 @@ class NodeFit:
     result: LMResult | None
     device_offsets: np.ndarray | None = None
     device_drift: np.ndarray | None = None
+    latency: float | None = None
 
 
 def refine_nodes(
@@ -286,6 +287,7 @@ def refine_nodes(
     device_offsets: np.ndarray | None = None,
     device_drift: np.ndarray | None = None,
     drift: bool = False,
+    latency: float | None = None,
 ) -> NodeFit:
     """Refine positions (and offsets) on the entries ``mask`` of ``M`` (lean, no covariances).
 
@@ -320,6 +322,10 @@ def refine_nodes(
         Start of ``u_d`` (metres) and ``eps_d`` (zeros when omitted; entry 0 stays 0).
     drift : bool
         Estimate the drifts too (else they stay at ``device_drift``).
+    latency : float, optional
+        TOA only: the start (metres) of one delay common to every entry,
+        ``M_ij = ||r_i - s_j|| + latency`` (a sound card's output-to-input latency times
+        the speed of sound), refined jointly; the result's ``latency``.
 
     Returns
     -------
@@ -328,6 +334,11 @@ def refine_nodes(
         :class:`LMResult` (None when no entry was fitted) and, with ``devices``,
         ``device_offsets`` / ``device_drift`` (ndev,).
     """
+    if latency is not None:
+        if offsets is not None or devices is not None:
+            raise InputError("latency is a parameter of the TOA model (no offsets, no devices)")
+        return _refine_latency(M, receivers, senders, mask, float(latency), receiver_dim,
+                               loss, f_scale, max_iter, tol)  # fmt: skip
     M = np.asarray(M, dtype=float)
     R = np.array(receivers, dtype=float)
     S = np.array(senders, dtype=float)
@@ -402,3 +413,47 @@ def refine_nodes(
         du, de = layout.unpack_devices(res.x)
         return NodeFit(R, S, o, res, du, de)
     return NodeFit(R, S, o, res)
+
+
+def _refine_latency(M, receivers, senders, mask, latency, receiver_dim, loss, f_scale,
+                    max_iter, tol) -> NodeFit:  # fmt: skip
+    """TOA with one shared delay: the device layout with every receiver on one device whose
+    offset is the delay, the senders' offsets held at zero (no second optimizer)."""
+    M = np.asarray(M, dtype=float)
+    R = np.array(receivers, dtype=float)
+    S = np.array(senders, dtype=float)
+    d = R.shape[1]
+    vr, vs = np.isfinite(R).all(axis=1), np.isfinite(S).all(axis=1)
+    use = np.isfinite(M) & vr[:, None] & vs[None, :]
+    if mask is not None:
+        use &= np.asarray(mask, dtype=bool)
+    if not use.any():
+        return NodeFit(R, S, None, None, latency=latency)
+    rows, cols = use.any(axis=1), use.any(axis=0)
+    pr = receiver_dim if receiver_dim is not None and receiver_dim < d else d
+    layout = Layout(int(rows.sum()), int(cols.sum()), d, pr, True, (1,) * int(rows.sum()),
+                    False, 2)  # fmt: skip
+    sub = use[np.ix_(rows, cols)]
+    Jk, Ik = np.nonzero(sub.T)
+    z = M[np.ix_(rows, cols)][Ik, Jk]
+    shift = np.zeros(d)
+    if pr < d:
+        h = R[rows][:, pr:]
+        scale = max(float(np.abs(R[rows]).max()), 1.0)
+        if np.ptp(h, axis=0).max() > 1e-9 * scale:
+            raise InputError(
+                f"receiver_dim={pr}: the receivers must share their last coordinate "
+                "(lie in a plane x_d = const)"
+            )
+        shift[pr:] = h.mean(axis=0)
+    ns = int(cols.sum())
+    x0 = layout.pack(R[rows] - shift, S[cols] - shift, np.zeros(ns), np.array([0.0, latency]))
+    free = np.ones(layout.size, dtype=bool)
+    free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], ns)  # offsets 0
+    with single_thread():
+        res = schur_lm(x0, layout, Ik, Jk, z, loss=loss, f_scale=f_scale, free=free,
+                       max_iter=max_iter, tol=tol)  # fmt: skip
+    R1, S1, _ = layout.unpack(res.x)
+    R[rows], S[cols] = R1 + shift, S1 + shift
+    u, _ = layout.unpack_devices(res.x)
+    return NodeFit(R, S, None, res, latency=float(u[1]))

@@ -86,6 +86,7 @@ def calibrate(
     confidence: float = 0.999,
     seed: int | np.random.Generator | None = 0,
     keep: int = 3,
+    latency: bool = False,
 ) -> Geometry:
     """Robust TOA self-calibration: RANSAC over minimal solvers, extension, bundle adjustment.
 
@@ -111,6 +112,10 @@ def calibrate(
         Randomness (reproducible by default).
     keep : int
         Number of best RANSAC hypotheses that are bundle-adjusted (lowest robust cost wins).
+    latency : bool
+        Estimate one delay common to every entry, ``D_ij = ||r_i - s_j|| + l``
+        (:mod:`soundgeom.solvers.toa.latency`: started by a 1-D search, refined jointly in
+        every bundle adjustment); the result's ``latency_m`` and ``latency_std_m``.
 
     Returns
     -------
@@ -154,7 +159,21 @@ def calibrate(
         p = int(receiver_dim)
         if p != K - 1:
             raise InputError(f"receiver_dim={p} needs dim={p + 1}, got dim={K}")
-    model = ToaModel(D, K, p)
+    if latency:
+        from .latency import LatencyToaModel, latency_start
+
+        obs = int(np.isfinite(D).sum())
+        m, n = D.shape
+        unknowns = (p or K) * m + K * n + 1 - (p or K) * ((p or K) + 1) // 2
+        if obs <= unknowns:
+            raise InputError(
+                f"too few entries to estimate a latency: {obs} observed entries for "
+                f"{unknowns} unknowns ({m} receivers, {n} senders and the latency); add "
+                "receivers or senders, or give the latency"
+            )
+        model: ToaModel = LatencyToaModel(D, K, p, latency_start(D, K, p))
+    else:
+        model = ToaModel(D, K, p)
     m, n = D.shape
     if not any(pb.rows <= m and pb.cols <= n for pb in model.problems()):
         where = f" with receivers in a {p}-D subspace" if p else f" in {K}-D"

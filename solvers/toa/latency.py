@@ -1,0 +1,222 @@
+"""TOA with one unknown latency: ``D_ij = ||r_i - s_j|| + l`` (issue 14, item 3).
+
+A sound card without a loopback channel adds one delay between its output and its input
+to every time of flight; times the speed of sound it is a length ``l`` common to every
+entry. It is one more parameter of the TOA model, estimated inside the one robust
+estimator: :class:`LatencyToaModel` is the TOA model whose hypotheses carry ``l``
+(``Hypothesis.u = [0, l]``, the device-offset slot), whose nodes are placed on
+``D - l`` and whose every refinement is the joint bundle adjustment
+(:func:`soundgeom.solvers.refine.schur.refine_nodes` with ``latency=``).
+
+Initialisation (:func:`latency_start`): a 1-D search over ``l``. For each trial value the
+complete block of ``D - l`` is solved by the linear minimal-problem solver of the model
+(factorization in the full-dimensional case, the dimension-difference solver for receivers
+in a subspace, both overdetermined least squares) and scored by the RMS of its residual;
+the best grid point is refined by golden-section search. Measured on exact and noisy
+synthetic tables (tests/test_latency.py) against the alternative (the TDOA chain with one
+shared offset: it needs a 9 x 5 complete block in 3-D, more than a table's 7 x 4): the
+search needs only the TOA model's minimal block plus one spare row or column.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import DegenerateError, InputError
+from ..robust import Hypothesis
+from .calibrate import ToaModel
+from .factorization import solve_factorization
+from .lower_dim import solve_lower_dim
+
+__all__ = ["LatencyToaModel", "latency_start"]
+
+#: Grid points of the 1-D search and golden-section iterations after it.
+GRID = 161
+GOLDEN_ITERS = 60
+
+
+def _complete_block(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of a large complete block (greedy: drop the emptiest line)."""
+    rows = np.ones(D.shape[0], bool)
+    cols = np.ones(D.shape[1], bool)
+    obs = np.isfinite(D)
+    while True:
+        sub = obs[np.ix_(rows, cols)]
+        if sub.all():
+            return np.flatnonzero(rows), np.flatnonzero(cols)
+        mr = (~sub).sum(axis=1) / max(cols.sum(), 1)
+        mc = (~sub).sum(axis=0) / max(rows.sum(), 1)
+        if mr.max() >= mc.max():
+            rows[np.flatnonzero(rows)[np.argmax(mr)]] = False
+        else:
+            cols[np.flatnonzero(cols)[np.argmax(mc)]] = False
+
+
+def _score(B: np.ndarray, K: int, p: int | None) -> float:
+    """RMS residual of the linear TOA solution of the complete block ``B`` (inf: none)."""
+    if (B <= 0).any():
+        return math.inf
+    try:
+        if p is not None:
+            sols = solve_lower_dim(B, p, clamp_heights=True)
+        else:
+            sols = solve_factorization(B, K)
+    except (DegenerateError, InputError, np.linalg.LinAlgError):
+        return math.inf
+    if not sols:
+        return math.inf
+    r = B - sols[0].distances()
+    return float(np.sqrt(np.mean(r**2)))
+
+
+def latency_start(D: np.ndarray, dim: int = 3, receiver_dim: int | None = None) -> float:
+    """Starting value of the common latency (metres) by a 1-D search.
+
+    Parameters
+    ----------
+    D : ndarray, shape (m, n)
+        Distances plus the latency, metres (NaN missing).
+    dim, receiver_dim : int
+        As in :func:`soundgeom.solvers.toa.calibrate`.
+
+    Returns
+    -------
+    float
+        The latency minimizing the residual of the linear solution of the largest complete
+        block, metres, searched in ``(-max D, min D)``.
+
+    Raises
+    ------
+    InputError
+        No complete block with a spare row or column beyond the minimal problem.
+    """
+    rows, cols = _complete_block(D)
+    B = D[np.ix_(rows, cols)]
+    p = receiver_dim if receiver_dim is not None and receiver_dim < dim else None
+    # the linear solvers need a spare row or column for the residual to say anything
+    if p is not None:
+        from .lower_dim import min_receivers
+
+        need = (min_receivers(p) + 1, p + 1), (min_receivers(p), p + 2)
+    else:
+        from .factorization import n_unknowns
+
+        N = n_unknowns(dim)
+        need = (N + 2, dim + 1), (N + 1, dim + 2), (dim + 2, N + 1), (dim + 1, N + 2)
+    if not any(B.shape[0] >= a and B.shape[1] >= b for a, b in need):
+        raise InputError(
+            f"too few nodes to estimate a latency: the largest complete block is {B.shape[0]} "
+            f"x {B.shape[1]}; the latency needs one more receiver or sender than the minimal "
+            f"TOA problem ({' or '.join(f'{a} x {b}' for a, b in need)})"
+        )
+    if p is None and B.shape[0] < B.shape[1]:
+        B = B.T  # the factorization takes either role
+    lo, hi = -float(B.max()), float(B.min())
+    grid = np.linspace(lo, hi, GRID)[:-1]
+    sc = np.array([_score(B - t, dim, p) for t in grid])
+    if not np.isfinite(sc).any():
+        raise DegenerateError("no trial latency gives a real TOA solution")
+    k = int(np.argmin(sc))
+    a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    g = (math.sqrt(5) - 1) / 2
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = _score(B - c, dim, p), _score(B - d, dim, p)
+    for _ in range(GOLDEN_ITERS):
+        if fc <= fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = _score(B - c, dim, p)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = _score(B - d, dim, p)
+    best = min((fc, c), (fd, d), (sc[k], grid[k]))
+    return float(best[1])
+
+
+class LatencyToaModel(ToaModel):
+    """``D_ij = ||r_i - s_j|| + l`` with one unknown latency ``l`` (metres)."""
+
+    name = "toa-latency"
+
+    def __init__(self, D: np.ndarray, dim: int, receiver_dim: int | None, l0: float) -> None:
+        self.l0 = float(l0)
+        super().__init__(D, dim, receiver_dim)
+
+    def prepare(self, M: np.ndarray) -> np.ndarray:
+        """The raw matrix is kept; the solvers see ``D - l0``."""
+        self.raw = M
+        return M - self.l0
+
+    def measured(self, h: Hypothesis) -> np.ndarray:
+        """``D - l`` under the hypothesis' latency."""
+        return self.raw - h.u[1]
+
+    def residuals(self, h: Hypothesis, M: np.ndarray | None = None) -> np.ndarray:
+        """Measured minus modelled, metres (``M``: prepared, as ``self.M``)."""
+        raw = self.raw if M is None else M + self.l0
+        return raw - h.u[1] - np.linalg.norm(h.R[:, None] - h.S[None], axis=2)
+
+    def refine(self, h, mask, loss, f_scale, max_iter=100) -> Hypothesis:
+        """Joint robust bundle adjustment of the nodes and the latency."""
+        from ..refine.schur import refine_nodes
+
+        fit = refine_nodes(self.raw, h.R, h.S, None, mask, receiver_dim=self.p, loss=loss,
+                           f_scale=f_scale, max_iter=max_iter, latency=float(h.u[1]))  # fmt: skip
+        return Hypothesis(fit.receivers, fit.senders, None, h.problem, np.array([0.0, fit.latency]))
+
+    def solve(self, problem, rows, cols) -> list[Hypothesis]:
+        """The TOA minimal problems on ``D - l0``."""
+        out = super().solve(problem, rows, cols)
+        for h in out:
+            h.u = np.array([0.0, self.l0])
+        return out
+
+    def empty(self, problem: str = "") -> Hypothesis:
+        """Nothing placed; the starting latency."""
+        h = super().empty(problem)
+        h.u = np.array([0.0, self.l0])
+        return h
+
+    def free_parameters(self, h: Hypothesis) -> int:
+        """Node parameters plus the latency."""
+        return super().free_parameters(h) + 1
+
+    def covariances(self, h: Hypothesis, inliers: np.ndarray, noise: float):
+        """Node covariances with the latency as a nuisance parameter (joint information)."""
+        from ..refine.crlb import covariance
+        from ..refine.gauge import Layout
+
+        m, n, d = self.m, self.n, self.K
+        rc, sc = np.full((m, d, d), np.nan), np.full((n, d, d), np.nan)
+        self._lat_std = math.nan
+        vr = h.placed_receivers & inliers.any(axis=1)
+        vs = h.placed_senders & inliers.any(axis=0)
+        if vr.sum() < 2 or not vs.any():
+            return rc, sc, None
+        pr = self.p if self.planar else d
+        shift = np.zeros(d)
+        if pr < d:
+            shift[pr:] = h.R[vr][:, pr:].mean(axis=0)
+        nr, ns = int(vr.sum()), int(vs.sum())
+        layout = Layout(nr, ns, d, pr, True, (1,) * nr, False, 2)
+        Jk, Ik = np.nonzero(inliers[np.ix_(vr, vs)].T)
+        x = layout.pack(h.R[vr] - shift, h.S[vs] - shift, np.zeros(ns), h.u)
+        free = np.ones(layout.size, dtype=bool)
+        free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], ns)
+        with np.errstate(all="ignore"):
+            try:
+                cov = covariance(x, layout, Ik, Jk, np.ones(len(Ik)), free, sigma=noise,
+                                 fix_gauge=True, dense=False)  # fmt: skip
+            except (np.linalg.LinAlgError, ValueError):
+                return rc, sc, None
+        rc[vr], sc[vs] = cov["receiver_cov"], cov["sender_cov"]
+        dc = cov["device_cov"]
+        self._lat_std = float(np.sqrt(max(float(dc[0, 0]), 0.0)))
+        return rc, sc, None
+
+    def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
+        """The latency (metres) and its 1-sigma."""
+        return {"latency_m": float(h.u[1]), "latency_std_m": getattr(self, "_lat_std", math.nan)}
