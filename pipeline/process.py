@@ -1009,9 +1009,9 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         raise RecordingError(f"receiver_dim = {hint} exceeds the session's dim = {dim}")
     M = c * arrivals
     lat = sess.latency_s if mode == "toa" else None
-    # not yet the default without a loopback: the per-speaker consistency check
-    # (pipeline.consistency) has no latency parameter, and a common delay would pass for
-    # offsets of every speaker; with an estimated latency that check is left out
+    # not the default without a loopback: measured on the two real table experiments
+    # (docs/recording-folder.md, latency_s), estimating it moves the result away from the
+    # reference (1.01 -> 2.36 cm, 3.93 -> 5.01 cm over all 11 points)
     estimate_latency = lat == "estimate"
     if mode == "toa" and not estimate_latency and lat:  # a known latency: removed
         M = M - c * float(lat)
@@ -1023,8 +1023,10 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         if mode == "toa":
             M, shifts = _check_speakers(det, M, None, hint, notes, seed)
         g = _solve(M, mode, hint, chain, seed, dim, estimate_latency)
-        if mode == "toa" and not estimate_latency:
-            M, more = _check_speakers(det, M, g, hint, notes, seed)
+        if mode == "toa":  # per speaker, on the matrix with the common latency removed
+            common = g.latency_m or 0.0
+            M, more = _check_speakers(det, M - common, g, hint, notes, seed)
+            M = M + common
             if more.any():
                 shifts = shifts + more
                 chain.clear()

@@ -158,3 +158,46 @@ def test_solve_command_linear_array(rng, tmp_path):
     assert res.geometry.model == "toa-receivers-collinear"
     assert any("rotation about it" in w for w in res.warnings)
     assert compare(res.geometry, _axial(R, S), reflection=True).rmse < 1e-7
+
+
+def test_tdoa_planar_scene_chosen(rng):
+    mics = np.column_stack([rng.uniform(-1, 1, (10, 2)), np.zeros(10)])
+    S = np.column_stack([rng.uniform(-3, 3, (25, 2)), np.zeros(25)])
+    t = Geometry(mics, S, rng.uniform(0, 2, 25))
+    g = calibrate(t.tdoa(), "tdoa")
+    assert g.model == "tdoa-planar-scene" and g.metadata["scene_dim"] == 2
+    assert compare(g, t, reflection=True).receiver_rmse < 1e-8
+    gn = calibrate(t.tdoa() + 1e-3 * rng.standard_normal((10, 25)), "tdoa")
+    assert gn.model == "tdoa-planar-scene"
+    assert compare(gn, t, reflection=True).receiver_rmse < 5e-3
+
+
+def test_dechorate_linear_arrays_real():
+    """The six 5-microphone linear arrays of dEchorate, each alone with the 4 loudspeakers
+    (hand-annotated direct paths): chosen collinear by evidence; measured microphone RMS
+    against the reference along the axis 0.56-5.9 cm (median 1.5 cm)."""
+    import csv
+
+    from soundgeom._resources import fixture
+
+    c = 345.844
+    D = np.full((30, 4), np.nan)
+    with open(fixture("dechorate", "echo_pickpeaking.csv")) as f:
+        for r in csv.DictReader(f):
+            D[int(float(r["mic"])), int(float(r["src"]))] = float(r["direct"]) * c
+    with open(fixture("dechorate", "mic_positions_30.csv")) as f:
+        rows = list(csv.DictReader(f))
+    mics = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in rows])
+    arr = np.array([int(r["array_id"]) for r in rows])
+    src = {}
+    with open(fixture("dechorate", "source_positions.csv")) as f:
+        for r in csv.DictReader(f):
+            if r["src_type"] == "directional":
+                src[int(r["pickpeak_src_index"])] = [float(r[k]) for k in ("x_m", "y_m", "z_m")]
+    S = np.array([src[k] for k in range(4)])
+    errs = []
+    for a in sorted(set(arr)):
+        g = calibrate(D[arr == a], "toa")
+        assert g.model == "toa-receivers-collinear", (a, g.model)
+        errs.append(compare(g, _axial(mics[arr == a], S), reflection=True).receiver_rmse)
+    assert np.median(errs) < 0.02 and max(errs) < 0.07

@@ -104,9 +104,11 @@ def test_synthetic_tdoa_planar_receivers():
     g = calibrate(t.tdoa(), "tdoa")
     assert g.model == "tdoa-receivers-planar"
     assert compare(g, t, reflection=True).receiver_rmse < 1e-8
-    # the 3-D model was tried first (exact coplanar microphones: it is degenerate)
+    # the 3-D model was tried first (exact coplanar microphones: it is degenerate), then
+    # the thin receivers' models: coplanar, and every node in one plane (it loses: the
+    # senders are in 3-D)
     names = [c["model"] for c in g.metadata["model_choice"]["candidates"]]
-    assert names == ["tdoa", "tdoa-receivers-planar"]
+    assert names == ["tdoa", "tdoa-receivers-planar", "tdoa-planar-scene"]
 
 
 @pytest.mark.xfail(
