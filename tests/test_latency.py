@@ -33,8 +33,8 @@ def test_refine_nodes_recovers_latency_exactly(rng):
 def test_latency_start_search(rng):
     R, S = _table(rng)
     D = np.linalg.norm(R[:, None] - S[None], axis=2)
-    assert latency_start(D + 0.4321, 3, 2) == pytest.approx(0.4321, abs=1e-6)
-    assert latency_start(D - 0.2, 3, 2) == pytest.approx(-0.2, abs=1e-6)
+    assert latency_start(D + 0.4321, dim=3, receiver_dim=2) == pytest.approx(0.4321, abs=1e-6)
+    assert latency_start(D - 0.2, dim=3, receiver_dim=2) == pytest.approx(-0.2, abs=1e-6)
 
 
 def test_calibrate_latency_exact_noisy_degenerate(rng):

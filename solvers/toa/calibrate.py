@@ -171,7 +171,7 @@ def calibrate(
                 f"{unknowns} unknowns ({m} receivers, {n} senders and the latency); add "
                 "receivers or senders, or give the latency"
             )
-        model: ToaModel = LatencyToaModel(D, K, p, latency_start(D, K, p))
+        model: ToaModel = LatencyToaModel(D, K, p, latency_start(D, dim=K, receiver_dim=p))
     else:
         model = ToaModel(D, K, p)
     m, n = D.shape
