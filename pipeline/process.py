@@ -444,7 +444,7 @@ def _solve(
     chain: list[str],
     seed: int = 0,
     dim: int = 3,
-    latency: bool = False,
+    latency: bool | str = False,
 ) -> Geometry:
     """Geometry of the matrix: :func:`soundgeom.solvers.calibrate` chooses the sub-model."""
     from soundgeom.solvers import calibrate
@@ -1009,10 +1009,15 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         raise RecordingError(f"receiver_dim = {hint} exceeds the session's dim = {dim}")
     M = c * arrivals
     lat = sess.latency_s if mode == "toa" else None
-    # not the default without a loopback: measured on the two real table experiments
-    # (docs/recording-folder.md, latency_s), estimating it moves the result away from the
-    # reference (1.01 -> 2.36 cm, 3.93 -> 5.01 cm over all 11 points)
-    estimate_latency = lat == "estimate"
+    # Without a loopback channel an output latency is unknown: by default it is fitted and
+    # kept when the information criterion says it pays for its parameter ("auto"); forced by
+    # latency_s = "estimate" (measured: forcing it moves the two real table experiments away
+    # from their reference, 1.01 -> 2.36 cm and 3.93 -> 5.01 cm; docs/recording-folder.md).
+    if lat is None and mode == "toa" and sess.loopback is None:
+        lat = "auto"
+    estimate_latency: bool | str = (
+        True if lat == "estimate" else "auto" if lat == "auto" else False
+    )
     if mode == "toa" and not estimate_latency and lat:  # a known latency: removed
         M = M - c * float(lat)
     chain: list[str] = []
@@ -1083,13 +1088,22 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         g.metadata = meta
     c_words = _speed_words(det.settings.get("speed_of_sound_source", ""), sess)
     summary = _summary(g, M, mode, p, cmp_, c, c_words)
-    if mode == "toa" and (estimate_latency or lat):
+    if mode == "toa" and g.latency_m is not None:  # estimated (forced or kept by evidence)
         std = g.latency_std_m
         summary = dataclasses.replace(
             summary,
-            latency_s=float(g.latency_m) / c if estimate_latency else float(lat),
-            latency_std_s=float(std) / c if estimate_latency and std is not None else None,
+            latency_s=float(g.latency_m) / c,
+            latency_std_s=float(std) / c if std is not None else None,
         )
+    elif mode == "toa" and lat not in (None, "auto", "estimate"):  # given and removed
+        summary = dataclasses.replace(summary, latency_s=float(lat))
+    tried = g.metadata.get("model_choice", {}).get("latency")
+    if tried and not tried.get("estimated"):
+        est = tried.get("latency_m")
+        what = "" if est is None else f" ({1000 * est / c:+.3f} ms)"
+        chain.append(f"output latency: fitted{what}, not kept (the criterion prefers none)")
+    elif tried:
+        chain.append("output latency: estimated (kept by the information criterion)")
     if summary.residual_rms_m > RESIDUAL_WARN:
         notes.append(
             f"residual RMS {1000 * summary.residual_rms_m:.1f} mm is large for the chosen model "

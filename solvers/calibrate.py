@@ -187,7 +187,7 @@ def calibrate(
     covariances: bool = True,
     devices: Any = None,
     drift: bool = False,
-    latency: bool = False,
+    latency: bool | str = False,
 ) -> Geometry:
     """Robust self-calibration of a TOA or TDOA matrix, the sub-model chosen by evidence.
 
@@ -227,12 +227,14 @@ def calibrate(
         1-sigma.
     drift : bool
         With ``devices``: estimate each device's clock drift too.
-    latency : bool
+    latency : bool or "auto"
         TOA only: estimate one delay common to every entry,
         ``M_ij = ||r_i - s_j|| + l`` (a sound card's output-to-input latency times the
         speed of sound; :mod:`soundgeom.solvers.toa.latency`), in every candidate (one more
         free parameter). The result carries ``latency_m`` and ``latency_std_m`` (metres).
-        Default False: the plain TOA model.
+        ``"auto"``: the sub-model is chosen without it, then refitted with it, and the
+        latency is kept when the criterion says it pays for its parameter (recorded in
+        ``metadata["model_choice"]["latency"]``). Default False: the plain TOA model.
 
     Returns
     -------
@@ -296,7 +298,12 @@ def calibrate(
     kw.update(confidence=confidence, seed=seed, keep=keep)
     cands = _candidates(model, dim, receiver_dim, *M.shape)
     n_device_params = 0
-    if latency:
+    if latency not in (True, False, "auto"):
+        raise InputError(f"latency must be True, False or 'auto', got {latency!r}")
+    auto_latency = latency == "auto"
+    if auto_latency and model != "toa":
+        auto_latency = False  # TDOA offsets absorb any common delay
+    elif latency is True:
         if model != "toa":
             raise InputError(
                 "latency is a parameter of the TOA model (TDOA offsets absorb any delay)"
@@ -363,30 +370,51 @@ def calibrate(
              for r, (c, g, k) in zip(res, fits)]  # fmt: skip
     scale = float(sigma) if sigma is not None else min(sig_c)
     lam = math.log(max(N, 2))
-    costs = []
-    for (c, g, k), r, s in zip(fits, res, sig_c):
+
+    def score(c: _Candidate, g: Geometry, r: np.ndarray, k: int, s: float) -> dict[str, Any]:
         r = r[obs]
         fin = np.isfinite(r)
         z = np.where(fin, (np.where(fin, r, 0.0) / scale) ** 2, np.inf)
         fit_cost = float(np.minimum(z, TRUNCATION**2).sum())
-        cost = fit_cost + lam * k
-        costs.append(cost)
-        evidence.append(
-            {
-                "model": c.name,
-                "cost": cost,
-                "fit_cost": fit_cost,
-                "free_parameters": k,
-                "sigma_m": s,
-                "rms_m": float(np.sqrt(np.mean(r[fin] ** 2))) if fin.any() else math.nan,
-                "inliers": int(g.inliers.sum()) if g.inliers is not None else None,
-                "unexplained": int((~fin).sum()),
-            }
-        )
+        return {
+            "model": c.name,
+            "cost": fit_cost + lam * k,
+            "fit_cost": fit_cost,
+            "free_parameters": k,
+            "sigma_m": s,
+            "rms_m": float(np.sqrt(np.mean(r[fin] ** 2))) if fin.any() else math.nan,
+            "inliers": int(g.inliers.sum()) if g.inliers is not None else None,
+            "unexplained": int((~fin).sum()),
+        }
+
+    scored = [score(c, g, r, k, s) for (c, g, k), r, s in zip(fits, res, sig_c)]
+    evidence.extend(scored)
+    costs = [e["cost"] for e in scored]
     order = [c.name for c in cands]
     evidence.sort(key=lambda e: order.index(e["model"]))
     best = int(np.argmin(costs))  # ties: the first, i.e. the simplest
-    c, g, _ = fits[best]
+    c, g, k = fits[best]
+    lat_choice: dict[str, Any] | None = None
+    if auto_latency:  # the chosen sub-model again, with the latency: kept when it pays
+        A = M.T if c.swapped else M
+        try:
+            gl = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, latency=True, **kw)
+        except (InputError, SolveError) as exc:
+            log.info("latency not fitted: %s", exc)
+            lat_choice = {"estimated": False, "error": f"{type(exc).__name__}: {exc}"}
+        else:
+            rl = gl.residuals.T if c.swapped else gl.residuals
+            el = score(c, gl, rl, k + 1, math.nan)
+            keep_it = el["cost"] < costs[best]
+            lat_choice = {
+                "estimated": bool(keep_it),
+                "cost_without": costs[best],
+                "cost_with": el["cost"],
+                "latency_m": gl.latency_m,
+                "latency_std_m": gl.latency_std_m,
+            }
+            if keep_it:
+                g = gl
     if covariances and g.inliers is not None:
         _try_covariances(g, model, float(g.metadata.get("sigma_m", scale)))
     if c.swapped:
@@ -410,6 +438,8 @@ def calibrate(
         "entries": N,
         "candidates": evidence,
     }
+    if lat_choice is not None:
+        g.metadata["model_choice"]["latency"] = lat_choice
     return g
 
 

@@ -94,6 +94,27 @@ def test_process_estimates_a_latency_without_loopback(tmp_path):
     res2 = process(folder, plots=False)
     assert res2.summary.latency_s == lat and res2.summary.latency_std_s is None
     assert res2.summary.rmse_mics_m <= 0.005
+    # no key and no loopback: the default fits it and the criterion keeps it
+    (folder / "session.toml").write_text("\n".join(lines) + "\n")
+    res3 = process(folder, plots=False)
+    assert res3.geometry.metadata["model_choice"]["latency"]["estimated"]
+    assert res3.summary.latency_s == pytest.approx(lat, abs=2e-5)
+    assert res3.summary.rmse_mics_m <= 0.005
+    assert any("output latency: estimated" in step for step in res3.chain)
+
+
+def test_calibrate_latency_auto_kept_only_when_it_pays(rng):
+    r, s = rng.uniform(-2, 2, (10, 3)), rng.uniform(-3, 3, (8, 3))
+    D = Geometry(r, s).distances() + 1e-3 * rng.normal(size=(10, 8))
+    g0 = calibrate(D, "toa", latency="auto")
+    assert not g0.metadata["model_choice"]["latency"]["estimated"] and g0.latency_m is None
+    g1 = calibrate(D + 0.5, "toa", latency="auto")
+    choice = g1.metadata["model_choice"]["latency"]
+    assert choice["estimated"] and choice["cost_with"] < choice["cost_without"]
+    assert abs(g1.latency_m - 0.5) < 4 * g1.latency_std_m
+    assert compare(g1, Geometry(r, s)).rmse < 0.01
+    with pytest.raises(InputError, match="latency must be"):
+        calibrate(D, "toa", latency="maybe")
 
 
 def test_solve_command_latency(rng, tmp_path, capsys):
