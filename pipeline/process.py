@@ -1015,9 +1015,7 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     # from their reference, 1.01 -> 2.36 cm and 3.93 -> 5.01 cm; docs/recording-folder.md).
     if lat is None and mode == "toa" and sess.loopback is None:
         lat = "auto"
-    estimate_latency: bool | str = (
-        True if lat == "estimate" else "auto" if lat == "auto" else False
-    )
+    estimate_latency: bool | str = True if lat == "estimate" else "auto" if lat == "auto" else False
     if mode == "toa" and not estimate_latency and lat:  # a known latency: removed
         M = M - c * float(lat)
     chain: list[str] = []
