@@ -88,7 +88,9 @@ def check_fs(fs: object) -> float:
     return f
 
 
-def check_audio(audio: object, *, min_channels: int = 2, name: str = "audio") -> np.ndarray:
+def check_audio(
+    audio: object, *, min_channels: int = 2, name: str = "audio", finite: bool = True
+) -> np.ndarray:
     """Validate multichannel audio and return it as a C-contiguous float64 array.
 
     Parameters
@@ -100,6 +102,9 @@ def check_audio(audio: object, *, min_channels: int = 2, name: str = "audio") ->
         Smallest accepted number of channels.
     name : str
         Name used in error messages.
+    finite : bool
+        Check for NaN/inf samples here (``False`` when the caller checks every sample
+        itself, as the streaming detector does block by block).
 
     Returns
     -------
@@ -136,7 +141,8 @@ def check_audio(audio: object, *, min_channels: int = 2, name: str = "audio") ->
             "(shape must be (channels, samples); transpose soundfile's (samples, channels))"
         )
     a = np.ascontiguousarray(a, dtype=np.float64)
-    check_finite(a, name)
+    if finite:
+        check_finite(a, name)
     return a
 
 
@@ -235,15 +241,19 @@ def warn_polarity(inverted: np.ndarray, observed: np.ndarray) -> list[int]:
     return bad
 
 
-def update_identical(same: np.ndarray, b: np.ndarray) -> None:
+def update_identical(
+    same: np.ndarray, b: np.ndarray, hi: np.ndarray | None = None, lo: np.ndarray | None = None
+) -> None:
     """Clear the pairs of ``same`` (m, m) whose channels differ anywhere in block ``b`` (m, k).
 
-    A cheap screen on each channel's extremes first; the exact sample comparison runs only
-    for pairs whose extremes agree (nearly never for real microphones).
+    A cheap screen on each channel's extremes first (``hi``, ``lo``: the per-channel
+    maxima and minima of ``b`` when the caller has them); the exact sample comparison runs
+    only for pairs whose extremes agree (nearly never for real microphones).
     """
     if not same.any() or not b.shape[1]:
         return
-    hi, lo = b.max(axis=1), b.min(axis=1)
+    if hi is None or lo is None:
+        hi, lo = b.max(axis=1), b.min(axis=1)
     same &= (hi[:, None] == hi[None, :]) & (lo[:, None] == lo[None, :])
     for i, j in zip(*np.nonzero(np.triu(same)), strict=True):
         if not np.array_equal(b[i], b[j]):

@@ -18,6 +18,7 @@ Sub-sample refinement
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -44,23 +45,63 @@ def _check_interp(interp: str) -> str:
     return interp
 
 
-def _spectrum_weights(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Angular frequencies (rad/sample) and real-signal weights of the rfft bins of length n."""
-    k = np.arange(n // 2 + 1)
-    w = np.full(k.size, 2.0)
-    w[0] = 1.0
+#: Terms of the Taylor expansion of the correlation around its integer peak: the
+#: remainder is below ``(pi d)**Q / Q!`` of the spectrum's magnitude at an offset of
+#: ``d`` samples (4e-9 at one sample, 3e-15 at half a sample).
+_TAYLOR_TERMS = 20
+_taylor_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Roots of unity ``exp(2j pi j / n)`` (n,) and the weighted powers
+    ``w_k omega_k**q / q!`` (K, Q) of the rfft bins of length ``n`` (cached per n)."""
+    got = _taylor_cache.get(n)
+    if got is not None:
+        return got
+    K = n // 2 + 1
+    k = np.arange(K)
+    w = np.full(K, 2.0 / n)
+    w[0] = 1.0 / n
     if n % 2 == 0:
-        w[-1] = 1.0
-    return 2.0 * np.pi * k / n, w / n
+        w[-1] = 1.0 / n
+    om = 2.0 * np.pi * k / n
+    P = np.empty((K, _TAYLOR_TERMS))
+    P[:, 0] = w
+    for q in range(1, _TAYLOR_TERMS):
+        P[:, q] = P[:, q - 1] * om / q
+    roots = np.exp(2j * np.pi * np.arange(n + 1) / n)  # roots[n] = roots[0]
+    if len(_taylor_cache) >= 16:
+        _taylor_cache.pop(next(iter(_taylor_cache)))
+    _taylor_cache[n] = (roots, P)
+    return roots, P
 
 
-def _phasors(tau: np.ndarray, n: int, K: int) -> np.ndarray:
-    """``exp(2j pi k tau / n)`` for k = 0..K-1 (rows: tau), by a cumulative product
-    (4x faster than ``exp`` on the full grid; relative error ~K * 1e-16)."""
-    Z = np.empty((tau.size, K), dtype=complex)
-    Z[:, 0] = 1.0
-    Z[:, 1:] = np.exp(2j * np.pi * tau / n)[:, None]
-    return np.cumprod(Z, axis=1, out=Z)
+def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
+    """Coefficients ``c`` (p, Q) of ``r(k0 + d) = sum_q c_q d**q`` (``r = irfft(G, n)``).
+
+    ``r(k0 + d) = sum_k w_k Re(H_k exp(1j omega_k d))`` with ``H_k = G_k exp(1j omega_k k0)``
+    (a root of unity for integer ``k0``: a table look-up); expanding the exponential,
+    ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)``: one matrix product for all pairs.
+    """
+    roots, P = _taylor_basis(n)
+    K = G.shape[1]
+    # (k * k0) mod n in floating point (exact integers; integer % is slow): a quotient
+    # rounded down at an exact multiple gives n, which the table maps to 1 as well
+    a = np.multiply.outer((k0 % n).astype(float), np.arange(K, dtype=float))
+    a -= n * np.floor(a * (1.0 / n))
+    H = G * roots[a.astype(np.intp)]
+    p = G.shape[0]
+    ab = np.empty((2 * p, K))
+    ab[:p] = H.real
+    ab[p:] = H.imag
+    M = ab @ P  # (2p, Q): sum_k w_k omega^q / q! (Re H, Im H)
+    c = np.empty((p, _TAYLOR_TERMS))
+    # Re(1j**q H) = Re H, -Im H, -Re H, Im H for q = 0, 1, 2, 3 (mod 4)
+    c[:, 0::4] = M[:p, 0::4]
+    c[:, 1::4] = -M[p:, 1::4]
+    c[:, 2::4] = -M[:p, 2::4]
+    c[:, 3::4] = M[p:, 3::4]
+    return c
 
 
 def refine_peak(
@@ -86,6 +127,13 @@ def refine_peak(
         Refined lags in samples.
     value : ndarray, shape (p,)
         Correlation value at the refined lag.
+
+    Notes
+    -----
+    ``"bandlimited"`` maximises the exact trigonometric polynomial ``r(tau)`` within one
+    sample of ``k0``: its Taylor series around ``k0`` (:func:`_taylor_coefficients`, one
+    pass over the spectrum) is exact to rounding there, and Newton's method from the
+    parabolic estimate runs on that polynomial, without touching the spectrum again.
     """
     k0 = np.asarray(k0, dtype=np.int64)
     rows = np.arange(k0.size)
@@ -101,28 +149,29 @@ def refine_peak(
     val = r0 - 0.25 * (rm - rp) * d
     if interp == "parabolic":
         return lag, val
-    om, w = _spectrum_weights(n)
-    Gw = G * w
-    om2 = om * om
-    tau = lag.copy()
-    val = lag * np.nan
-    for _ in range(6):
-        e = Gw * _phasors(tau, n, om.size)
-        val = e.real.sum(axis=1)  # r(tau) before this step; the step is tiny at the end
-        f1 = -(e.imag @ om)
-        f2 = -(e.real @ om2)
-        ok = f2 < 0
-        step = np.where(ok, -f1 / np.where(ok, f2, -1.0), 0.0)
-        step = np.clip(step, -0.5, 0.5)
-        tau = tau + step
-        if np.max(np.abs(step)) < 1e-4:  # Newton is quadratic: the error is now ~1e-8
+    c = _taylor_coefficients(G, k0, n)
+    Q = c.shape[1]
+    q = np.arange(Q)
+    c12 = np.zeros((k0.size, 2, Q - 1))
+    c12[:, 0] = c[:, 1:] * q[1:]  # r'(k0 + x) = sum_q c12[:, 0, q] x**q
+    c12[:, 1, :-1] = c12[:, 0, 1:] * q[1:-1]  # r''
+    x = d.copy()
+    V = np.empty((x.size, Q))
+    V[:, 0] = 1.0
+    for _ in range(6):  # quadratic convergence from the parabolic estimate: ~3 steps
+        V[:, 1:] = x[:, None]
+        np.cumprod(V, axis=1, out=V)  # powers of x
+        f = np.einsum("ikj,ij->ik", c12, V[:, : Q - 1])
+        # Newton where r is concave, else a half-sample step uphill
+        step = np.clip(-f[:, 0] / np.minimum(f[:, 1], -1e-300), -0.5, 0.5)
+        x += step
+        if np.abs(step).max() < 1e-5:  # the error is now ~|step|**2 / 20: 1e-11
             break
     # Stay within one sample of the integer peak (otherwise keep the parabolic estimate).
-    bad = np.abs(tau - k0) > 1.0
-    if bad.any():
-        tau = np.where(bad, lag, tau)
-        val = (Gw * _phasors(tau, n, om.size)).real.sum(axis=1)
-    return tau, val
+    x = np.where(np.abs(x) > 1.0, d, x)
+    V[:, 1:] = x[:, None]
+    np.cumprod(V, axis=1, out=V)
+    return k0 + x, np.einsum("ij,ij->i", c, V)
 
 
 def _check_1d(v: object, name: str) -> np.ndarray:
@@ -233,6 +282,19 @@ class PairwiseTDOA(NamedTuple):
     accepted: np.ndarray
 
 
+@functools.lru_cache(maxsize=64)
+def _fast_len(n: int) -> int:
+    return sfft.next_fast_len(n, real=True)
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The channel pairs a < b of m channels (``np.triu_indices(m, 1)``, cached)."""
+    ia, ib = np.triu_indices(m, 1)
+    ia.flags.writeable = ib.flags.writeable = False
+    return ia, ib
+
+
 def _pairwise_windows(
     win: np.ndarray,
     lag_lo: np.ndarray,
@@ -247,9 +309,9 @@ def _pairwise_windows(
     -1 per channel (see :func:`channel_polarity`) and the pairs are correlated after it.
     """
     m, L = win.shape
-    n = nfft or sfft.next_fast_len(2 * L, real=True)
+    n = nfft or _fast_len(2 * L)
     X = sfft.rfft(win, n, axis=1)
-    ia, ib = np.triu_indices(m, 1)
+    ia, ib = _pairs(m)
     G = _phat(np.conj(X[ia]) * X[ib])
     r = sfft.irfft(G, n, axis=1)
     lags = np.arange(-(L - 1), L)

@@ -167,6 +167,30 @@ def aic_pick(seg: np.ndarray) -> float:
     return pos
 
 
+def running_max(x: np.ndarray, w: int) -> np.ndarray:
+    """Maxima of ``w`` consecutive columns: ``out[:, j] = x[:, j : j + w].max(axis=1)``.
+
+    By doubling (max over 1, 2, 4, ... columns), ``log2(w)`` whole-array operations:
+    ~10x faster than reducing a sliding window view for a window of 10.
+
+    Parameters
+    ----------
+    x : ndarray, shape (m, k), k >= w
+    w : int, >= 1
+
+    Returns
+    -------
+    ndarray, shape (m, k - w + 1)
+    """
+    cur, span = x, 1
+    while 2 * span <= w:
+        cur = np.maximum(cur[:, :-span], cur[:, span:])
+        span *= 2
+    if span < w:  # cover the rest with an overlapping second window of length span
+        cur = np.maximum(cur[:, : cur.shape[1] - (w - span)], cur[:, w - span :])
+    return cur
+
+
 class FrontEnd:
     """Frame-level onset decisions for all channels, fed with growing sample buffers.
 
@@ -254,7 +278,7 @@ class FrontEnd:
         floor_prev = cm[:, :-1] + self.rate * (j - 1)  # floor from frames < k
         self.cmin = cm[:, -1]
         full = np.concatenate((self.hist, E), axis=1)
-        prevmax = sliding_window_view(full, self.P, axis=1)[:, :nf].max(axis=2)
+        prevmax = running_max(full, self.P)[:, :nf]
         self.hist = full[:, -self.P :]
         ok = (E >= floor_prev + self.p.snr_db) & (E >= prevmax + self.p.rise_db)
         return ok, E - floor_prev

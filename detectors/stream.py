@@ -283,6 +283,20 @@ class StreamingDetector:
         self._check_block(block)
         # one pass: append (and convert to float64) into a fresh contiguous buffer
         self.buf = np.concatenate((self.buf, block), axis=1, dtype=np.float64)
+        return self._ingest(n_old)
+
+    def _feed_view(self, audio: np.ndarray, end: int) -> Events:
+        """:meth:`feed` of ``audio[:, samples_seen:end]`` for a whole float64 array in memory.
+
+        The buffer becomes a view of ``audio`` (no copy of the samples); the processing is
+        the same as feeding that block, so the results are the same.
+        """
+        n_old = self.buf.shape[1]
+        self.buf = audio[:, self.buf_start : end]
+        return self._ingest(n_old)
+
+    def _ingest(self, n_old: int) -> Events:
+        """Check and process the samples of the buffer from ``n_old`` on."""
         self._check_new(self.buf[:, n_old:])
         self.peak_buffer = max(self.peak_buffer, self.buf.shape[1])
         for c, k, st in self.front.process(self.buf, self.buf_start):
@@ -332,14 +346,16 @@ class StreamingDetector:
         if not b.shape[1]:
             return
         where = f" (block starting at sample {self.samples_seen - b.shape[1]})"
-        imax, imin = np.argmax(b, axis=1), np.argmin(b, axis=1)
+        # row by row: on a 2-D view (the whole-array path) np.argmax(axis=1) copies
+        imax = np.array([row.argmax() for row in b])
+        imin = np.array([row.argmin() for row in b])
         rows = np.arange(self.m)
         hi, lo = b[rows, imax], b[rows, imin]
         if not (np.isfinite(hi).all() and np.isfinite(lo).all()):  # NaN/inf reach max/min
             check_finite(b, "audio", where)
         if not self.nonzero.all():
             self.nonzero |= (hi != 0) | (lo != 0)
-        update_identical(self.same, b)
+        update_identical(self.same, b, hi, lo)
         # clipping: cheap screen (is the first extreme sample part of a flat top?), then
         # the full run-length check only for suspicious channels not yet reported
         n = b.shape[1]
@@ -611,11 +627,12 @@ def detect_events(
     from ._validate import check_audio
 
     fs = check_fs(fs)
-    a = check_audio(audio)
+    a = check_audio(audio, finite=False)  # the detector checks every sample it is fed
     det = StreamingDetector(fs, a.shape[0], max_delay=max_delay, **kwargs)
     # Feeding chunks gives the same result as one block (the detector is block-size
-    # invariant) and keeps the working set in cache.
-    parts = [det.feed(a[:, i : i + _CHUNK]) for i in range(0, a.shape[1], _CHUNK)]
+    # invariant) and keeps the working set in cache; the buffer is a view of ``a``.
+    n = a.shape[1]
+    parts = [det._feed_view(a, min(i + _CHUNK, n)) for i in range(0, n, _CHUNK)]
     return _finish(det, parts)
 
 
