@@ -197,8 +197,9 @@ REG = 1e-2
 
 
 def _phat(G: np.ndarray) -> np.ndarray:
-    mag = np.abs(G)
-    return G / (mag + REG * np.max(mag, axis=-1, keepdims=True) + 1e-300)
+    d = np.abs(G)
+    d += REG * np.max(d, axis=-1, keepdims=True) + 1e-300
+    return G * np.reciprocal(d, out=d)  # complex times real: cheaper than a division
 
 
 def gcc_phat(
@@ -314,17 +315,25 @@ def _pairwise_windows(
     ia, ib = _pairs(m)
     G = _phat(np.conj(X[ia]) * X[ib])
     r = sfft.irfft(G, n, axis=1)
-    lags = np.arange(-(L - 1), L)
+    lo, hi = lag_lo[ia, ib], lag_hi[ia, ib]
+    # only the lags some pair searches (within the +-(L - 1) that overlap)
+    a = min(max(int(lo.min()), -(L - 1)), L - 1)
+    lags = np.arange(a, max(min(int(hi.max()), L - 1), a) + 1)
+    inside = (lags >= lo[:, None]) & (lags <= hi[:, None])
     rl = r[:, lags % n]
-    lo, hi = lag_lo[ia, ib][:, None], lag_hi[ia, ib][:, None]
-    inside = (lags >= lo) & (lags <= hi)
-    pos = np.where(inside, rl, -np.inf).max(axis=1, initial=-np.inf)
-    neg = np.where(inside, -rl, -np.inf).max(axis=1, initial=-np.inf)
-    pol = channel_polarity(m, ia, ib, np.where(neg > pos, -1.0, 1.0), np.maximum(pos, neg))
-    sign = pol[ia] * pol[ib]
-    if (sign < 0).any():
-        G, r, rl = G * sign[:, None], r * sign[:, None], rl * sign[:, None]
-    k0 = lags[np.argmax(np.where(inside, rl, -np.inf), axis=1)]
+    rin = np.where(inside, rl, -np.inf)
+    pos = rin.max(axis=1)
+    neg = -np.where(inside, rl, np.inf).min(axis=1)
+    vote = np.where(neg > pos, -1.0, 1.0)
+    if (vote < 0).any():
+        pol = channel_polarity(m, ia, ib, vote, np.maximum(pos, neg))
+        sign = pol[ia] * pol[ib]
+        if (sign < 0).any():
+            G, r = G * sign[:, None], r * sign[:, None]
+            rin = np.where(inside, rl * sign[:, None], -np.inf)
+    else:
+        pol = np.ones(m)
+    k0 = lags[np.argmax(rin, axis=1)]
     lag, val = refine_peak(G, r, k0, n, interp)
     return ia, ib, lag, val, pol
 
@@ -418,7 +427,7 @@ def solve_pairwise(
     """
     m = tau.shape[0]
     keep = keep.copy()
-    t = np.full(m, np.nan)
+    upper = np.triu(np.ones((m, m), dtype=bool), 1)
     for _ in range(m + 2):
         deg = keep.sum(axis=1)
         alive = deg >= min_pairs
@@ -426,32 +435,40 @@ def solve_pairwise(
         comp = _largest_component(keep)
         if comp.sum() < 2:
             return np.full(m, np.nan), np.zeros_like(keep)
-        ia, ib = np.nonzero(np.triu(keep & comp[:, None] & comp[None, :], 1))
+        pairs = keep & comp[:, None] & comp[None, :] & upper
+        if not pairs.any():
+            return np.full(m, np.nan), np.zeros_like(keep)
+        # weighted least squares t_b - t_a ~ tau_ab with sum(t) = 0: the normal equations
+        # (graph Laplacian + 1 1^T) t = g on the component
+        w = np.where(pairs, np.maximum(weight, 1e-6), 0.0)
+        wt = w * tau
+        g = wt.sum(axis=0) - wt.sum(axis=1)
+        w = w + w.T
+        lap = np.diag(w.sum(axis=1)) - w + 1.0
         idx = np.flatnonzero(comp)
-        pos = -np.ones(m, dtype=int)
-        pos[idx] = np.arange(idx.size)
-        A = np.zeros((ia.size + 1, idx.size))
-        sw = np.sqrt(np.maximum(weight[ia, ib], 1e-6))
-        A[np.arange(ia.size), pos[ib]] = sw
-        A[np.arange(ia.size), pos[ia]] = -sw
-        A[-1, :] = 1.0
-        rhs = np.concatenate((tau[ia, ib] * sw, [0.0]))
-        sol = np.linalg.lstsq(A, rhs, rcond=None)[0]
         t = np.full(m, np.nan)
-        t[idx] = sol
-        res = np.abs(sol[pos[ib]] - sol[pos[ia]] - tau[ia, ib])
-        worst = np.argmax(res) if res.size else 0
-        if res.size == 0 or res[worst] <= tol:
+        t[idx] = np.linalg.solve(lap[np.ix_(idx, idx)], g[idx])
+        with np.errstate(invalid="ignore"):
+            res = np.where(pairs, np.abs(t[None, :] - t[:, None] - tau), -1.0)
+        worst = int(np.argmax(res))
+        if res.flat[worst] <= tol:
             keep &= comp[:, None] & comp[None, :]
             deg = keep.sum(axis=1)
             t[deg < min_pairs] = np.nan
             return t, keep
-        keep[ia[worst], ib[worst]] = keep[ib[worst], ia[worst]] = False
+        a, b = divmod(worst, m)
+        keep[a, b] = keep[b, a] = False
     return np.full(m, np.nan), np.zeros_like(keep)
 
 
 def _largest_component(adj: np.ndarray) -> np.ndarray:
     m = adj.shape[0]
+    deg = adj.sum(axis=1) - adj.diagonal()
+    linked = deg > 0
+    k = int(linked.sum())
+    if k and 2 * int(deg[linked].min()) >= k - 1:
+        # every linked node reaches at least half of the others: one component (common case)
+        return linked
     label = -np.ones(m, dtype=int)
     best, best_size = None, 0
     for s in range(m):

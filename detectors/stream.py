@@ -38,7 +38,7 @@ from ._validate import (
     warn_polarity,
 )
 from .associate import Associator
-from .gcc import INTERP, _pairwise_windows, solve_pairwise, triplet_consistency
+from .gcc import INTERP, _pairs, _pairwise_windows, solve_pairwise, triplet_consistency
 from .onset import FrontEnd, OnsetParams, refine_onset
 
 __all__ = ["Events", "StreamingDetector", "detect_events", "detect_events_stream"]
@@ -580,7 +580,7 @@ def _median_pair_peak(peak: np.ndarray) -> float:
     k = peak.shape[0]
     if k < 2:
         return 0.0
-    return float(np.median(peak[np.triu_indices(k, 1)]))
+    return float(np.median(peak[_pairs(k)]))
 
 
 def _finish(det: StreamingDetector, parts: list[Events]) -> Events:
