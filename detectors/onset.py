@@ -249,21 +249,37 @@ class FrontEnd:
         return -4 * self.hop if self.p.method == "energy" else -self.hop
 
     # -- processing ---------------------------------------------------------------------
-    def process(self, buf: np.ndarray, buf_start: int) -> list[tuple[int, int, float]]:
+    def new_frames(self, buf: np.ndarray, buf_start: int) -> int:
+        """Number of frames :meth:`process` would compute from ``buf``."""
+        return max(0, (buf_start + buf.shape[1] - self.span) // self.hop + 1 - self.next_frame)
+
+    def frame_power(self, buf: np.ndarray, buf_start: int) -> np.ndarray:
+        """Energy front end: sums of squares (m, nf) of the frames :meth:`process` computes
+        next (no state changes)."""
+        h, nf = self.hop, self.new_frames(buf, buf_start)
+        a = self.next_frame * h - buf_start
+        seg = buf[:, a : a + nf * h].reshape(self.m, nf, h)
+        return np.einsum("ijk,ijk->ij", seg, seg)
+
+    def process(
+        self, buf: np.ndarray, buf_start: int, power: np.ndarray | None = None
+    ) -> list[tuple[int, int, float]]:
         """Compute new frames from ``buf`` (m, K) starting at global ``buf_start``.
 
-        Returns the newly decided triggers as (channel, frame, strength_db), sorted by frame.
+        ``power``: the result of :meth:`frame_power` on the same buffer, when the caller
+        has it. Returns the newly decided triggers as (channel, frame, strength_db), sorted
+        by frame.
         """
         h = self.hop
-        end = buf_start + buf.shape[1]
-        nf = (end - self.span) // h + 1 - self.next_frame
+        nf = self.new_frames(buf, buf_start)
         if nf <= 0:
             return []
         k0 = self.next_frame
         a = k0 * h - buf_start
         if self.p.method == "energy":
-            seg = buf[:, a : a + nf * h].reshape(self.m, nf, h)
-            E = 10.0 * np.log10(np.einsum("ijk,ijk->ij", seg, seg) + _TINY)
+            if power is None:
+                power = self.frame_power(buf, buf_start)
+            E = 10.0 * np.log10(power + _TINY)
             ok, strength = self._energy(E, k0)
             first = k0
         else:

@@ -44,7 +44,7 @@ from .onset import FrontEnd, OnsetParams, refine_onset
 __all__ = ["Events", "StreamingDetector", "detect_events", "detect_events_stream"]
 
 DEFAULT_MAX_DELAY = 0.01
-_CHUNK = 1 << 16
+_CHUNK = 1 << 17
 
 
 @dataclass(frozen=True)
@@ -257,6 +257,7 @@ class StreamingDetector:
         self.pending: list[_Pending] = []
         self.ready: list[_Event] = []
         self.nonzero = np.zeros(m, dtype=bool)
+        self.checked = 0  # samples before this were validated (energy front end)
         self.same = ~np.eye(m, dtype=bool)  # pairs identical so far, sample for sample
         self.clipped: set[int] = set()
         self.n_candidates = 0
@@ -279,11 +280,11 @@ class StreamingDetector:
         """
         if self.finished:
             raise DetectorError("feed() after finish()")
-        n_old = self.buf.shape[1]
+        prev = self.buf
         self._check_block(block)
         # one pass: append (and convert to float64) into a fresh contiguous buffer
         self.buf = np.concatenate((self.buf, block), axis=1, dtype=np.float64)
-        return self._ingest(n_old)
+        return self._ingest(prev)
 
     def _feed_view(self, audio: np.ndarray, end: int) -> Events:
         """:meth:`feed` of ``audio[:, samples_seen:end]`` for a whole float64 array in memory.
@@ -291,15 +292,37 @@ class StreamingDetector:
         The buffer becomes a view of ``audio`` (no copy of the samples); the processing is
         the same as feeding that block, so the results are the same.
         """
-        n_old = self.buf.shape[1]
+        prev = self.buf
         self.buf = audio[:, self.buf_start : end]
-        return self._ingest(n_old)
+        return self._ingest(prev)
 
-    def _ingest(self, n_old: int) -> Events:
-        """Check and process the samples of the buffer from ``n_old`` on."""
-        self._check_new(self.buf[:, n_old:])
+    def _ingest(self, prev: np.ndarray) -> Events:
+        """Check and process the samples of the buffer after those of ``prev`` (the buffer
+        before them, restored when the new samples are rejected)."""
+        n_old = prev.shape[1]
+        power = None
+        try:
+            if self.front.p.method == "energy":
+                # the frames' sums of squares screen the samples (NaN, silence, duplicates,
+                # extremes); samples not in a frame yet are only checked for NaN/inf now
+                power = self.front.frame_power(self.buf, self.buf_start)
+                lo = self.checked - self.buf_start
+                hi = lo + power.shape[1] * self.front.hop
+                if hi > lo:
+                    self._check_frames(self.buf[:, lo:hi], power, self.checked)
+                t0 = max(n_old, hi)
+                if t0 < self.buf.shape[1]:
+                    where = f" (block starting at sample {self.buf_start + t0})"
+                    check_finite(self.buf[:, t0:], "audio", where)
+                self.checked += hi - lo
+            else:
+                self._check_new(self.buf[:, n_old:])
+        except DetectorError:
+            self.buf = prev
+            raise
         self.peak_buffer = max(self.peak_buffer, self.buf.shape[1])
-        for c, k, st in self.front.process(self.buf, self.buf_start):
+        trig = self.front.process(self.buf, self.buf_start, power)
+        for c, k, st in trig:
             lo, hi = self.front.edge_segment(k)
             self.pending.append(_Pending(c, k, st, max(lo, 0), hi))
         return self._advance(final=False)
@@ -317,6 +340,8 @@ class StreamingDetector:
         self.finished = True
         if self.samples_seen == 0:
             raise DetectorError("audio is empty (no samples were fed)")
+        if self.checked < self.samples_seen and self.front.p.method == "energy":
+            self._check_new(self.buf[:, self.checked - self.buf_start :])  # the last samples
         silent = np.flatnonzero(~self.nonzero)
         if silent.size == self.m:
             raise DetectorError("audio is silent (all samples are zero)")
@@ -343,21 +368,78 @@ class StreamingDetector:
             )
 
     def _check_new(self, b: np.ndarray) -> None:
+        """Validate the new samples ``b`` (m, k): the last ``k`` samples seen."""
         if not b.shape[1]:
             return
-        where = f" (block starting at sample {self.samples_seen - b.shape[1]})"
+        start = self.samples_seen - b.shape[1]
         # row by row: on a 2-D view (the whole-array path) np.argmax(axis=1) copies
         imax = np.array([row.argmax() for row in b])
         imin = np.array([row.argmin() for row in b])
         rows = np.arange(self.m)
         hi, lo = b[rows, imax], b[rows, imin]
         if not (np.isfinite(hi).all() and np.isfinite(lo).all()):  # NaN/inf reach max/min
-            check_finite(b, "audio", where)
+            check_finite(b, "audio", f" (block starting at sample {start})")
         if not self.nonzero.all():
             self.nonzero |= (hi != 0) | (lo != 0)
         update_identical(self.same, b, hi, lo)
-        # clipping: cheap screen (is the first extreme sample part of a flat top?), then
-        # the full run-length check only for suspicious channels not yet reported
+        self._check_clipping(b, imax, imin, start)
+
+    def _check_frames(self, b: np.ndarray, power: np.ndarray, start: int) -> None:
+        """:meth:`_check_new` of the whole frames ``b`` (m, nf * hop) from their powers.
+
+        ``power`` (m, nf) are the frames' sums of squares (the energy front end's), which
+        settle most checks without another pass over the samples: NaN/inf make a sum
+        non-finite; a channel with a positive sum is not silent; identical channels have
+        equal sums; and a frame holding a sample ``v`` has a power of at least ``v**2``,
+        so each channel's extremes are searched only in its loudest frames (exactly).
+        """
+        m, nf = power.shape
+        S = power.sum(axis=1)
+        if not np.isfinite(S).all():  # NaN/inf (or overflow: then nothing is raised)
+            check_finite(b, "audio", f" (block starting at sample {start})")
+        if not self.nonzero.all():
+            nz = S > 0
+            for c in np.flatnonzero(~nz & ~self.nonzero):  # all tiny (squares underflow)?
+                nz[c] = bool(np.any(b[c] != 0))
+            self.nonzero |= nz
+        if self.same.any():
+            with np.errstate(invalid="ignore"):
+                self.same &= np.abs(S[:, None] - S[None, :]) <= 1e-9 * np.maximum(
+                    S[:, None], S[None, :]
+                )
+            update_identical(self.same, b)  # exact, for the pairs that remain (rare)
+        frames = b.reshape(m, nf, -1)
+        with np.errstate(invalid="ignore"):
+            # a channel's largest |sample| lies in a frame of power >= max power / hop
+            thr = power.max(axis=1) / frames.shape[2]
+            for _ in range(2):
+                rows, cols = np.nonzero(power >= thr[:, None])
+                seg = frames[rows, cols]
+                jmax, jmin = seg.argmax(axis=1), seg.argmin(axis=1)
+                r = np.arange(rows.size)
+                vmax, vmin = seg[r, jmax], seg[r, jmin]
+                hi = np.full(m, -np.inf)
+                lo = np.full(m, np.inf)
+                np.maximum.at(hi, rows, vmax)
+                np.minimum.at(lo, rows, vmin)
+                # a sample above hi (below lo) would lie in a frame of power >= hi**2
+                bound = np.minimum(np.where(hi > 0, hi * hi, 0.0), np.where(lo < 0, lo * lo, 0.0))
+                if not (bound < thr).any():
+                    break
+                thr = np.minimum(thr, bound)
+        # first occurrence of each channel's extreme (frames in time order per channel)
+        imax = np.zeros(m, dtype=np.int64)
+        imin = np.zeros(m, dtype=np.int64)
+        for out, v, j, ext in ((imax, vmax, jmax, hi), (imin, vmin, jmin, lo)):
+            hit = np.flatnonzero(v == ext[rows])
+            ch, first = np.unique(rows[hit], return_index=True)
+            k = hit[first]
+            out[ch] = cols[k] * frames.shape[2] + j[k]
+        self._check_clipping(b, imax, imin, start)
+
+    def _check_clipping(self, b: np.ndarray, imax: np.ndarray, imin: np.ndarray, start: int):
+        """Clipping: cheap screen (is the first extreme sample part of a flat top?), then
+        the full run-length check only for suspicious channels not yet reported."""
         n = b.shape[1]
         sus = []
         for c in range(self.m):
@@ -370,9 +452,7 @@ class StreamingDetector:
                     break
         if sus:
             with np.errstate(all="ignore"):
-                hit = warn_clipping(
-                    b[sus], name="audio", offset=self.samples_seen - b.shape[1], channels=sus
-                )
+                hit = warn_clipping(b[sus], name="audio", offset=start, channels=sus)
             self.clipped.update(hit)
 
     def _taper(self, L: int) -> np.ndarray:
