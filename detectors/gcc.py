@@ -19,6 +19,7 @@ Sub-sample refinement
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -49,17 +50,20 @@ def _check_interp(interp: str) -> str:
 #: remainder is below ``(pi d)**Q / Q!`` of the spectrum's magnitude at an offset of
 #: ``d`` samples (4e-9 at one sample, 3e-15 at half a sample).
 _TAYLOR_TERMS = 20
-_taylor_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+_taylor_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
-def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Roots of unity ``exp(2j pi j / n)`` (n,) and the weighted powers
-    ``w_k omega_k**q / q!`` (K, Q) of the rfft bins of length ``n`` (cached per n)."""
+def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For the rfft bins k of length ``n`` (cached per n): the roots of unity
+    ``exp(2j pi j / n)`` (n + 1,), the bins as floats (K,), and the real matrix (K, Q)
+    ``[P_even | P_odd]`` with ``c_q = Re H @ P_even`` for even q and ``Im H @ P_odd`` for
+    odd q, ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)`` (``Re(1j**q H) = Re H,
+    -Im H, -Re H, Im H`` for q = 0, 1, 2, 3 mod 4)."""
     got = _taylor_cache.get(n)
     if got is not None:
         return got
     K = n // 2 + 1
-    k = np.arange(K)
+    k = np.arange(K, dtype=float)
     w = np.full(K, 2.0 / n)
     w[0] = 1.0 / n
     if n % 2 == 0:
@@ -69,11 +73,14 @@ def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray]:
     P[:, 0] = w
     for q in range(1, _TAYLOR_TERMS):
         P[:, q] = P[:, q - 1] * om / q
+    P *= np.array([1.0, -1.0, -1.0, 1.0])[np.arange(_TAYLOR_TERMS) % 4]
+    # even q take Re H, odd q take Im H: [P_even | P_odd]
+    P = np.ascontiguousarray(np.concatenate((P[:, 0::2], P[:, 1::2]), axis=1))
     roots = np.exp(2j * np.pi * np.arange(n + 1) / n)  # roots[n] = roots[0]
     if len(_taylor_cache) >= 16:
         _taylor_cache.pop(next(iter(_taylor_cache)))
-    _taylor_cache[n] = (roots, P)
-    return roots, P
+    _taylor_cache[n] = got = (roots, k, P)
+    return got
 
 
 def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
@@ -83,24 +90,17 @@ def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
     (a root of unity for integer ``k0``: a table look-up); expanding the exponential,
     ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)``: one matrix product for all pairs.
     """
-    roots, P = _taylor_basis(n)
-    K = G.shape[1]
+    roots, k, P = _taylor_basis(n)
+    Q = P.shape[1]
     # (k * k0) mod n in floating point (exact integers; integer % is slow): a quotient
     # rounded down at an exact multiple gives n, which the table maps to 1 as well
-    a = np.multiply.outer((k0 % n).astype(float), np.arange(K, dtype=float))
+    a = np.multiply.outer((k0 % n).astype(float), k)
     a -= n * np.floor(a * (1.0 / n))
     H = G * roots[a.astype(np.intp)]
-    p = G.shape[0]
-    ab = np.empty((2 * p, K))
-    ab[:p] = H.real
-    ab[p:] = H.imag
-    M = ab @ P  # (2p, Q): sum_k w_k omega^q / q! (Re H, Im H)
-    c = np.empty((p, _TAYLOR_TERMS))
-    # Re(1j**q H) = Re H, -Im H, -Re H, Im H for q = 0, 1, 2, 3 (mod 4)
-    c[:, 0::4] = M[:p, 0::4]
-    c[:, 1::4] = -M[p:, 1::4]
-    c[:, 2::4] = -M[:p, 2::4]
-    c[:, 3::4] = M[p:, 3::4]
+    h = Q // 2
+    c = np.empty((H.shape[0], Q))
+    c[:, 0::2] = H.real @ P[:, :h]
+    c[:, 1::2] = H.imag @ P[:, h:]
     return c
 
 
@@ -136,6 +136,8 @@ def refine_peak(
     parabolic estimate runs on that polynomial, without touching the spectrum again.
     """
     k0 = np.asarray(k0, dtype=np.int64)
+    if k0.size == 1 and interp == "bandlimited":
+        return _refine_one(G, r, int(k0[0]), n)
     rows = np.arange(k0.size)
     r0 = r[rows, k0 % n]
     if interp == "none":
@@ -174,6 +176,35 @@ def refine_peak(
     return k0 + x, np.einsum("ij,ij->i", c, V)
 
 
+def _refine_one(G: np.ndarray, r: np.ndarray, k0: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_peak` (``"bandlimited"``) of a single peak, in Python floats: the
+    same steps without the per-call cost of numpy on one-element arrays."""
+    r = r.reshape(-1)
+    r0, rm, rp = float(r[k0 % n]), float(r[(k0 - 1) % n]), float(r[(k0 + 1) % n])
+    den = rm - 2.0 * r0 + rp
+    d = min(max(0.5 * (rm - rp) / den, -0.5), 0.5) if den < 0 else 0.0
+    c = _taylor_coefficients(G.reshape(1, -1), np.array([k0]), n)[0].tolist()
+    c1 = [q * c[q] for q in range(1, len(c))]  # r'(k0 + x) = sum_q c1[q] x**q
+    c2 = [q * c1[q] for q in range(1, len(c1))]  # r''
+    x = d
+    for _ in range(6):
+        f1 = f2 = 0.0
+        for a in reversed(c1):  # Horner
+            f1 = f1 * x + a
+        for a in reversed(c2):
+            f2 = f2 * x + a
+        step = min(max(-f1 / min(f2, -1e-300), -0.5), 0.5)
+        x += step
+        if abs(step) < 1e-5:
+            break
+    if abs(x) > 1.0:
+        x = d
+    val = 0.0
+    for a in reversed(c):
+        val = val * x + a
+    return np.array([k0 + x]), np.array([val])
+
+
 def _check_1d(v: object, name: str) -> np.ndarray:
     a = np.asarray(v)
     if not np.issubdtype(a.dtype, np.floating):
@@ -182,11 +213,13 @@ def _check_1d(v: object, name: str) -> np.ndarray:
         raise DetectorError(f"{name} must be one-dimensional (samples,), got shape {a.shape}")
     if a.size < 2:
         raise DetectorError(f"{name} needs at least 2 samples, got {a.size}")
-    if not np.all(np.isfinite(a)):
+    a = a.astype(np.float64, copy=False)
+    e = float(np.dot(a, a))  # one pass: NaN/inf make it non-finite, silence makes it 0
+    if not math.isfinite(e) and not np.all(np.isfinite(a)):
         raise DetectorError(f"{name} has NaN or infinite samples")
-    if not np.any(a != 0):
+    if e == 0 and not np.any(a != 0):
         raise DetectorError(f"{name} is silent (all zeros)")
-    return a.astype(np.float64, copy=False)
+    return a
 
 
 #: Regularization of the PHAT weighting, relative to the largest cross-spectrum magnitude:
@@ -250,15 +283,23 @@ def gcc_phat(
             )
         md = int(np.ceil(max_delay * fs))
         lo, hi = max(lo, -md), min(hi, md)
-    n = sfft.next_fast_len(x.size + y.size, real=True)
+    # the circular correlation of length n equals the linear one at the searched lags
+    # once n >= max(y.size - lo, x.size + hi): a short max_delay halves the FFTs
+    n = _fast_len(max(y.size - lo, x.size + hi))
     G = _phat(np.conj(sfft.rfft(x, n)) * sfft.rfft(y, n))[None, :]
     r = sfft.irfft(G, n)
-    lags = np.arange(lo, hi + 1)
-    k0 = lags[np.argmax(r[0, lags % n])]
+    # lags lo..-1 sit at the end of r, 0..hi at the start (lo <= 0 <= hi < n + lo)
+    neg, pos = r[0, n + lo :], r[0, : hi + 1]
+    k0 = int(np.argmax(pos))
+    if neg.size:
+        j = int(np.argmax(neg))
+        if neg[j] >= pos[k0]:  # the first maximum in lag order, as over lo..hi
+            k0 = lo + j
     tau, val = refine_peak(G, r, np.array([k0]), n, interp)
+    t = float(tau[0])
     if max_delay is not None:
-        tau = np.clip(tau, -max_delay * fs, max_delay * fs)
-    return float(tau[0] / fs), float(val[0])
+        t = min(max(t, -max_delay * fs), max_delay * fs)
+    return t / fs, float(val[0])
 
 
 class PairwiseTDOA(NamedTuple):
