@@ -58,8 +58,9 @@ DEMO = fixture("demo")
 #: with >= 8 events in 3-D).
 MIN_MICS = {"toa": 4, "tdoa": 6}
 #: Recordings with more samples than this (channels x samples used) are processed without
-#: reading them whole: events block by block, speaker arrivals from windows (~0.5 GB float64).
-STREAM_SAMPLES = 1 << 26
+#: reading them whole: events block by block, speaker arrivals from windows (~270 MB float64;
+#: a minute of 16 channels at 48 kHz is streamed).
+STREAM_SAMPLES = 1 << 25
 #: Block length (samples) of the streamed event detection.
 STREAM_BLOCK = 1 << 16
 #: Largest time of flight searched for a known signal, seconds (17 m at 343 m/s).
@@ -297,6 +298,13 @@ def _streamed(rec: Recording, channels: int) -> bool:
     return not rec.loaded and channels * rec.n_samples > STREAM_SAMPLES
 
 
+def _channels(rec: Recording, channels: list[int]) -> np.ndarray:
+    """``rec.audio[channels]``, a view (no copy of the samples) for consecutive channels."""
+    if channels and channels == list(range(channels[0], channels[-1] + 1)):
+        return rec.audio[channels[0] : channels[-1] + 1]
+    return rec.audio[channels]
+
+
 def _early(sess: Session, j: int) -> float:
     """How long before speaker ``j``'s ``start_s`` its sound is searched, seconds.
 
@@ -359,7 +367,7 @@ def _detect_tdoa(
             rec.blocks(mics, STREAM_BLOCK), rec.fs, channels=len(mics), max_delay=max_delay
         )
     else:
-        ev = detectors.detect_events(rec.audio[mics], rec.fs, max_delay=max_delay)
+        ev = detectors.detect_events(_channels(rec, mics), rec.fs, max_delay=max_delay)
     settings = {
         "method": "onsets + association + GCC-PHAT",
         "max_delay_s": max_delay,
@@ -401,7 +409,7 @@ def _detector_note(w: Warning, names: list[str]) -> str:
 def _envelope(rec: Recording, mics: list[int], max_points: int = 4000):
     """Peak envelope of the microphone channels and its rate: (m, k) array, Hz."""
     if not _streamed(rec, len(mics)):
-        return rec.audio[mics], float(rec.fs)
+        return _channels(rec, mics), float(rec.fs)
     hop = max(1, rec.n_samples // max_points)
     parts = []
     block = max(STREAM_BLOCK // hop, 1) * hop

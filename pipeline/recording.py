@@ -587,7 +587,10 @@ class Recording:
         if len(self.files) == 1:
             data = _read_audio(self.files[0], start, stop)
             return data[chans]
-        return np.vstack([_read_audio(self.files[c], start, stop) for c in chans])
+        out = np.empty((len(chans), stop - start))  # one file at a time: no second copy
+        for i, c in enumerate(chans):
+            out[i] = _read_audio(self.files[c], start, stop)[0]
+        return out
 
     def blocks(self, channels: list[int] | None = None, blocksize: int = 1 << 16):
         """Iterate over the audio in consecutive blocks (len(channels), <= blocksize)."""

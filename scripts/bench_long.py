@@ -208,7 +208,7 @@ def main() -> None:
         f"{machine()}; one core (BLAS threads = 1); 8 channels, 48 kHz, claps takes with\n"
         "pauses, one FLAC file; each mode in a fresh process (peak RSS includes Python and\n"
         "the libraries). The 8-channel float64 audio alone is 184 MB per minute; `process`\n"
-        "streams by itself beyond `STREAM_SAMPLES` (2^26 samples, ~2.9 min of 8 x 48 kHz).\n\n"
+        "streams by itself beyond `STREAM_SAMPLES` (2^25 samples, ~1.5 min of 8 x 48 kHz).\n\n"
         + table(headers, rows)
     )
     print(body)
