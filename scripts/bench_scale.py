@@ -16,13 +16,23 @@ the long factorization matrices, multi-threaded BLAS) and ``bundle_adjust`` with
 
 **Batch.** ``pipeline.batch.process_many`` on copies of ``fixtures/demo`` at 1 and 2
 workers (a ``LocalCluster``) against the serial in-process loop of ``process_one``:
-folders per minute. Long recordings: see the ``pipeline-long`` and ``pipeline-long-16``
-sections (``scripts/bench_long.py``).
+folders per minute.
+
+**Front end.** ``detect_events`` on 60 s of 8-channel 48 kHz claps (CPU time, one
+thread; arrivals within 0.25 samples) against ``librosa.onset.onset_detect`` per channel;
+``gcc_phat`` against a plain rfft GCC-PHAT with parabolic interpolation
+(:func:`plain_gcc_phat`), error and CPU time per call.
+
+**Long recordings.** ``soundgeom process`` on ``synth claps --mics 16`` recordings of 60 s
+and 600 s (one clap a second; or existing folders with ``--long FOLDER...``), each in a
+fresh process: peak RSS, CPU time, real-time factor, microphone RMSE; baseline: the first
+recording read whole into memory. Written to the ``scale-frontend`` section.
 
 Usage::
 
     python scripts/bench_scale.py            # the tables, written to docs/benchmarks.md
     python scripts/bench_scale.py --quick    # tiny sizes, printed only (smoke test)
+    python scripts/bench_scale.py --no-solvers --long FOLDER...  # front end, batch, long
 """
 
 from __future__ import annotations
@@ -289,12 +299,231 @@ def batch_table(copies: int, workers: tuple[int, ...]) -> str:
     return table(["batch", "workers", "folders ok", "wall (s)", "folders / min", "vs serial"], rows)
 
 
+# -- front end (detection and GCC-PHAT), long recordings ------------------------------
+FS = 48000
+#: Targets of issue 15 for the front end.
+DETECT_TARGET = 1000.0
+
+
+def _cpu(fn, repeat: int) -> float:
+    """Best CPU time of ``fn`` over ``repeat`` calls, seconds (this process)."""
+    best = float("inf")
+    for _ in range(repeat):
+        c0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - c0)
+    return best
+
+
+def plain_gcc_phat(x, y, fs: float, max_delay: float) -> float:
+    """Baseline: a plain rfft GCC-PHAT with parabolic interpolation (delay of y, seconds)."""
+    import numpy as np
+
+    n = x.size + y.size
+    R = np.conj(np.fft.rfft(x, n)) * np.fft.rfft(y, n)
+    R /= np.abs(R) + 1e-20
+    cc = np.fft.irfft(R, n)
+    md = int(np.ceil(max_delay * fs))
+    cc = np.concatenate((cc[-md:], cc[: md + 1]))
+    k = int(np.argmax(cc))
+    d = 0.0
+    if 0 < k < cc.size - 1:
+        a, b, c = cc[k - 1], cc[k], cc[k + 1]
+        d = 0.5 * (a - c) / (a - 2 * b + c)
+    return (k - md + d) / fs
+
+
+def frontend_table(seconds: float, gcc_trials: int) -> str:
+    """Detection throughput and accuracy (8 channels, 48 kHz) and GCC-PHAT vs plain rfft."""
+    import numpy as np
+    from _bench import table
+    from bench_detectors import clap, delayed, scene, sweep
+    from threadpoolctl import threadpool_limits
+
+    import soundgeom.detectors as D
+
+    rng = np.random.default_rng(2026)
+    rows = []
+    with threadpool_limits(1):
+        x, truth, md = scene(rng, 8, seconds)
+        ev = D.detect_events(x, FS, max_delay=md)
+        cpu = _cpu(lambda: D.detect_events(x, FS, max_delay=md), 5)
+        e = (ev.times - truth) * FS if ev.times.shape == truth.shape else np.full(truth.shape, 9.0)
+        e = e - np.nanmean(e, axis=0)
+        rows.append(
+            [
+                "detect_events (default: energy onsets + GCC-PHAT)",
+                f"{1e3 * cpu:.0f}",
+                f"{seconds / cpu:.0f}x",
+                f"{ev.n}/{truth.shape[1]}",
+                f"{100 * np.mean(np.abs(e) <= 0.25):.1f} %",
+                f"{np.sqrt(np.nanmean(e**2)):.4f}",
+                f">= {DETECT_TARGET:.0f}x: " + ("yes" if seconds / cpu >= DETECT_TARGET else "no"),
+            ]
+        )
+        import librosa
+
+        xs = x[:, : min(x.shape[1], 10 * FS)]  # slow: measured on <= 10 s, scaled
+
+        def lib():
+            for row in xs:
+                librosa.onset.onset_detect(y=row, sr=FS, units="samples")
+
+        lib()
+        cpu = _cpu(lib, 3) * x.shape[1] / xs.shape[1]
+        rows.append(
+            [
+                "baseline: librosa.onset.onset_detect per channel (onsets only)",
+                f"{1e3 * cpu:.0f}",
+                f"{seconds / cpu:.0f}x",
+                "–",
+                "–",
+                "–",
+                "",
+            ]
+        )
+        det = table(
+            [
+                "detection, 8 channels, 48 kHz",
+                "CPU (ms)",
+                "real time (CPU)",
+                "events",
+                "arrivals within 0.25 samples",
+                "TDOA RMS (samples)",
+                "target",
+            ],
+            rows,
+        )
+        rows = []
+        for kind in ("clap", "sweep"):
+            cases = []
+            for _ in range(gcc_trials):
+                s = clap(rng) if kind == "clap" else sweep()
+                N, d = 16384, rng.uniform(-30, 30)
+                a, b = delayed(s, 4000, N), delayed(s, 4000 + d, N)
+                sig = np.sqrt(np.mean(s**2) / 1000)  # 30 dB
+                a = (a + sig * rng.standard_normal(N))[3000:9000]
+                b = (b + sig * rng.standard_normal(N))[3000:9000]
+                cases.append((a, b, d))
+            res = {}
+            for name, fn in (
+                ("baseline: plain rfft GCC-PHAT + parabolic", plain_gcc_phat),
+                (
+                    "gcc_phat (band-limited)",
+                    lambda a, b, fs, md: D.gcc_phat(a, b, fs, max_delay=md)[0],
+                ),
+            ):
+                err = np.array([fn(a, b, FS, 0.002) * FS - d for a, b, d in cases])
+                a0, b0, _ = cases[0]
+                t = _cpu(lambda fn=fn, a0=a0, b0=b0: [fn(a0, b0, FS, 0.002) for _ in range(20)], 7)
+                res[name] = (np.sqrt(np.mean(err**2)), np.max(np.abs(err)), t / 20)
+            t_base = res["baseline: plain rfft GCC-PHAT + parabolic"][2]
+            for name, (rms, mx, t) in res.items():
+                rows.append(
+                    [
+                        kind,
+                        name,
+                        f"{rms:.4f}",
+                        f"{mx:.4f}",
+                        f"{1e6 * t:.0f}",
+                        f"{t_base / t:.2f}x",
+                    ]
+                )
+        gcc = table(
+            [
+                "signal",
+                "GCC-PHAT, 6000-sample windows, max delay 2 ms",
+                "RMS error (samples)",
+                "max error (samples)",
+                "CPU per call (µs)",
+                "speed vs baseline",
+            ],
+            rows,
+        )
+    return (
+        det + f"\n\n{seconds:.0f} s of claps (one per 0.7 s) at 8 microphones, 30 dB white noise "
+        "(`scripts/bench_detectors.py`'s scene), best of 5, one thread. GCC-PHAT: "
+        f"{gcc_trials} random delays in +-30 samples at 30 dB, best of 7 x 20 calls.\n\n" + gcc
+    )
+
+
+def long_table(folders: list[str], synth: list[tuple[int, float]]) -> str:
+    """``soundgeom process`` on long clap recordings: time, peak memory, accuracy.
+
+    ``folders``: existing ``synth claps`` folders; ``synth``: (mics, seconds) to render
+    first (one clap a second). Each in a fresh process (``scripts/bench_long.py``'s child);
+    baseline in the same run: the first recording read whole into memory.
+    """
+    import soundfile as sf
+    from _bench import table
+    from bench_long import CHILD, SYNTH, _child
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench-long-") as tmp:
+        paths = [Path(f) for f in folders]
+        for m, sec in synth:
+            f = Path(tmp) / f"claps-{m}-{sec:g}"
+            r = _child(SYNTH, str(f), str(sec), str(m))
+            print("synth", m, sec, r, file=sys.stderr, flush=True)
+            paths.append(f)
+        for i, f in enumerate(paths):
+            truth = json.loads((f / "truth.json").read_text())["geometry"]["receivers"]
+            files = sorted(f.glob("*.flac")) or sorted(f.glob("*.wav"))
+            info = sf.info(str(files[0]))
+            sec = info.frames / info.samplerate
+            modes = [("whole", "whole file in memory (baseline)")] if i == 0 else []
+            modes.append(("auto", "default (streamed beyond STREAM_SAMPLES)"))
+            for mode, label in modes:
+                out = Path(tmp) / f"out-{i}-{mode}"
+                r = _child(CHILD, str(f), mode, str(out), json.dumps(truth))
+                print("process", f, mode, r, file=sys.stderr, flush=True)
+                ok = "mic_rmse_cm" in r
+                rows.append(
+                    [
+                        label,
+                        f"{len(truth)} x {sec:.0f} s",
+                        r.get("events", "–"),
+                        f"{r['maxrss_mb']:,.0f}",
+                        f"{r['time_s']:.1f}",
+                        f"{r['cpu_s']:.1f}",
+                        f"{sec / r['cpu_s']:.0f}x",
+                        f"{r['mic_rmse_cm']:.3f}" if ok else r.get("error", "")[:80],
+                    ]
+                )
+    return table(
+        [
+            "soundgeom process (no plots in the default rows)",
+            "mics x audio",
+            "events",
+            "peak RSS (MB)",
+            "wall (s)",
+            "CPU (s)",
+            "real time (CPU)",
+            "mic RMSE (cm) / error",
+        ],
+        rows,
+    ) + (
+        "\n\nTargets (issue 15) for 10 minutes, 16 microphones, 600 claps: mic RMSE <= 1 cm, "
+        "peak memory <= 500 MB, >= 50x real time on one core. Each run in a fresh process "
+        "(BLAS threads = 1); peak RSS is the child's VmHWM; the baseline row also writes plots."
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, no doc update")
     ap.add_argument("--timeout", type=float, default=60.0, help="seconds per case")
     ap.add_argument("--copies", type=int, default=4, help="demo copies of the batch table")
     ap.add_argument("--no-batch", action="store_true", help="skip the batch table")
+    ap.add_argument("--no-solvers", action="store_true", help="skip the calibration tables")
+    ap.add_argument("--no-frontend", action="store_true", help="skip the detection tables")
+    ap.add_argument(
+        "--long",
+        nargs="*",
+        metavar="FOLDER",
+        help="long-recording rows on these `synth claps` folders (default: render a 60 s "
+        "and a 600 s 16-microphone recording; none with --quick); `--long` alone: none",
+    )
     ap.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
@@ -304,24 +533,41 @@ def main(argv: list[str] | None = None) -> int:
     from _bench import machine, write_section
 
     mics, senders = (QUICK_MICS, QUICK_SENDERS) if args.quick else (MICS, SENDERS)
-    body, _ = solver_tables(mics, senders, args.timeout)
-    text = "## Scale: calibration and bundle adjustment (issue 15)\n\n" + body
+    text = ""
+    if not args.no_solvers:
+        body, _ = solver_tables(mics, senders, args.timeout)
+        text = "## Scale: calibration and bundle adjustment (issue 15)\n\n" + body
+        text += (
+            f"\n\nTDOA, sigma = {100 * SIGMA:.0f} cm, {100 * OUTLIERS:.0f} % gross outliers; "
+            f"one BLAS thread per case, timeout {args.timeout:.0f} s; baselines: `calibrate` "
+            "before issue 15 (full SVDs, threaded BLAS), `bundle_adjust(method='trf')`. "
+            f"Measured on {machine()}."
+        )
+    front = ""
     if not args.no_batch:
         copies = 1 if args.quick else args.copies
         workers = (1,) if args.quick else (1, 2)
-        text += "\n\n## Scale: batch throughput on copies of fixtures/demo\n\n"
-        text += batch_table(copies, workers)
-    text += (
-        "\n\nLong recordings: see the `pipeline-long` and `pipeline-long-16` sections "
-        "(`scripts/bench_long.py`).\n\n"
-        f"TDOA, sigma = {100 * SIGMA:.0f} cm, {100 * OUTLIERS:.0f} % gross outliers; one BLAS "
-        f"thread per case, timeout {args.timeout:.0f} s; baselines: `calibrate` before "
-        "issue 15 (full SVDs, threaded BLAS), `bundle_adjust(method='trf')`. "
-        f"Measured on {machine()}."
-    )
-    print(text)
+        front += "## Scale: batch throughput on copies of fixtures/demo\n\n"
+        front += batch_table(copies, workers) + "\n\n"
+    if not args.no_frontend:
+        front += "## Scale: front end (detection, GCC-PHAT)\n\n"
+        front += frontend_table(10.0 if args.quick else 60.0, 10 if args.quick else 40)
+        front += "\n\n"
+    if args.long is None:
+        folders, synth = [], ([] if args.quick else [(16, 60.0), (16, 600.0)])
+    else:
+        folders, synth = args.long, []
+    if folders or synth:
+        front += "## Scale: long recordings (16 microphones, one clap a second)\n\n"
+        front += long_table(folders, synth) + "\n\n"
+    if front:
+        front += f"Measured on {machine()}."
+    print(text + ("\n\n" if text and front else "") + front)
     if not args.quick:
-        write_section("scale", text)
+        if text:
+            write_section("scale", text)
+        if front:
+            write_section("scale-frontend", front)
     return 0
 
 

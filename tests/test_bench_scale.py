@@ -40,5 +40,10 @@ def test_quick_run_prints_both_tables_with_baselines():
     assert "Growth exponents from 60 to 120 senders" in out
     grow = [line for line in out.splitlines() if line.startswith("| 8 |")]
     assert len(grow) == 1 and len(grow[0].strip("|").split("|")) == 3
+    # the front end: detection and GCC-PHAT, each with its baseline of the same run
+    for start in ("| detect_events (default", "| baseline: librosa", "| clap | gcc_phat"):
+        line = next(x for x in out.splitlines() if x.startswith(start))
+        assert re.search(r"\| \d+(\.\d+)?x \|", line), line  # a measured ratio
+    assert "| clap | baseline: plain rfft GCC-PHAT" in out
     after = doc.read_text() if doc.exists() else None
     assert after == before  # --quick prints only
