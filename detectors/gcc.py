@@ -50,12 +50,16 @@ def _check_interp(interp: str) -> str:
 #: remainder is below ``(pi d)**Q / Q!`` of the spectrum's magnitude at an offset of
 #: ``d`` samples (4e-9 at one sample, 3e-15 at half a sample).
 _TAYLOR_TERMS = 20
+#: Largest phasor table (entries, 16 bytes each) kept per FFT length: the detector's
+#: 5 ms windows (n = 480) use a table, long windows the roots of unity.
+_PHASOR_TABLE = 1 << 18
 _taylor_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
 def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For the rfft bins k of length ``n`` (cached per n): the roots of unity
-    ``exp(2j pi j / n)`` (n + 1,), the bins as floats (K,), and the real matrix (K, Q)
+    ``exp(2j pi j / n)`` (n + 1,) -- or, for short lengths, the table (n, K) of
+    ``exp(2j pi j k / n)`` --, the bins as floats (K,), and the real matrix (K, Q)
     ``[P_even | P_odd]`` with ``c_q = Re H @ P_even`` for even q and ``Im H @ P_odd`` for
     odd q, ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)`` (``Re(1j**q H) = Re H,
     -Im H, -Re H, Im H`` for q = 0, 1, 2, 3 mod 4)."""
@@ -77,6 +81,9 @@ def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # even q take Re H, odd q take Im H: [P_even | P_odd]
     P = np.ascontiguousarray(np.concatenate((P[:, 0::2], P[:, 1::2]), axis=1))
     roots = np.exp(2j * np.pi * np.arange(n + 1) / n)  # roots[n] = roots[0]
+    if n * K <= _PHASOR_TABLE:  # short windows: every exp(1j omega_k j), j = 0..n-1
+        j = np.arange(n)
+        roots = roots[(j[:, None] * np.arange(K)[None, :]) % n]
     if len(_taylor_cache) >= 16:
         _taylor_cache.pop(next(iter(_taylor_cache)))
     _taylor_cache[n] = got = (roots, k, P)
@@ -92,11 +99,14 @@ def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
     """
     roots, k, P = _taylor_basis(n)
     Q = P.shape[1]
-    # (k * k0) mod n in floating point (exact integers; integer % is slow): a quotient
-    # rounded down at an exact multiple gives n, which the table maps to 1 as well
-    a = np.multiply.outer((k0 % n).astype(float), k)
-    a -= n * np.floor(a * (1.0 / n))
-    H = G * roots[a.astype(np.intp)]
+    if roots.ndim == 2:  # the phasor table of a short window: one row per lag
+        H = G * roots[k0 % n]
+    else:
+        # (k * k0) mod n in floating point (exact integers; integer % is slow): a quotient
+        # rounded down at an exact multiple gives n, which the table maps to 1 as well
+        a = np.multiply.outer((k0 % n).astype(float), k)
+        a -= n * np.floor(a * (1.0 / n))
+        H = G * roots[a.astype(np.intp)]
     h = Q // 2
     c = np.empty((H.shape[0], Q))
     c[:, 0::2] = H.real @ P[:, :h]

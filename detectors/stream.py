@@ -590,7 +590,7 @@ class StreamingDetector:
             # to the recovery pass).
             n = keep.sum(axis=1)
             chan_peak = (peak * keep).sum(axis=1) / np.maximum(n, 1)
-            weak = (n > 0) & (chan_peak < self.rel_peak * np.median(peak[keep]))
+            weak = (n > 0) & (chan_peak < self.rel_peak * _median(peak[keep]))
             if weak.any():
                 keep[weak, :] = False
                 keep[:, weak] = False
@@ -660,7 +660,14 @@ def _median_pair_peak(peak: np.ndarray) -> float:
     k = peak.shape[0]
     if k < 2:
         return 0.0
-    return float(np.median(peak[_pairs(k)]))
+    return _median(peak[_pairs(k)])
+
+
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a small 1-D array without NaN (the same value, a tenth of the cost)."""
+    v = np.sort(a)
+    h = v.size // 2
+    return float(v[h]) if v.size % 2 else float((v[h - 1] + v[h]) / 2)
 
 
 def _finish(det: StreamingDetector, parts: list[Events]) -> Events:

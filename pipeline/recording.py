@@ -593,9 +593,39 @@ class Recording:
         return out
 
     def blocks(self, channels: list[int] | None = None, blocksize: int = 1 << 16):
-        """Iterate over the audio in consecutive blocks (len(channels), <= blocksize)."""
-        for b0 in range(0, self.frames, blocksize):
-            yield self.read(b0, b0 + blocksize, channels)
+        """Iterate over the audio in consecutive blocks (len(channels), <= blocksize).
+
+        The files stay open and are decoded in order (no seek per block, which costs as
+        much as the decoding for FLAC); the samples are those of :meth:`read`.
+        """
+        chans = list(range(self.n_channels)) if channels is None else list(channels)
+        if self._audio is not None or not self.files:
+            for b0 in range(0, self.frames, blocksize):
+                yield self.read(b0, b0 + blocksize, chans)
+            return
+        one = len(self.files) == 1
+        paths = self.files[:1] if one else [self.files[c] for c in chans]
+        handles = []
+        try:
+            try:
+                handles = [sf.SoundFile(str(f)) for f in paths]
+            except (sf.LibsndfileError, RuntimeError, OSError) as exc:
+                raise RecordingError(f"cannot read audio file: {exc}") from None
+            for b0 in range(0, self.frames, blocksize):
+                k = min(blocksize, self.frames - b0)
+                try:
+                    if one:
+                        out = handles[0].read(k, dtype="float64", always_2d=True).T[chans]
+                    else:
+                        out = np.zeros((len(chans), k))
+                        for i, fh in enumerate(handles):
+                            fh.read(k, dtype="float64", out=out[i])
+                except (sf.LibsndfileError, RuntimeError) as exc:
+                    raise RecordingError(f"cannot read audio at frame {b0}: {exc}") from None
+                yield out
+        finally:
+            for fh in handles:
+                fh.close()
 
     @property
     def mic_channels(self) -> list[int]:
