@@ -18,6 +18,8 @@ Sub-sample refinement
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -44,23 +46,72 @@ def _check_interp(interp: str) -> str:
     return interp
 
 
-def _spectrum_weights(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Angular frequencies (rad/sample) and real-signal weights of the rfft bins of length n."""
-    k = np.arange(n // 2 + 1)
-    w = np.full(k.size, 2.0)
-    w[0] = 1.0
+#: Terms of the Taylor expansion of the correlation around its integer peak: the
+#: remainder is below ``(pi d)**Q / Q!`` of the spectrum's magnitude at an offset of
+#: ``d`` samples (4e-9 at one sample, 3e-15 at half a sample).
+_TAYLOR_TERMS = 20
+#: Largest phasor table (entries, 16 bytes each) kept per FFT length: the detector's
+#: 5 ms windows (n = 480) use a table, long windows the roots of unity.
+_PHASOR_TABLE = 1 << 18
+_taylor_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For the rfft bins k of length ``n`` (cached per n): the roots of unity
+    ``exp(2j pi j / n)`` (n + 1,) -- or, for short lengths, the table (n, K) of
+    ``exp(2j pi j k / n)`` --, the bins as floats (K,), and the real matrix (K, Q)
+    ``[P_even | P_odd]`` with ``c_q = Re H @ P_even`` for even q and ``Im H @ P_odd`` for
+    odd q, ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)`` (``Re(1j**q H) = Re H,
+    -Im H, -Re H, Im H`` for q = 0, 1, 2, 3 mod 4)."""
+    got = _taylor_cache.get(n)
+    if got is not None:
+        return got
+    K = n // 2 + 1
+    k = np.arange(K, dtype=float)
+    w = np.full(K, 2.0 / n)
+    w[0] = 1.0 / n
     if n % 2 == 0:
-        w[-1] = 1.0
-    return 2.0 * np.pi * k / n, w / n
+        w[-1] = 1.0 / n
+    om = 2.0 * np.pi * k / n
+    P = np.empty((K, _TAYLOR_TERMS))
+    P[:, 0] = w
+    for q in range(1, _TAYLOR_TERMS):
+        P[:, q] = P[:, q - 1] * om / q
+    P *= np.array([1.0, -1.0, -1.0, 1.0])[np.arange(_TAYLOR_TERMS) % 4]
+    # even q take Re H, odd q take Im H: [P_even | P_odd]
+    P = np.ascontiguousarray(np.concatenate((P[:, 0::2], P[:, 1::2]), axis=1))
+    roots = np.exp(2j * np.pi * np.arange(n + 1) / n)  # roots[n] = roots[0]
+    if n * K <= _PHASOR_TABLE:  # short windows: every exp(1j omega_k j), j = 0..n-1
+        j = np.arange(n)
+        roots = roots[(j[:, None] * np.arange(K)[None, :]) % n]
+    if len(_taylor_cache) >= 16:
+        _taylor_cache.pop(next(iter(_taylor_cache)))
+    _taylor_cache[n] = got = (roots, k, P)
+    return got
 
 
-def _phasors(tau: np.ndarray, n: int, K: int) -> np.ndarray:
-    """``exp(2j pi k tau / n)`` for k = 0..K-1 (rows: tau), by a cumulative product
-    (4x faster than ``exp`` on the full grid; relative error ~K * 1e-16)."""
-    Z = np.empty((tau.size, K), dtype=complex)
-    Z[:, 0] = 1.0
-    Z[:, 1:] = np.exp(2j * np.pi * tau / n)[:, None]
-    return np.cumprod(Z, axis=1, out=Z)
+def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
+    """Coefficients ``c`` (p, Q) of ``r(k0 + d) = sum_q c_q d**q`` (``r = irfft(G, n)``).
+
+    ``r(k0 + d) = sum_k w_k Re(H_k exp(1j omega_k d))`` with ``H_k = G_k exp(1j omega_k k0)``
+    (a root of unity for integer ``k0``: a table look-up); expanding the exponential,
+    ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)``: one matrix product for all pairs.
+    """
+    roots, k, P = _taylor_basis(n)
+    Q = P.shape[1]
+    if roots.ndim == 2:  # the phasor table of a short window: one row per lag
+        H = G * roots[k0 % n]
+    else:
+        # (k * k0) mod n in floating point (exact integers; integer % is slow): a quotient
+        # rounded down at an exact multiple gives n, which the table maps to 1 as well
+        a = np.multiply.outer((k0 % n).astype(float), k)
+        a -= n * np.floor(a * (1.0 / n))
+        H = G * roots[a.astype(np.intp)]
+    h = Q // 2
+    c = np.empty((H.shape[0], Q))
+    c[:, 0::2] = H.real @ P[:, :h]
+    c[:, 1::2] = H.imag @ P[:, h:]
+    return c
 
 
 def refine_peak(
@@ -86,8 +137,17 @@ def refine_peak(
         Refined lags in samples.
     value : ndarray, shape (p,)
         Correlation value at the refined lag.
+
+    Notes
+    -----
+    ``"bandlimited"`` maximises the exact trigonometric polynomial ``r(tau)`` within one
+    sample of ``k0``: its Taylor series around ``k0`` (:func:`_taylor_coefficients`, one
+    pass over the spectrum) is exact to rounding there, and Newton's method from the
+    parabolic estimate runs on that polynomial, without touching the spectrum again.
     """
     k0 = np.asarray(k0, dtype=np.int64)
+    if k0.size == 1 and interp == "bandlimited":
+        return _refine_one(G, r, int(k0[0]), n)
     rows = np.arange(k0.size)
     r0 = r[rows, k0 % n]
     if interp == "none":
@@ -101,28 +161,58 @@ def refine_peak(
     val = r0 - 0.25 * (rm - rp) * d
     if interp == "parabolic":
         return lag, val
-    om, w = _spectrum_weights(n)
-    Gw = G * w
-    om2 = om * om
-    tau = lag.copy()
-    val = lag * np.nan
-    for _ in range(6):
-        e = Gw * _phasors(tau, n, om.size)
-        val = e.real.sum(axis=1)  # r(tau) before this step; the step is tiny at the end
-        f1 = -(e.imag @ om)
-        f2 = -(e.real @ om2)
-        ok = f2 < 0
-        step = np.where(ok, -f1 / np.where(ok, f2, -1.0), 0.0)
-        step = np.clip(step, -0.5, 0.5)
-        tau = tau + step
-        if np.max(np.abs(step)) < 1e-4:  # Newton is quadratic: the error is now ~1e-8
+    c = _taylor_coefficients(G, k0, n)
+    Q = c.shape[1]
+    q = np.arange(Q)
+    c12 = np.zeros((k0.size, 2, Q - 1))
+    c12[:, 0] = c[:, 1:] * q[1:]  # r'(k0 + x) = sum_q c12[:, 0, q] x**q
+    c12[:, 1, :-1] = c12[:, 0, 1:] * q[1:-1]  # r''
+    x = d.copy()
+    V = np.empty((x.size, Q))
+    V[:, 0] = 1.0
+    for _ in range(6):  # quadratic convergence from the parabolic estimate: ~3 steps
+        V[:, 1:] = x[:, None]
+        np.cumprod(V, axis=1, out=V)  # powers of x
+        f = np.einsum("ikj,ij->ik", c12, V[:, : Q - 1])
+        # Newton where r is concave, else a half-sample step uphill
+        step = np.clip(-f[:, 0] / np.minimum(f[:, 1], -1e-300), -0.5, 0.5)
+        x += step
+        if np.abs(step).max() < 1e-5:  # the error is now ~|step|**2 / 20: 1e-11
             break
     # Stay within one sample of the integer peak (otherwise keep the parabolic estimate).
-    bad = np.abs(tau - k0) > 1.0
-    if bad.any():
-        tau = np.where(bad, lag, tau)
-        val = (Gw * _phasors(tau, n, om.size)).real.sum(axis=1)
-    return tau, val
+    x = np.where(np.abs(x) > 1.0, d, x)
+    V[:, 1:] = x[:, None]
+    np.cumprod(V, axis=1, out=V)
+    return k0 + x, np.einsum("ij,ij->i", c, V)
+
+
+def _refine_one(G: np.ndarray, r: np.ndarray, k0: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_peak` (``"bandlimited"``) of a single peak, in Python floats: the
+    same steps without the per-call cost of numpy on one-element arrays."""
+    r = r.reshape(-1)
+    r0, rm, rp = float(r[k0 % n]), float(r[(k0 - 1) % n]), float(r[(k0 + 1) % n])
+    den = rm - 2.0 * r0 + rp
+    d = min(max(0.5 * (rm - rp) / den, -0.5), 0.5) if den < 0 else 0.0
+    c = _taylor_coefficients(G.reshape(1, -1), np.array([k0]), n)[0].tolist()
+    c1 = [q * c[q] for q in range(1, len(c))]  # r'(k0 + x) = sum_q c1[q] x**q
+    c2 = [q * c1[q] for q in range(1, len(c1))]  # r''
+    x = d
+    for _ in range(6):
+        f1 = f2 = 0.0
+        for a in reversed(c1):  # Horner
+            f1 = f1 * x + a
+        for a in reversed(c2):
+            f2 = f2 * x + a
+        step = min(max(-f1 / min(f2, -1e-300), -0.5), 0.5)
+        x += step
+        if abs(step) < 1e-5:
+            break
+    if abs(x) > 1.0:
+        x = d
+    val = 0.0
+    for a in reversed(c):
+        val = val * x + a
+    return np.array([k0 + x]), np.array([val])
 
 
 def _check_1d(v: object, name: str) -> np.ndarray:
@@ -133,11 +223,13 @@ def _check_1d(v: object, name: str) -> np.ndarray:
         raise DetectorError(f"{name} must be one-dimensional (samples,), got shape {a.shape}")
     if a.size < 2:
         raise DetectorError(f"{name} needs at least 2 samples, got {a.size}")
-    if not np.all(np.isfinite(a)):
+    a = a.astype(np.float64, copy=False)
+    e = float(np.dot(a, a))  # one pass: NaN/inf make it non-finite, silence makes it 0
+    if not math.isfinite(e) and not np.all(np.isfinite(a)):
         raise DetectorError(f"{name} has NaN or infinite samples")
-    if not np.any(a != 0):
+    if e == 0 and not np.any(a != 0):
         raise DetectorError(f"{name} is silent (all zeros)")
-    return a.astype(np.float64, copy=False)
+    return a
 
 
 #: Regularization of the PHAT weighting, relative to the largest cross-spectrum magnitude:
@@ -148,8 +240,9 @@ REG = 1e-2
 
 
 def _phat(G: np.ndarray) -> np.ndarray:
-    mag = np.abs(G)
-    return G / (mag + REG * np.max(mag, axis=-1, keepdims=True) + 1e-300)
+    d = np.abs(G)
+    d += REG * np.max(d, axis=-1, keepdims=True) + 1e-300
+    return G * np.reciprocal(d, out=d)  # complex times real: cheaper than a division
 
 
 def gcc_phat(
@@ -200,15 +293,23 @@ def gcc_phat(
             )
         md = int(np.ceil(max_delay * fs))
         lo, hi = max(lo, -md), min(hi, md)
-    n = sfft.next_fast_len(x.size + y.size, real=True)
+    # the circular correlation of length n equals the linear one at the searched lags
+    # once n >= max(y.size - lo, x.size + hi): a short max_delay halves the FFTs
+    n = _fast_len(max(y.size - lo, x.size + hi))
     G = _phat(np.conj(sfft.rfft(x, n)) * sfft.rfft(y, n))[None, :]
     r = sfft.irfft(G, n)
-    lags = np.arange(lo, hi + 1)
-    k0 = lags[np.argmax(r[0, lags % n])]
+    # lags lo..-1 sit at the end of r, 0..hi at the start (lo <= 0 <= hi < n + lo)
+    neg, pos = r[0, n + lo :], r[0, : hi + 1]
+    k0 = int(np.argmax(pos))
+    if neg.size:
+        j = int(np.argmax(neg))
+        if neg[j] >= pos[k0]:  # the first maximum in lag order, as over lo..hi
+            k0 = lo + j
     tau, val = refine_peak(G, r, np.array([k0]), n, interp)
+    t = float(tau[0])
     if max_delay is not None:
-        tau = np.clip(tau, -max_delay * fs, max_delay * fs)
-    return float(tau[0] / fs), float(val[0])
+        t = min(max(t, -max_delay * fs), max_delay * fs)
+    return t / fs, float(val[0])
 
 
 class PairwiseTDOA(NamedTuple):
@@ -233,6 +334,19 @@ class PairwiseTDOA(NamedTuple):
     accepted: np.ndarray
 
 
+@functools.lru_cache(maxsize=64)
+def _fast_len(n: int) -> int:
+    return sfft.next_fast_len(n, real=True)
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The channel pairs a < b of m channels (``np.triu_indices(m, 1)``, cached)."""
+    ia, ib = np.triu_indices(m, 1)
+    ia.flags.writeable = ib.flags.writeable = False
+    return ia, ib
+
+
 def _pairwise_windows(
     win: np.ndarray,
     lag_lo: np.ndarray,
@@ -247,22 +361,30 @@ def _pairwise_windows(
     -1 per channel (see :func:`channel_polarity`) and the pairs are correlated after it.
     """
     m, L = win.shape
-    n = nfft or sfft.next_fast_len(2 * L, real=True)
+    n = nfft or _fast_len(2 * L)
     X = sfft.rfft(win, n, axis=1)
-    ia, ib = np.triu_indices(m, 1)
+    ia, ib = _pairs(m)
     G = _phat(np.conj(X[ia]) * X[ib])
     r = sfft.irfft(G, n, axis=1)
-    lags = np.arange(-(L - 1), L)
+    lo, hi = lag_lo[ia, ib], lag_hi[ia, ib]
+    # only the lags some pair searches (within the +-(L - 1) that overlap)
+    a = min(max(int(lo.min()), -(L - 1)), L - 1)
+    lags = np.arange(a, max(min(int(hi.max()), L - 1), a) + 1)
+    inside = (lags >= lo[:, None]) & (lags <= hi[:, None])
     rl = r[:, lags % n]
-    lo, hi = lag_lo[ia, ib][:, None], lag_hi[ia, ib][:, None]
-    inside = (lags >= lo) & (lags <= hi)
-    pos = np.where(inside, rl, -np.inf).max(axis=1, initial=-np.inf)
-    neg = np.where(inside, -rl, -np.inf).max(axis=1, initial=-np.inf)
-    pol = channel_polarity(m, ia, ib, np.where(neg > pos, -1.0, 1.0), np.maximum(pos, neg))
-    sign = pol[ia] * pol[ib]
-    if (sign < 0).any():
-        G, r, rl = G * sign[:, None], r * sign[:, None], rl * sign[:, None]
-    k0 = lags[np.argmax(np.where(inside, rl, -np.inf), axis=1)]
+    rin = np.where(inside, rl, -np.inf)
+    pos = rin.max(axis=1)
+    neg = -np.where(inside, rl, np.inf).min(axis=1)
+    vote = np.where(neg > pos, -1.0, 1.0)
+    if (vote < 0).any():
+        pol = channel_polarity(m, ia, ib, vote, np.maximum(pos, neg))
+        sign = pol[ia] * pol[ib]
+        if (sign < 0).any():
+            G, r = G * sign[:, None], r * sign[:, None]
+            rin = np.where(inside, rl * sign[:, None], -np.inf)
+    else:
+        pol = np.ones(m)
+    k0 = lags[np.argmax(rin, axis=1)]
     lag, val = refine_peak(G, r, k0, n, interp)
     return ia, ib, lag, val, pol
 
@@ -356,7 +478,7 @@ def solve_pairwise(
     """
     m = tau.shape[0]
     keep = keep.copy()
-    t = np.full(m, np.nan)
+    upper = np.triu(np.ones((m, m), dtype=bool), 1)
     for _ in range(m + 2):
         deg = keep.sum(axis=1)
         alive = deg >= min_pairs
@@ -364,32 +486,40 @@ def solve_pairwise(
         comp = _largest_component(keep)
         if comp.sum() < 2:
             return np.full(m, np.nan), np.zeros_like(keep)
-        ia, ib = np.nonzero(np.triu(keep & comp[:, None] & comp[None, :], 1))
+        pairs = keep & comp[:, None] & comp[None, :] & upper
+        if not pairs.any():
+            return np.full(m, np.nan), np.zeros_like(keep)
+        # weighted least squares t_b - t_a ~ tau_ab with sum(t) = 0: the normal equations
+        # (graph Laplacian + 1 1^T) t = g on the component
+        w = np.where(pairs, np.maximum(weight, 1e-6), 0.0)
+        wt = w * tau
+        g = wt.sum(axis=0) - wt.sum(axis=1)
+        w = w + w.T
+        lap = np.diag(w.sum(axis=1)) - w + 1.0
         idx = np.flatnonzero(comp)
-        pos = -np.ones(m, dtype=int)
-        pos[idx] = np.arange(idx.size)
-        A = np.zeros((ia.size + 1, idx.size))
-        sw = np.sqrt(np.maximum(weight[ia, ib], 1e-6))
-        A[np.arange(ia.size), pos[ib]] = sw
-        A[np.arange(ia.size), pos[ia]] = -sw
-        A[-1, :] = 1.0
-        rhs = np.concatenate((tau[ia, ib] * sw, [0.0]))
-        sol = np.linalg.lstsq(A, rhs, rcond=None)[0]
         t = np.full(m, np.nan)
-        t[idx] = sol
-        res = np.abs(sol[pos[ib]] - sol[pos[ia]] - tau[ia, ib])
-        worst = np.argmax(res) if res.size else 0
-        if res.size == 0 or res[worst] <= tol:
+        t[idx] = np.linalg.solve(lap[np.ix_(idx, idx)], g[idx])
+        with np.errstate(invalid="ignore"):
+            res = np.where(pairs, np.abs(t[None, :] - t[:, None] - tau), -1.0)
+        worst = int(np.argmax(res))
+        if res.flat[worst] <= tol:
             keep &= comp[:, None] & comp[None, :]
             deg = keep.sum(axis=1)
             t[deg < min_pairs] = np.nan
             return t, keep
-        keep[ia[worst], ib[worst]] = keep[ib[worst], ia[worst]] = False
+        a, b = divmod(worst, m)
+        keep[a, b] = keep[b, a] = False
     return np.full(m, np.nan), np.zeros_like(keep)
 
 
 def _largest_component(adj: np.ndarray) -> np.ndarray:
     m = adj.shape[0]
+    deg = adj.sum(axis=1) - adj.diagonal()
+    linked = deg > 0
+    k = int(linked.sum())
+    if k and 2 * int(deg[linked].min()) >= k - 1:
+        # every linked node reaches at least half of the others: one component (common case)
+        return linked
     label = -np.ones(m, dtype=int)
     best, best_size = None, 0
     for s in range(m):
