@@ -18,6 +18,7 @@ Sub-sample refinement
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -64,7 +65,13 @@ def _phasors(tau: np.ndarray, n: int, K: int) -> np.ndarray:
 
 
 def refine_peak(
-    G: np.ndarray, r: np.ndarray, k0: np.ndarray, n: int, interp: str = "bandlimited"
+    G: np.ndarray | None,
+    r: np.ndarray,
+    k0: np.ndarray,
+    n: int,
+    interp: str = "bandlimited",
+    *,
+    support: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-sample position and value of correlation maxima.
 
@@ -79,6 +86,15 @@ def refine_peak(
     n : int
         FFT length.
     interp : {"bandlimited", "parabolic", "none"}
+    support : int, optional
+        Band-limited refinement only: evaluate ``r(tau)`` from the ``2 * support + 1``
+        correlation samples nearest the peak, ``r(tau) = sum_l r[l] D(tau - l)`` with the
+        interpolation kernel ``D`` of the trigonometric polynomial (the periodic sinc
+        ``sin(pi x) cot(pi x / n) / n`` for even ``n``). The sum over all ``n`` lags is the
+        same function as the spectral evaluation; truncated, it costs ``O(support)``
+        instead of ``O(n)`` per peak and iteration and differs from the exact maximum by
+        the far lags' share (about 1e-3 samples for ``support = 16``; see
+        ``tests/test_ambient.py``). ``G`` is not used (may be None) when given.
 
     Returns
     -------
@@ -101,6 +117,8 @@ def refine_peak(
     val = r0 - 0.25 * (rm - rp) * d
     if interp == "parabolic":
         return lag, val
+    if support is not None and 2 * support + 1 < n:
+        return _refine_local(r, k0, lag, n, int(support))
     om, w = _spectrum_weights(n)
     Gw = G * w
     om2 = om * om
@@ -125,6 +143,76 @@ def refine_peak(
     return tau, val
 
 
+#: Order of the Taylor expansion of the interpolation kernel in the local refinement:
+#: the terms fall as ``(pi |delta|)^p / p!``, under 1e-12 at p = 30 for ``|delta| <= 1.5``.
+_TAYLOR = 30
+
+
+@functools.lru_cache(maxsize=32)
+def _taylor_table(n: int, W: int) -> np.ndarray:
+    """``T[p, j] = D^(p)(-j') / p!`` for ``j' = j - W`` in ``-W..W``, p = 0.._TAYLOR.
+
+    ``D(x) = sum_k w_k cos(om_k x)`` is the interpolation kernel of length-``n``
+    correlations (``r(tau) = sum_l r[l] D(tau - l)``), so
+    ``r(k0 + delta) = sum_p delta^p sum_j r[k0 + j'] T[p, j]``.
+    """
+    om, w = _spectrum_weights(n)
+    off = np.arange(-W, W + 1)
+    E = np.exp(-1j * np.outer(off, om))  # e^{-i om l}
+    T = np.empty((_TAYLOR + 1, off.size))
+    wp = w.copy()
+    fact = 1.0
+    for p in range(_TAYLOR + 1):
+        # d^p/dx^p cos(om x) at x = -l: Re(i^p om^p e^{-i om l})
+        T[p] = ((1j**p) * (E @ wp)).real / fact
+        wp = wp * om
+        fact *= p + 1
+    T.setflags(write=False)
+    return T
+
+
+def _refine_local(
+    r: np.ndarray, k0: np.ndarray, lag: np.ndarray, n: int, W: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The band-limited Newton of :func:`refine_peak` on ``2 W + 1`` lags around ``k0``.
+
+    The band-limited correlation near ``k0`` is a power series in the offset (coefficients
+    from :func:`_taylor_table`, one small matrix product per peak), so each Newton step
+    costs O(_TAYLOR) per peak instead of O(n).
+    """
+    rows = np.arange(k0.size)[:, None]
+    off = np.arange(-W, W + 1)
+    near = r[rows, (k0[:, None] + off) % n].astype(np.float64)  # (p, 2W + 1)
+    C = near @ _taylor_table(n, W).T  # (p, _TAYLOR + 1): r(k0 + d) = sum_q C_q d^q
+    q = np.arange(_TAYLOR + 1, dtype=float)
+    C1 = C[:, 1:] * q[1:]  # r'
+    C2 = C1[:, 1:] * q[1:-1]  # r''
+    base = k0.astype(float)
+    tau = lag - base  # offset from k0, within +-0.5
+
+    def powers(d: np.ndarray, k: int) -> np.ndarray:
+        V = np.empty((d.size, k))
+        V[:, 0] = 1.0
+        V[:, 1:] = d[:, None]
+        return np.cumprod(V, axis=1, out=V)
+
+    for _ in range(6):
+        V = powers(tau, _TAYLOR)
+        f1 = np.einsum("ij,ij->i", C1, V)
+        f2 = np.einsum("ij,ij->i", C2, V[:, :-1])
+        ok = f2 < 0
+        step = np.where(ok, -f1 / np.where(ok, f2, -1.0), 0.0)
+        step = np.clip(step, -0.5, 0.5)
+        tau = tau + step
+        if np.max(np.abs(step), initial=0.0) < 1e-4:
+            break
+    bad = np.abs(tau) > 1.0
+    if bad.any():
+        tau = np.where(bad, lag - base, tau)
+    val = np.einsum("ij,ij->i", C, powers(tau, _TAYLOR + 1))
+    return base + tau, val
+
+
 def _check_1d(v: object, name: str) -> np.ndarray:
     a = np.asarray(v)
     if not np.issubdtype(a.dtype, np.floating):
@@ -147,9 +235,17 @@ def _check_1d(v: object, name: str) -> np.ndarray:
 REG = 1e-2
 
 
-def _phat(G: np.ndarray) -> np.ndarray:
-    mag = np.abs(G)
-    return G / (mag + REG * np.max(mag, axis=-1, keepdims=True) + 1e-300)
+def _phat(G: np.ndarray, mag: np.ndarray | None = None) -> np.ndarray:
+    """PHAT weighting of cross spectra ``G`` (..., bins), regularized by :data:`REG`.
+
+    ``mag`` is ``|G|`` when the caller has it cheaper (``|X_a| |X_b|`` from per-channel
+    magnitudes); computed otherwise.
+    """
+    if mag is None:
+        mag = np.abs(G)
+    den = mag + REG * np.max(mag, axis=-1, keepdims=True)
+    den += np.finfo(den.dtype).tiny
+    return G * np.reciprocal(den, out=den)
 
 
 def gcc_phat(

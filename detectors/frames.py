@@ -1,0 +1,377 @@
+"""Windowed GCC-PHAT: the K strongest delays per frame and channel pair (continuous sound).
+
+:func:`tdoa_frames` cuts the recording into frames of ``frame_s`` seconds every ``hop_s``
+seconds, Hann-tapers them and correlates every channel pair (or every channel against a
+reference) with the regularized PHAT weighting of :mod:`detectors.gcc`. Per frame and pair
+the ``peaks`` strongest local maxima of the correlation within ``±max_delay`` are kept and
+refined to sub-sample lags by :func:`detectors.gcc.refine_peak` (band-limited by default,
+the same interpolation as :func:`gcc_phat`).
+
+Everything is vectorised over the frames of a block and over the pairs. The audio is read
+block by block (an array is sliced, an iterator of blocks is buffered), so memory is
+bounded by ``block_frames`` frames plus one input block, not by the recording length; the
+results themselves take ``2 * 8 * frames * pairs * peaks`` bytes (10 minutes at a 20 ms
+hop, 28 pairs, 3 peaks: 40 MB).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.fft as sfft
+
+from ._validate import DetectorError, SilentChannelError, check_finite, check_fs
+from .gcc import _check_interp, _phat, refine_peak
+
+__all__ = ["TDOAFrames", "tdoa_frames"]
+
+#: Frames processed together (bounds the working set: about
+#: ``block_frames * pairs * nfft * 12`` bytes, 30 MB for 28 pairs and 40 ms frames at 48 kHz).
+BLOCK_FRAMES = 32
+
+
+#: Correlation lags each side of a peak used by the band-limited refinement
+#: (:func:`detectors.gcc.refine_peak`'s ``support``): within ~1e-3 samples of the
+#: all-lag evaluation at a small fraction of its cost.
+SUPPORT = 32
+
+
+@dataclass(frozen=True)
+class TDOAFrames:
+    """Result of :func:`tdoa_frames`.
+
+    Attributes
+    ----------
+    times : ndarray, shape (F,)
+        Centre of each frame, seconds from the first sample.
+    pairs : ndarray of int, shape (P, 2)
+        Channel pairs ``(a, b)``; all ``a < b`` pairs, or ``(reference, b)`` for every other
+        channel ``b`` when a reference was given.
+    delays : ndarray, shape (F, P, K)
+        Delay of channel ``b`` relative to channel ``a`` (positive when ``b`` hears the sound
+        later), seconds; the K strongest correlation peaks, strongest first. NaN where the
+        correlation has fewer than K local maxima within ``±max_delay`` (or the frame is
+        silent).
+    confidences : ndarray, shape (F, P, K)
+        Height of each peak of the regularized PHAT correlation (near 1 for a clean delay
+        of a broadband sound, lower for band-limited sound, noise, reverberation, several
+        sources); 0 where ``delays`` is NaN.
+    fs : float
+        Sample rate, Hz.
+    frame_s, hop_s, max_delay : float
+        The settings used (seconds).
+    """
+
+    times: np.ndarray
+    pairs: np.ndarray
+    delays: np.ndarray
+    confidences: np.ndarray
+    fs: float
+    frame_s: float
+    hop_s: float
+    max_delay: float
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.times.size)
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.pairs.max()) + 1 if self.pairs.size else 0
+
+
+def _blocks_of(audio: np.ndarray | Iterable[np.ndarray]) -> tuple[int | None, Iterator]:
+    """(channels or None, iterator of (channels, samples) blocks)."""
+    if isinstance(audio, np.ndarray):
+        if audio.ndim != 2:
+            raise DetectorError(
+                f"audio must have shape (channels, samples), got shape {audio.shape}"
+            )
+        step = 1 << 16
+        return audio.shape[0], (audio[:, i : i + step] for i in range(0, audio.shape[1], step))
+    if isinstance(audio, (list, tuple)) and audio and np.ndim(audio[0]) == 1:
+        return _blocks_of(np.asarray(audio))
+    try:
+        return None, iter(audio)
+    except TypeError:
+        raise DetectorError(
+            "audio must be a numpy array (channels, samples) or an iterable of such blocks, "
+            f"got {type(audio).__name__}"
+        ) from None
+
+
+class _Framer:
+    """Cut a stream of (m, samples) blocks into tapered frames, ``B`` frames at a time."""
+
+    def __init__(self, L: int, H: int, B: int):
+        self.L, self.H, self.B = L, H, B
+        self.m: int | None = None
+        self.buf = np.zeros((0, 0), dtype=np.float32)
+        self.next_frame = 0  # index of the first frame not yet emitted
+        self.buf_start = 0  # global sample index of buf[:, 0]
+        self.nonzero: np.ndarray | None = None
+        self.seen = 0
+        self.taper = np.hanning(L + 2)[1:-1].astype(np.float32)
+
+    def _check(self, b: object) -> np.ndarray:
+        if not isinstance(b, np.ndarray):
+            raise DetectorError(
+                f"audio blocks must be numpy arrays (channels, samples), got {type(b).__name__}"
+            )
+        if not np.issubdtype(b.dtype, np.floating):
+            raise DetectorError(
+                f"audio must be a floating-point array, got dtype {b.dtype}; "
+                "convert integer PCM to float first"
+            )
+        if b.ndim != 2 or (self.m is not None and b.shape[0] != self.m):
+            want = "(channels, samples)" if self.m is None else f"({self.m}, samples)"
+            raise DetectorError(
+                f"audio block must have shape {want}, got {b.shape} "
+                "(soundfile yields (samples, channels): pass block.T)"
+            )
+        if self.m is None:
+            if b.shape[0] < 2:
+                raise DetectorError(f"audio has {b.shape[0]} channel(s), need at least 2")
+            self.m = b.shape[0]
+            self.buf = np.zeros((self.m, 0), dtype=np.float32)
+            self.nonzero = np.zeros(self.m, dtype=bool)
+        check_finite(b, "audio", f" (block starting at sample {self.seen})" if self.seen else "")
+        self.nonzero |= np.any(b != 0, axis=1)
+        self.seen += b.shape[1]
+        return b
+
+    def feed(self, b: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+        b = self._check(b)
+        self.buf = np.concatenate((self.buf, b), axis=1, dtype=np.float32)
+        yield from self._emit(final=False)
+
+    def finish(self) -> Iterator[tuple[int, np.ndarray]]:
+        yield from self._emit(final=True)
+
+    def _emit(self, final: bool) -> Iterator[tuple[int, np.ndarray]]:
+        L, H = self.L, self.H
+        while True:
+            end = self.buf_start + self.buf.shape[1]
+            avail = (end - L) // H + 1 - self.next_frame if end >= L else 0
+            if avail <= 0 or (avail < self.B and not final):
+                break
+            b = min(avail, self.B)
+            s0 = self.next_frame * H - self.buf_start
+            seg = self.buf[:, s0 : s0 + (b - 1) * H + L]
+            view = np.lib.stride_tricks.sliding_window_view(seg, L, axis=1)[:, ::H]
+            win = view * self.taper  # (m, b, L), a fresh array
+            f0 = self.next_frame
+            self.next_frame += b
+            cut = self.next_frame * H - self.buf_start
+            if cut > 0:
+                self.buf = self.buf[:, cut:]
+                self.buf_start += cut
+            yield f0, win
+
+
+def _local_peaks(rl: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (into the interior of the last axis) and values of the K largest local maxima.
+
+    ``rl`` (..., 2D + 3) holds the correlation at lags -D-1 .. D+1; a local maximum is
+    an interior point strictly above its left and not below its right neighbour. Returns
+    (idx, ok) of shape (..., K), idx the lag index in 0 .. 2D (lag = idx - D), strongest
+    first; ``ok`` False where there are fewer than K maxima.
+    """
+    mid = rl[..., 1:-1]
+    is_max = (mid > rl[..., :-2]) & (mid >= rl[..., 2:])
+    v = np.where(is_max, mid, -np.inf)
+    n = v.shape[-1]
+    if K < n:
+        part = np.argpartition(-v, K - 1, axis=-1)[..., :K]
+    else:
+        part = np.broadcast_to(np.arange(n), v.shape).copy()
+    pv = np.take_along_axis(v, part, axis=-1)
+    order = np.argsort(-pv, axis=-1, kind="stable")
+    idx = np.take_along_axis(part, order, axis=-1)
+    ok = np.isfinite(np.take_along_axis(pv, order, axis=-1))
+    return idx, ok
+
+
+def tdoa_frames(
+    audio: np.ndarray | Iterable[np.ndarray],
+    fs: float,
+    *,
+    frame_s: float = 0.04,
+    hop_s: float = 0.02,
+    max_delay: float,
+    peaks: int = 3,
+    reference: int | None = None,
+    interp: str = "bandlimited",
+    block_frames: int = BLOCK_FRAMES,
+) -> TDOAFrames:
+    """The ``peaks`` strongest GCC-PHAT delays per frame and channel pair.
+
+    Parameters
+    ----------
+    audio : ndarray, shape (m, samples), or iterable of ndarray, each shape (m, samples)
+        Floating-point audio, m >= 2 channels; a long recording may be given as blocks
+        (e.g. ``(b.T for b in sf.blocks(path, blocksize=65536))``): memory is bounded by
+        ``block_frames`` frames plus one block.
+    fs : float
+        Sample rate, Hz.
+    frame_s : float
+        Frame length, seconds (Hann taper). A moving source changes a delay by up to
+        ``2 v / c`` seconds per second: keep frames short enough that the change within a
+        frame is small (0.04 s at 1 m/s: 0.11 ms).
+    hop_s : float
+        Frame step, seconds.
+    max_delay : float
+        Largest absolute delay searched, seconds (array aperture / speed of sound).
+    peaks : int
+        K, the number of correlation peaks kept per frame and pair.
+    reference : int, optional
+        Correlate every other channel against this one only (m - 1 pairs); default all
+        ``m (m - 1) / 2`` pairs.
+    interp : {"bandlimited", "parabolic", "none"}
+        Sub-sample refinement of each peak (:func:`detectors.gcc.refine_peak`).
+    block_frames : int
+        Frames processed together (memory / speed trade-off).
+
+    Returns
+    -------
+    TDOAFrames
+        ``times`` (F,), ``pairs`` (P, 2), ``delays`` and ``confidences`` (F, P, K); delays
+        in seconds, positive when the pair's second channel hears the sound later.
+
+    Raises
+    ------
+    DetectorError
+        Bad settings; audio that is not floating point, not (m, samples), has fewer than
+        2 channels, NaN/inf samples, or is shorter than one frame.
+    SilentChannelError
+        A channel is silent (all zeros) throughout.
+
+    Examples
+    --------
+    Noise reaching channel 1 three and a half samples after channel 0:
+
+    >>> from scipy.signal import resample
+    >>> rng = np.random.default_rng(0)
+    >>> s = rng.normal(size=4800)
+    >>> S = np.fft.rfft(s)
+    >>> f = np.fft.rfftfreq(s.size)
+    >>> late = np.fft.irfft(S * np.exp(-2j * np.pi * f * 3.5), s.size)
+    >>> fr = tdoa_frames(np.stack([s, late]), 48000, frame_s=0.02, hop_s=0.02,
+    ...                  max_delay=0.001, peaks=1)
+    >>> fr.delays.shape
+    (4, 1, 1)
+    >>> np.round(fr.delays[:, 0, 0] * 48000, 2)
+    array([3.5, 3.5, 3.5, 3.5])
+    """
+    fs = check_fs(fs)
+    interp = _check_interp(interp)
+    for name, v in (("frame_s", frame_s), ("hop_s", hop_s)):
+        if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):
+            raise DetectorError(f"{name} must be a positive number of seconds, got {v!r}")
+    if not (
+        isinstance(max_delay, (int, float, np.floating))
+        and math.isfinite(max_delay)
+        and max_delay > 0
+    ):
+        raise DetectorError(f"max_delay must be a positive number of seconds, got {max_delay!r}")
+    if not isinstance(peaks, (int, np.integer)) or peaks < 1:
+        raise DetectorError(f"peaks must be a positive integer, got {peaks!r}")
+    if not isinstance(block_frames, (int, np.integer)) or block_frames < 1:
+        raise DetectorError(f"block_frames must be a positive integer, got {block_frames!r}")
+    L = round(frame_s * fs)
+    H = max(1, round(hop_s * fs))
+    D = math.ceil(max_delay * fs)
+    if L < 16:
+        raise DetectorError(f"frame_s={frame_s} s is under 16 samples at {fs:g} Hz")
+    if D + 1 >= L:
+        raise DetectorError(
+            f"max_delay ({max_delay} s = {D} samples) must be shorter than the frame ({L} samples)"
+        )
+    K = int(peaks)
+    m0, blocks = _blocks_of(audio)
+    n = sfft.next_fast_len(L + D + 2, real=True)
+    lags = np.arange(-D - 1, D + 2)
+    framer = _Framer(L, H, int(block_frames))
+    pairs: np.ndarray | None = None
+    out_d: list[np.ndarray] = []
+    out_c: list[np.ndarray] = []
+    groups: list[tuple[int, int, int]] = []
+
+    def process(win: np.ndarray) -> None:
+        nonlocal pairs
+        m = win.shape[0]
+        if pairs is None:
+            if reference is None:
+                pairs = np.stack(np.triu_indices(m, 1), axis=1)
+            else:
+                if not isinstance(reference, (int, np.integer)) or not 0 <= reference < m:
+                    raise DetectorError(
+                        f"reference must be a channel in 0..{m - 1}, got {reference!r}"
+                    )
+                others = np.array([c for c in range(m) if c != reference])
+                pairs = np.stack([np.full(m - 1, int(reference)), others], axis=1)
+        b = win.shape[1]
+        if not groups:
+            cut = np.flatnonzero(np.diff(pairs[:, 0])) + 1
+            starts = np.r_[0, cut]
+            ends = np.r_[cut, len(pairs)]
+            for i, j in zip(starts, ends, strict=True):
+                groups.append((int(pairs[i, 0]), int(i), int(j)))
+        X = sfft.rfft(win, n, axis=-1)  # (m, b, n//2+1) complex64
+        A = np.abs(X)
+        P = pairs.shape[0]
+        G = np.empty((P, b, X.shape[-1]), dtype=X.dtype)
+        mag = np.empty(G.shape, dtype=A.dtype)
+        for a, lo, hi in groups:  # runs of pairs sharing the first channel: broadcasting
+            np.multiply(np.conj(X[a]), X[pairs[lo:hi, 1]], out=G[lo:hi])
+            np.multiply(A[a], A[pairs[lo:hi, 1]], out=mag[lo:hi])
+        G = _phat(G, mag)
+        r = sfft.irfft(G, n, axis=-1)  # (P, b, n)
+        G = G.reshape(P * b, -1)
+        r = r.reshape(P * b, n)
+        idx, ok = _local_peaks(r[:, lags % n], K)  # (b*P, K)
+        k0 = idx + lags[1]  # lag in samples
+        dl = np.full((b * P, K), np.nan)
+        cf = np.zeros((b * P, K))
+        k0 = np.where(ok, k0, 0)
+        for k in range(K):
+            if not ok[:, k].any():
+                continue
+            lag, val = refine_peak(G, r, k0[:, k], n, interp, support=SUPPORT)
+            lag = np.clip(lag, -max_delay * fs, max_delay * fs) / fs
+            dl[:, k] = np.where(ok[:, k], lag, np.nan)
+            cf[:, k] = np.where(ok[:, k], np.maximum(val, 0.0), 0.0)
+        out_d.append(dl.reshape(P, b, K).transpose(1, 0, 2))
+        out_c.append(cf.reshape(P, b, K).transpose(1, 0, 2))
+
+    for blk in blocks:
+        for _, win in framer.feed(blk):
+            process(win)
+    if framer.m is None:
+        raise DetectorError("audio is empty (no samples)")
+    if m0 is not None and framer.m != m0:  # pragma: no cover - slices keep the shape
+        raise DetectorError("inconsistent channel count")
+    for _, win in framer.finish():
+        process(win)
+    if not out_d:
+        raise DetectorError(
+            f"audio has {framer.seen} samples, shorter than one frame ({L} samples)"
+        )
+    silent = np.flatnonzero(~framer.nonzero)
+    if silent.size:
+        raise SilentChannelError(silent.tolist())
+    F = framer.next_frame
+    times = (np.arange(F) * H + (L - 1) / 2) / fs
+    return TDOAFrames(
+        times=times,
+        pairs=pairs,
+        delays=np.concatenate(out_d),
+        confidences=np.concatenate(out_c),
+        fs=fs,
+        frame_s=L / fs,
+        hop_s=H / fs,
+        max_delay=float(max_delay),
+    )
