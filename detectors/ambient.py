@@ -43,6 +43,10 @@ from .gcc import solve_pairwise, triplet_consistency
 __all__ = ["AmbientTDOA", "ambient_tdoa", "select_frames", "solve_frames", "track_pairs"]
 
 
+#: Fewest inlier frames a piece of track needs.
+MIN_SUPPORT = 5
+
+
 @dataclass(frozen=True)
 class AmbientTDOA:
     """Result of :func:`ambient_tdoa`; unpacks as ``Z, confidence = result``.
@@ -160,8 +164,8 @@ def _nearest(cand: np.ndarray, target: np.ndarray, tol: float) -> np.ndarray:
 def solve_frames(
     fr: TDOAFrames,
     *,
-    tol: float = 0.5,
-    min_peak: float = 0.05,
+    tol: float = 1.0,
+    min_peak: float = 0.02,
     predicted: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-frame consistent channel delays from :func:`tdoa_frames` peaks (all pairs).
@@ -229,6 +233,7 @@ def track_pairs(
     step: int,
     tol: float,
     min_support: int,
+    min_fraction: float = 0.5,
     hypotheses: int = 64,
     seed: int = 0,
 ) -> np.ndarray:
@@ -250,6 +255,8 @@ def track_pairs(
         Inlier tolerance.
     min_support : int
         Fewest inlier frames a piece needs (else no track there).
+    min_fraction : float
+        Fewest inliers as a fraction of the piece's frames that have a value.
     hypotheses : int
         Random frame triples tried per piece.
     seed : int
@@ -268,49 +275,51 @@ def track_pairs(
     fin = np.isfinite(values)
     w = np.where(fin, weights, 0.0)
     step = max(1, int(step))
+    cols = np.arange(P)
+    H = int(hypotheses)
     for c in range(0, F, step):
         lo, hi = max(0, c - span), min(F, c + span + 1)
-        y = values[lo:hi]  # (n, P)
-        ok = fin[lo:hi]
-        n = hi - lo
-        if n < 3 or not (ok.sum(axis=0) >= min_support).any():
+        ok = fin[lo:hi]  # (n, P)
+        cnt = ok.sum(axis=0)
+        live = cnt >= max(3, min_support)
+        if not live.any():
             continue
+        y = np.where(ok, values[lo:hi], 0.0)
+        wt = w[lo:hi]
         x = times[lo:hi] - times[c]
-        scale = max(float(np.max(np.abs(x))), 1e-9)
-        x = x / scale
-        V = np.stack([np.ones(n), x, x * x], axis=1)  # (n, 3)
-        # triples of distinct frames (the same for every pair)
-        H = hypotheses
-        tri = np.stack([rng.choice(n, 3, replace=False) for _ in range(H)])  # (H, 3)
-        A = V[tri]  # (H, 3, 3)
-        det = np.linalg.det(A)
-        good = np.abs(det) > 1e-9
-        tri, A = tri[good], A[good]
-        if not tri.shape[0]:
-            continue
-        Ainv = np.linalg.inv(A)  # (H, 3, 3)
-        yt = y[tri]  # (H, 3, P)
-        okt = ok[tri].all(axis=1)  # (H, P)
-        coef = np.einsum("hij,hjp->hpi", Ainv, np.where(np.isfinite(yt), yt, 0.0))  # (H, P, 3)
-        pred = np.einsum("ni,hpi->hpn", V, coef)  # (H, P, n)
-        yy = np.where(ok, y, np.inf).T[None]  # (1, P, n)
-        inl = np.abs(pred - yy) <= tol
-        score = (inl * w[lo:hi].T[None]).sum(axis=2)  # (H, P)
-        score = np.where(okt, score, -1.0)
-        best = np.argmax(score, axis=0)  # (P,)
-        bin_ = inl[best, np.arange(P)]  # (P, n)
-        # weighted least-squares refit on the inliers, per pair
-        fit = (bin_.sum(axis=1) >= min_support) & (score[best, np.arange(P)] > 0)
-        for p in np.flatnonzero(fit):
-            sel = bin_[p]
-            sw = np.sqrt(np.maximum(w[lo:hi][sel, p], 1e-6))
-            cf = np.linalg.lstsq(V[sel] * sw[:, None], y[sel, p] * sw, rcond=None)[0]
-            res = np.abs(V @ cf - np.where(ok[:, p], y[:, p], np.inf))
-            sel = res <= tol
-            if sel.sum() < min_support:
-                continue
-            a, b = max(0, c - step // 2), min(F, c + step - step // 2)
-            out[a:b, p] = V[a - lo : b - lo] @ cf
+        x = x / max(float(np.max(np.abs(x))), 1e-9)
+        # per pair, triples among its own valid frames (duplicates are discarded below)
+        order = np.argsort(~ok, axis=0, kind="stable")  # valid frames first
+        j = (rng.random((H, 3, P)) * cnt).astype(np.int64)
+        idx = order[np.minimum(j, hi - lo - 1), cols]  # (H, 3, P)
+        xa = x[idx]  # (H, 3, P)
+        ya = y[idx, cols]
+        # the quadratic through the three points at every frame, Lagrange form
+        d01, d02, d12 = xa[:, 0] - xa[:, 1], xa[:, 0] - xa[:, 2], xa[:, 1] - xa[:, 2]
+        valid = (np.abs(d01) > 1e-12) & (np.abs(d02) > 1e-12) & (np.abs(d12) > 1e-12)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c0 = np.where(valid, ya[:, 0] / (d01 * d02), 0.0)
+            c1 = np.where(valid, -ya[:, 1] / (d01 * d12), 0.0)
+            c2 = np.where(valid, ya[:, 2] / (d02 * d12), 0.0)
+        X = x[None, :, None]  # (1, n, 1)
+        g0, g1, g2 = (X - xa[:, None, 0]), (X - xa[:, None, 1]), (X - xa[:, None, 2])
+        pred = c0[:, None] * g1 * g2 + c1[:, None] * g0 * g2 + c2[:, None] * g0 * g1
+        inl = ok[None] & (np.abs(pred - y[None]) <= tol)  # (H, n, P)
+        score = np.where(valid & live, (inl * wt[None]).sum(axis=1), -1.0)  # (H, P)
+        best = np.argmax(score, axis=0)
+        sel = inl[best, :, cols]  # (P, n)
+        V = np.stack([np.ones_like(x), x, x * x], axis=1)  # (n, 3)
+        a, b = max(0, c - step // 2), min(F, c + step - step // 2)
+        for _ in range(2):  # weighted least squares on the inliers, then re-select once
+            sw = np.where(sel, np.maximum(wt.T, 1e-6), 0.0)  # (P, n)
+            M = np.einsum("pn,ni,nj->pij", sw, V, V) + 1e-12 * np.eye(3)
+            rhs = np.einsum("pn,ni,np->pi", sw, V, y)
+            coef = np.linalg.solve(M, rhs[..., None])[..., 0]  # (P, 3)
+            fitv = V @ coef.T  # (n, P)
+            sel = (ok & (np.abs(fitv - y) <= tol)).T
+        need = np.maximum(min_support, np.ceil(min_fraction * cnt))
+        good = live & (sel.sum(axis=1) >= need) & (score[best, cols] > 0)
+        out[a:b] = np.where(good[None], fitv[a - lo : b - lo], np.nan)
     return out
 
 
@@ -366,16 +375,17 @@ def ambient_tdoa(
     *,
     max_delay: float | None = None,
     frame_s: float = 0.04,
-    hop_s: float = 0.02,
+    hop_s: float = 0.04,
     n_frames: int | None = None,
     peaks: int = 3,
     reference: int = 0,
-    tol: float = 0.5,
-    min_peak: float = 0.05,
+    tol: float = 1.0,
+    min_peak: float = 0.02,
     min_channels: int | None = None,
     track: bool = True,
     track_s: float = 1.0,
-    min_support: float = 0.3,
+    min_support: float = 0.5,
+    smooth: bool = True,
 ) -> AmbientTDOA:
     """TDOA matrix of a moving source of continuous sound, frames selected along its path.
 
@@ -410,7 +420,16 @@ def ambient_tdoa(
     track_s : float
         Length of the local quadratic pieces of the tracks, seconds.
     min_support : float
-        Fraction of a piece's frames that must be inliers for it to be a track.
+        Fraction of a piece's measured frames (those with a consistent delay for the pair)
+        that must be inliers for it to be a track; at least :data:`MIN_SUPPORT` frames.
+    smooth : bool
+        With ``track``: report each channel's delay from its own robust local quadratic
+        track (fitted to the re-solved delays) instead of the frame's measurement, and
+        drop entries off that track. The pieces average ``track_s`` of frames, so the
+        noise falls by about the square root of the frames per piece; the model is a
+        smooth source path (the quadratic's error is the third derivative of the delay
+        times ``(track_s / 2)^3 / 6``: ~0.04 samples at 48 kHz for a source 2 m away
+        walking at 0.5 m/s).
 
     Returns
     -------
@@ -454,11 +473,31 @@ def ambient_tdoa(
             span=span,
             step=max(1, span // 2),
             tol=tol,
-            min_support=max(3, math.ceil(min_support * (2 * span + 1))),
+            min_support=MIN_SUPPORT,
+            min_fraction=min_support,
         )
         tracks /= fr.fs
         t, kept, cc = solve_frames(fr, tol=tol, min_peak=min_peak, predicted=tracks)
     u = t - t[reference]  # (m, F) relative to the reference
+    if track and smooth:
+        # every channel's delay follows a smooth track too: its fit at the frame (the
+        # pieces average ~track_s of frames) replaces the measurement; off-track entries
+        # are dropped
+        fit = track_pairs(
+            fr.times,
+            u.T * fr.fs,
+            cc.T,
+            span=span,
+            step=max(1, span // 2),
+            tol=tol,
+            min_support=MIN_SUPPORT,
+            min_fraction=min_support,
+        ).T
+        fit /= fr.fs
+        on = np.abs(u - fit) <= tol / fr.fs
+        u = np.where(on, fit, np.nan)
+        u[reference] = np.where(np.isfinite(t[reference]), 0.0, np.nan)
+        cc = np.where(np.isfinite(u), cc, 0.0)
     nsol = np.isfinite(u).sum(axis=0)
     solved = np.isfinite(u[reference]) & (nsol >= mc)
     quality = np.where(solved, cc.sum(axis=0) / m, 0.0)

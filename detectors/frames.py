@@ -10,8 +10,8 @@ the same interpolation as :func:`gcc_phat`).
 Everything is vectorised over the frames of a block and over the pairs. The audio is read
 block by block (an array is sliced, an iterator of blocks is buffered), so memory is
 bounded by ``block_frames`` frames plus one input block, not by the recording length; the
-results themselves take ``2 * 8 * frames * pairs * peaks`` bytes (10 minutes at a 20 ms
-hop, 28 pairs, 3 peaks: 40 MB).
+results themselves take ``2 * 8 * frames * pairs * peaks`` bytes (10 minutes at a 40 ms
+hop, 28 pairs, 3 peaks: 20 MB).
 """
 
 from __future__ import annotations
@@ -104,10 +104,11 @@ def _blocks_of(audio: np.ndarray | Iterable[np.ndarray]) -> tuple[int | None, It
 
 
 class _Framer:
-    """Cut a stream of (m, samples) blocks into tapered frames, ``B`` frames at a time."""
+    """Cut a stream of (m, samples) blocks into tapered frames, ``B`` frames at a time,
+    each zero-padded to the FFT length ``n``."""
 
-    def __init__(self, L: int, H: int, B: int):
-        self.L, self.H, self.B = L, H, B
+    def __init__(self, L: int, H: int, B: int, n: int):
+        self.L, self.H, self.B, self.n = L, H, B, n
         self.m: int | None = None
         self.buf = np.zeros((0, 0), dtype=np.float32)
         self.next_frame = 0  # index of the first frame not yet emitted
@@ -162,7 +163,9 @@ class _Framer:
             s0 = self.next_frame * H - self.buf_start
             seg = self.buf[:, s0 : s0 + (b - 1) * H + L]
             view = np.lib.stride_tricks.sliding_window_view(seg, L, axis=1)[:, ::H]
-            win = view * self.taper  # (m, b, L), a fresh array
+            # tapered and zero-padded to the FFT length in one pass
+            win = np.zeros((self.m, b, self.n), dtype=np.float32)
+            np.multiply(view, self.taper, out=win[:, :, :L])
             f0 = self.next_frame
             self.next_frame += b
             cut = self.next_frame * H - self.buf_start
@@ -183,15 +186,14 @@ def _local_peaks(rl: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
     mid = rl[..., 1:-1]
     is_max = (mid > rl[..., :-2]) & (mid >= rl[..., 2:])
     v = np.where(is_max, mid, -np.inf)
-    n = v.shape[-1]
-    if K < n:
-        part = np.argpartition(-v, K - 1, axis=-1)[..., :K]
-    else:
-        part = np.broadcast_to(np.arange(n), v.shape).copy()
-    pv = np.take_along_axis(v, part, axis=-1)
-    order = np.argsort(-pv, axis=-1, kind="stable")
-    idx = np.take_along_axis(part, order, axis=-1)
-    ok = np.isfinite(np.take_along_axis(pv, order, axis=-1))
+    rows = np.arange(v.shape[0])
+    idx = np.empty((v.shape[0], K), dtype=np.int64)
+    ok = np.empty((v.shape[0], K), dtype=bool)
+    for k in range(K):  # K is small: repeated argmax beats a partition
+        i = np.argmax(v, axis=-1)
+        idx[:, k] = i
+        ok[:, k] = np.isfinite(v[rows, i])
+        v[rows, i] = -np.inf
     return idx, ok
 
 
@@ -200,7 +202,7 @@ def tdoa_frames(
     fs: float,
     *,
     frame_s: float = 0.04,
-    hop_s: float = 0.02,
+    hop_s: float = 0.04,
     max_delay: float,
     peaks: int = 3,
     reference: int | None = None,
@@ -293,8 +295,10 @@ def tdoa_frames(
     K = int(peaks)
     m0, blocks = _blocks_of(audio)
     n = sfft.next_fast_len(L + D + 2, real=True)
+    while n % 2:  # even: the inverse transform needs no length argument (no padding copy)
+        n = sfft.next_fast_len(n + 1, real=True)
     lags = np.arange(-D - 1, D + 2)
-    framer = _Framer(L, H, int(block_frames))
+    framer = _Framer(L, H, int(block_frames), n)
     pairs: np.ndarray | None = None
     out_d: list[np.ndarray] = []
     out_c: list[np.ndarray] = []
@@ -320,7 +324,7 @@ def tdoa_frames(
             ends = np.r_[cut, len(pairs)]
             for i, j in zip(starts, ends, strict=True):
                 groups.append((int(pairs[i, 0]), int(i), int(j)))
-        X = sfft.rfft(win, n, axis=-1)  # (m, b, n//2+1) complex64
+        X = sfft.rfft(win, axis=-1)  # (m, b, n//2+1) complex64
         A = np.abs(X)
         P = pairs.shape[0]
         G = np.empty((P, b, X.shape[-1]), dtype=X.dtype)
@@ -328,8 +332,8 @@ def tdoa_frames(
         for a, lo, hi in groups:  # runs of pairs sharing the first channel: broadcasting
             np.multiply(np.conj(X[a]), X[pairs[lo:hi, 1]], out=G[lo:hi])
             np.multiply(A[a], A[pairs[lo:hi, 1]], out=mag[lo:hi])
-        G = _phat(G, mag)
-        r = sfft.irfft(G, n, axis=-1)  # (P, b, n)
+        G = _phat(G, mag, overwrite=True)
+        r = sfft.irfft(G, axis=-1)  # (P, b, n)
         G = G.reshape(P * b, -1)
         r = r.reshape(P * b, n)
         idx, ok = _local_peaks(r[:, lags % n], K)  # (b*P, K)

@@ -188,7 +188,7 @@ def _refine_local(
     C1 = C[:, 1:] * q[1:]  # r'
     C2 = C1[:, 1:] * q[1:-1]  # r''
     base = k0.astype(float)
-    tau = lag - base  # offset from k0, within +-0.5
+    tau = np.array(lag - base, dtype=float)  # offset from k0, within +-0.5
 
     def powers(d: np.ndarray, k: int) -> np.ndarray:
         V = np.empty((d.size, k))
@@ -196,15 +196,17 @@ def _refine_local(
         V[:, 1:] = d[:, None]
         return np.cumprod(V, axis=1, out=V)
 
+    act = np.arange(k0.size)  # rows still moving
     for _ in range(6):
-        V = powers(tau, _TAYLOR)
-        f1 = np.einsum("ij,ij->i", C1, V)
-        f2 = np.einsum("ij,ij->i", C2, V[:, :-1])
+        V = powers(tau[act], _TAYLOR)
+        f1 = np.einsum("ij,ij->i", C1[act], V)
+        f2 = np.einsum("ij,ij->i", C2[act], V[:, :-1])
         ok = f2 < 0
         step = np.where(ok, -f1 / np.where(ok, f2, -1.0), 0.0)
         step = np.clip(step, -0.5, 0.5)
-        tau = tau + step
-        if np.max(np.abs(step), initial=0.0) < 1e-4:
+        tau[act] += step
+        act = act[np.abs(step) >= 1e-4]  # Newton is quadratic: the error is now ~1e-8
+        if not act.size:
             break
     bad = np.abs(tau) > 1.0
     if bad.any():
@@ -235,16 +237,16 @@ def _check_1d(v: object, name: str) -> np.ndarray:
 REG = 1e-2
 
 
-def _phat(G: np.ndarray, mag: np.ndarray | None = None) -> np.ndarray:
+def _phat(G: np.ndarray, mag: np.ndarray | None = None, *, overwrite: bool = False) -> np.ndarray:
     """PHAT weighting of cross spectra ``G`` (..., bins), regularized by :data:`REG`.
 
     ``mag`` is ``|G|`` when the caller has it cheaper (``|X_a| |X_b|`` from per-channel
-    magnitudes); computed otherwise.
+    magnitudes); computed otherwise. ``overwrite``: ``mag`` may be used as scratch space.
     """
     if mag is None:
         mag = np.abs(G)
-    den = mag + REG * np.max(mag, axis=-1, keepdims=True)
-    den += np.finfo(den.dtype).tiny
+    floor = REG * np.max(mag, axis=-1, keepdims=True) + np.finfo(mag.dtype).tiny
+    den = np.add(mag, floor, out=mag if overwrite else None)
     return G * np.reciprocal(den, out=den)
 
 

@@ -32,7 +32,12 @@ by ``tests/test_ambient.py``.
 
 from __future__ import annotations
 
+import argparse
 import os
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
@@ -207,6 +212,7 @@ def scene(
     signal: str = "speech",
     snr_db: float = 30.0,
     reflection: float = 0.0,
+    table: float = 0.0,
     speed: float = 0.5,
     seed: int = 0,
 ) -> Scene:
@@ -214,7 +220,9 @@ def scene(
 
     Microphones uniformly in a 0.8 m cube at the room centre; the source on an ellipse of
     semi-axes 1.8 and 1.4 m around it at 1.2-1.8 m height, ``speed`` m/s. ``reflection``
-    is the reflection coefficient of the six walls (0: free field).
+    is the reflection coefficient of the six walls (0: free field); ``table`` that of a
+    table top 0.1 m below the lowest microphone (a strong early reflection that reaches
+    every microphone within the array's delay range).
     """
     rng = np.random.default_rng(seed)
     dims = np.array([6.0, 5.0, 3.0])
@@ -235,6 +243,15 @@ def scene(
     N = int(duration * fs)
     s = speechlike(N, fs, rng) if signal == "speech" else noise_signal(N, fs, rng)
     images = [(f, reflection) for f in shoebox_images(dims)] if reflection > 0 else []
+    if table > 0:
+        zt = mics[:, 2].min() - 0.1
+
+        def mirror(p, zt=zt):
+            q = p.copy()
+            q[:, 2] = 2 * zt - q[:, 2]
+            return q
+
+        images.append((mirror, table))
     x = render_moving(s, fs, mics, positions, images=images)
     # diffuse background: independent noise per microphone at snr_db below the mean power
     p = np.mean(x[:, np.abs(x[0]) > 0] ** 2) if np.any(x[0]) else 1.0
@@ -250,3 +267,249 @@ def scene(
 
     aperture = np.max(np.linalg.norm(mics[:, None] - mics[None], axis=2))
     return Scene(x, fs, mics, positions, aperture / C * 1.05, active)
+
+
+# -- accuracy ---------------------------------------------------------------------------
+def _share_rows(sc: Scene, fr, active: np.ndarray) -> list[list[object]]:
+    """One row per method: frames with sound, share all within 0.25 samples, ..."""
+    from soundgeom import detectors as D
+
+    fs = sc.fs
+    m = sc.mics.shape[0]
+    truth = sc.truth(fr.times) * fs  # (m, F) relative to channel 0
+    ref = np.flatnonzero(fr.pairs[:, 0] == 0)[: m - 1]  # pairs (0, b), b = 1..m-1
+    plain = np.full((m, fr.n_frames), np.nan)
+    plain[0] = 0.0
+    plain[fr.pairs[ref, 1]] = fr.delays[:, ref, 0].T * fs
+    methods = [("plain GCC-PHAT (strongest peak per reference pair)", plain)]
+    for label, kw in (
+        ("per-frame consistency (`track=False`)", {"track": False}),
+        ("tracked (`smooth=False`)", {"smooth": False}),
+        ("tracked + smoothed (default)", {}),
+    ):
+        res = D.ambient_tdoa(fr, **kw)
+        methods.append((label, res.delays * fs))
+    rows = []
+    for label, u in methods:
+        e = (u - truth)[1:, active]
+        rep = np.isfinite(e)
+        good = np.all(np.where(rep, np.abs(e), np.inf) < 0.25, axis=0)
+        rows.append(
+            [
+                label,
+                f"{good.mean():.1%}",
+                f"{rep.mean():.1%}",
+                f"{np.mean(np.abs(e[rep]) < 0.25):.1%}",
+                f"{np.mean(np.abs(e[rep]) > 2):.1%}",
+                f"{np.sqrt(np.mean(e[rep] ** 2)):.3f}",
+            ]
+        )
+    return rows
+
+
+def bench_accuracy(duration: float, seed: int = 4):
+    from soundgeom import detectors as D
+
+    cases = [
+        ("noise, free field, 20 dB", {"signal": "noise", "snr_db": 20.0}),
+        ("speech-like, free field, 20 dB", {"signal": "speech", "snr_db": 20.0}),
+        (
+            "speech-like, walls 0.8 + table 0.5, 20 dB",
+            {"signal": "speech", "snr_db": 20.0, "reflection": 0.8, "table": 0.5},
+        ),
+    ]
+    out = []
+    for name, kw in cases:
+        t0 = time.perf_counter()
+        sc = scene(m=8, fs=48000, duration=duration, seed=seed, **kw)
+        t1 = time.perf_counter()
+        fr = D.tdoa_frames(sc.audio, sc.fs, max_delay=sc.max_delay, peaks=3)
+        active = sc.active(fr.times)
+        rows = _share_rows(sc, fr, active)
+        print(f"  {name}: rendered in {t1 - t0:.0f} s, {active.sum()} frames with sound")
+        out += [[name, *r] for r in rows]
+    return out
+
+
+# -- speed ------------------------------------------------------------------------------
+def _noise_blocks(m: int, fs: float, seconds: float, block: int, seed: int = 0):
+    """Noise reaching channel i ``3 i`` samples late, block by block (float32)."""
+    rng = np.random.default_rng(seed)
+    lag = 3 * np.arange(m)
+    tail = np.zeros(lag.max())
+    for _ in range(int(seconds * fs) // block):
+        s = np.concatenate((tail, rng.standard_normal(block)))
+        tail = s[-lag.max() :]
+        yield np.stack([s[lag.max() - k : lag.max() - k + block] for k in lag]).astype(np.float32)
+
+
+def bench_speed(seconds: float):
+    from soundgeom import detectors as D
+
+    fs, m, md = 48000.0, 8, 0.003
+    x = np.concatenate(list(_noise_blocks(m, fs, seconds, 48000)), axis=1)
+    fr = None
+
+    def run():
+        nonlocal fr
+        fr = D.tdoa_frames(x, fs, max_delay=md)
+
+    cpu = _cpu_best(run, 3)
+    # baseline: the plain per-frame, per-pair loop of gcc_phat (first 40 frames)
+    L, H = round(fr.frame_s * fs), round(fr.hop_s * fs)
+    taper = np.hanning(L + 2)[1:-1]
+    nb = 40
+
+    def loop():
+        for f in range(nb):
+            w = x[:, f * H : f * H + L].astype(np.float64) * taper
+            for a, b in fr.pairs:
+                D.gcc_phat(w[a], w[b], fs, max_delay=md)
+
+    cpu_loop = _cpu_best(loop, 2) / nb * fr.n_frames
+    t_amb = _cpu_best(lambda: D.ambient_tdoa(fr), 1)
+    return [
+        [
+            "`tdoa_frames` (3 peaks, band-limited)",
+            f"{cpu:.2f}",
+            f"{seconds / cpu:.0f}x",
+            f"{cpu_loop / cpu:.1f}x",
+        ],
+        [
+            "plain loop of `gcc_phat` (1 peak)",
+            f"{cpu_loop:.2f}",
+            f"{seconds / cpu_loop:.0f}x",
+            "1x",
+        ],
+        ["`ambient_tdoa` on those frames (tracks)", f"{t_amb:.2f}", f"{seconds / t_amb:.0f}x", ""],
+    ], fr
+
+
+def _cpu_best(fn, repeat: int) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t0)
+    return best
+
+
+def _vm(key: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def memory_child(seconds: float) -> None:
+    """Feed ``seconds`` of 8-channel 48 kHz noise block by block; print memory and time."""
+    from soundgeom import detectors as D
+
+    rss0 = _vm("VmHWM")
+    t0 = time.process_time()
+    fr = D.tdoa_frames(_noise_blocks(8, 48000.0, seconds, 65536), 48000.0, max_delay=0.003)
+    t1 = time.process_time()
+    res = D.ambient_tdoa(fr, n_frames=200)
+    t2 = time.process_time()
+    err = np.nanmax(np.abs(res.Z * 48000 - 3 * np.arange(8)[:, None]))
+    print(rss0, _vm("VmHWM"), fr.n_frames, t1 - t0, t2 - t1, res.n, err)
+
+
+def bench_memory(seconds: float):
+    out = subprocess.run(
+        [sys.executable, __file__, "--memory-child", str(seconds)],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.split()
+    rss0, rss1, nfr, t_fr, t_amb, _n, err = map(float, out)
+    return [
+        [
+            f"{seconds / 60:g} min, blocks of 65536",
+            f"{rss0:.0f}",
+            f"{rss1:.0f}",
+            f"{int(nfr)}",
+            f"{t_fr:.1f} ({seconds / t_fr:.0f}x)",
+            f"{t_amb:.1f}",
+            f"{err:.3f}",
+        ]
+    ]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short scenes, 1 minute of memory")
+    ap.add_argument("--memory-child", type=float, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.memory_child:
+        memory_child(args.memory_child)
+        return
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _bench import machine, table, write_section
+
+    duration = 4.0 if args.quick else 12.0
+    print(f"accuracy: 8 microphones, 48 kHz, {duration:g} s scenes ...")
+    acc = bench_accuracy(duration)
+    t_acc = table(
+        [
+            "scene",
+            "method",
+            "frames all within 0.25 smp",
+            "entries reported",
+            "reported within 0.25 smp",
+            "reported > 2 smp",
+            "RMS (smp)",
+        ],
+        acc,
+    )
+    print(t_acc)
+    secs = 20.0 if args.quick else 60.0
+    print(f"speed: {secs:g} s of 8 channels at 48 kHz ...")
+    sp, fr = bench_speed(secs)
+    t_sp = table(["", "CPU s", "x real time", "vs loop"], sp)
+    print(t_sp)
+    mem_s = 60.0 if args.quick else 600.0
+    print(f"memory: {mem_s:g} s streamed ...")
+    mem = bench_memory(mem_s)
+    t_mem = table(
+        [
+            "input",
+            "RSS after imports (MB)",
+            "peak RSS (MB)",
+            "frames",
+            "tdoa_frames CPU s (x RT)",
+            "ambient_tdoa CPU s",
+            "max error (smp)",
+        ],
+        mem,
+    )
+    print(t_mem)
+    body = f"""## Ambient sound: windowed TDOA and delay tracks (`scripts/bench_ambient.py`)
+
+{machine()}{", quick" if args.quick else ""}. A speech-like or noise source walking at
+0.5 m/s on an ellipse (1.8 x 1.4 m) around 8 microphones in a 0.8 m cube, rendered
+exactly (continuous motion, Kaiser-windowed sinc; reflections as image sources), 48 kHz,
+frames of {fr.frame_s * 1e3:g} ms every {fr.hop_s * 1e3:g} ms, 3 peaks. Delays against
+channel 0 per frame with sound, compared with the geometric truth at the frame centre;
+"frames all within" counts a frame only when all 7 delays are reported and within
+0.25 samples. *Plain GCC-PHAT* is the baseline: the strongest peak of each pair (0, b).
+
+{t_acc}
+
+Speed: {secs:g} s of 8-channel noise, CPU time of one process (one thread), best of 3;
+the loop baseline is `gcc_phat` (float64, exact band-limited refinement) per pair and
+frame, timed on 40 frames. Target: >= 100x real time.
+
+{t_sp}
+
+Memory: 10 minutes of 8 channels streamed through `tdoa_frames` as blocks (fresh child
+process, `VmHWM`), then `ambient_tdoa(n_frames=200)`. Target: <= 500 MB.
+
+{t_mem}
+"""
+    write_section("ambient", body)
+    print("wrote docs/benchmarks.md (ambient)")
+
+
+if __name__ == "__main__":
+    main()

@@ -47,7 +47,9 @@ def free_field():
 
 @pytest.fixture(scope="module")
 def reverberant():
-    return BA.scene(m=5, fs=FS, duration=3.0, signal="speech", snr_db=25, reflection=0.8, seed=2)
+    return BA.scene(
+        m=5, fs=FS, duration=3.0, signal="speech", snr_db=25, reflection=0.8, table=0.6, seed=2
+    )
 
 
 # -- refine_peak's local band-limited evaluation -------------------------------------------
@@ -132,7 +134,7 @@ def test_tdoa_frames_memory_is_bounded_for_long_input():
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     audio_bytes = m * seconds * FS * 8
-    assert fr.n_frames == (seconds * FS // block * block - 640) // 320 + 1
+    assert fr.n_frames == (seconds * FS // block * block - 640) // 640 + 1
     assert peak < 0.15 * audio_bytes, (peak, audio_bytes)
     # integer delays across block boundaries: exact
     truth = np.array(d)[fr.pairs[:, 1]] - np.array(d)[fr.pairs[:, 0]]
@@ -195,9 +197,10 @@ def test_ambient_moving_source_free_field_exact(free_field):
 
 
 def test_ambient_rejects_reflections(reverberant):
-    """Walls reflecting 80 %: the strongest peak is often a reflection or cross term."""
+    """Walls reflecting 80 %, a table 60 %: the strongest peak is often a reflection or a
+    cross term."""
     sc = reverberant
-    fr = D.tdoa_frames(sc.audio, FS, max_delay=sc.max_delay, peaks=3)
+    fr = D.tdoa_frames(sc.audio, FS, max_delay=sc.max_delay, peaks=3, hop_s=0.02)
     act = sc.active(fr.times)
     tr = sc.truth(fr.times)
     plain = fr.delays[:, : sc.mics.shape[0] - 1, 0].T * FS - tr[1:] * FS  # pairs (0, b)
@@ -210,9 +213,10 @@ def test_ambient_rejects_reflections(reverberant):
         good = np.all(np.where(rep, np.abs(e), np.inf) < 0.25, axis=0)
         out[track] = (good[act].mean(), np.mean(np.abs(e[rep]) < 0.25), np.abs(e[rep]).max())
     per_frame, tracked = out[False], out[True]
-    assert tracked[1] > 0.97 and tracked[1] >= per_frame[1]  # what is reported is right
-    assert tracked[2] < 1.0  # and no gross errors survive the tracks
-    assert tracked[0] > 0.6 * plain_good
+    assert per_frame[2] > 2.0  # a frame's consistent solution can be a wrong one ...
+    assert tracked[2] < 1.0  # ... the tracks reject it
+    assert tracked[1] > 0.95 and tracked[1] > per_frame[1]  # what is reported is right
+    assert tracked[0] > plain_good + 0.08  # more frames fully right than the baseline
 
 
 def test_frame_selection_spreads_over_the_path(free_field):
