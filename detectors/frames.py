@@ -340,14 +340,11 @@ def tdoa_frames(
         k0 = idx + lags[1]  # lag in samples
         dl = np.full((b * P, K), np.nan)
         cf = np.zeros((b * P, K))
-        k0 = np.where(ok, k0, 0)
-        for k in range(K):
-            if not ok[:, k].any():
-                continue
-            lag, val = refine_peak(G, r, k0[:, k], n, interp, support=SUPPORT)
-            lag = np.clip(lag, -max_delay * fs, max_delay * fs) / fs
-            dl[:, k] = np.where(ok[:, k], lag, np.nan)
-            cf[:, k] = np.where(ok[:, k], np.maximum(val, 0.0), 0.0)
+        row, kk = np.nonzero(ok)  # every peak found, all K at once
+        if row.size:
+            lag, val = refine_peak(G, r, k0[row, kk], n, interp, support=SUPPORT, rows=row)
+            dl[row, kk] = np.clip(lag, -max_delay * fs, max_delay * fs) / fs
+            cf[row, kk] = np.maximum(val, 0.0)
         out_d.append(dl.reshape(P, b, K).transpose(1, 0, 2))
         out_c.append(cf.reshape(P, b, K).transpose(1, 0, 2))
 

@@ -72,6 +72,7 @@ def refine_peak(
     interp: str = "bandlimited",
     *,
     support: int | None = None,
+    rows: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-sample position and value of correlation maxima.
 
@@ -89,12 +90,15 @@ def refine_peak(
     support : int, optional
         Band-limited refinement only: evaluate ``r(tau)`` from the ``2 * support + 1``
         correlation samples nearest the peak, ``r(tau) = sum_l r[l] D(tau - l)`` with the
-        interpolation kernel ``D`` of the trigonometric polynomial (the periodic sinc
-        ``sin(pi x) cot(pi x / n) / n`` for even ``n``). The sum over all ``n`` lags is the
-        same function as the spectral evaluation; truncated, it costs ``O(support)``
-        instead of ``O(n)`` per peak and iteration and differs from the exact maximum by
-        the far lags' share (about 1e-3 samples for ``support = 16``; see
-        ``tests/test_ambient.py``). ``G`` is not used (may be None) when given.
+        interpolation kernel ``D`` of the trigonometric polynomial (the periodic sinc),
+        Taylor-expanded in the sub-sample offset (:func:`_taylor_table`). The sum over all
+        ``n`` lags is the same function as the spectral evaluation; truncated, it costs
+        O(support) per peak instead of O(n) per peak and Newton step and differs from the
+        exact maximum by the far lags' share (< 5e-3 samples for ``support = 32`` on noisy
+        spectra, see ``tests/test_ambient.py``). ``G`` is not used (may be None).
+    rows : ndarray of int, shape (p,), optional
+        Row of ``r`` (and ``G``) that each peak is in (several peaks per correlation);
+        default peak ``i`` in row ``i``.
 
     Returns
     -------
@@ -104,7 +108,13 @@ def refine_peak(
         Correlation value at the refined lag.
     """
     k0 = np.asarray(k0, dtype=np.int64)
-    rows = np.arange(k0.size)
+    if rows is not None and not (support is not None and 2 * support + 1 < n):
+        rows = np.asarray(rows)
+        if interp == "bandlimited":
+            G = G[rows]
+        r = r[rows]
+        rows = None
+    rows = np.arange(k0.size) if rows is None else np.asarray(rows)
     r0 = r[rows, k0 % n]
     if interp == "none":
         return k0.astype(float), r0
@@ -118,7 +128,7 @@ def refine_peak(
     if interp == "parabolic":
         return lag, val
     if support is not None and 2 * support + 1 < n:
-        return _refine_local(r, k0, lag, n, int(support))
+        return _refine_local(r, rows, k0, lag, n, int(support))
     om, w = _spectrum_weights(n)
     Gw = G * w
     om2 = om * om
@@ -172,7 +182,7 @@ def _taylor_table(n: int, W: int) -> np.ndarray:
 
 
 def _refine_local(
-    r: np.ndarray, k0: np.ndarray, lag: np.ndarray, n: int, W: int
+    r: np.ndarray, rows: np.ndarray, k0: np.ndarray, lag: np.ndarray, n: int, W: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """The band-limited Newton of :func:`refine_peak` on ``2 W + 1`` lags around ``k0``.
 
@@ -180,9 +190,8 @@ def _refine_local(
     from :func:`_taylor_table`, one small matrix product per peak), so each Newton step
     costs O(_TAYLOR) per peak instead of O(n).
     """
-    rows = np.arange(k0.size)[:, None]
     off = np.arange(-W, W + 1)
-    near = r[rows, (k0[:, None] + off) % n].astype(np.float64)  # (p, 2W + 1)
+    near = r[rows[:, None], (k0[:, None] + off) % n].astype(np.float64)  # (p, 2W + 1)
     C = near @ _taylor_table(n, W).T  # (p, _TAYLOR + 1): r(k0 + d) = sum_q C_q d^q
     q = np.arange(_TAYLOR + 1, dtype=float)
     C1 = C[:, 1:] * q[1:]  # r'
@@ -241,13 +250,18 @@ def _phat(G: np.ndarray, mag: np.ndarray | None = None, *, overwrite: bool = Fal
     """PHAT weighting of cross spectra ``G`` (..., bins), regularized by :data:`REG`.
 
     ``mag`` is ``|G|`` when the caller has it cheaper (``|X_a| |X_b|`` from per-channel
-    magnitudes); computed otherwise. ``overwrite``: ``mag`` may be used as scratch space.
+    magnitudes); computed otherwise. ``overwrite``: ``G`` and ``mag`` may be overwritten
+    (``G`` is weighted in place and returned).
     """
     if mag is None:
         mag = np.abs(G)
     floor = REG * np.max(mag, axis=-1, keepdims=True) + np.finfo(mag.dtype).tiny
     den = np.add(mag, floor, out=mag if overwrite else None)
-    return G * np.reciprocal(den, out=den)
+    np.reciprocal(den, out=den)
+    if overwrite:
+        G *= den
+        return G
+    return G * den
 
 
 def gcc_phat(

@@ -406,13 +406,26 @@ def memory_child(seconds: float) -> None:
     from soundgeom import detectors as D
 
     rss0 = _vm("VmHWM")
+    gen = 0.0  # CPU time spent making the blocks (not the detector's)
+
+    def blocks():
+        nonlocal gen
+        it = _noise_blocks(8, 48000.0, seconds, 65536)
+        while True:
+            t = time.process_time()
+            b = next(it, None)
+            gen += time.process_time() - t
+            if b is None:
+                return
+            yield b
+
     t0 = time.process_time()
-    fr = D.tdoa_frames(_noise_blocks(8, 48000.0, seconds, 65536), 48000.0, max_delay=0.003)
+    fr = D.tdoa_frames(blocks(), 48000.0, max_delay=0.003)
     t1 = time.process_time()
     res = D.ambient_tdoa(fr, n_frames=200)
     t2 = time.process_time()
     err = np.nanmax(np.abs(res.Z * 48000 - 3 * np.arange(8)[:, None]))
-    print(rss0, _vm("VmHWM"), fr.n_frames, t1 - t0, t2 - t1, res.n, err)
+    print(rss0, _vm("VmHWM"), fr.n_frames, t1 - t0 - gen, t2 - t1, res.n, err)
 
 
 def bench_memory(seconds: float):
