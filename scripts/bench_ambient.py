@@ -355,6 +355,7 @@ def bench_speed(seconds: float):
         fr = D.tdoa_frames(x, fs, max_delay=md)
 
     cpu = _cpu_best(run, 3)
+    cpu50 = _cpu_best(lambda: D.tdoa_frames(x, fs, max_delay=md, hop_s=0.05), 3)
     # baseline: the plain per-frame, per-pair loop of gcc_phat (first 40 frames)
     L, H = round(fr.frame_s * fs), round(fr.hop_s * fs)
     taper = np.hanning(L + 2)[1:-1]
@@ -374,6 +375,12 @@ def bench_speed(seconds: float):
             f"{cpu:.2f}",
             f"{seconds / cpu:.0f}x",
             f"{cpu_loop / cpu:.1f}x",
+        ],
+        [
+            "`tdoa_frames(hop_s=0.05)` (frames 40 ms every 50 ms)",
+            f"{cpu50:.2f}",
+            f"{seconds / cpu50:.0f}x",
+            "",
         ],
         [
             "plain loop of `gcc_phat` (1 peak)",
@@ -497,6 +504,7 @@ def main() -> None:
         mem,
     )
     print(t_mem)
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     body = f"""## Ambient sound: windowed TDOA and delay tracks (`scripts/bench_ambient.py`)
 
 {machine()}{", quick" if args.quick else ""}. A speech-like or noise source walking at
@@ -511,7 +519,9 @@ channel 0 per frame with sound, compared with the geometric truth at the frame c
 
 Speed: {secs:g} s of 8-channel noise, CPU time of one process (one thread), best of 3;
 the loop baseline is `gcc_phat` (float64, exact band-limited refinement) per pair and
-frame, timed on 40 frames. Target: >= 100x real time.
+frame, timed on 40 frames. Load average at the end of the run: {load} on
+{os.cpu_count()} cores (other jobs share the cores, which inflates CPU times too).
+Target: >= 100x real time.
 
 {t_sp}
 
