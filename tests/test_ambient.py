@@ -264,3 +264,17 @@ def test_ambient_bad_settings(free_field):
     ref = D.tdoa_frames(sc.audio[:, :8000], FS, max_delay=sc.max_delay, reference=0)
     with pytest.raises(D.DetectorError, match="all pairs"):
         D.ambient_tdoa(ref)
+
+
+def test_ambient_tdoa_feeds_the_tdoa_solver():
+    """``343 * Z`` is the TDOA model ``calibrate`` solves: microphones and source path."""
+    from soundgeom.solvers import calibrate
+    from soundgeom.solvers.align import procrustes, rmse
+
+    sc = BA.scene(m=8, fs=FS, duration=4.0, signal="noise", snr_db=30, seed=1)
+    res = D.ambient_tdoa(sc.audio, FS, max_delay=sc.max_delay, n_frames=60)
+    assert res.Z.shape == (8, 60)
+    g = calibrate(BA.C * res.Z, model="tdoa")
+    T = procrustes(g.receivers, sc.mics, reflection=True)
+    assert rmse(T.apply(g.receivers), sc.mics) < 0.01
+    assert rmse(T.apply(g.senders), sc.positions(res.times)) < 0.03
