@@ -29,8 +29,9 @@ from .gcc import _check_interp, _phat, refine_peak
 __all__ = ["TDOAFrames", "tdoa_frames"]
 
 #: Frames processed together (bounds the working set: about
-#: ``block_frames * pairs * nfft * 12`` bytes, 30 MB for 28 pairs and 40 ms frames at 48 kHz).
-BLOCK_FRAMES = 32
+#: ``block_frames * pairs * nfft * 12`` bytes, 6 MB for 28 pairs and 40 ms frames at 48 kHz;
+#: small blocks stay in cache: 8 was the fastest of 4-32).
+BLOCK_FRAMES = 8
 
 
 #: Correlation lags each side of a peak used by the band-limited refinement

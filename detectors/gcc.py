@@ -154,8 +154,9 @@ def refine_peak(
 
 
 #: Order of the Taylor expansion of the interpolation kernel in the local refinement:
-#: the terms fall as ``(pi |delta|)^p / p!``, under 1e-12 at p = 30 for ``|delta| <= 1.5``.
-_TAYLOR = 30
+#: the terms fall as ``(pi |delta|)^p / p!``: under 1e-9 from p = 21 for ``|delta| <= 1``
+#: (Newton keeps the offset within one sample of the integer peak).
+_TAYLOR = 22
 
 
 @functools.lru_cache(maxsize=32)
@@ -190,8 +191,14 @@ def _refine_local(
     from :func:`_taylor_table`, one small matrix product per peak), so each Newton step
     costs O(_TAYLOR) per peak instead of O(n).
     """
-    off = np.arange(-W, W + 1)
-    near = r[rows[:, None], (k0[:, None] + off) % n].astype(np.float64)  # (p, 2W + 1)
+    lo, hi = int(k0.min()) - W, int(k0.max()) + W
+    if hi - lo + 1 < n:  # the lags around all peaks, then a window per peak (no wrap-around)
+        span = r[:, np.arange(lo, hi + 1) % n]
+        win = np.lib.stride_tricks.sliding_window_view(span, 2 * W + 1, axis=1)
+        near = win[rows, k0 - W - lo].astype(np.float64)  # (p, 2W + 1)
+    else:
+        off = np.arange(-W, W + 1)
+        near = r[rows[:, None], (k0[:, None] + off) % n].astype(np.float64)
     C = near @ _taylor_table(n, W).T  # (p, _TAYLOR + 1): r(k0 + d) = sum_q C_q d^q
     q = np.arange(_TAYLOR + 1, dtype=float)
     C1 = C[:, 1:] * q[1:]  # r'
