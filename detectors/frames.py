@@ -256,7 +256,6 @@ def tdoa_frames(
     --------
     Noise reaching channel 1 three and a half samples after channel 0:
 
-    >>> from scipy.signal import resample
     >>> rng = np.random.default_rng(0)
     >>> s = rng.normal(size=4800)
     >>> S = np.fft.rfft(s)
@@ -265,9 +264,9 @@ def tdoa_frames(
     >>> fr = tdoa_frames(np.stack([s, late]), 48000, frame_s=0.02, hop_s=0.02,
     ...                  max_delay=0.001, peaks=1)
     >>> fr.delays.shape
-    (4, 1, 1)
+    (5, 1, 1)
     >>> np.round(fr.delays[:, 0, 0] * 48000, 2)
-    array([3.5, 3.5, 3.5, 3.5])
+    array([3.5, 3.5, 3.5, 3.5, 3.5])
     """
     fs = check_fs(fs)
     interp = _check_interp(interp)
