@@ -114,8 +114,67 @@ def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
     return c
 
 
+#: Order of the Taylor expansion of the interpolation kernel in the local refinement:
+#: the terms fall as ``(pi |delta|)^p / p!``: under 1e-9 from p = 21 for ``|delta| <= 1``
+#: (Newton keeps the offset within one sample of the integer peak).
+_TAYLOR = 22
+
+
+@functools.lru_cache(maxsize=32)
+def _taylor_table(n: int, W: int) -> np.ndarray:
+    """``T[p, j] = D^(p)(-j') / p!`` for ``j' = j - W`` in ``-W..W``, p = 0.._TAYLOR.
+
+    ``D(x) = sum_k w_k cos(om_k x)`` is the interpolation kernel of length-``n``
+    correlations (``r(tau) = sum_l r[l] D(tau - l)``), so
+    ``r(k0 + delta) = sum_p delta^p sum_j r[k0 + j'] T[p, j]``.
+    """
+    K = n // 2 + 1
+    om = 2.0 * np.pi * np.arange(K) / n
+    w = np.full(K, 2.0 / n)
+    w[0] = 1.0 / n
+    if n % 2 == 0:
+        w[-1] = 1.0 / n
+    off = np.arange(-W, W + 1)
+    E = np.exp(-1j * np.outer(off, om))  # e^{-i om l}
+    T = np.empty((_TAYLOR + 1, off.size))
+    wp = w.copy()
+    fact = 1.0
+    for p in range(_TAYLOR + 1):
+        # d^p/dx^p cos(om x) at x = -l: Re(i^p om^p e^{-i om l})
+        T[p] = ((1j**p) * (E @ wp)).real / fact
+        wp = wp * om
+        fact *= p + 1
+    T.setflags(write=False)
+    return T
+
+
+def _local_coefficients(
+    r: np.ndarray, rows: np.ndarray, k0: np.ndarray, n: int, W: int
+) -> np.ndarray:
+    """Coefficients (p, _TAYLOR + 1) of ``r(k0 + x) = sum_q c_q x**q`` from the ``2 W + 1``
+    correlation lags around each ``k0`` (:func:`_taylor_table`; ``refine_peak(support=W)``).
+    The sum over all lags is the spectral expansion of :func:`_taylor_coefficients`;
+    truncated it costs O(W) per peak instead of O(n)."""
+    lo, hi = int(k0.min()) - W, int(k0.max()) + W
+    if hi - lo + 1 < n:  # the lags around all peaks, then a window per peak (no wrap-around)
+        span = r[:, np.arange(lo, hi + 1) % n]
+        win = np.lib.stride_tricks.sliding_window_view(span, 2 * W + 1, axis=1)
+        near = win[rows, k0 - W - lo].astype(np.float64)  # (p, 2W + 1)
+    else:
+        off = np.arange(-W, W + 1)
+        near = r[rows[:, None], (k0[:, None] + off) % n].astype(np.float64)
+    return near @ _taylor_table(n, W).T
+
+
 def refine_peak(
-    G: np.ndarray, r: np.ndarray, k0: np.ndarray, n: int, interp: str = "bandlimited"
+    G: np.ndarray | None,
+    r: np.ndarray,
+    k0: np.ndarray,
+    n: int,
+    interp: str = "bandlimited",
+    *,
+    support: int | None = None,
+    rows: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-sample position and value of correlation maxima.
 
@@ -130,6 +189,19 @@ def refine_peak(
     n : int
         FFT length.
     interp : {"bandlimited", "parabolic", "none"}
+    support : int, optional
+        Band-limited refinement only: evaluate ``r(tau)`` from the ``2 * support + 1``
+        correlation samples nearest the peak, ``r(tau) = sum_l r[l] D(tau - l)`` with the
+        interpolation kernel ``D`` of the trigonometric polynomial (the periodic sinc),
+        Taylor-expanded in the sub-sample offset (:func:`_taylor_table`). The sum over all
+        ``n`` lags is the same function as the spectral evaluation; truncated, it costs
+        O(support) per peak instead of O(n) per peak and Newton step and differs from the
+        exact maximum by the far lags' share (< 5e-3 samples for ``support = 32`` on noisy
+        spectra, see ``tests/test_ambient.py``). ``G`` is not used (may be None).
+    rows : ndarray of int, shape (p,), optional
+        Row of ``r`` (and ``G``) that each peak is in (several peaks per correlation);
+        default peak ``i`` in row ``i``.
+
 
     Returns
     -------
@@ -146,9 +218,16 @@ def refine_peak(
     parabolic estimate runs on that polynomial, without touching the spectrum again.
     """
     k0 = np.asarray(k0, dtype=np.int64)
-    if k0.size == 1 and interp == "bandlimited":
+    local = support is not None and 2 * support + 1 < n
+    if rows is not None and not local:  # one peak per row of the gathered spectra
+        rows = np.asarray(rows)
+        if interp == "bandlimited":
+            G = G[rows]
+        r = r[rows]
+        rows = None
+    if k0.size == 1 and interp == "bandlimited" and not local and rows is None:
         return _refine_one(G, r, int(k0[0]), n)
-    rows = np.arange(k0.size)
+    rows = np.arange(k0.size) if rows is None else np.asarray(rows)
     r0 = r[rows, k0 % n]
     if interp == "none":
         return k0.astype(float), r0
@@ -161,7 +240,12 @@ def refine_peak(
     val = r0 - 0.25 * (rm - rp) * d
     if interp == "parabolic":
         return lag, val
-    c = _taylor_coefficients(G, k0, n)
+    # r(k0 + x) = sum_q c_q x**q: exact from the spectrum, or from the lags near the peak
+    c = (
+        _local_coefficients(r, rows, k0, n, int(support))
+        if local
+        else _taylor_coefficients(G, k0, n)
+    )
     Q = c.shape[1]
     q = np.arange(Q)
     c12 = np.zeros((k0.size, 2, Q - 1))
@@ -239,10 +323,22 @@ def _check_1d(v: object, name: str) -> np.ndarray:
 REG = 1e-2
 
 
-def _phat(G: np.ndarray) -> np.ndarray:
-    d = np.abs(G)
-    d += REG * np.max(d, axis=-1, keepdims=True) + 1e-300
-    return G * np.reciprocal(d, out=d)  # complex times real: cheaper than a division
+def _phat(G: np.ndarray, mag: np.ndarray | None = None, *, overwrite: bool = False) -> np.ndarray:
+    """PHAT weighting of cross spectra ``G`` (..., bins), regularized by :data:`REG`.
+
+    ``mag`` is ``|G|`` when the caller has it cheaper (``|X_a| |X_b|`` from per-channel
+    magnitudes); computed otherwise. ``overwrite``: ``G`` and ``mag`` may be overwritten
+    (``G`` is weighted in place and returned).
+    """
+    if mag is None:
+        mag = np.abs(G)
+    floor = REG * np.max(mag, axis=-1, keepdims=True) + np.finfo(mag.dtype).tiny
+    den = np.add(mag, floor, out=mag if overwrite else None)
+    np.reciprocal(den, out=den)
+    if overwrite:
+        G *= den
+        return G
+    return G * den
 
 
 def gcc_phat(
