@@ -43,9 +43,9 @@ def test_each_real_set_names_its_source_and_licence(name):
 
 
 def test_fixtures_are_small():
-    """The wheel carries fixtures/: the demo (~1 MB) and the real sets (~0.7 MB, mostly the
-    pyramic delays). 2.5 MB leaves room for a small addition, not for the dEchorate impulse
-    responses (data_rooge.mat, 1.9 MB) or another recording."""
+    """The wheel carries fixtures/: the demo (~1 MB) and the real sets (~1.2 MB, mostly the
+    pyramic delays and the dEchorate impulse responses, 0.25 s of each in float32). 2.5 MB
+    leaves room for a small addition, not for another recording."""
     total = sum(p.stat().st_size for p in fixture().rglob("*") if p.is_file())
     assert total < 2_500_000, total
 
@@ -93,7 +93,10 @@ shared = pytest.mark.skipif(not SHARED.is_dir(), reason="no ../shared beside the
 
 @shared
 @pytest.mark.parametrize(
-    "name", sorted(n for n in _sums() if n.split("/")[0] in ("dechorate", "pyramic"))
+    "name",
+    sorted(
+        n for n in _sums() if n.split("/")[0] in ("dechorate", "pyramic") and not n.endswith(".npz")
+    ),
 )
 def test_copies_equal_the_files_in_shared(name):
     assert fixture(name).read_bytes() == (SHARED / "data" / name).read_bytes()
@@ -118,3 +121,12 @@ def test_conversions_equal_the_authors_mat_files():
         with np.load(fixture("table-experiment", f"experiment{k}.npz")) as f:
             np.testing.assert_array_equal(f["D"], D)
             np.testing.assert_allclose(f["reference"], R, rtol=1e-15)
+    d = sio.loadmat(SHARED / "data" / "dechorate" / "data_rooge.mat")
+    with np.load(fixture("dechorate", "rirs.npz")) as f:
+        np.testing.assert_allclose(f["rirs"][:, 0, :], d["rirs"][:12000, :, 0].T, atol=1e-7)
+        np.testing.assert_array_equal(f["mics"], d["mics"].T)
+        np.testing.assert_array_equal(f["sources"], d["src"].T)
+        np.testing.assert_array_equal(f["direct_s"][:, 0], d["T_direct"][0])
+        np.testing.assert_array_equal(f["reflections_s"][:, 0, :], d["T_reflct"].T)
+        assert f["fs"].item() == d["fs"].item() == 48000
+        assert f["speed_of_sound"].item() == d["c"].item()

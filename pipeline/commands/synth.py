@@ -14,6 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from ..synth.catalog import DEFAULTS, HELP, LAYOUTS, SCENARIOS
 
     lines = "\n".join(f"  {n:<8} {HELP[n]}" for n in SCENARIOS)
+    lines += "\n  measured measured impulse responses (--rirs FILE) playing a known signal (TOA)"
     p = sub.add_parser(
         "synth",
         help="write a synthetic recording folder (room simulation, known geometry)",
@@ -23,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("scenario", choices=SCENARIOS, metavar="SCENARIO", help="scenario name")
+    p.add_argument(
+        "scenario", choices=(*SCENARIOS, "measured"), metavar="SCENARIO", help="scenario name"
+    )
     p.add_argument("--out", type=out_path, required=True, help="output folder (must be empty)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument(
@@ -40,6 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--snr",
+        "--snr-db",
+        dest="snr",
         type=float,
         default=None,
         help=f"sensor SNR, dB (default {DEFAULTS['snr_db']}; inf = none)",
@@ -85,6 +90,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--ray-tracing", action="store_true", help="hybrid ISM + ray tracing")
     p.add_argument("--air-absorption", action="store_true", help="air absorption")
+    p.add_argument(
+        "--rirs",
+        default=None,
+        help="measured: responses file (.npz: rirs, fs, mics, sources; docs/recording-folder.md)",
+    )
+    p.add_argument(
+        "--signal",
+        choices=("sweep", "mls", "chirp"),
+        default="sweep",
+        help="measured: the signal each loudspeaker plays (default sweep)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
     p.set_defaults(func=run)
 
@@ -107,6 +123,18 @@ def run(args: argparse.Namespace) -> int:
     subtype = {"16": "PCM_16", "24": "PCM_24", "float": "FLOAT"}[args.bit_depth]
     if subtype == "FLOAT" and args.format == "flac":
         raise InputError("--bit-depth float needs --format wav (FLAC stores integers)")
+    if (args.scenario == "measured") != (args.rirs is not None):
+        raise InputError("--rirs FILE goes with the measured scenario (and it needs one)")
+    if args.scenario == "measured":
+        from ..synth.measured import make_measured
+
+        out = make_measured(
+            args.rirs, args.out, signal=args.signal, snr_db=args.snr, seed=args.seed,
+            level_dbfs=args.level, force=args.force, audio_format=args.format,
+            subtype=subtype, per_channel=args.per_channel,
+        )  # fmt: skip
+        print(f"wrote measured recording to {out}")
+        return 0
     out = make_scenario(
         args.scenario,
         args.out,
