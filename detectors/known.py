@@ -32,7 +32,18 @@ from ._validate import (
 )
 from .gcc import INTERP, refine_peak
 
-__all__ = ["Known", "detect_known"]
+__all__ = ["FLOOR_DB", "LOBE_RATIO", "Known", "detect_known"]
+
+FLOOR_DB = 13.0
+"""The direct path must stand this far above the noise floor, dB (Gaussian noise alone
+reaches about 12 dB over its rms once in a few thousand samples)."""
+
+LOBE_RATIO = 0.9
+"""Within the direct path's envelope lobe, the first peak of the response at least this
+fraction of the lobe's largest one is the arrival."""
+
+PRE_S = 0.01
+"""Seconds of recording before each emission that give the noise floor."""
 
 
 class Known(NamedTuple):
@@ -57,6 +68,20 @@ class Known(NamedTuple):
     channels: np.ndarray
 
 
+def _envelope(G: np.ndarray, n: int) -> np.ndarray:
+    """Magnitude of the analytic signal of ``irfft(G, n)`` (its Hilbert envelope)."""
+    A = np.zeros(n, dtype=complex)
+    A[: G.size] = G
+    A[1 : (n + 1) // 2] *= 2.0
+    if n % 2 == 0:
+        A[n // 2] = G[-1]
+    return np.abs(sfft.ifft(A))
+
+
+def _local_max(x: np.ndarray) -> np.ndarray:
+    return np.r_[False, (x[1:-1] >= x[:-2]) & (x[1:-1] >= x[2:]), False]
+
+
 def _arrival(
     seg: np.ndarray,
     S: np.ndarray,
@@ -67,25 +92,47 @@ def _arrival(
     first_ratio: float,
     min_snr_db: float,
     interp: str,
+    floor_db: float = FLOOR_DB,
+    lobe_ratio: float = LOBE_RATIO,
 ) -> tuple[float, float, float]:
-    """First arrival (samples from seg[0]) of the template in ``seg``."""
+    """First arrival (samples from seg[0]) of the template in ``seg``.
+
+    Lags ``0 .. lag_lo - 1`` come before the emission (sensor noise only): their envelope
+    gives the noise floor.
+    """
     X = sfft.rfft(seg, n)
     P = np.abs(S) ** 2
-    G = (np.conj(S) * X / (P + reg * P.max()))[None, :]
-    h = sfft.irfft(G, n)[0]
+    G = np.conj(S) * X / (P + reg * P.max())
+    h = sfft.irfft(G, n)
+    envelope = _envelope(G, n)
     lags = np.arange(lag_lo, lag_hi + 1)
-    env = np.abs(h[lags % n])
+    env = envelope[lags % n]
     top = env.max()
-    noise = np.median(env) + 1e-300
-    if top <= 0 or 20 * np.log10(top / noise) < min_snr_db:
-        return np.nan, 0.0, 20 * np.log10(max(top, 1e-300) / noise)
-    ismax = np.r_[False, (env[1:-1] >= env[:-2]) & (env[1:-1] >= env[2:]), False]
-    cand = np.flatnonzero(ismax & (env >= first_ratio * top))
-    i = int(cand[0]) if cand.size else int(np.argmax(env))
-    k0 = lags[i]
+    median = np.median(env) + 1e-300
+    if top <= 0 or 20 * np.log10(top / median) < min_snr_db:
+        return np.nan, 0.0, 20 * np.log10(max(top, 1e-300) / median)
+    # noise floor (envelope rms): the lags before the emission, or the search range's
+    # median as if it were noise (Rayleigh: median = sqrt(ln 2) rms), whichever is lower
+    floor = median / np.sqrt(np.log(2.0))
+    if lag_lo >= 32:
+        floor = min(floor, float(np.sqrt(np.mean(envelope[:lag_lo] ** 2))) + 1e-300)
+    ok = _local_max(env) & (env >= first_ratio * top) & (env >= floor * 10 ** (floor_db / 20))
+    if not ok.any():
+        return np.nan, 0.0, 20 * np.log10(top / median)
+    i = int(np.flatnonzero(ok)[0])
+    # the direct path's lobe of the envelope; its first |h| peak near the lobe's maximum
+    half = 0.5 * env[i]
+    lo, hi = i, i
+    while lo > 0 and env[lo - 1] >= half:
+        lo -= 1
+    while hi < env.size - 1 and env[hi + 1] >= half:
+        hi += 1
+    ah = np.abs(h[lags[lo : hi + 1] % n])
+    pk = _local_max(np.r_[0.0, ah, 0.0])[1:-1] & (ah >= lobe_ratio * ah.max())
+    k0 = lags[lo + int(np.flatnonzero(pk)[0])]
     sign = 1.0 if h[k0 % n] >= 0 else -1.0
-    lag, val = refine_peak(sign * G, sign * h[None, :], np.array([k0]), n, interp)
-    return float(lag[0]), float(abs(val[0]) / top), float(20 * np.log10(env[i] / noise))
+    lag, _ = refine_peak(sign * G[None, :], sign * h[None, :], np.array([k0]), n, interp)
+    return float(lag[0]), float(env[i] / top), float(20 * np.log10(env[i] / median))
 
 
 def detect_known(
@@ -182,19 +229,22 @@ def detect_known(
     s = s.astype(np.float64)
     guard = 8
     span = int(np.ceil(max_tof * fs)) + guard
-    n = sfft.next_fast_len(s.size + span + 2 * guard + s.size, real=True)
+    pre = round(PRE_S * fs)
+    n = sfft.next_fast_len(pre + s.size + span + 2 * guard + s.size, real=True)
     S = sfft.rfft(s, n)
     tof = np.full((m, st.size), np.nan)
     pk = np.zeros((m, st.size))
     snr = np.zeros((m, st.size))
     for j, t0 in enumerate(st):
-        p0 = int(np.floor(t0 * fs)) - guard
-        lo, hi = max(p0, 0), min(p0 + s.size + span + guard, N)
+        first = int(np.floor(t0 * fs)) - guard
+        before = int(np.clip(first, 0, pre))  # recorded samples before it: the noise floor
+        p0 = first - before
+        lo, hi = max(p0, 0), min(first + s.size + span + guard, N)
         for i in range(m):
-            seg = np.zeros(s.size + span + guard)
+            seg = np.zeros(before + s.size + span + guard)
             seg[lo - p0 : hi - p0] = a[i, lo:hi]
             lag, ratio, sn = _arrival(
-                seg, S, n, 0, span + guard, reg, first_ratio, min_snr_db, interp
+                seg, S, n, before, before + span + guard, reg, first_ratio, min_snr_db, interp
             )
             tof[i, j] = (p0 + lag) / fs - t0
             pk[i, j], snr[i, j] = ratio, sn
