@@ -57,7 +57,9 @@ class Known(NamedTuple):
         Height of the picked peak relative to the strongest peak in the search range
         (1 when the direct path is the strongest arrival).
     snr_db : ndarray, shape (m, n)
-        Picked peak over the median envelope of the search range, dB.
+        Picked peak over the noise floor, dB: the envelope's rms over the
+        :data:`PRE_S` seconds before the emission, or (lower, or when the recording starts
+        too soon) its median over the search range taken as noise.
     channels : ndarray of int, shape (m,)
         Input channel of each row (the loopback channel is not a row).
     """
@@ -76,6 +78,24 @@ def _envelope(G: np.ndarray, n: int) -> np.ndarray:
     if n % 2 == 0:
         A[n // 2] = G[-1]
     return np.abs(sfft.ifft(A))
+
+
+def _wiener(seg: np.ndarray, lag_lo: int, P: np.ndarray) -> float:
+    """Wiener regularization ``noise / response`` power per bin for a white sensor noise.
+
+    The noise variance is that of the ``lag_lo`` samples before the emission; the
+    response's power spectrum is taken flat, its level what the segment's energy leaves
+    after the noise (Parseval: ``sum |X|^2 / n = sum x^2``). 0 without a noise estimate.
+    """
+    if lag_lo < 32:
+        return 0.0
+    var = float(np.mean(seg[:lag_lo] ** 2))
+    noise = seg.size * var
+    signal = float(np.sum(seg**2)) - noise
+    s2 = float(np.sum(P)) / (P.size - 1)  # sum s^2 from the one-sided spectrum
+    if var == 0:
+        return 0.0
+    return noise * s2 / max(signal, 1e-3 * noise)
 
 
 def _local_max(x: np.ndarray) -> np.ndarray:
@@ -102,23 +122,23 @@ def _arrival(
     """
     X = sfft.rfft(seg, n)
     P = np.abs(S) ** 2
-    G = np.conj(S) * X / (P + reg * P.max())
+    G = np.conj(S) * X / (P + max(reg * P.max(), _wiener(seg, lag_lo, P)))
     h = sfft.irfft(G, n)
     envelope = _envelope(G, n)
     lags = np.arange(lag_lo, lag_hi + 1)
     env = envelope[lags % n]
     top = env.max()
-    median = np.median(env) + 1e-300
-    if top <= 0 or 20 * np.log10(top / median) < min_snr_db:
-        return np.nan, 0.0, 20 * np.log10(max(top, 1e-300) / median)
     # noise floor (envelope rms): the lags before the emission, or the search range's
-    # median as if it were noise (Rayleigh: median = sqrt(ln 2) rms), whichever is lower
-    floor = median / np.sqrt(np.log(2.0))
+    # median as if it were noise (Rayleigh: median = sqrt(ln 2) rms), whichever is lower;
+    # in a reverberant room the median is the reverberation's, well above the noise
+    floor = np.median(env) / np.sqrt(np.log(2.0)) + 1e-300
     if lag_lo >= 32:
         floor = min(floor, float(np.sqrt(np.mean(envelope[:lag_lo] ** 2))) + 1e-300)
+    if top <= 0 or 20 * np.log10(top / floor) < min_snr_db:
+        return np.nan, 0.0, 20 * np.log10(max(top, 1e-300) / floor)
     ok = _local_max(env) & (env >= first_ratio * top) & (env >= floor * 10 ** (floor_db / 20))
     if not ok.any():
-        return np.nan, 0.0, 20 * np.log10(top / median)
+        return np.nan, 0.0, 20 * np.log10(top / floor)
     i = int(np.flatnonzero(ok)[0])
     # the direct path's lobe of the envelope; its first |h| peak near the lobe's maximum
     half = 0.5 * env[i]
@@ -132,7 +152,7 @@ def _arrival(
     k0 = lags[lo + int(np.flatnonzero(pk)[0])]
     sign = 1.0 if h[k0 % n] >= 0 else -1.0
     lag, _ = refine_peak(sign * G[None, :], sign * h[None, :], np.array([k0]), n, interp)
-    return float(lag[0]), float(env[i] / top), float(20 * np.log10(env[i] / median))
+    return float(lag[0]), float(env[i] / top), float(20 * np.log10(env[i] / floor))
 
 
 def detect_known(
@@ -169,7 +189,8 @@ def detect_known(
     first_ratio : float
         The direct path is the first envelope peak at least this fraction of the strongest.
     min_snr_db : float
-        Entries whose strongest peak is less than this above the median envelope are NaN.
+        Entries whose strongest peak is less than this above the noise floor (see
+        :attr:`Known.snr_db`) are NaN.
     reg : float
         Regularization of the deconvolution relative to the template's peak power.
     interp : {"bandlimited", "parabolic", "none"}

@@ -101,6 +101,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="sweep",
         help="measured: the signal each loudspeaker plays (default sweep)",
     )
+    p.add_argument(
+        "--transducers",
+        choices=("ideal", "real"),
+        default="ideal",
+        help="table: real loudspeakers and microphones (directivity, band limits, acoustic "
+        "centre 3 cm off) and a 2.5 ms sound-card output latency (default ideal)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
     p.set_defaults(func=run)
 
@@ -116,6 +123,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--max-order must be >= 0, got {args.max_order}")
     if args.take < 0:
         raise InputError(f"--take must be >= 0, got {args.take}")
+    if args.transducers != "ideal" and args.scenario != "table":
+        raise InputError("--transducers real is for the table scenario (TOA)")
     if args.scenario == "table" and any(
         v is not None for v in (args.mics, args.sounds, args.duration)
     ):
@@ -156,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
         mics=args.mics,
         sounds=args.sounds,
         duration=args.duration,
+        transducers=args.transducers,
     )
     print(f"wrote {args.scenario} recording to {out}")
     return 0

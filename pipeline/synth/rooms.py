@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.signal import oaconvolve
@@ -93,12 +94,15 @@ class Emission:
         Emission onset on the recording clock, samples (the signal's first sample).
     gain : float
         Amplitude factor applied to ``signal``.
+    directivity : pyroomacoustics directivity, optional
+        The source's pattern (omnidirectional when None).
     """
 
     position: np.ndarray
     signal: np.ndarray = field(repr=False)
     start: int
     gain: float = 1.0
+    directivity: Any = field(default=None, repr=False)
 
 
 def acoustics(dims: tuple[float, float, float], rt60: float, c: float = 343.0) -> tuple[float, int]:
@@ -158,7 +162,14 @@ def _simulation(room: RoomSpec, fs: int) -> tuple[float, float, int, dict]:
 
 
 def _emission_response(
-    room: RoomSpec, mics: np.ndarray, e: Emission, fs: int, order: int, absorption: float, kw
+    room: RoomSpec,
+    mics: np.ndarray,
+    e: Emission,
+    fs: int,
+    order: int,
+    absorption: float,
+    kw,
+    mic_directivity=None,
 ) -> tuple[np.ndarray, int]:
     """What every microphone hears of one emission, shape (m, samples), and the RIR length."""
     tracing = room.ray_tracing and room.rt60 > 0
@@ -173,8 +184,8 @@ def _emission_response(
     )
     if tracing:
         sim.set_ray_tracing(receiver_radius=0.5, n_rays=2000, energy_thres=1e-5)
-    sim.add_source(np.asarray(e.position, dtype=float))
-    sim.add_microphone_array(mics.T)
+    sim.add_source(np.asarray(e.position, dtype=float), directivity=e.directivity)
+    sim.add_microphone_array(mics.T, directivity=mic_directivity)
     sim.compute_rir()
     sig = e.gain * np.asarray(e.signal, dtype=float)
     rirs = [np.asarray(sim.rir[i][0], dtype=float) for i in range(mics.shape[0])]
@@ -195,6 +206,7 @@ def render_blocks(
     seed: int = 0,
     block: int = 1 << 18,
     info: dict | None = None,
+    mic_directivity: Any = None,
 ) -> Iterator[tuple[int, np.ndarray]]:
     """Noise-free microphone signals of ``emissions``, block by block in time order.
 
@@ -213,6 +225,8 @@ def render_blocks(
     info : dict, optional
         Filled with ``c``, ``absorption``, ``max_order``, ``fd_offset`` at once and
         ``rir_samples`` (the longest response, samples) when the iterator is exhausted.
+    mic_directivity : list of pyroomacoustics directivities, optional
+        One per microphone (omnidirectional when None).
 
     Yields
     ------
@@ -235,7 +249,8 @@ def render_blocks(
     off = fd_offset()
     info = {} if info is None else info
     info.update({"c": c, "absorption": absorption, "max_order": int(order), "fd_offset": off})
-    return _blocks(room, mics, emissions, fs, length, seed, block, info, (order, absorption, kw))
+    sim = (order, absorption, kw, mic_directivity)
+    return _blocks(room, mics, emissions, fs, length, seed, block, info, sim)
 
 
 def _blocks(room, mics, emissions, fs, length, seed, block, info, sim):
@@ -279,6 +294,7 @@ def render(
     *,
     length: int | None = None,
     seed: int = 0,
+    mic_directivity: Any = None,
 ) -> tuple[np.ndarray, dict]:
     """Noise-free microphone signals of ``emissions`` in ``room``.
 
@@ -295,6 +311,9 @@ def render(
     seed : int
         Seeds the library's global random generators (used by its ray tracer; the
         image-source model is deterministic) so that renders repeat exactly.
+    mic_directivity : list of pyroomacoustics directivities, optional
+        One per microphone (omnidirectional when None); source patterns are
+        :attr:`Emission.directivity`.
 
     Returns
     -------
@@ -308,9 +327,11 @@ def render(
     render_blocks : the same, block by block, for recordings too long to hold.
     """
     info: dict = {}
-    parts = [
-        x for _, x in render_blocks(room, mics, emissions, fs, length=length, seed=seed, info=info)
-    ]
+    blocks = render_blocks(
+        room, mics, emissions, fs, length=length, seed=seed, info=info,
+        mic_directivity=mic_directivity,
+    )  # fmt: skip
+    parts = [x for _, x in blocks]
     return np.concatenate(parts, axis=1), info
 
 

@@ -22,6 +22,7 @@ from soundgeom.errors import InputError
 
 from .. import recording as rec
 from . import rooms, signals
+from . import transducers as tx
 from .catalog import DEFAULTS, LAYOUTS, SCENARIOS
 
 __all__ = [
@@ -56,7 +57,8 @@ class Scene:
     """A scenario's geometry and sounds (metres, seconds), before rendering.
 
     ``n_samples`` fixes the recording's length (default: until the last reverberation
-    tail ends).
+    tail ends). ``transducers`` (:class:`transducers.Transducers`, TOA scenes) adds real
+    loudspeakers, microphones and sound-card latency (None: ideal).
     """
 
     name: str
@@ -69,6 +71,7 @@ class Scene:
     receiver_dim: int | None = None
     params: dict[str, Any] = field(default_factory=dict)
     n_samples: int | None = None
+    transducers: tx.Transducers | None = None
 
     @property
     def mic_names(self) -> list[str]:
@@ -345,6 +348,7 @@ def build_scene(
     mics: int | None = None,
     sounds: int | None = None,
     duration: float | None = None,
+    transducers: str | tx.Transducers | None = None,
 ) -> Scene:
     """Draw a scenario's geometry and sounds.
 
@@ -374,6 +378,9 @@ def build_scene(
         ``claps``, ``chirps``: recording length, seconds, the sounds spread evenly over
         it; default about 20 s of claps, or chirps every 0.25 s. With a duration the
         file is exactly ``round(duration * fs)`` samples long.
+    transducers : {"ideal", "real"} or transducers.Transducers, optional
+        ``table`` only: real loudspeakers (directivity, band limits, acoustic centre),
+        microphone directivity and an output latency (see :mod:`.transducers`).
 
     Raises
     ------
@@ -403,8 +410,12 @@ def build_scene(
     if name == "table" and any(v is not None for v in sized.values()):
         raise InputError("mics, sounds and duration are for the claps and chirps scenarios")
     extra.update({k: v for k, v in sized.items() if v is not None})
+    t = tx.named(transducers)
+    if not t.ideal and name != "table":
+        raise InputError("transducers other than ideal are for the table scenario (TOA)")
     scene = BUILDERS[name](int(seed), int(take), fs, room, **extra)
     scene.params.update({"seed": int(seed), "take": int(take)})
+    scene.transducers = None if t.ideal else t
     return scene
 
 
@@ -560,18 +571,24 @@ def synthesize(
     """
     fs = scene.fs
     snr_db = float(DEFAULTS["snr_db"] if snr_db is None else snr_db)
+    t = scene.transducers or tx.IDEAL
+    pos = np.array([s.position for s in scene.sources])
+    centres, sdirs, mdir, lat = tx.apply(t, pos, scene.mics, fs)
     emissions = [
-        rooms.Emission(s.position, scene.signals[s.signal], round(s.emit_s * fs), s.gain)
-        for s in scene.sources
+        rooms.Emission(
+            c, tx.filtered(t, scene.signals[s.signal], fs), round(s.emit_s * fs) + lat, s.gain, d
+        )
+        for s, c, d in zip(scene.sources, centres, sdirs, strict=True)
     ]
+    if stream and not t.ideal:
+        raise InputError("a streamed recording has ideal transducers")
     if np.isnan(snr_db) or snr_db == -np.inf:
         raise InputError(f"snr_db must be a number of dB or inf, got {snr_db}")
     if not np.isfinite(level_dbfs):
         raise InputError(f"level_dbfs must be finite, got {level_dbfs}")
     seed = int(scene.params.get("seed", 0)) * 1000 + int(scene.params.get("take", 0))
     rng = _rng(scene.name, scene.params.get("seed", 0), 2, scene.params.get("take", 0))
-    pos = np.array([s.position for s in scene.sources])
-    emit = np.array([s.emit_s for s in scene.sources])
+    emit = np.array([s.emit_s for s in scene.sources]) + lat / fs  # when sound leaves
     if stream:
         if loopback:
             raise InputError("a streamed recording has no loopback channel")
@@ -581,10 +598,11 @@ def synthesize(
         arrival = rooms.arrival_times(scene.mics, pos, emit, c)
     else:
         clean, info = rooms.render(
-            scene.room, scene.mics, emissions, fs, length=scene.n_samples, seed=seed
-        )
+            scene.room, scene.mics, emissions, fs, length=scene.n_samples, seed=seed,
+            mic_directivity=mdir,
+        )  # fmt: skip
         c = info["c"]
-        arrival = rooms.arrival_times(scene.mics, pos, emit, c)
+        arrival = rooms.arrival_times(scene.mics, centres, emit, c)
         active = _active(arrival, emissions, fs, 0, clean.shape[1])
         audio, noise = rooms.add_sensor_noise(
             clean, rng, snr_db=snr_db, active=active, level_dbfs=level_dbfs
@@ -602,9 +620,10 @@ def synthesize(
             session.speakers.append(rec.Speaker(s.name, rel, s.emit_s))
         if loopback:
             lb = np.zeros(audio.shape[1])
-            for e in emissions:
-                n = min(len(e.signal), lb.size - e.start)
-                lb[e.start : e.start + n] += e.signal[:n]
+            for s, e in zip(scene.sources, emissions, strict=True):  # the electrical signal
+                sig = scene.signals[s.signal]
+                n = min(len(sig), lb.size - e.start)
+                lb[e.start : e.start + n] += sig[:n]
             audio = np.vstack([audio, 0.5 * lb / max(1.0, np.max(np.abs(lb)))])
             session.microphones = list(range(m))
             session.loopback = m
@@ -619,7 +638,7 @@ def synthesize(
 
     geom = Geometry(
         receivers=scene.mics,
-        senders=pos,
+        senders=centres,
         offsets=c * emit,
         receiver_names=scene.mic_names,
         sender_names=[s.name for s in scene.sources],
@@ -660,13 +679,14 @@ def synthesize(
                 "name": s.name,
                 "kind": s.kind,
                 "position": s.position.tolist(),
-                "emission_s": s.emit_s,
+                "emission_s": s.emit_s + lat / fs,
                 "emission_sample": e.start,
                 "signal": s.signal,
-                "signal_samples": len(e.signal),
+                "signal_samples": len(scene.signals[s.signal]),
                 "gain": s.gain,
+                **({} if t.ideal else {"acoustic_centre": cen.tolist()}),
             }
-            for s, e in zip(scene.sources, emissions, strict=True)
+            for s, e, cen in zip(scene.sources, emissions, centres, strict=True)
         ],
         "emission_s": emit.tolist(),
         "arrival_s": arrival.tolist(),
@@ -677,6 +697,21 @@ def synthesize(
             f"simulator's {info['fd_offset']}-sample fractional-delay offset is compensated."
         ),
     }
+    if not t.ideal:
+        truth["transducers"] = {
+            **t.to_dict(),
+            "latency_samples": lat,
+            "latency_s": lat / fs,
+            "speaker_group_delay_1khz_s": tx.group_delay_s(t, fs),
+            "speaker_axis": "towards the microphones' centroid",
+            "mic_axis": "+z",
+        }
+        truth["notes"] += (
+            " Real transducers: every emission leaves the loudspeaker transducers.latency_s "
+            "after its start_s in session.toml (emission_s includes it), from its acoustic "
+            "centre (sources[j].acoustic_centre; reference.csv has the reference point); "
+            "the loudspeaker's band limits add group delay after that."
+        )
     if isinstance(audio, StreamedAudio):
         audio.sensor = truth["sensor"]
     return Synthesis(audio, fs, session, reference, truth, signal_files)
@@ -706,6 +741,7 @@ def make_scenario(
     duration: float | None = None,
     stream: bool | None = None,
     extra_files: dict[str, str] | None = None,
+    transducers: str | tx.Transducers | None = None,
 ) -> Path:
     """Render scenario ``name`` and write it as a recording folder at ``out_dir``.
 
@@ -738,11 +774,12 @@ def make_scenario(
         mics=mics,
         sounds=sounds,
         duration=duration,
+        transducers=transducers,
     )
     if stream is None:
         last = max(s.emit_s for s in scene.sources) + 1.0  # a reverberation tail or so
         n = scene.n_samples or round(last * scene.fs)
-        stream = not loopback and len(scene.mics) * n > STREAM_SAMPLES
+        stream = not loopback and not scene.transducers and len(scene.mics) * n > STREAM_SAMPLES
     syn = synthesize(
         scene,
         snr_db=snr_db,

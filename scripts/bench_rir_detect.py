@@ -1,0 +1,169 @@
+"""Direct-path detection on measured room impulse responses (dEchorate) against annotations.
+
+The 12 measured responses of ``fixtures/dechorate/rirs.npz`` (one loudspeaker, 12
+microphones, hand-annotated direct paths) play a known signal into a recording folder
+(:func:`pipeline.synth.measured.synthesize_measured`: convolution, white sensor noise at
+an SNR); :func:`detectors.detect_known` finds each direct path from the recording. Two
+first-peak baselines are measured on the same entries: the first peak above half the
+maximum of each **clean** impulse response (the annotator's own material, no noise), and
+the same rule on the impulse response estimated from the **recording** (a plain matched
+filter). Errors are against the annotations; the annotations themselves disagree with the
+geometry (``distance / c``) by about 2.4 cm, so the geometry columns remove one common
+delay (the loudspeaker's latency, which the TOA model absorbs) before the RMS.
+
+    python scripts/bench_rir_detect.py            # prints the tables, writes the docs section
+    python scripts/bench_rir_detect.py --no-write
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import scipy.fft as sfft
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _bench import machine, table, write_section  # noqa: E402
+
+from soundgeom.detectors import detect_known  # noqa: E402
+from soundgeom.pipeline.synth.measured import (  # noqa: E402
+    DECHORATE,
+    load_rirs,
+    measured_signal,
+    synthesize_measured,
+)
+
+TOL_S = 5e-5  # 0.05 ms, the issue's target
+SIGNALS = ("sweep", "mls", "chirp")
+SNRS = (30.0, 10.0, 0.0, -10.0)
+SEEDS = range(5)
+
+
+def first_peak(h: np.ndarray) -> float:
+    """Sample index of the first local maximum of ``|h|`` at least half of ``max |h|``."""
+    e = np.abs(np.asarray(h, dtype=float))
+    top = e.max()
+    ismax = np.r_[False, (e[1:-1] >= e[:-2]) & (e[1:-1] >= e[2:]), False]
+    return float(np.flatnonzero(ismax & (e >= 0.5 * top))[0])
+
+
+def matched_filter_ir(x: np.ndarray, s: np.ndarray, start: int, length: int) -> np.ndarray:
+    """Impulse-response estimate of ``x`` after ``start`` by correlation with ``s``."""
+    seg = x[start : start + len(s) + length]
+    n = sfft.next_fast_len(seg.size + s.size, real=True)
+    S = sfft.rfft(s, n)
+    h = sfft.irfft(sfft.rfft(seg, n) * np.conj(S) / np.sum(s * s), n)
+    return h[:length]
+
+
+def run_case(rirs, signal: str, snr_db: float, seed: int) -> dict[str, np.ndarray]:
+    """Per-entry arrivals after emission, seconds (shape (12,)), of each method."""
+    syn = synthesize_measured(rirs, signal=signal, snr_db=snr_db, seed=seed)
+    fs = syn.fs
+    start = syn.session.speakers[0].start_s
+    s = measured_signal(signal, fs)
+    det = detect_known(syn.audio, fs, s, [start])[:, 0]
+    a = round(start * fs)
+    length = round(0.05 * fs)
+    base = np.array(
+        [first_peak(matched_filter_ir(x, s, a, length)) / fs for x in syn.audio], dtype=float
+    )
+    return {"detect_known": det, "first peak (recording)": base}
+
+
+def stats(err: np.ndarray) -> tuple[str, str, str, str]:
+    ok = np.isfinite(err)
+    within = np.mean(np.abs(np.where(ok, err, np.inf)) <= TOL_S)
+    rms = np.sqrt(np.mean(err[ok] ** 2)) * 1e3 if ok.any() else np.nan
+    mx = np.max(np.abs(err[ok])) * 1e3 if ok.any() else np.nan
+    return f"{100 * within:.0f} %", f"{rms:.3f}", f"{mx:.3f}", str(int((~ok).sum()))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--no-write", action="store_true", help="do not update docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    rirs = load_rirs(DECHORATE)
+    fs, c = rirs.fs, rirs.speed_of_sound
+    ann = rirs.direct_s[:, 0]
+    geo = np.linalg.norm(rirs.mics - rirs.sources[0], axis=1) / c
+    clean = np.array([first_peak(h) for h in rirs.rirs[:, 0]]) / fs
+
+    rows = [["(any)", "(none)", "first peak (clean response)", *stats(clean - ann)]]
+    keep: dict[str, np.ndarray] = {}
+    for signal in SIGNALS:
+        for snr in SNRS:
+            runs = [run_case(rirs, signal, snr, seed) for seed in SEEDS]
+            for method in runs[0]:
+                est = np.concatenate([r[method] for r in runs])
+                rows.append([signal, f"{snr:g} dB", method, *stats(est - np.tile(ann, len(runs)))])
+                if signal == "sweep" and snr == 30.0 and method == "detect_known":
+                    keep["detected"] = runs[0][method]
+    head = ["signal", "SNR", "method", "within 0.05 ms", "RMS (ms)", "max (ms)", "missing"]
+    summary = table(head, rows)
+
+    det = keep["detected"]
+
+    def centred(t):
+        e = t - geo
+        return e - np.median(e)
+
+    per = [
+        [
+            f"{k} (mic {int(mid)})",
+            f"{ann[k] * 1e3:.4f}",
+            f"{(det[k] - ann[k]) * 1e3:+.4f}",
+            f"{(clean[k] - ann[k]) * 1e3:+.4f}",
+            f"{(ann[k] - geo[k]) * 1e3:+.4f}",
+            f"{centred(det)[k] * c * 1e3:+.1f}",
+            f"{centred(ann)[k] * c * 1e3:+.1f}",
+            f"{centred(clean)[k] * c * 1e3:+.1f}",
+        ]
+        for k, mid in enumerate(_mic_ids())
+    ]
+
+    def rms_mm(t):
+        return f"{np.sqrt(np.mean(centred(t) ** 2)) * c * 1e3:.1f}"
+
+    per.append(["RMS", "", "", "", "", rms_mm(det), rms_mm(ann), rms_mm(clean)])
+    head2 = [
+        "entry",
+        "annotated (ms)",
+        "detected − ann. (ms)",
+        "first peak − ann. (ms)",
+        "ann. − geometry (ms)",
+        "detected vs geom. (mm)",
+        "ann. vs geom. (mm)",
+        "first peak vs geom. (mm)",
+    ]
+    entries = table(head2, per)
+    body = (
+        "## Direct paths on measured responses (`scripts/bench_rir_detect.py`)\n\n"
+        f"{machine()}. The 12 dEchorate responses (`fixtures/dechorate/rirs.npz`) convolved "
+        "with the known signal (sweep: 1 s log from 100 Hz; mls: 2^14 − 1; chirp: 50 ms "
+        "2–10 kHz), white noise at the SNR over the direct sound, "
+        f"{len(SEEDS)} noise seeds per row; errors against the hand annotations "
+        "(`direct_s`). Baselines: the first peak above half the maximum of the clean "
+        "response, and of the response estimated from the recording by a matched filter.\n\n"
+        f"{summary}\n\n"
+        "Per entry (sweep, 30 dB, seed 0). The geometry columns (× c, mm) remove one common "
+        "delay (the median, what the TOA model's latency absorbs): the annotations' own "
+        "disagreement with the geometry (pairs of neighbouring microphones alike: the "
+        "positions) dominates every method's.\n\n"
+        f"{entries}\n"
+    )
+    print(body)
+    if not args.no_write:
+        write_section("rir-detect", body)
+    return 0
+
+
+def _mic_ids() -> list[int]:
+    with np.load(DECHORATE) as z:
+        return [int(v) for v in z["mic_ids"]]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
