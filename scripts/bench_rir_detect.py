@@ -25,10 +25,10 @@ import numpy as np
 import scipy.fft as sfft
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import machine, table, write_section  # noqa: E402
+from _bench import machine, table, write_section
 
-from soundgeom.detectors import detect_known  # noqa: E402
-from soundgeom.pipeline.synth.measured import (  # noqa: E402
+from soundgeom.detectors import detect_known
+from soundgeom.pipeline.synth.measured import (
     DECHORATE,
     load_rirs,
     measured_signal,

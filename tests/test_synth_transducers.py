@@ -50,7 +50,7 @@ def test_named_and_scenario_checks():
 def test_loudspeaker_response_is_band_limited_with_group_delay():
     fs = 48000
     sos = tx.speaker_sos(tx.REAL, fs)
-    f, h = sps.sosfreqz(sos, worN=[30.0, 1000.0, 5000.0, 20000.0], fs=fs)
+    _, h = sps.sosfreqz(sos, worN=[30.0, 1000.0, 5000.0, 20000.0], fs=fs)
     g = np.abs(h)
     assert g[0] < 0.1 and g[1] == pytest.approx(1.0, abs=0.02) and g[3] < 0.6
     assert 1e-5 < tx.group_delay_s(tx.REAL, fs) < 1e-3  # minimum phase: delay, not zero
