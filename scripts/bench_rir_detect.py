@@ -132,11 +132,11 @@ def main(argv: list[str] | None = None) -> int:
         "entry",
         "annotated (ms)",
         "detected − ann. (ms)",
-        "first peak − ann. (ms)",
+        "first peak (clean) − ann. (ms)",
         "ann. − geometry (ms)",
         "detected vs geom. (mm)",
         "ann. vs geom. (mm)",
-        "first peak vs geom. (mm)",
+        "first peak (clean) vs geom. (mm)",
     ]
     entries = table(head2, per)
     body = (
