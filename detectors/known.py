@@ -1,12 +1,14 @@
 """Times of flight for known emitted signals (speakers on the recording sound card).
 
 For each emission (start time known in the recording's clock) and channel, the segment
-after the start is deconvolved by the emitted signal (regularized, Wiener-style matched
-filtering: ``H = conj(S) X / (|S|^2 + reg max|S|^2)``), which gives a band-limited estimate
-of the impulse response from the speaker to the microphone. The **first** peak of its
-envelope within ``first_ratio`` of the strongest one is the direct path (reflections come
-later and can be stronger); it is refined to sub-sample resolution on the continuous
-band-limited response.
+after the start is deconvolved by the emitted signal (``H = conj(S) X / (|S|^2 + lam)``,
+``lam`` the Wiener value for the white sensor noise measured in the :data:`PRE_S` seconds
+before the emission, at least ``reg max|S|^2``), which gives a band-limited estimate of the
+impulse response from the speaker to the microphone. The **first** lobe of its envelope
+within ``first_ratio`` of the strongest and :data:`FLOOR_DB` above the noise floor is the
+direct path (reflections come later and can be stronger; noise before it does not stand
+out); it is timed at the response's first peak within :data:`LOBE_RATIO` of the lobe's
+largest and refined to sub-sample resolution on the continuous band-limited response.
 
 With a loopback channel (the sound card output wired back to an input), each emission's
 electrical arrival on that channel is measured the same way and the times of flight are
@@ -32,7 +34,7 @@ from ._validate import (
 )
 from .gcc import INTERP, refine_peak
 
-__all__ = ["FLOOR_DB", "LOBE_RATIO", "Known", "detect_known"]
+__all__ = ["FLOOR_DB", "LOBE_RATIO", "PRE_S", "Known", "detect_known"]
 
 FLOOR_DB = 13.0
 """The direct path must stand this far above the noise floor, dB (Gaussian noise alone
@@ -90,11 +92,11 @@ def _wiener(seg: np.ndarray, lag_lo: int, P: np.ndarray) -> float:
     if lag_lo < 32:
         return 0.0
     var = float(np.mean(seg[:lag_lo] ** 2))
+    if var == 0:
+        return 0.0
     noise = seg.size * var
     signal = float(np.sum(seg**2)) - noise
     s2 = float(np.sum(P)) / (P.size - 1)  # sum s^2 from the one-sided spectrum
-    if var == 0:
-        return 0.0
     return noise * s2 / max(signal, 1e-3 * noise)
 
 

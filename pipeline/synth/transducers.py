@@ -164,8 +164,11 @@ def apply(
         Output latency in samples.
     """
     positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    if t.ideal:
+        return positions, [None] * len(positions), None, 0
     axis = np.asarray(mics, dtype=float).mean(axis=0)[None, :] - positions
-    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    norm = np.linalg.norm(axis, axis=1, keepdims=True)
+    axis = np.where(norm > 0, axis / np.where(norm > 0, norm, 1.0), [1.0, 0.0, 0.0])
     centres = positions + t.centre_offset_m * axis
     sdirs = [directivity(t.speaker_p, a) for a in axis]
     mdir = None
