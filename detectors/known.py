@@ -40,7 +40,7 @@ FLOOR_DB = 13.0
 """The direct path must stand this far above the noise floor, dB (Gaussian noise alone
 reaches about 12 dB over its rms once in a few thousand samples)."""
 
-LOBE_RATIO = 0.9
+LOBE_RATIO = 0.8
 """Within the direct path's envelope lobe, the first peak of the response at least this
 fraction of the lobe's largest one is the arrival."""
 

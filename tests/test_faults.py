@@ -326,7 +326,10 @@ def test_untrusted_reference_leaves_the_solver_frame(tmp_path, capsys, caplog):
     assert rc == 0, err
     assert "reference.csv is not used: only" in err and "solver's frame" in err
     assert "RMSE vs reference" not in out
-    assert abs(float(_positions(tmp_path / "o")["mic1"]["x"])) < 1e-3  # solver's gauge
+    # the solver's gauge: one microphone (which one depends on the data's last digits) at
+    # the origin
+    pos = [r for r in _positions(tmp_path / "o").values() if r["kind"] == "mic"]
+    assert min(max(abs(float(r["x"])), abs(float(r["y"]))) for r in pos) < 1e-3
 
 
 def test_solve_keeps_an_empty_row_and_its_label(tmp_path, capsys, caplog):
