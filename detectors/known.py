@@ -1,12 +1,14 @@
 """Times of flight for known emitted signals (speakers on the recording sound card).
 
 For each emission (start time known in the recording's clock) and channel, the segment
-after the start is deconvolved by the emitted signal (regularized, Wiener-style matched
-filtering: ``H = conj(S) X / (|S|^2 + reg max|S|^2)``), which gives a band-limited estimate
-of the impulse response from the speaker to the microphone. The **first** peak of its
-envelope within ``first_ratio`` of the strongest one is the direct path (reflections come
-later and can be stronger); it is refined to sub-sample resolution on the continuous
-band-limited response.
+after the start is deconvolved by the emitted signal (``H = conj(S) X / (|S|^2 + lam)``,
+``lam`` the Wiener value for the white sensor noise measured in the :data:`PRE_S` seconds
+before the emission, at least ``reg max|S|^2``), which gives a band-limited estimate of the
+impulse response from the speaker to the microphone. The **first** lobe of its envelope
+within ``first_ratio`` of the strongest and :data:`FLOOR_DB` above the noise floor is the
+direct path (reflections come later and can be stronger; noise before it does not stand
+out); it is timed at the response's first peak within :data:`LOBE_RATIO` of the lobe's
+largest and refined to sub-sample resolution on the continuous band-limited response.
 
 With a loopback channel (the sound card output wired back to an input), each emission's
 electrical arrival on that channel is measured the same way and the times of flight are
@@ -32,7 +34,18 @@ from ._validate import (
 )
 from .gcc import INTERP, refine_peak
 
-__all__ = ["Known", "detect_known"]
+__all__ = ["FLOOR_DB", "LOBE_RATIO", "PRE_S", "Known", "detect_known"]
+
+FLOOR_DB = 13.0
+"""The direct path must stand this far above the noise floor, dB (Gaussian noise alone
+reaches about 12 dB over its rms once in a few thousand samples)."""
+
+LOBE_RATIO = 0.8
+"""Within the direct path's envelope lobe, the first peak of the response at least this
+fraction of the lobe's largest one is the arrival."""
+
+PRE_S = 0.01
+"""Seconds of recording before each emission that give the noise floor."""
 
 
 class Known(NamedTuple):
@@ -46,7 +59,9 @@ class Known(NamedTuple):
         Height of the picked peak relative to the strongest peak in the search range
         (1 when the direct path is the strongest arrival).
     snr_db : ndarray, shape (m, n)
-        Picked peak over the median envelope of the search range, dB.
+        Picked peak over the noise floor, dB: the envelope's rms over the
+        :data:`PRE_S` seconds before the emission, or (lower, or when the recording starts
+        too soon) its median over the search range taken as noise.
     channels : ndarray of int, shape (m,)
         Input channel of each row (the loopback channel is not a row).
     """
@@ -55,6 +70,38 @@ class Known(NamedTuple):
     peak: np.ndarray
     snr_db: np.ndarray
     channels: np.ndarray
+
+
+def _envelope(G: np.ndarray, n: int) -> np.ndarray:
+    """Magnitude of the analytic signal of ``irfft(G, n)`` (its Hilbert envelope)."""
+    A = np.zeros(n, dtype=complex)
+    A[: G.size] = G
+    A[1 : (n + 1) // 2] *= 2.0
+    if n % 2 == 0:
+        A[n // 2] = G[-1]
+    return np.abs(sfft.ifft(A))
+
+
+def _wiener(seg: np.ndarray, lag_lo: int, P: np.ndarray) -> float:
+    """Wiener regularization ``noise / response`` power per bin for a white sensor noise.
+
+    The noise variance is that of the ``lag_lo`` samples before the emission; the
+    response's power spectrum is taken flat, its level what the segment's energy leaves
+    after the noise (Parseval: ``sum |X|^2 / n = sum x^2``). 0 without a noise estimate.
+    """
+    if lag_lo < 32:
+        return 0.0
+    var = float(np.mean(seg[:lag_lo] ** 2))
+    if var == 0:
+        return 0.0
+    noise = seg.size * var
+    signal = float(np.sum(seg**2)) - noise
+    s2 = float(np.sum(P)) / (P.size - 1)  # sum s^2 from the one-sided spectrum
+    return noise * s2 / max(signal, 1e-3 * noise)
+
+
+def _local_max(x: np.ndarray) -> np.ndarray:
+    return np.r_[False, (x[1:-1] >= x[:-2]) & (x[1:-1] >= x[2:]), False]
 
 
 def _arrival(
@@ -67,25 +114,47 @@ def _arrival(
     first_ratio: float,
     min_snr_db: float,
     interp: str,
+    floor_db: float = FLOOR_DB,
+    lobe_ratio: float = LOBE_RATIO,
 ) -> tuple[float, float, float]:
-    """First arrival (samples from seg[0]) of the template in ``seg``."""
+    """First arrival (samples from seg[0]) of the template in ``seg``.
+
+    Lags ``0 .. lag_lo - 1`` come before the emission (sensor noise only): their envelope
+    gives the noise floor.
+    """
     X = sfft.rfft(seg, n)
     P = np.abs(S) ** 2
-    G = (np.conj(S) * X / (P + reg * P.max()))[None, :]
-    h = sfft.irfft(G, n)[0]
+    G = np.conj(S) * X / (P + max(reg * P.max(), _wiener(seg, lag_lo, P)))
+    h = sfft.irfft(G, n)
+    envelope = _envelope(G, n)
     lags = np.arange(lag_lo, lag_hi + 1)
-    env = np.abs(h[lags % n])
+    env = envelope[lags % n]
     top = env.max()
-    noise = np.median(env) + 1e-300
-    if top <= 0 or 20 * np.log10(top / noise) < min_snr_db:
-        return np.nan, 0.0, 20 * np.log10(max(top, 1e-300) / noise)
-    ismax = np.r_[False, (env[1:-1] >= env[:-2]) & (env[1:-1] >= env[2:]), False]
-    cand = np.flatnonzero(ismax & (env >= first_ratio * top))
-    i = int(cand[0]) if cand.size else int(np.argmax(env))
-    k0 = lags[i]
+    # noise floor (envelope rms): the lags before the emission, or the search range's
+    # median as if it were noise (Rayleigh: median = sqrt(ln 2) rms), whichever is lower;
+    # in a reverberant room the median is the reverberation's, well above the noise
+    floor = np.median(env) / np.sqrt(np.log(2.0)) + 1e-300
+    if lag_lo >= 32:
+        floor = min(floor, float(np.sqrt(np.mean(envelope[:lag_lo] ** 2))) + 1e-300)
+    if top <= 0 or 20 * np.log10(top / floor) < min_snr_db:
+        return np.nan, 0.0, 20 * np.log10(max(top, 1e-300) / floor)
+    ok = _local_max(env) & (env >= first_ratio * top) & (env >= floor * 10 ** (floor_db / 20))
+    if not ok.any():
+        return np.nan, 0.0, 20 * np.log10(top / floor)
+    i = int(np.flatnonzero(ok)[0])
+    # the direct path's lobe of the envelope; its first |h| peak near the lobe's maximum
+    half = 0.5 * env[i]
+    lo, hi = i, i
+    while lo > 0 and env[lo - 1] >= half:
+        lo -= 1
+    while hi < env.size - 1 and env[hi + 1] >= half:
+        hi += 1
+    ah = np.abs(h[lags[lo : hi + 1] % n])
+    pk = _local_max(np.r_[0.0, ah, 0.0])[1:-1] & (ah >= lobe_ratio * ah.max())
+    k0 = lags[lo + int(np.flatnonzero(pk)[0])]
     sign = 1.0 if h[k0 % n] >= 0 else -1.0
-    lag, val = refine_peak(sign * G, sign * h[None, :], np.array([k0]), n, interp)
-    return float(lag[0]), float(abs(val[0]) / top), float(20 * np.log10(env[i] / noise))
+    lag, _ = refine_peak(sign * G[None, :], sign * h[None, :], np.array([k0]), n, interp)
+    return float(lag[0]), float(env[i] / top), float(20 * np.log10(env[i] / floor))
 
 
 def detect_known(
@@ -122,7 +191,8 @@ def detect_known(
     first_ratio : float
         The direct path is the first envelope peak at least this fraction of the strongest.
     min_snr_db : float
-        Entries whose strongest peak is less than this above the median envelope are NaN.
+        Entries whose strongest peak is less than this above the noise floor (see
+        :attr:`Known.snr_db`) are NaN.
     reg : float
         Regularization of the deconvolution relative to the template's peak power.
     interp : {"bandlimited", "parabolic", "none"}
@@ -182,19 +252,22 @@ def detect_known(
     s = s.astype(np.float64)
     guard = 8
     span = int(np.ceil(max_tof * fs)) + guard
-    n = sfft.next_fast_len(s.size + span + 2 * guard + s.size, real=True)
+    pre = round(PRE_S * fs)
+    n = sfft.next_fast_len(pre + s.size + span + 2 * guard + s.size, real=True)
     S = sfft.rfft(s, n)
     tof = np.full((m, st.size), np.nan)
     pk = np.zeros((m, st.size))
     snr = np.zeros((m, st.size))
     for j, t0 in enumerate(st):
-        p0 = int(np.floor(t0 * fs)) - guard
-        lo, hi = max(p0, 0), min(p0 + s.size + span + guard, N)
+        first = int(np.floor(t0 * fs)) - guard
+        before = int(np.clip(first, 0, pre))  # recorded samples before it: the noise floor
+        p0 = first - before
+        lo, hi = max(p0, 0), min(first + s.size + span + guard, N)
         for i in range(m):
-            seg = np.zeros(s.size + span + guard)
+            seg = np.zeros(before + s.size + span + guard)
             seg[lo - p0 : hi - p0] = a[i, lo:hi]
             lag, ratio, sn = _arrival(
-                seg, S, n, 0, span + guard, reg, first_ratio, min_snr_db, interp
+                seg, S, n, before, before + span + guard, reg, first_ratio, min_snr_db, interp
             )
             tof[i, j] = (p0 + lag) / fs - t0
             pk[i, j], snr[i, j] = ratio, sn
