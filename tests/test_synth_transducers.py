@@ -94,17 +94,24 @@ def test_detector_sees_one_constant_delay_per_speaker(real):
     assert 0.0 < np.mean(err) < 0.03e-3
 
 
-def test_process_with_the_latency_known_is_within_1_cm(real):
-    """End to end with the latency known (start_s corrected by it): microphones within 1 cm.
-    Uncorrected, the 2.5 ms (86 cm) latency spoils the geometry."""
+def test_process_estimates_the_latency_and_is_within_1_cm(real):
+    """End to end (issue 14 target): with no loopback the output latency is estimated by
+    default, within 0.02 ms, and the microphones come within 1 cm; told the latency is 0,
+    the 2.5 ms (86 cm) latency spoils the geometry; given it, the same accuracy."""
     folder, truth = real
+    lat = truth["transducers"]["latency_s"]
     rec = read_folder(folder)
-    wrong = process(rec, plots=False).summary.rmse_mics_m
-    for s in rec.session.speakers:
-        s.start_s += truth["transducers"]["latency_s"]
     res = process(rec, plots=False)
+    assert res.summary.latency_s == pytest.approx(lat, abs=2e-5)
     assert res.summary.rmse_mics_m <= 0.01
+    rec.session.latency_s = 0.0
+    wrong = process(rec, plots=False).summary.rmse_mics_m
     assert wrong > 2 * res.summary.rmse_mics_m
+    rec.session.latency_s = None
+    for s in rec.session.speakers:
+        s.start_s += lat
+    known = process(rec, plots=False)
+    assert known.summary.rmse_mics_m <= 0.01
 
 
 def test_cli_transducers(tmp_path, capsys):
