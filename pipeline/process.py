@@ -117,6 +117,11 @@ class Summary:
     undetermined : tuple of str
         ``"name: reason"`` for each node whose position is not (fully) determined.
     warnings : tuple of str
+    devices : tuple of dict
+        Recorders with their own clocks (``[[devices]]``): per device ``name``,
+        ``offset_s`` and ``offset_std_s`` (its clock's start against the first device's,
+        seconds), ``drift_ppm`` and ``drift_std_ppm`` (0 when not estimated). Empty (and
+        absent from :meth:`to_dict`) for one clock.
     """
 
     mode: str
@@ -138,6 +143,7 @@ class Summary:
     rmse_all_m: float | None = None
     undetermined: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
+    devices: tuple[dict[str, Any], ...] = ()
 
     def rows(self) -> list[tuple[str, str]]:
         """(label, formatted value) pairs of the display table (CLI and report)."""
@@ -173,6 +179,11 @@ class Summary:
         ):
             if v is not None:
                 out.append((label, f(v)))
+        for d in self.devices:
+            out.append((f"device {d['name']}: offset (s)",
+                        f"{d['offset_s']:+.7f} ± {d['offset_std_s']:.1e}"))  # fmt: skip
+            out.append((f"device {d['name']}: drift (ppm)",
+                        f"{d['drift_ppm']:+.3f} ± {d['drift_std_ppm']:.3f}"))  # fmt: skip
         if self.undetermined:
             out.append(("undetermined", "; ".join(self.undetermined)))
         return out
@@ -180,6 +191,8 @@ class Summary:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary with the field names as keys (NaN as ``None``)."""
         d = dataclasses.asdict(self)
+        if not self.devices:
+            del d["devices"]
         for k, v in d.items():
             if isinstance(v, float) and not math.isfinite(v):
                 d[k] = None
@@ -807,7 +820,12 @@ def detect(
                 else:
                     if max_delay is None:
                         max_delay = _aperture_delay(rec, c)
-                    arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
+                    if rec.devices:  # recorders with their own clocks
+                        from .devices import detect_devices
+
+                        arrivals, conf, settings = detect_devices(rec, mics, max_delay)
+                    else:
+                        arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
                 break
             except detectors.SilentChannelError as exc:
                 dead = [mics[i] for i in exc.channels]
@@ -978,7 +996,12 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     try:
         if mode == "toa":
             M, shifts = _check_speakers(det, M, None, hint, notes, seed)
-        g = _solve(M, mode, hint, chain, seed)
+        if rec.devices:
+            from . import devices
+
+            g = devices.solve(M, rec, mics, hint, chain, seed)
+        else:
+            g = _solve(M, mode, hint, chain, seed)
         if mode == "toa":
             M, more = _check_speakers(det, M, g, hint, notes, seed)
             if more.any():
@@ -1033,6 +1056,10 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         g.metadata = meta
     c_words = _speed_words(det.settings.get("speed_of_sound_source", ""), sess)
     summary = _summary(g, M, mode, p, cmp_, c, c_words)
+    if rec.devices:
+        from .devices import summary_devices
+
+        summary = dataclasses.replace(summary, devices=summary_devices(g, c))
     if summary.residual_rms_m > RESIDUAL_WARN:
         notes.append(
             f"residual RMS {1000 * summary.residual_rms_m:.1f} mm is large for the chosen model "

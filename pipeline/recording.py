@@ -25,6 +25,10 @@ name comparing numerically (``ch2`` before ``ch10``). Hidden files (``.name``) a
     name = "spk1"
     signal = "signals/sweep.wav"    # what was played, mono, relative to the folder
     start_s = 0.50                  # when it started, on the recording's clock (seconds)
+    drift = true                    # with [[devices]]: estimate clock drift (default: chosen)
+    [[devices]]                     # present -> microphones on recorders with their own clocks
+    name = "phone1"                 # microphones are then named phone1:1, phone1:2, ...
+    files = ["phone1.wav"]          # all channels of these files share one clock
 
 Every failure raises :class:`RecordingError` (a ``ValueError``) with a one-line message.
 """
@@ -57,6 +61,8 @@ __all__ = [
     "KINDS",
     "POSITION_EXTRAS",
     "AudioWriter",
+    "DeviceAudio",
+    "DeviceSpec",
     "Recording",
     "RecordingError",
     "Reference",
@@ -102,6 +108,7 @@ SESSION_KEYS = (
     "speed_of_sound", "temperature_c", "humidity_pct", "microphones", "loopback", "receiver_dim",
 )  # fmt: skip
 SPEAKER_KEYS = ("name", "signal", "start_s")
+DEVICE_KEYS = ("name", "files")
 SUBTYPES = {".wav": ("PCM_16", "PCM_24", "FLOAT"), ".flac": ("PCM_16", "PCM_24")}
 FLAC_MAX_CHANNELS = 8
 OWNED_FILES = ("session.toml", "reference.csv", "truth.json")
@@ -215,6 +222,51 @@ class Speaker:
 
 
 @dataclass
+class DeviceSpec:
+    """One ``[[devices]]`` entry: a recorder with its own clock.
+
+    Attributes
+    ----------
+    name : str
+        Label; its microphones are ``<name>:1``, ``<name>:2``, ... (1-based channel within
+        the device, over its files in the order listed).
+    files : list of str
+        Its audio files (top level of the folder); all their channels share one clock.
+    """
+
+    name: str
+    files: list[str]
+
+
+@dataclass
+class DeviceAudio:
+    """A device as read from the folder: its files' common sample rate and length.
+
+    Attributes
+    ----------
+    name : str
+    files : list of Path
+    fs : int
+        Sample rate, Hz (its own clock).
+    frames : int
+        Samples per channel.
+    channels : list of int
+        Its channels' indices in the recording's channel order.
+    """
+
+    name: str
+    files: list[Path]
+    fs: int
+    frames: int
+    channels: list[int]
+
+    @property
+    def duration(self) -> float:
+        """Seconds on the device's clock."""
+        return self.frames / self.fs
+
+
+@dataclass
 class Session:
     """The parsed ``session.toml`` (all fields optional, see the module docstring)."""
 
@@ -225,6 +277,8 @@ class Session:
     loopback: int | None = None
     receiver_dim: int | None = None
     speakers: list[Speaker] = field(default_factory=list)
+    devices: list[DeviceSpec] = field(default_factory=list)
+    drift: bool | None = None
 
     @property
     def mode(self) -> str:
@@ -267,6 +321,11 @@ class Session:
                 f"signal = {_toml_value(spk.signal)}",
                 f"start_s = {_toml_value(float(spk.start_s))}",
             ]
+        if self.drift is not None:
+            lines.append(f"drift = {_toml_value(self.drift)}")
+        for dev in self.devices:
+            lines += ["", "[[devices]]", f"name = {_toml_value(dev.name)}",
+                      f"files = {_toml_value(list(dev.files))}"]  # fmt: skip
         return "\n".join(lines) + "\n"
 
 
@@ -329,11 +388,10 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
         except tomllib.TOMLDecodeError as exc:
             raise RecordingError(f"session.toml: invalid TOML: {exc}") from None
     p = "session.toml: "
-    unknown = [k for k in data if k not in (*SESSION_KEYS, "speakers")]
+    known = (*SESSION_KEYS, "speakers", "drift", "devices")
+    unknown = [k for k in data if k not in known]
     if unknown:
-        raise RecordingError(
-            f"{p}unknown key {unknown[0]!r} (known: {', '.join((*SESSION_KEYS, 'speakers'))})"
-        )
+        raise RecordingError(f"{p}unknown key {unknown[0]!r} (known: {', '.join(known)})")
     s = Session()
     if "speed_of_sound" in data:
         s.speed_of_sound = _number(f"{p}speed_of_sound", data["speed_of_sound"], positive=True)
@@ -411,7 +469,59 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
                 raise RecordingError(f"{w}.signal must be a path inside the folder, got {sig!r}")
             start = _number(f"{w}.start_s", entry["start_s"], nonneg=True)
             s.speakers.append(Speaker(name=name, signal=sig, start_s=start))
+    if "devices" in data:
+        s.devices = _parse_devices(data["devices"], p)
+        if s.speakers:
+            raise RecordingError(
+                f"{p}[[speakers]] and [[devices]] together are not supported: speaker start "
+                "times need one clock (TOA); recorders with their own clocks take claps (TDOA)"
+            )
+        if s.loopback is not None:
+            raise RecordingError(f"{p}loopback needs one clock: not supported with [[devices]]")
+    if "drift" in data:
+        if not isinstance(data["drift"], bool):
+            raise RecordingError(f"{p}drift must be true or false, got {data['drift']!r}")
+        if not s.devices:
+            raise RecordingError(f"{p}drift is about device clocks: it needs [[devices]]")
+        s.drift = data["drift"]
     return s
+
+
+def _parse_devices(devs: Any, p: str) -> list[DeviceSpec]:
+    """The ``[[devices]]`` array of tables (names unique, each file in one device)."""
+    if not isinstance(devs, list) or not devs or not all(isinstance(x, dict) for x in devs):
+        raise RecordingError(f"{p}devices must be a non-empty array of tables ([[devices]])")
+    out: list[DeviceSpec] = []
+    owner: dict[str, str] = {}
+    for k, entry in enumerate(devs):
+        w = f"{p}devices[{k}]"
+        bad = [x for x in entry if x not in DEVICE_KEYS]
+        if bad:
+            raise RecordingError(f"{w}: unknown key {bad[0]!r} (known: {', '.join(DEVICE_KEYS)})")
+        for x in DEVICE_KEYS:
+            if x not in entry:
+                raise RecordingError(f"{w}.{x} is missing")
+        name, files = entry["name"], entry["files"]
+        if not isinstance(name, str) or not name.strip() or ":" in name or name != name.strip():
+            raise RecordingError(
+                f"{w}.name must be a non-empty string without ':' or surrounding spaces "
+                f"(microphones are named <device>:<channel>), got {name!r}"
+            )
+        if any(d.name == name for d in out):
+            raise RecordingError(f"{w}.name {name!r} is used twice")
+        if not isinstance(files, list) or not files or not all(isinstance(f, str) for f in files):
+            raise RecordingError(f"{w}.files must be a non-empty list of file names")
+        for f in files:
+            if Path(f).name != f or f.startswith("."):
+                raise RecordingError(
+                    f"{w}.files: {f!r} must be an audio file at the top level of the folder"
+                )
+            if f in owner:
+                where = "twice in" if owner[f] == name else f"in devices {owner[f]!r} and"
+                raise RecordingError(f"{w}.files: {f} is listed {where} {name!r}")
+            owner[f] = name
+        out.append(DeviceSpec(name, list(files)))
+    return out
 
 
 # ------------------------------------------------------------------------- reference
@@ -535,6 +645,12 @@ class Recording:
         The audio files, in channel order (one multichannel file or one mono file each).
     frames : int
         Samples per channel.
+    devices : list of DeviceAudio
+        With ``[[devices]]`` in ``session.toml``: the recorders, each on its own clock
+        (sample rate, length); ``fs`` is then the first (reference) device's rate,
+        ``frames`` the longest device's length, channel names are ``<device>:<k>``, and
+        :meth:`read` reads each channel at sample indices of its own device (zeros past its
+        end). Empty for one clock.
     """
 
     path: Path
@@ -545,6 +661,7 @@ class Recording:
     truth: dict[str, Any] | None = None
     files: list[Path] = field(default_factory=list)
     frames: int = 0
+    devices: list[DeviceAudio] = field(default_factory=list)
     _audio: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -584,10 +701,29 @@ class Recording:
         chans = list(range(self.n_channels)) if channels is None else list(channels)
         if self._audio is not None:
             return self._audio[chans, start:stop]
+        if self.devices:
+            return self._read_devices(start, stop, chans)
         if len(self.files) == 1:
             data = _read_audio(self.files[0], start, stop)
             return data[chans]
         return np.vstack([_read_audio(self.files[c], start, stop) for c in chans])
+
+    def _read_devices(self, start: int, stop: int, chans: list[int]) -> np.ndarray:
+        """Samples ``start:stop`` of each channel on its own device's clock (zero-padded)."""
+        out = np.zeros((len(chans), stop - start))
+        for dev in self.devices:
+            want = [(r, dev.channels.index(c)) for r, c in enumerate(chans) if c in dev.channels]
+            if not want or start >= dev.frames:
+                continue
+            parts = [_read_audio(f, start, min(stop, dev.frames)) for f in dev.files]
+            data = np.vstack(parts)
+            for r, k in want:
+                out[r, : data.shape[1]] = data[k]
+        return out
+
+    def device_of(self, channel: int) -> int:
+        """Index into :attr:`devices` of the device recording ``channel``."""
+        return next(k for k, d in enumerate(self.devices) if channel in d.channels)
 
     def blocks(self, channels: list[int] | None = None, blocksize: int = 1 << 16):
         """Iterate over the audio in consecutive blocks (len(channels), <= blocksize)."""
@@ -604,7 +740,10 @@ class Recording:
     def mic_name(self, channel: int) -> str:
         """The name of the microphone on ``channel`` (0-based): ``micK`` for the K-th channel
         that is not the loopback, whichever channels ``session.microphones`` selects, so a
-        left-out channel never renames the others (``reference.csv`` stays valid)."""
+        left-out channel never renames the others (``reference.csv`` stays valid).
+        With devices: ``<device>:<k>``, the k-th channel (1-based) of its device."""
+        if self.devices:
+            return self.channel_names[channel]
         lb = self.session.loopback
         if channel == lb:
             return f"ch{channel + 1}"
@@ -680,7 +819,14 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
     files = audio_files(folder)
     if not files:
         raise RecordingError(f"no audio ({', '.join('*' + x for x in AUDIO_SUFFIXES)}) in {folder}")
-    if len(files) == 1:
+    st = folder / "session.toml"
+    devices: list[DeviceAudio] = []
+    if st.exists() and (spec := parse_session(_read_text(st))).devices:
+        files, devices = _device_layout(folder, files, spec.devices)
+        fs, frames = devices[0].fs, max(d.frames for d in devices)
+        names = [f"{d.name}:{k + 1}" for d in devices for k in range(len(d.channels))]
+        n_ch = len(names)
+    elif len(files) == 1:
         n_ch, fs, frames = _audio_info(files[0])
         names = [f"ch{k}" for k in range(n_ch)]
     else:
@@ -715,7 +861,6 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
         raise RecordingError(f"the audio in {folder} is empty (0 samples)")
 
     session = Session()
-    st = folder / "session.toml"
     if st.exists():
         session = parse_session(_read_text(st), n_channels=n_ch)
         if load_signals:
@@ -736,7 +881,57 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
             raise RecordingError(f"truth.json: invalid JSON: {exc}") from None
         if not isinstance(truth, dict):
             raise RecordingError("truth.json must hold a JSON object")
-    return Recording(folder, fs, names, session, reference, truth, files=files, frames=frames)
+    return Recording(folder, fs, names, session, reference, truth, files=files, frames=frames,
+                     devices=devices)  # fmt: skip
+
+
+def _device_layout(
+    folder: Path, found: list[Path], specs: list[DeviceSpec]
+) -> tuple[list[Path], list[DeviceAudio]]:
+    """The devices' files, rates, lengths and channels (``[[devices]]`` checked on disk)."""
+    p = "session.toml: "
+    listed = {f for d in specs for f in d.files}
+    stray = [f.name for f in found if f.name not in listed]
+    if stray:
+        raise RecordingError(
+            f"{p}audio file {stray[0]} is in no [[devices]] entry: list it in one device's "
+            "files (every top-level audio file is recorded channels)"
+        )
+    files: list[Path] = []
+    devices: list[DeviceAudio] = []
+    ch = 0
+    for k, spec in enumerate(specs):
+        w = f"{p}devices[{k}] ({spec.name})"
+        paths = []
+        for name in spec.files:
+            f = folder / name
+            if not f.is_file():
+                raise RecordingError(f"{w}: file not found: {name}")
+            if f.suffix.lower() not in AUDIO_SUFFIXES:
+                raise RecordingError(
+                    f"{w}: {name} is not an audio file ({', '.join(AUDIO_SUFFIXES)})"
+                )
+            paths.append(f)
+        infos = [_audio_info(f) for f in paths]
+        for f, (_, r, n) in zip(paths, infos, strict=True):
+            if r != infos[0][1]:
+                raise RecordingError(
+                    f"{w}: files of one device share one clock, but {paths[0].name} is "
+                    f"{infos[0][1]} Hz and {f.name} is {r} Hz"
+                )
+            if n != infos[0][2]:
+                raise RecordingError(
+                    f"{w}: files of one device must have the same length, but "
+                    f"{paths[0].name} has {infos[0][2]} samples and {f.name} has {n}"
+                )
+        if infos[0][2] == 0:
+            raise RecordingError(f"{w}: the audio is empty (0 samples)")
+        n_ch = sum(c for c, _, _ in infos)
+        devices.append(DeviceAudio(spec.name, paths, infos[0][1], infos[0][2],
+                                   list(range(ch, ch + n_ch))))  # fmt: skip
+        files += paths
+        ch += n_ch
+    return files, devices
 
 
 def _read_text(f: Path) -> str:
@@ -899,6 +1094,9 @@ def write_folder(
         Samples in [-1, 1]; values outside are clipped for PCM subtypes. Audio too long
         to hold is an object with ``n_channels`` and ``write(writer)`` that writes its
         blocks through an :class:`AudioWriter` (``synth.StreamedAudio``).
+        Several recorders (``[[devices]]``): a dict of file name (top level, without
+        suffix) -> ``(fs, samples)`` with samples of shape (channels, samples), each file
+        at its own rate and length (``fs`` then only sets the rate of ``signals``).
     fs : int
         Sample rate, Hz.
     session, reference, truth : optional
@@ -927,8 +1125,14 @@ def write_folder(
     out = Path(out)
     suffix = "." + audio_format.lower().lstrip(".")
     _check_subtype(suffix, subtype)
+    per_file = isinstance(audio, dict)
     streamed = hasattr(audio, "n_channels") and hasattr(audio, "write")
-    if not streamed:
+    if per_file:
+        for name, (_, x) in audio.items():
+            if Path(name).name != name or not np.all(np.isfinite(x)) or np.ndim(x) != 2:
+                raise RecordingError(f"audio file {name!r}: a top-level name and finite "
+                                     "(channels, samples) samples are needed")  # fmt: skip
+    elif not streamed:
         audio = np.asarray(audio, dtype=float)
         if audio.ndim != 2 or audio.shape[1] == 0:
             raise RecordingError(f"audio must have shape (channels, samples), got {audio.shape}")
@@ -941,7 +1145,7 @@ def write_folder(
     for rel in [*(signals or {}), *(extra_files or {})]:
         if Path(rel).is_absolute() or ".." in Path(rel).parts:
             raise RecordingError(f"file name must be relative to the folder, got {rel!r}")
-    if not streamed and suffix == ".flac" and audio.shape[0] > FLAC_MAX_CHANNELS:
+    if not streamed and not per_file and suffix == ".flac" and audio.shape[0] > FLAC_MAX_CHANNELS:
         per_channel = True
     if force and out.is_dir():  # replace only a recording soundgeom wrote, never someone's
         foreign = atomic.foreign_files(out, _recording_files(out, extra=list(extra_files or {})))
@@ -951,7 +1155,11 @@ def write_folder(
                 "replaces only recordings written by soundgeom; choose another folder"
             )
     with atomic.staged_dir(out) as tmp:
-        if streamed:
+        if per_file:
+            for name, (rate, x) in audio.items():
+                x = np.asarray(x, dtype=float)
+                write_audio(tmp / f"{name}{suffix}", x[0] if len(x) == 1 else x, rate, subtype)
+        elif streamed:
             writer = AudioWriter(tmp, audio.n_channels, fs, suffix, subtype, per_channel)
             try:
                 audio.write(writer)

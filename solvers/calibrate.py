@@ -53,6 +53,8 @@ MODELS = (
     "tdoa-receivers-collinear",
     "tdoa-async",
     "tdoa-async-receivers-planar",
+    "tdoa-async-drift",
+    "tdoa-async-drift-receivers-planar",
 )
 #: Truncation of the squared normalized residual, in noise standard deviations.
 TRUNCATION = 3.0
@@ -69,6 +71,7 @@ class _Candidate:
     fit_dim: int  # dimension of the fit
     receiver_dim: int | None  # of the fitted rows (None: full)
     swapped: bool  # rows of the fit are the senders
+    drift: bool | None = None  # asynchronous devices: fit the clock drift
 
 
 def _candidates(model: str, dim: int, receiver_dim: int | None, m: int, n: int) -> list[_Candidate]:
@@ -205,8 +208,11 @@ def calibrate(
         see there for how many microphones, devices and sounds are needed). The result
         carries ``device_names``, ``device_offsets`` (metres), ``device_drift`` and their
         1-sigma.
-    drift : bool
-        With ``devices``: estimate each device's clock drift too.
+    drift : bool or None
+        With ``devices``: estimate each device's clock drift too. None: chosen by the
+        criterion, like the sub-model — every candidate is fitted without and with drift
+        (the latter named ``tdoa-async-drift...``), the drift's ``K - 1`` parameters
+        paying ``log N`` each.
 
     Returns
     -------
@@ -276,13 +282,20 @@ def calibrate(
         from .tdoa.devices import calibrate_devices
 
         solver = calibrate_devices
-        kw.update(devices=devices, drift=bool(drift))
+        kw.update(devices=devices)
         cands = [c for c in cands if c.receiver_dim in (None, dim - 1)]
         for c in cands:
             c.name = c.name.replace("tdoa", "tdoa-async", 1)
-        n_device_params = (len(set(np.asarray(devices).tolist())) - 1) * (2 if drift else 1)
+            c.drift = bool(drift)
+        if drift is None:  # with and without drift, each sub-model; drift after
+            cands = [
+                *[_Candidate(c.name, c.fit_dim, c.receiver_dim, c.swapped, False) for c in cands],
+                *[_Candidate(c.name.replace("tdoa-async", "tdoa-async-drift", 1), c.fit_dim,
+                             c.receiver_dim, c.swapped, True) for c in cands],
+            ]  # fmt: skip
+        n_device_params = len(set(np.asarray(devices).tolist())) - 1
     if model == "tdoa" and len(cands) > 1:  # full model first: the gate needs it
-        cands = cands[-1:] + cands[:-1]
+        cands = sorted(cands, key=lambda c: c.receiver_dim is not None)
 
     obs = np.isfinite(M)
     N = int(obs.sum())
@@ -297,6 +310,8 @@ def calibrate(
                                  f"not thin (thickness >= {TDOA_THIN})"})  # fmt: skip
                 continue
         A = M.T if c.swapped else M
+        if c.drift is not None:
+            kw["drift"] = c.drift
         try:
             g = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, **kw)
         except (InputError, SolveError) as exc:
@@ -306,7 +321,7 @@ def calibrate(
             continue
         rows_p = c.receiver_dim if c.receiver_dim is not None else c.fit_dim
         k = free_parameters(g.receivers, g.senders, g.offsets, c.fit_dim, rows_p)
-        k += n_device_params
+        k += n_device_params * (2 if c.drift else 1)
         fits.append((c, g, k))
     if not fits:
         if len(errors) == 1:

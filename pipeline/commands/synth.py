@@ -78,6 +78,33 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="claps, chirps: recording length, s (sounds spread over it; default ~20 s, ~10 s)",
     )
     p.add_argument("--per-channel", action="store_true", help="one mono file per channel")
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        metavar="K",
+        help="claps, chirps: record on K recorders with their own clocks (per-device files)",
+    )
+    p.add_argument(
+        "--device-offset-s",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="with --devices: start offsets up to S seconds (default 2)",
+    )
+    p.add_argument(
+        "--drift-ppm",
+        type=float,
+        default=50.0,
+        metavar="P",
+        help="with --devices: clock drift up to +-P ppm (default 50)",
+    )
+    p.add_argument(
+        "--device-fs",
+        default=None,
+        metavar="HZ[,HZ...]",
+        help="with --devices: each device's sample rate (default --fs), e.g. 48000,44100",
+    )
     p.add_argument("--level", type=float, default=-6.0, help="peak level, dBFS (>0 clips)")
     p.add_argument("--loopback", action="store_true", help="table: record the loopback channel")
     p.add_argument(
@@ -104,6 +131,15 @@ def run(args: argparse.Namespace) -> int:
         v is not None for v in (args.mics, args.sounds, args.duration)
     ):
         raise InputError("--mics, --sounds/--claps and --duration are for claps and chirps")
+    device_fs = None
+    if args.devices is None:
+        if args.device_fs is not None:
+            raise InputError("--device-fs goes with --devices")
+    elif args.device_fs is not None:
+        try:
+            device_fs = [int(v) for v in args.device_fs.split(",")]
+        except ValueError:
+            raise InputError(f"--device-fs must be integers (Hz), got {args.device_fs!r}") from None
     subtype = {"16": "PCM_16", "24": "PCM_24", "float": "FLOAT"}[args.bit_depth]
     if subtype == "FLOAT" and args.format == "flac":
         raise InputError("--bit-depth float needs --format wav (FLAC stores integers)")
@@ -128,6 +164,16 @@ def run(args: argparse.Namespace) -> int:
         mics=args.mics,
         sounds=args.sounds,
         duration=args.duration,
+        **(
+            {}
+            if args.devices is None
+            else dict(
+                devices=args.devices,
+                device_offset_s=args.device_offset_s,
+                drift_ppm=args.drift_ppm,
+                device_fs=device_fs,
+            )
+        ),
     )
     print(f"wrote {args.scenario} recording to {out}")
     return 0

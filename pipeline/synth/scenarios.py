@@ -706,6 +706,10 @@ def make_scenario(
     duration: float | None = None,
     stream: bool | None = None,
     extra_files: dict[str, str] | None = None,
+    devices: int | None = None,
+    device_offset_s: float = 2.0,
+    drift_ppm: float = 50.0,
+    device_fs: list[int] | None = None,
 ) -> Path:
     """Render scenario ``name`` and write it as a recording folder at ``out_dir``.
 
@@ -714,13 +718,28 @@ def make_scenario(
     ``out_dir`` unless ``force``. ``stream`` renders block by block (see
     :func:`synthesize`); by default it does so when the recording has more than
     :data:`STREAM_SAMPLES` samples over all channels, so a 10-minute 16-channel 48 kHz
-    recording is written in a few hundred MB.
+    recording is written in a few hundred MB. ``devices`` (with ``device_offset_s``,
+    ``drift_ppm``, ``device_fs``) records it on several recorders with their own clocks
+    instead (:func:`pipeline.synth.devices.make_device_scenario`).
 
     Returns
     -------
     Path
         ``out_dir``.
     """
+    if devices is not None:
+        from .devices import make_device_scenario
+
+        if loopback or stream or extra_files or layout != "random":
+            raise InputError("devices: no loopback, streaming, extra files or table layout")
+        return make_device_scenario(
+            name, out_dir, devices=devices, device_offset_s=device_offset_s,
+            drift_ppm=drift_ppm, device_fs=device_fs, seed=seed, take=take, rt60=rt60,
+            snr_db=snr_db, fs=fs, force=force, audio_format=audio_format, subtype=subtype,
+            per_channel=per_channel, level_dbfs=level_dbfs, mics=mics, sounds=sounds,
+            duration=duration, max_order=max_order, ray_tracing=ray_tracing,
+            air_absorption=air_absorption,
+        )  # fmt: skip
     out_dir = Path(out_dir)
     if out_dir.exists() and out_dir.is_dir() and any(out_dir.iterdir()) and not force:
         raise rec.RecordingError(f"output folder {out_dir} is not empty (use --force to overwrite)")

@@ -1,0 +1,290 @@
+"""Recordings on several recorders (``[[devices]]``): detection, association, solving.
+
+Each device has its own clock: it started at its own moment (seconds apart from the
+others) and runs at its own rate (drift), possibly at its own sample rate. Steps:
+
+1. **Onsets per device**, on its own clock and sample rate
+   (:func:`soundgeom.detectors.detect_onsets`), grouped into the device's own events
+   (:func:`soundgeom.detectors.associate`; an event time is the median of its channels').
+2. **Coarse clock per device** against the reference (the first device):
+   :func:`match_clock` finds the offset that lines up the most event times (every
+   difference of a device event and a reference event is a candidate; the winner
+   explains the most pairs within the association window), then fits the line
+   ``t_device = offset + (1 + drift) t_reference`` to the matched pairs and matches again.
+   This needs a few sounds at irregular intervals (as hand claps are).
+3. **Events across devices**: each device's audio, resampled to the reference rate when
+   its rate differs (:func:`pipeline.recording.resample`, zero phase) and shifted by a
+   whole number of samples (its coarse offset at mid-recording), forms one multichannel
+   recording on an approximately common clock; :func:`soundgeom.detectors.detect_events`
+   (onsets, association, GCC-PHAT over all channel pairs, also across devices) detects
+   the events, its association window widened by the clocks' remaining error. The times
+   are then put back on each device's own clock (the shift added back, exactly).
+4. **Solving**: :func:`soundgeom.solvers.calibrate` with ``devices=`` (model
+   ``tdoa-async``): each device's offset and, when ``drift = true`` in ``session.toml`` or
+   when the information criterion prefers it (``drift`` unset), its drift.
+
+The matrix handed to the solver holds arrival times on each microphone's own device clock
+(seconds times c); the solver's convention is
+``z_ij = (1 + eps_d)(||r_i - s_j|| + o_j) + u_d``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from soundgeom import detectors
+from soundgeom.errors import InputError
+from soundgeom.solvers import Geometry
+
+from .recording import Recording, _read_audio, resample
+
+__all__ = ["DRIFT_BOUND", "MIN_MATCHED", "detect_devices", "device_rows", "match_clock", "solve"]
+
+#: Largest clock drift assumed when widening association windows (dimensionless).
+DRIFT_BOUND = 200e-6
+#: Fewest events a device must share with the reference device.
+MIN_MATCHED = 4
+#: Samples of slack added to the association window for the clock's remaining error.
+SLACK_S = 0.5e-3
+
+
+def device_rows(rec: Recording, mics: list[int]) -> list[tuple[int, list[int]]]:
+    """``(device index, rows of mics on it)`` for every device with microphones, in order."""
+    out = []
+    for k in range(len(rec.devices)):
+        rows = [r for r, ch in enumerate(mics) if rec.device_of(ch) == k]
+        if rows:
+            out.append((k, rows))
+    return out
+
+
+def _device_audio(rec: Recording, k: int, chans: list[int]) -> np.ndarray:
+    """The device's channels ``chans`` (global indices), at its own rate, (len, frames)."""
+    dev = rec.devices[k]
+    data = np.vstack([_read_audio(f) for f in dev.files])
+    return data[[dev.channels.index(c) for c in chans]]
+
+
+def _event_times(audio: np.ndarray, fs: float, max_delay: float) -> np.ndarray:
+    """The device's own events: median onset time of each (seconds, its clock), sorted."""
+    onsets = detectors.detect_onsets(audio, fs)
+    ev = detectors.associate(onsets, max_delay)
+    if ev.shape[1] == 0:
+        return np.zeros(0)
+    return np.sort(np.nanmedian(ev, axis=0))
+
+
+def _matches(t_dev: np.ndarray, pred: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (reference index, device index) with the device event nearest each
+    prediction within ``tol`` seconds (each device event used once, nearest first)."""
+    if t_dev.size == 0 or pred.size == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    k = np.clip(np.searchsorted(t_dev, pred), 1, max(t_dev.size - 1, 1))
+    lo = np.clip(k - 1, 0, t_dev.size - 1)
+    hi = np.clip(k, 0, t_dev.size - 1)
+    near = np.where(np.abs(t_dev[lo] - pred) <= np.abs(t_dev[hi] - pred), lo, hi)
+    err = np.abs(t_dev[near] - pred)
+    order = np.argsort(err)
+    used: set[int] = set()
+    a, b = [], []
+    for j in order:
+        if err[j] > tol or near[j] in used:
+            continue
+        used.add(int(near[j]))
+        a.append(int(j))
+        b.append(int(near[j]))
+    return np.array(a, int), np.array(b, int)
+
+
+def match_clock(
+    t_dev: np.ndarray, t_ref: np.ndarray, tol: float, drift_bound: float = DRIFT_BOUND
+) -> tuple[float, float, int]:
+    """Coarse clock of a device from its event times and the reference device's.
+
+    Parameters
+    ----------
+    t_dev, t_ref : ndarray, shape (n_d,), (n_0,)
+        Event times, seconds, each on its own clock, ascending.
+    tol : float
+        Largest difference of one sound's times on two devices besides the clocks
+        (the inter-microphone delay bound), seconds.
+    drift_bound : float
+        Largest drift considered when matching before the drift is known.
+
+    Returns
+    -------
+    offset, drift : float
+        ``t_dev ≈ offset + (1 + drift) t_ref`` (seconds, dimensionless).
+    matched : int
+        Events matched.
+    """
+    span = float(np.ptp(t_ref)) if t_ref.size else 0.0
+    tol0 = tol + drift_bound * span
+    cand = (t_dev[:, None] - t_ref[None, :]).ravel()
+    best = (-1, math.inf, 0.0)
+    for d in np.unique(np.round(cand, 6)):
+        a, b = _matches(t_dev, t_ref + d, tol0)
+        if a.size == 0:
+            continue
+        spread = float(np.sum(np.abs(t_dev[b] - t_ref[a] - d)))
+        if (a.size, -spread) > (best[0], -best[1]):
+            best = (a.size, spread, float(d))
+    offset, drift = best[2], 0.0
+    for _ in range(3):
+        a, b = _matches(t_dev, offset + (1 + drift) * t_ref, tol0)
+        if a.size < 2:
+            break
+        x, y = t_ref[a], t_dev[b]
+        if np.ptp(x) > 0 and a.size >= 3:
+            slope = np.polyfit(x, y, 1)[0]
+            drift = float(np.clip(slope - 1, -drift_bound, drift_bound))
+            offset = float(np.median(y - (1 + drift) * x))
+        else:
+            offset = float(np.median(y - x))
+        r = y - offset - (1 + drift) * x
+        tol0 = tol + 3 * float(np.max(np.abs(r - np.median(r)))) + 1e-4
+    a, _ = _matches(t_dev, offset + (1 + drift) * t_ref, tol0)
+    return offset, drift, int(a.size)
+
+
+def detect_devices(
+    rec: Recording, mics: list[int], max_delay: float | None
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Events of a recording on several devices: arrival times on each device's clock.
+
+    Parameters
+    ----------
+    rec : Recording
+        With :attr:`Recording.devices`.
+    mics : list of int
+        Microphone channels (recording order).
+    max_delay : float, optional
+        Largest inter-microphone delay, seconds (default the detector's).
+
+    Returns
+    -------
+    arrivals : ndarray, shape (len(mics), n)
+        Seconds, each row on its own device's clock (NaN missing).
+    confidence : ndarray, shape (len(mics), n)
+    settings : dict
+        The detector's settings and, under ``"devices"``, each device's coarse clock.
+
+    Raises
+    ------
+    InputError
+        A device whose sounds cannot be matched to the reference device's (fewer than
+        :data:`MIN_MATCHED` in common), or a reference device without sounds.
+    """
+    md = float(detectors.stream.DEFAULT_MAX_DELAY if max_delay is None else max_delay)
+    groups = device_rows(rec, mics)
+    fs0 = rec.devices[groups[0][0]].fs
+    audio, times = [], []
+    for k, rows in groups:
+        dev = rec.devices[k]
+        x = _device_audio(rec, k, [mics[r] for r in rows])
+        times.append(_event_times(x, dev.fs, md))
+        if dev.fs != fs0:
+            x = np.vstack([resample(ch, dev.fs, fs0) for ch in x])
+        audio.append(x)
+    ref = rec.devices[groups[0][0]]
+    if times[0].size < MIN_MATCHED:
+        raise InputError(
+            f"device {ref.name} (the time reference) has {times[0].size} sounds detected: "
+            f"at least {MIN_MATCHED} are needed to tie the other devices' clocks to it"
+        )
+    info, shifts = [], []
+    residual = 0.0
+    for (k, _), t in zip(groups, times, strict=True):
+        dev = rec.devices[k]
+        if k == groups[0][0]:
+            off, eps, n = 0.0, 0.0, int(t.size)
+        else:
+            off, eps, n = match_clock(t, times[0], md)
+            if n < MIN_MATCHED:
+                raise InputError(
+                    f"device {dev.name}: only {n} of its {t.size} sounds match the reference "
+                    f"device {ref.name}'s {times[0].size} (at least {MIN_MATCHED} needed): do "
+                    "the devices record the same sounds, at irregular intervals?"
+                )
+        mid = 0.5 * ref.duration
+        s = round((off + eps * mid) * fs0)  # common sample n = device sample n + s
+        residual = max(residual, abs(eps) * max(mid, ref.duration - mid))
+        shifts.append(s)
+        info.append({"name": dev.name, "fs": dev.fs, "sounds": int(t.size),
+                     "matched": n, "coarse_offset_s": off, "coarse_drift_ppm": 1e6 * eps,
+                     "shift_samples": s})  # fmt: skip
+    n_common = max(x.shape[1] - s for x, s in zip(audio, shifts, strict=True))
+    common = np.zeros((len(mics), n_common))
+    for (_, rows), x, s in zip(groups, audio, shifts, strict=True):
+        a = max(0, -s)  # first common sample the device covers
+        b = min(n_common, x.shape[1] - s)
+        common[rows, a:b] = x[:, a + s : b + s]
+    delay = md + residual + SLACK_S
+    ev = detectors.detect_events(common, fs0, max_delay=delay)
+    arrivals = ev.times.copy()
+    for (_, rows), s in zip(groups, shifts, strict=True):
+        arrivals[rows] += s / fs0
+    settings = {
+        "method": "per-device onsets + clock matching + onsets/association/GCC-PHAT",
+        "max_delay_s": max_delay,
+        "association_window_s": delay,
+        "rejected_candidates": int(ev.rejected),
+        "devices": info,
+    }
+    return arrivals, ev.confidence, settings
+
+
+def solve(
+    M: np.ndarray,
+    rec: Recording,
+    mics: list[int],
+    hint: int | None,
+    chain: list[str],
+    seed: int = 0,
+) -> Geometry:
+    """:func:`soundgeom.solvers.calibrate` with the microphones' devices.
+
+    The drift is estimated when ``session.toml`` says ``drift = true``, left out with
+    ``drift = false``, else chosen by the information criterion (``drift=None``).
+    """
+    from soundgeom.solvers import calibrate
+
+    names = [rec.devices[rec.device_of(ch)].name for ch in mics]
+    drift = rec.session.drift
+    g = calibrate(M, "tdoa", dim=3, receiver_dim=hint, seed=seed, devices=names, drift=drift)
+    choice = g.metadata["model_choice"]
+    how = "given" if choice["forced"] else "chosen by the information criterion"
+    d_how = "given in session.toml" if drift is not None else "chosen by the information criterion"
+    with_drift = g.device_drift is not None and bool(np.any(g.device_drift != 0))
+    est = "estimated" if with_drift else "not estimated"
+    chain.append(f"solvers.calibrate: {g.model} ({how}; drift {est}, {d_how})")
+    solver = g.metadata.get("solver", "tdoa.calibrate_devices")
+    chain.append(f"{solver} (device clocks + RANSAC + bundle adjustment)")
+    return g
+
+
+def summary_devices(g: Geometry, c: float) -> tuple[dict[str, Any], ...]:
+    """Each device's offset (s) and drift (ppm) with their 1-sigma, for the summary."""
+    if g.device_offsets is None:
+        return ()
+    K = len(g.device_offsets)
+    names = g.device_names or [f"device{k + 1}" for k in range(K)]
+
+    def arr(v):
+        return np.full(K, np.nan) if v is None else np.asarray(v, float)
+
+    u, us = arr(g.device_offsets), arr(g.device_offset_std)
+    e, es = arr(g.device_drift), arr(g.device_drift_std)
+    return tuple(
+        {
+            "name": names[k],
+            "offset_s": float(u[k] / c),
+            "offset_std_s": float(us[k] / c),
+            "drift_ppm": float(1e6 * e[k]),
+            "drift_std_ppm": float(1e6 * es[k]),
+        }
+        for k in range(K)
+    )
