@@ -890,13 +890,6 @@ def _device_layout(
 ) -> tuple[list[Path], list[DeviceAudio]]:
     """The devices' files, rates, lengths and channels (``[[devices]]`` checked on disk)."""
     p = "session.toml: "
-    listed = {f for d in specs for f in d.files}
-    stray = [f.name for f in found if f.name not in listed]
-    if stray:
-        raise RecordingError(
-            f"{p}audio file {stray[0]} is in no [[devices]] entry: list it in one device's "
-            "files (every top-level audio file is recorded channels)"
-        )
     files: list[Path] = []
     devices: list[DeviceAudio] = []
     ch = 0
@@ -931,6 +924,13 @@ def _device_layout(
                                    list(range(ch, ch + n_ch))))  # fmt: skip
         files += paths
         ch += n_ch
+    listed = {f for d in specs for f in d.files}
+    stray = [f.name for f in found if f.name not in listed]
+    if stray:
+        raise RecordingError(
+            f"{p}audio file {stray[0]} is in no [[devices]] entry: list it in one device's "
+            "files (every top-level audio file is recorded channels)"
+        )
     return files, devices
 
 

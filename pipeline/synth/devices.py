@@ -47,6 +47,9 @@ CONVENTION = (
 HALF_TAPS = 24
 #: Kaiser window parameter of the interpolation kernel.
 KAISER_BETA = 8.6
+#: Fractional positions of the kernel table per sample (timing quantised to 1/16384
+#: sample, 1.3 ns at 48 kHz).
+PHASES = 8192
 #: Output samples interpolated at a time (memory: chunk x 2 HALF_TAPS per channel).
 CHUNK = 1 << 15
 
@@ -57,8 +60,9 @@ def drifted_resample(
     """Sample ``x`` as a recorder with its own clock would.
 
     Output sample ``k`` is the band-limited signal at time ``start_s + k / (fs_out *
-    rate)`` seconds of ``x``'s timeline (zero outside it): Kaiser-windowed sinc, cut off
-    at the lower of the two Nyquist frequencies.
+    rate)`` seconds of ``x``'s timeline (zero outside it): Kaiser-windowed sinc
+    (:data:`HALF_TAPS` input samples each side, tabulated at :data:`PHASES` fractional
+    positions per sample), cut off at the lower of the two Nyquist frequencies.
 
     Parameters
     ----------
@@ -85,13 +89,15 @@ def drifted_resample(
     pad[:, W : W + N] = x
     out = np.empty((m, n_out))
     taps = np.arange(-W + 1, W + 1)
+    # the kernel at fractional positions quantised to 1/PHASES of a sample (a table)
+    d = taps[None, :] - np.arange(PHASES + 1)[:, None] / PHASES
+    u = np.clip(d / W, -1.0, 1.0)
+    table = cut * np.sinc(cut * d) * np.i0(KAISER_BETA * np.sqrt(1 - u**2)) / np.i0(KAISER_BETA)
     for a in range(0, n_out, CHUNK):
         k = np.arange(a, min(a + CHUNK, n_out))
         pos = (start_s + k / (fs_out * rate)) * fs_in
         n0 = np.floor(pos).astype(np.int64)
-        d = taps[None, :] - (pos - n0)[:, None]  # offset of each tap from the point
-        u = np.clip(d / W, -1.0, 1.0)
-        w = cut * np.sinc(cut * d) * np.i0(KAISER_BETA * np.sqrt(1 - u**2)) / np.i0(KAISER_BETA)
+        w = table[np.rint((pos - n0) * PHASES).astype(np.int64)]
         idx = np.clip(n0[:, None] + taps[None, :] + W, 0, pad.shape[1] - 1)
         out[:, a : a + len(k)] = np.einsum("mkt,kt->mk", pad[:, idx], w)
     return out
