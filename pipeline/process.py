@@ -479,6 +479,7 @@ def _reference_arrays(
             normal = np.linalg.svd(g.receivers[ok] - c0)[2][-1]
             src -= 2.0 * ((src - c0) @ normal)[:, None] * normal
         cost = np.linalg.norm(T.apply(src)[:, None, :] - cand[None, :, :], axis=2)
+        cost[~np.isfinite(cost)] = 0.5  # an undetermined source is matched to nothing
         rows, cols = linear_sum_assignment(np.minimum(cost, 0.5))
         score = float(np.minimum(cost[rows, cols], 0.5).sum())
         if best is None or score < best[0]:

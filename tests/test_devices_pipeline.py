@@ -281,3 +281,30 @@ def test_process_devices_target(tmp_path, capsys):
 def test_session_device_spec_written_by_synth_parses():
     s = Session(speed_of_sound=343.0, devices=[DeviceSpec("a", ["a.flac"])], drift=False)
     assert parse_session(s.to_toml()).drift is False
+
+
+def test_reference_matching_skips_undetermined_sources():
+    """A source without a position (NaN, e.g. with a wrong clock model) is matched to no
+    reference clap instead of failing the assignment (found with drift = false forced)."""
+    from soundgeom.pipeline.process import _reference_arrays, from_arrays
+    from soundgeom.solvers import Geometry
+
+    rng = np.random.default_rng(2)
+    R, S = rng.uniform(-1, 1, (6, 3)), rng.uniform(-2, 2, (4, 3))
+    names = [f"mic{i + 1}" for i in range(6)]
+    text = "name,kind,x,y,z\n" + "".join(
+        f"{n},{k},{p[0]},{p[1]},{p[2]}\n"
+        for n, k, p in zip(
+            [*names, "c1", "c2", "c3", "c4"],
+            ["mic"] * 6 + ["clap"] * 4,
+            np.vstack([R, S]),
+            strict=True,
+        )
+    )
+    rec = from_arrays(np.zeros((6, 10)), 16000, reference=text)
+    S_est = S.copy()
+    S_est[1] = np.nan
+    g = Geometry(R, S_est, np.zeros(4), receiver_names=names)
+    ref_r, ref_s = _reference_arrays(rec, g, "tdoa")
+    assert np.allclose(ref_r, R) and np.isnan(ref_s[1]).all()
+    assert np.allclose(ref_s[[0, 2, 3]], S[[0, 2, 3]])
