@@ -308,3 +308,22 @@ def test_reference_matching_skips_undetermined_sources():
     ref_r, ref_s = _reference_arrays(rec, g, "tdoa")
     assert np.allclose(ref_r, R) and np.isnan(ref_s[1]).all()
     assert np.allclose(ref_s[[0, 2, 3]], S[[0, 2, 3]])
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["claps", "--devices", "1"], "devices must be >= 2"),
+        (["table", "--devices", "3"], "one sound card"),
+        (["claps", "--device-fs", "44100"], "--device-fs goes with --devices"),
+        (["claps", "--devices", "3", "--device-fs", "48k"], "--device-fs must be integers"),
+        (["claps", "--devices", "3", "--device-fs", "48000,44100"], "2 sample rates for 3"),
+        (["claps", "--devices", "3", "--drift-ppm", "-5"], "drift_ppm must be >= 0"),
+        (["claps", "--devices", "9", "--mics", "8"], "9 devices for 8 microphones"),
+    ],
+)
+def test_synth_devices_bad_options_exit_2(tmp_path, capsys, argv, match):
+    pytest.importorskip("pyroomacoustics")
+    rc = main(["synth", *argv, "--out", str(tmp_path / "r")])
+    assert rc == 2 and match in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
