@@ -17,8 +17,11 @@ others) and runs at its own rate (drift), possibly at its own sample rate. Steps
    whole number of samples (its coarse offset at mid-recording), forms one multichannel
    recording on an approximately common clock; :func:`soundgeom.detectors.detect_events`
    (onsets, association, GCC-PHAT over all channel pairs, also across devices) detects
-   the events, its association window widened by the clocks' remaining error. The times
-   are then put back on each device's own clock (the shift added back, exactly).
+   the events (block by block: :func:`soundgeom.detectors.detect_events_stream`, so the
+   common recording is never held whole; a device at another rate is held resampled),
+   its association window widened by the clocks' remaining error. The times are then put
+   back on each device's own clock (the shift added back, exactly). The onsets of step 1
+   read one device at a time.
 4. **Solving**: :func:`soundgeom.solvers.calibrate` with ``devices=`` (model
    ``tdoa-async``): each device's offset and, when ``drift = true`` in ``session.toml`` or
    when the information criterion prefers it (``drift`` unset), its drift.
@@ -47,6 +50,8 @@ __all__ = ["DRIFT_BOUND", "MIN_MATCHED", "detect_devices", "device_rows", "match
 DRIFT_BOUND = 200e-6
 #: Fewest events a device must share with the reference device.
 MIN_MATCHED = 4
+#: Block length (samples) of the event detection on the common clock.
+STREAM_BLOCK = 1 << 16
 #: Samples of slack added to the association window for the clock's remaining error.
 SLACK_S = 0.5e-3
 
@@ -181,14 +186,20 @@ def detect_devices(
     md = float(detectors.stream.DEFAULT_MAX_DELAY if max_delay is None else max_delay)
     groups = device_rows(rec, mics)
     fs0 = rec.devices[groups[0][0]].fs
-    audio, times = [], []
+    audio: list[np.ndarray | None] = []  # resampled devices only (others read in blocks)
+    times, lengths = [], []
     for k, rows in groups:
         dev = rec.devices[k]
         x = _device_audio(rec, k, [mics[r] for r in rows])
         times.append(_event_times(x, dev.fs, md))
         if dev.fs != fs0:
             x = np.vstack([resample(ch, dev.fs, fs0) for ch in x])
-        audio.append(x)
+            audio.append(x)
+            lengths.append(x.shape[1])
+        else:
+            audio.append(None)
+            lengths.append(dev.frames)
+        del x
     ref = rec.devices[groups[0][0]]
     if times[0].size < MIN_MATCHED:
         raise InputError(
@@ -216,14 +227,25 @@ def detect_devices(
         info.append({"name": dev.name, "fs": dev.fs, "sounds": int(t.size),
                      "matched": n, "coarse_offset_s": off, "coarse_drift_ppm": 1e6 * eps,
                      "shift_samples": s})  # fmt: skip
-    n_common = max(x.shape[1] - s for x, s in zip(audio, shifts, strict=True))
-    common = np.zeros((len(mics), n_common))
-    for (_, rows), x, s in zip(groups, audio, shifts, strict=True):
-        a = max(0, -s)  # first common sample the device covers
-        b = min(n_common, x.shape[1] - s)
-        common[rows, a:b] = x[:, a + s : b + s]
+    n_common = max(n - s for n, s in zip(lengths, shifts, strict=True))
+
+    def blocks():  # the common clock, block by block (memory: a block per channel)
+        for b0 in range(0, n_common, STREAM_BLOCK):
+            b1 = min(b0 + STREAM_BLOCK, n_common)
+            out = np.zeros((len(mics), b1 - b0))
+            for (_, rows), x, n, s in zip(groups, audio, lengths, shifts, strict=True):
+                a, b = max(b0, -s), min(b1, n - s)  # common samples the device covers
+                if a >= b:
+                    continue
+                if x is None:
+                    seg = rec.read(a + s, b + s, [mics[r] for r in rows])
+                else:
+                    seg = x[:, a + s : b + s]
+                out[rows, a - b0 : b - b0] = seg
+            yield out
+
     delay = md + residual + SLACK_S
-    ev = detectors.detect_events(common, fs0, max_delay=delay)
+    ev = detectors.detect_events_stream(blocks(), fs0, channels=len(mics), max_delay=delay)
     arrivals = ev.times.copy()
     for (_, rows), s in zip(groups, shifts, strict=True):
         arrivals[rows] += s / fs0
