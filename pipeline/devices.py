@@ -280,7 +280,7 @@ def solve(
     choice = g.metadata["model_choice"]
     how = "given" if choice["forced"] else "chosen by the information criterion"
     d_how = "given in session.toml" if drift is not None else "chosen by the information criterion"
-    with_drift = g.device_drift is not None and bool(np.any(g.device_drift != 0))
+    with_drift = bool(g.metadata.get("devices", {}).get("drift", False))
     est = "estimated" if with_drift else "not estimated"
     chain.append(f"solvers.calibrate: {g.model} ({how}; drift {est}, {d_how})")
     solver = g.metadata.get("solver", "tdoa.calibrate_devices")
@@ -300,6 +300,7 @@ def summary_devices(g: Geometry, c: float) -> tuple[dict[str, Any], ...]:
 
     u, us = arr(g.device_offsets), arr(g.device_offset_std)
     e, es = arr(g.device_drift), arr(g.device_drift_std)
+    drifted = bool(g.metadata.get("devices", {}).get("drift", np.any(e != 0)))
     return tuple(
         {
             "name": names[k],
@@ -307,6 +308,7 @@ def summary_devices(g: Geometry, c: float) -> tuple[dict[str, Any], ...]:
             "offset_std_s": float(us[k] / c),
             "drift_ppm": float(1e6 * e[k]),
             "drift_std_ppm": float(1e6 * es[k]),
+            "drift_estimated": drifted,
         }
         for k in range(K)
     )

@@ -120,7 +120,8 @@ class Summary:
     devices : tuple of dict
         Recorders with their own clocks (``[[devices]]``): per device ``name``,
         ``offset_s`` and ``offset_std_s`` (its clock's start against the first device's,
-        seconds), ``drift_ppm`` and ``drift_std_ppm`` (0 when not estimated). Empty (and
+        seconds), ``drift_ppm`` and ``drift_std_ppm`` (0 when not estimated),
+        ``drift_estimated``. The first device is the time reference (all 0). Empty (and
         absent from :meth:`to_dict`) for one clock.
     """
 
@@ -179,11 +180,15 @@ class Summary:
         ):
             if v is not None:
                 out.append((label, f(v)))
-        for d in self.devices:
+        for k, d in enumerate(self.devices):
+            if k == 0:
+                out.append((f"device {d['name']}", "time reference (offset 0, drift 0)"))
+                continue
             out.append((f"device {d['name']}: offset (s)",
                         f"{d['offset_s']:+.7f} ± {d['offset_std_s']:.1e}"))  # fmt: skip
-            out.append((f"device {d['name']}: drift (ppm)",
-                        f"{d['drift_ppm']:+.3f} ± {d['drift_std_ppm']:.3f}"))  # fmt: skip
+            drift = (f"{d['drift_ppm']:+.3f} ± {d['drift_std_ppm']:.3f}"
+                     if d["drift_estimated"] else "not estimated")  # fmt: skip
+            out.append((f"device {d['name']}: drift (ppm)", drift))
         if self.undetermined:
             out.append(("undetermined", "; ".join(self.undetermined)))
         return out

@@ -272,7 +272,7 @@ def test_process_devices_target(tmp_path, capsys):
     rms, off, drift = _errors(s, t)
     assert max(abs(d["offset_s"]) for d in t["devices"]) > 2  # seconds apart
     assert rms <= 0.01 and off <= 5e-5 and drift <= (1.0 if FULL else 2.0), (rms, off, drift)
-    assert s["model"] == "tdoa-async-drift"
+    assert s["model"] == "tdoa-async-drift" and all(d["drift_estimated"] for d in s["devices"])
     assert all(np.isfinite(d["offset_std_s"]) for d in s["devices"][1:])
     geo = json.loads((tmp_path / "out" / "geometry.json").read_text())
     assert len(geo["device_offsets"]) == 4
@@ -327,3 +327,26 @@ def test_synth_devices_bad_options_exit_2(tmp_path, capsys, argv, match):
     rc = main(["synth", *argv, "--out", str(tmp_path / "r")])
     assert rc == 2 and match in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_summary_rows_and_json_devices():
+    from soundgeom.pipeline.process import Summary
+
+    dev = (
+        {"name": "a", "offset_s": 0.0, "offset_std_s": 0.0, "drift_ppm": 0.0,
+         "drift_std_ppm": 0.0, "drift_estimated": True},
+        {"name": "b", "offset_s": -1.25, "offset_std_s": 2e-7, "drift_ppm": 31.5,
+         "drift_std_ppm": 0.01, "drift_estimated": True},
+    )  # fmt: skip
+    s = Summary("tdoa", 4, 8, False, 32, 32, 32, 1e-4, 343.0, devices=dev)
+    rows = dict(s.rows())
+    assert rows["device a"].startswith("time reference")
+    assert rows["device b: offset (s)"] == "-1.2500000 ± 2.0e-07"
+    assert rows["device b: drift (ppm)"] == "+31.500 ± 0.010"
+    assert s.to_dict()["devices"][1]["drift_ppm"] == 31.5
+    plain = Summary("tdoa", 4, 8, False, 32, 32, 32, 1e-4, 343.0)
+    assert "devices" not in plain.to_dict()  # one clock: as before
+    nodrift = {**dev[1], "drift_estimated": False}
+    assert dict(Summary("tdoa", 4, 8, False, 32, 32, 32, 1e-4, 343.0,
+                        devices=(dev[0], nodrift)).rows())["device b: drift (ppm)"] == (
+        "not estimated")  # fmt: skip
