@@ -821,8 +821,9 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
         raise RecordingError(f"no audio ({', '.join('*' + x for x in AUDIO_SUFFIXES)}) in {folder}")
     st = folder / "session.toml"
     devices: list[DeviceAudio] = []
-    if st.exists() and (spec := parse_session(_read_text(st))).devices:
-        files, devices = _device_layout(folder, files, spec.devices)
+    specs = _session_devices(st)
+    if specs:
+        files, devices = _device_layout(folder, files, specs)
         fs, frames = devices[0].fs, max(d.frames for d in devices)
         names = [f"{d.name}:{k + 1}" for d in devices for k in range(len(d.channels))]
         n_ch = len(names)
@@ -883,6 +884,19 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
             raise RecordingError("truth.json must hold a JSON object")
     return Recording(folder, fs, names, session, reference, truth, files=files, frames=frames,
                      devices=devices)  # fmt: skip
+
+
+def _session_devices(st: Path) -> list[DeviceSpec]:
+    """The ``[[devices]]`` of ``session.toml`` (validated), [] when it has none; a session
+    without them is validated later, after the audio, as it always was."""
+    if not st.exists():
+        return []
+    text = _read_text(st)
+    try:
+        has = "devices" in tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        return []  # reported by the full parse
+    return parse_session(text).devices if has else []
 
 
 def _device_layout(
