@@ -266,17 +266,19 @@ def solve(
     hint: int | None,
     chain: list[str],
     seed: int = 0,
+    dim: int = 3,
 ) -> Geometry:
     """:func:`soundgeom.solvers.calibrate` with the microphones' devices.
 
-    The drift is estimated when ``session.toml`` says ``drift = true``, left out with
+    ``dim``: the space's dimension (``dim`` of ``session.toml``, default 3). The drift is
+    estimated when ``session.toml`` says ``drift = true``, left out with
     ``drift = false``, else chosen by the information criterion (``drift=None``).
     """
     from soundgeom.solvers import calibrate
 
     names = [rec.devices[rec.device_of(ch)].name for ch in mics]
     drift = rec.session.drift
-    g = calibrate(M, "tdoa", dim=3, receiver_dim=hint, seed=seed, devices=names, drift=drift)
+    g = calibrate(M, "tdoa", dim=dim, receiver_dim=hint, seed=seed, devices=names, drift=drift)
     choice = g.metadata["model_choice"]
     how = "given" if choice["forced"] else "chosen by the information criterion"
     d_how = "given in session.toml" if drift is not None else "chosen by the information criterion"
