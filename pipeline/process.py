@@ -127,6 +127,12 @@ class Summary:
     latency_s, latency_std_s : float or None
         TOA: the estimated (or given) delay common to every speaker between the sound
         card's output and input, seconds, and its 1-sigma (None when given or not used).
+    devices : tuple of dict
+        Recorders with their own clocks (``[[devices]]``): per device ``name``,
+        ``offset_s`` and ``offset_std_s`` (its clock's start against the first device's,
+        seconds), ``drift_ppm`` and ``drift_std_ppm`` (0 when not estimated),
+        ``drift_estimated``. The first device is the time reference (all 0). Empty (and
+        absent from :meth:`to_dict`) for one clock.
     """
 
     mode: str
@@ -152,6 +158,7 @@ class Summary:
     scene_dim: int = 3
     latency_s: float | None = None
     latency_std_s: float | None = None
+    devices: tuple[dict[str, Any], ...] = ()
 
     def rows(self) -> list[tuple[str, str]]:
         """(label, formatted value) pairs of the display table (CLI and report)."""
@@ -194,6 +201,15 @@ class Summary:
         if self.latency_s is not None:
             sd = "" if self.latency_std_s is None else f" +- {1000 * self.latency_std_s:.4f}"
             out.append(("latency (ms)", f"{1000 * self.latency_s:.4f}{sd}"))
+        for k, d in enumerate(self.devices):
+            if k == 0:
+                out.append((f"device {d['name']}", "time reference (offset 0, drift 0)"))
+                continue
+            out.append((f"device {d['name']}: offset (s)",
+                        f"{d['offset_s']:+.7f} ± {d['offset_std_s']:.1e}"))  # fmt: skip
+            drift = (f"{d['drift_ppm']:+.3f} ± {d['drift_std_ppm']:.3f}"
+                     if d["drift_estimated"] else "not estimated")  # fmt: skip
+            out.append((f"device {d['name']}: drift (ppm)", drift))
         if self.undetermined:  # nodes with the same reason on one line
             by: dict[str, list[str]] = {}
             for item in self.undetermined:
@@ -205,6 +221,8 @@ class Summary:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary with the field names as keys (NaN as ``None``)."""
         d = dataclasses.asdict(self)
+        if not self.devices:
+            del d["devices"]
         for k, v in d.items():
             if isinstance(v, float) and not math.isfinite(v):
                 d[k] = None
@@ -508,6 +526,7 @@ def _reference_arrays(
             normal = np.linalg.svd(g.receivers[ok] - c0)[2][-1]
             src -= 2.0 * ((src - c0) @ normal)[:, None] * normal
         cost = np.linalg.norm(T.apply(src)[:, None, :] - cand[None, :, :], axis=2)
+        cost[~np.isfinite(cost)] = 0.5  # an undetermined source is matched to nothing
         rows, cols = linear_sum_assignment(np.minimum(cost, 0.5))
         score = float(np.minimum(cost[rows, cols], 0.5).sum())
         if best is None or score < best[0]:
@@ -849,7 +868,12 @@ def detect(
                 else:
                     if max_delay is None:
                         max_delay = _aperture_delay(rec, c)
-                    arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
+                    if rec.devices:  # recorders with their own clocks
+                        from .devices import detect_devices
+
+                        arrivals, conf, settings = detect_devices(rec, mics, max_delay)
+                    else:
+                        arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
                 break
             except detectors.SilentChannelError as exc:
                 dead = [mics[i] for i in exc.channels]
@@ -1033,7 +1057,12 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     try:
         if mode == "toa":
             M, shifts = _check_speakers(det, M, None, hint, notes, seed)
-        g = _solve(M, mode, hint, chain, seed, dim, estimate_latency)
+        if rec.devices:
+            from . import devices
+
+            g = devices.solve(M, rec, mics, hint, chain, seed, dim)
+        else:
+            g = _solve(M, mode, hint, chain, seed, dim, estimate_latency)
         if mode == "toa":  # per speaker, on the matrix with the common latency removed
             common = g.latency_m or 0.0
             M, more = _check_speakers(det, M - common, g, hint, notes, seed)
@@ -1110,6 +1139,10 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         chain.append(f"output latency: fitted{what}, not kept (the criterion prefers none)")
     elif tried:
         chain.append("output latency: estimated (kept by the information criterion)")
+    if rec.devices:
+        from .devices import summary_devices
+
+        summary = dataclasses.replace(summary, devices=summary_devices(g, c))
     if summary.residual_rms_m > RESIDUAL_WARN:
         notes.append(
             f"residual RMS {1000 * summary.residual_rms_m:.1f} mm is large for the chosen model "

@@ -28,7 +28,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -54,8 +54,12 @@ MODELS = (
     "tdoa-receivers-collinear",
     "tdoa-async",
     "tdoa-async-receivers-planar",
+    "tdoa-async-drift",
+    "tdoa-async-drift-receivers-planar",
     "toa-planar-scene",
     "tdoa-planar-scene",
+    "tdoa-async-planar-scene",
+    "tdoa-async-drift-planar-scene",
 )
 #: Flag of every sender of a collinear-receiver fit in 3-D: the data (distances to points
 #: on a line) fix each sender's position along the line and its distance from it, not the
@@ -86,6 +90,7 @@ class _Candidate:
     receiver_dim: int | None  # of the fitted rows (None: full)
     swapped: bool  # rows of the fit are the senders
     scene_dim: int | None = None  # every node in a subspace of this dimension
+    drift: bool | None = None  # asynchronous devices: fit the clock drift
 
 
 def _candidates(model: str, dim: int, receiver_dim: int | None, m: int, n: int) -> list[_Candidate]:
@@ -225,8 +230,11 @@ def calibrate(
         see there for how many microphones, devices and sounds are needed). The result
         carries ``device_names``, ``device_offsets`` (metres), ``device_drift`` and their
         1-sigma.
-    drift : bool
-        With ``devices``: estimate each device's clock drift too.
+    drift : bool or None
+        With ``devices``: estimate each device's clock drift too. None: chosen by the
+        criterion, like the sub-model — every candidate is fitted without and with drift
+        (the latter named ``tdoa-async-drift...``), the drift's ``K - 1`` parameters
+        paying ``log N`` each.
     latency : bool or "auto"
         TOA only: estimate one delay common to every entry,
         ``M_ij = ||r_i - s_j|| + l`` (a sound card's output-to-input latency times the
@@ -316,13 +324,21 @@ def calibrate(
         from .tdoa.devices import calibrate_devices
 
         solver = calibrate_devices
-        kw.update(devices=devices, drift=bool(drift))
+        kw.update(devices=devices)
         cands = [c for c in cands if c.receiver_dim in (None, dim - 1)]
         for c in cands:
             c.name = c.name.replace("tdoa", "tdoa-async", 1)
-        n_device_params = (len(set(np.asarray(devices).tolist())) - 1) * (2 if drift else 1)
+            c.drift = bool(drift)
+        n_device_params = len(set(np.asarray(devices).tolist())) - 1
     if model == "tdoa" and len(cands) > 1:  # full model first: the gate needs it
         cands = cands[-1:] + cands[:-1]
+    if devices is not None and drift is None:  # each sub-model without, then with drift
+        for c in cands:
+            c.drift = False
+        cands += [
+            replace(c, name=c.name.replace("tdoa-async", "tdoa-async-drift", 1), drift=True)
+            for c in cands
+        ]
 
     obs = np.isfinite(M)
     N = int(obs.sum())
@@ -338,6 +354,8 @@ def calibrate(
                                  f"not thin (thickness >= {TDOA_THIN})"})  # fmt: skip
                 continue
         A = M.T if c.swapped else M
+        if c.drift is not None:
+            kw["drift"] = c.drift
         try:
             g = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, **kw)
         except (InputError, SolveError) as exc:
@@ -354,7 +372,7 @@ def calibrate(
                 continue
         rows_p = c.receiver_dim if c.receiver_dim is not None else c.fit_dim
         k = free_parameters(g.receivers, g.senders, g.offsets, c.fit_dim, rows_p)
-        k += n_device_params
+        k += n_device_params * (2 if c.drift else 1)
         fits.append((c, g, k))
     if not fits:
         if len(errors) == 1:
