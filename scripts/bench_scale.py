@@ -5,13 +5,14 @@ sigma = 1 cm, 5 % of the entries gross outliers (+0.2 to +2 m). For every (m, n)
 fresh subprocess on one BLAS thread (so the peak RSS is that case's alone):
 
 - ``calibrate``: :func:`soundgeom.solvers.tdoa.calibrate` from scratch;
-- ``bundle adjustment``: :func:`soundgeom.solvers.refine.bundle_adjust` (huber,
-  ``method="schur"``) from the truth perturbed by 5 cm.
+- ``bundle adjustment``: :func:`soundgeom.solvers.refine.bundle_adjust` (huber, the
+  default ``method="schur"``) from the truth perturbed by 5 cm.
 
-Baselines in the same run: ``calibrate`` with the code path before issue 15 (full SVD of
-the long factorization matrices, multi-threaded BLAS) and ``bundle_adjust`` with
-``method="trf"``, each at the smallest sender count. A case still running after
-``--timeout`` seconds is stopped and shown as ``> T``. The growth exponent is
+Baselines in the same run, at every size: ``calibrate`` with the code path before issue
+15 (full SVD of the long factorization matrices, multi-threaded BLAS, every RANSAC
+hypothesis extended to all senders, the Schur LM without sender sweeps) and
+``bundle_adjust`` with the Schur LM before issue 15 (joint re-weighted steps only). A
+case still running after ``--timeout`` seconds is stopped and shown as ``> T``. The growth exponent is
 ``log(t(n_max) / t(n_min)) / log(n_max / n_min)`` per microphone count.
 
 **Batch.** ``pipeline.batch.process_many`` on copies of ``fixtures/demo`` at 1 and 2
@@ -88,6 +89,18 @@ def _old_path() -> None:
 
     fac.thin_svd = full_svd
     est.single_thread = contextlib.nullcontext
+    _old_solver()
+
+
+def _old_solver() -> None:
+    """The Schur LM and the robust estimator's sender handling before issue 15."""
+    import soundgeom.solvers.refine.schur as schur
+    import soundgeom.solvers.robust.estimator as est
+
+    schur.SENDER_ITER = 0  # no per-sender sweeps
+    schur.NEWTON_REL = 0.0  # re-weighted joint steps only
+    schur.FAR_K = math.inf  # senders drifting to the far field are followed
+    est.SUBSET_SENDERS = 10**12  # every hypothesis extended to all senders
 
 
 def _one(kind: str, m: int, n: int) -> dict:
@@ -110,9 +123,10 @@ def _one(kind: str, m: int, n: int) -> dict:
     else:
         from soundgeom.solvers.refine import bundle_adjust
 
-        method = "trf" if kind == "ba-trf" else "schur"
+        if kind == "ba-old":
+            _old_solver()
         t0 = time.perf_counter()
-        g = bundle_adjust(Z, start, model="tdoa", loss="huber", method=method).geometry
+        g = bundle_adjust(Z, start, model="tdoa", loss="huber", method="schur").geometry
         dt = time.perf_counter() - t0
     ok = np.isfinite(g.receivers).all(1)
     err = None
@@ -171,14 +185,15 @@ def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
             for n in senders:
                 res[kind, m, n] = _spawn(kind, m, n, timeout)
                 print(kind, m, n, res[kind, m, n], file=sys.stderr, flush=True)
-    n0 = senders[0]
-    for m in mics:
-        res["calibrate-old", m, n0] = _spawn("calibrate-old", m, n0, timeout)
-        res["ba-trf", m, n0] = _spawn("ba-trf", m, n0, timeout)
+    for kind in ("calibrate-old", "ba-old"):
+        for m in mics:
+            for n in senders:
+                res[kind, m, n] = _spawn(kind, m, n, timeout)
+                print(kind, m, n, res[kind, m, n], file=sys.stderr, flush=True)
     rows = []
     for kind, base, label in (
         ("calibrate", "calibrate-old", "calibrate"),
-        ("ba", "ba-trf", "bundle adjustment (schur)"),
+        ("ba", "ba-old", "bundle adjustment (schur)"),
     ):
         for m in mics:
             for n in senders:
@@ -216,20 +231,12 @@ def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
         rows,
     )
     grow = []
+    kinds = ("calibrate", "calibrate-old", "ba", "ba-old")
     for m in mics:
-        t = {
-            k: [res[k, m, n].get("time") for n in (senders[0], senders[-1])]
-            for k in ("calibrate", "ba")
-        }
-        grow.append(
-            [
-                m,
-                _exponent(*t["calibrate"], senders[0], senders[-1]),
-                _exponent(*t["ba"], senders[0], senders[-1]),
-            ]
-        )
+        t = {k: [res[k, m, n].get("time") for n in (senders[0], senders[-1])] for k in kinds}
+        grow.append([m] + [_exponent(*t[k], senders[0], senders[-1]) for k in kinds])
     body += f"\n\nGrowth exponents from {senders[0]:,} to {senders[-1]:,} senders:\n\n"
-    body += table(["mics", "calibrate", "bundle adjustment"], grow)
+    body += table(["mics", "calibrate", "(baseline)", "bundle adjustment", "(baseline)"], grow)
     return body, res
 
 
@@ -316,7 +323,8 @@ def main(argv: list[str] | None = None) -> int:
         "(`scripts/bench_long.py`).\n\n"
         f"TDOA, sigma = {100 * SIGMA:.0f} cm, {100 * OUTLIERS:.0f} % gross outliers; one BLAS "
         f"thread per case, timeout {args.timeout:.0f} s; baselines: `calibrate` before "
-        "issue 15 (full SVDs, threaded BLAS), `bundle_adjust(method='trf')`. "
+        "issue 15 (full SVDs, threaded BLAS, all senders in RANSAC, Schur LM without "
+        "sweeps), `bundle_adjust` with the Schur LM before issue 15. "
         f"Measured on {machine()}."
     )
     print(text)

@@ -39,6 +39,6 @@ def test_quick_run_prints_both_tables_with_baselines():
     assert len(first) == 2 and all(r.rstrip(" |").endswith("x") for r in first)
     assert "Growth exponents from 60 to 120 senders" in out
     grow = [line for line in out.splitlines() if line.startswith("| 8 |")]
-    assert len(grow) == 1 and len(grow[0].strip("|").split("|")) == 3
+    assert len(grow) == 1 and len(grow[0].strip("|").split("|")) == 5
     after = doc.read_text() if doc.exists() else None
     assert after == before  # --quick prints only

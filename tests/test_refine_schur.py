@@ -212,3 +212,23 @@ def test_real_chirps_data1_regression():
         errs[polish] = rmse(T.apply(r.geometry.receivers), rgt)
     assert errs[False] <= 0.040, errs  # measured 3.68-3.80 cm
     assert errs[True] > errs[False]  # measured 5.32 cm
+
+
+@pytest.mark.parametrize("noise", [0.0, 1e-3])
+@pytest.mark.parametrize("model", ["toa", "tdoa"])
+def test_default_is_schur_and_reaches_the_trf_cost(rng, model, noise):
+    # the decision of issue 15: the default is the faster optimizer, and on the same
+    # objective both reach the same cost (exact data: both reach zero to rounding)
+    g = _scene(rng, 10, 40, model == "tdoa")
+    M = _measure(g, model) + noise * rng.normal(size=(g.m, g.n))
+    start = _start(rng, g)
+    d = bundle_adjust(M, start, model=model)
+    a = bundle_adjust(M, start, model=model, method="trf")
+    assert d.geometry.metadata["refine"]["method"] == "schur" and d.success
+    scale = float(np.sum(M[np.isfinite(M)] ** 2))
+    if noise:
+        assert np.isclose(d.cost_after, a.cost_after, rtol=1e-9, atol=0)
+    else:  # exact: both reach rounding level; the geometry is the truth to 1e-9
+        assert d.cost_after <= 1e-20 * scale and a.cost_after <= 1e-20 * scale
+        T = procrustes(d.geometry.receivers, g.receivers, reflection=True)
+        assert np.abs(T.apply(d.geometry.receivers) - g.receivers).max() < 1e-9

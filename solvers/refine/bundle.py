@@ -204,7 +204,7 @@ def bundle_adjust(
     loss: str = "linear",
     sigma: float | None = None,
     fixed: Mapping[str, Iterable[int] | np.ndarray] | None = None,
-    method: str = "trf",
+    method: str = "schur",
     polish: bool = True,
     devices: np.ndarray | None = None,
     drift: bool = False,
@@ -260,14 +260,16 @@ def bundle_adjust(
         "offsets": idx}``, each an index list or a boolean mask. Fixing any receiver or
         sender makes those nodes define the frame (no automatic gauge constraints;
         covariances relative to them); ``"offsets"`` alone keeps the automatic gauge.
-    method : {"trf", "schur"}
-        ``"trf"`` (default): :func:`scipy.optimize.least_squares` as described above.
-        ``"schur"``: the Levenberg–Marquardt with the Schur complement on the senders of
+    method : {"schur", "trf"}
+        ``"trf"``: :func:`scipy.optimize.least_squares` as described above.
+        ``"schur"`` (default): the Levenberg–Marquardt with the Schur complement on the
+        senders of
         :mod:`solvers.refine.schur` (robust losses by re-weighting, gauge left free under
         the damping, same passes, covariances and result). It reaches the same optimum
         3–10 times faster on small and medium problems (each dense ``"trf"`` iteration is
         an SVD of the whole Jacobian; measured 10 x 30 synthetic 3x, the 12 x 89 chirp
-        data 10x; see ``docs/refine.md``). The robust calibrations use it.
+        data 10x; see ``docs/refine.md``) and, with its per-sender sweeps and Newton
+        steps, grows linearly with the senders (issue 15). The robust calibrations use it.
     polish : bool
         With a robust loss, finish with the maximum-likelihood fit to the inliers (default).
         ``False`` returns the robust (M-) estimate itself, inliers classified once. On data
@@ -427,7 +429,7 @@ def _bundle_adjust(
     loss: str = "linear",
     sigma: float | None = None,
     fixed: Mapping[str, Iterable[int] | np.ndarray] | None = None,
-    method: str = "trf",
+    method: str = "schur",
     polish: bool = True,
     devices: np.ndarray | None = None,
     drift: bool = False,

@@ -45,6 +45,37 @@ LAMBDA0 = 1e-3
 LAMBDA_MIN = 1e-9
 #: Damping increases tried before an iteration gives up (no decrease found).
 MAX_TRIES = 10
+#: Embedded sender iterations after an accepted joint step (:func:`_sender_sweep`): each
+#: sender's own damped Newton steps with the receivers (and devices) held, at most this
+#: many per sweep, with its own damping, acceptance and stop. With 8 microphones the
+#: joint steps alone needed 547 / 1,116 steps at 1,000 / 3,000 senders (several passes at
+#: ``max_iter``: slowly converging senders set the count). 0 turns them off.
+SENDER_ITER = 25
+#: Sweeps follow the first SWEEP_STEPS joint steps only (where they matter: the joint
+#: steps converge quadratically later; senders drifting in a flat valley, e.g. far-field
+#: sources, would make every sweep a full one).
+SWEEP_STEPS = 8
+#: ... and at most this many sender-iterations per sender (a sweep costs at most about
+#: SWEEP_WORK model evaluations, also when every sender drifts slowly).
+SWEEP_WORK = 4
+#: A sender farther than FAR_K receiver spreads (RMS distance of the receivers from their
+#: centroid) from the receivers' centroid that moves farther away in a step is held where it
+#: is from then on (the data barely fix its range there): a TDOA sender whose data fit a
+#: plane wave best drifts towards infinity while its cost decreases without bound
+#: (measured: 2 of 3,000 senders at 8 microphones, sigma = 1 cm, 5 % outliers, reached
+#: 2-4 km), which kept the relative cost decrease above ``tol`` for every sender count
+#: large enough to contain one. 100 spreads changed the pyramic set (senders at 13-375
+#: spreads, range undetermined: microphones 0.21 -> 0.76 cm); 1,000 leaves it as it was.
+FAR_K = 1000.0
+#: Joint steps switch to Newton's (exact Hessian: weights ``rho' + 2 z rho''`` and the
+#: model's curvature) once a step decreased the cost by less than this fraction; the
+#: re-weighted Gauss–Newton steps converge linearly in the receivers when weakly
+#: determined senders amplify their moves (0 keeps the re-weighted steps throughout).
+NEWTON_REL = 1e-5
+#: Damping increases a Newton step gets before the re-weighted step is tried instead.
+NEWTON_TRIES = 2
+#: Floor of the Newton weights relative to the IRLS weight ``rho'``.
+NEWTON_FLOOR = 1e-3
 
 
 def rho(z: np.ndarray, loss: str) -> np.ndarray:
@@ -71,6 +102,21 @@ def rho1(z: np.ndarray, loss: str) -> np.ndarray:
     if loss == "linear":
         return np.ones_like(z)
     raise InputError(f"unknown loss {loss!r}")
+
+
+def newton_weight(z: np.ndarray, loss: str) -> np.ndarray:
+    """Gauss–Newton weight ``rho' + 2 z rho''`` of the robust cost, floored at
+    ``NEWTON_FLOOR rho'`` (zero or negative where the loss is linear or redescending)."""
+    r1 = rho1(z, loss)
+    if loss == "linear":
+        return r1
+    if loss == "huber":
+        r2z = np.where(z <= 1, 0.0, -0.5 / np.sqrt(np.maximum(z, 1.0)))
+    elif loss == "soft_l1":
+        r2z = -0.5 * z / (1 + z) ** 1.5
+    else:  # cauchy
+        r2z = -z / (1 + z) ** 2
+    return np.maximum(r1 + 2 * r2z, NEWTON_FLOOR * r1)
 
 
 def robust_cost(e: np.ndarray, loss: str, f_scale: float) -> float:
@@ -118,6 +164,163 @@ _MESSAGES = {
 }
 
 
+def _sender_curvature(x: np.ndarray, layout: Layout, I: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """Second derivatives of the model values with respect to the sender positions,
+    (K, d, d), 1/m: ``f (I - u u^T) / ||r - s||`` (``f`` the device factor ``1 + eps``;
+    the offset enters linearly)."""
+    R, S, _ = layout.unpack(x)
+    diff = R[I] - S[J]
+    dist = np.sqrt(np.einsum("kd,kd->k", diff, diff))
+    inv = np.divide(1.0, dist, out=np.zeros_like(dist), where=dist > 0)
+    u = diff * inv[:, None]
+    if layout.nq:
+        _, de = layout.unpack_devices(x)
+        inv = inv * (1.0 + de[layout.device_array[I]])
+    d = layout.d
+    return (np.eye(d) - u[:, :, None] * u[:, None, :]) * inv[:, None, None]
+
+
+def _sender_sweep(
+    x: np.ndarray,
+    layout: Layout,
+    I: np.ndarray,
+    J: np.ndarray,
+    z: np.ndarray,
+    e: np.ndarray,
+    gs: np.ndarray,
+    w: np.ndarray,
+    fs: np.ndarray,
+    loss: str,
+    f_scale: float,
+    tol: float,
+    max_iter: int,
+) -> tuple[np.ndarray, int]:
+    """Damped Newton on every sender alone, the receivers (and devices) held.
+
+    With the receivers fixed the cost is a sum of independent per-sender costs, so every
+    sender gets its own damping, acceptance and stop. The Hessian is exact (Gauss–Newton
+    part with the weights ``rho' + 2 z rho''`` plus ``rho' e`` times the model's
+    curvature): the Gauss–Newton part alone converges linearly on weakly determined
+    (far) senders. A sender leaves the sweep when the predicted decrease of its step, or
+    the decrease of its cost, falls below ``tol`` times the larger of its cost and the mean
+    sender cost, or ``MAX_TRIES``
+    damping increases in a row found no decrease. Each iteration evaluates only the rows
+    of the senders still active, so a few slowly converging senders cost little.
+
+    Parameters
+    ----------
+    x : ndarray, shape (layout.size,)
+        Packed parameters (not modified).
+    layout, I, J, z
+        As in :func:`schur_lm`; ``J`` sorted (non-decreasing).
+    e, gs, w : ndarray, shapes (K,), (K, ps), (K,)
+        Residuals, sender gradients (fixed parameters' columns zeroed) and IRLS weights
+        ``rho'`` at ``x``.
+    fs : ndarray, shape (n, ps)
+        1 for free sender parameters, 0 for fixed ones.
+    loss, f_scale, tol
+        As in :func:`schur_lm`.
+    max_iter : int
+        Iterations of the sweep.
+
+    Returns
+    -------
+    x : ndarray, shape (layout.size,)
+        Parameters with the senders moved (the others unchanged).
+    evaluations : int
+        Iterations made (each one model evaluation on the active senders' rows).
+    """
+    n, ps, nr, ng, d = layout.n, layout.ps, layout.nr, layout.ng, layout.d
+    x = x.copy()
+    xs = x[nr:ng].reshape(n, ps)  # a view: steps land in x
+    e, gs, w = e.copy(), gs.copy(), w.copy()
+    half = 0.5 * f_scale**2
+    cost_s = half * np.bincount(J, rho((e / f_scale) ** 2, loss), minlength=n)
+    active = np.zeros(n, dtype=bool)
+    active[J] = True
+    active &= fs.any(axis=1) & (cost_s > 0)
+    # a decrease below tol of the sender's cost, or of the mean sender cost, is converged
+    # (exactly fitted senders have costs at the rounding level)
+    mean_cost = cost_s.sum() / max(int(active.sum()), 1)
+    fixed_s = fs == 0
+    lam = np.full(n, LAMBDA0)
+    fails = np.zeros(n, dtype=int)
+    eye = np.eye(ps)
+    diag = np.arange(ps)
+    it = 0
+    budget = SWEEP_WORK * int(active.sum())
+    while it < max_iter and budget > 0:
+        rows = np.flatnonzero(active[J])
+        if not rows.size:
+            break
+        budget -= int(active.sum())
+        it += 1
+        Ja = J[rows]
+        first = np.flatnonzero(np.r_[True, Ja[1:] != Ja[:-1]])  # segments per sender
+        act = Ja[first]
+        loc = np.cumsum(np.r_[False, Ja[1:] != Ja[:-1]])
+        ga, wa, ea = gs[rows], w[rows], e[rows]
+        we = wa * ea
+        Hgn = newton_weight((ea / f_scale) ** 2, loss)[:, None, None] * (
+            ga[:, :, None] * ga[:, None, :]
+        )
+        dgn = np.add.reduceat(Hgn[:, diag, diag], first, axis=0)
+        Hgn[:, :d, :d] += _sender_curvature(x, layout, I[rows], Ja) * we[:, None, None]
+        H = np.add.reduceat(Hgn, first, axis=0)
+        g = np.add.reduceat(we[:, None] * ga, first, axis=0)
+        fa = fs[act]
+        H *= fa[:, :, None] * fa[:, None, :]
+        H[:, diag, diag] += fixed_s[act]
+        Hd = H + (lam[act, None] * (dgn * fa + fixed_s[act]) + 1e-12)[:, :, None] * eye
+        try:
+            step = -np.linalg.solve(Hd, g[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            step = -np.einsum("jab,jb->ja", np.linalg.pinv(Hd), g)
+        step *= fa
+        # converged: the predicted decrease of the step is below tol of the sender's cost
+        pred = -np.einsum("ja,ja->j", g, step)
+        small = np.abs(pred) <= tol * np.maximum(cost_s[act], mean_cost)
+        if small.any():
+            active[act[small]] = False
+            keep = ~small
+            act, step, pred = act[keep], step[keep], pred[keep]
+            sel = keep[loc]
+            rows = rows[sel]
+            loc = np.cumsum(keep)[loc[sel]] - 1
+            if not act.size:
+                continue
+        old = xs[act].copy()
+        xs[act] = old + step
+        v1, _, gs1 = evaluate(x, layout, I[rows], J[rows])
+        e1 = v1 - z[rows]
+        c1 = half * np.bincount(loc, rho((e1 / f_scale) ** 2, loss), minlength=act.size)
+        # an uphill step (indefinite Hessian) is rejected like a cost increase
+        ok = (c1 < cost_s[act]) & (pred > 0)
+        xs[act[~ok]] = old[~ok]
+        rel = (cost_s[act] - c1) / np.maximum(cost_s[act], mean_cost)
+        took = ok[loc]
+        r_ok = rows[took]
+        e[r_ok], gs[r_ok] = e1[took], gs1[took] * fs[J[r_ok]]
+        w[r_ok] = rho1((e1[took] / f_scale) ** 2, loss)
+        cost_s[act[ok]] = c1[ok]
+        lam[act[ok]] = np.maximum(lam[act[ok]] / 3, LAMBDA_MIN)
+        lam[act[~ok]] *= 4
+        fails[act[ok]] = 0
+        fails[act[~ok]] += 1
+        done = (ok & ((rel < tol) | (c1 == 0))) | (~ok & (fails[act] >= MAX_TRIES))
+        active[act[done]] = False
+    return x, it
+
+
+def sender_ranges(x: np.ndarray, layout: Layout) -> tuple[np.ndarray, float]:
+    """Distance of every sender from the receivers' centroid (n,) and the receivers' RMS
+    distance from it (their spread), metres."""
+    R, S, _ = layout.unpack(x)
+    c = R.mean(axis=0)
+    spread = float(np.sqrt(np.mean(np.sum((R - c) ** 2, axis=1))))
+    return np.linalg.norm(S - c, axis=1), spread
+
+
 def schur_lm(
     x0: np.ndarray,
     layout: Layout,
@@ -157,9 +360,13 @@ def schur_lm(
     -------
     LMResult
     """
-    m, n, pr, ps = layout.m, layout.n, layout.pr, layout.ps
+    m, n, pr, ps, d = layout.m, layout.n, layout.pr, layout.ps, layout.d
     nr, nq, ng = layout.nr, layout.nq, layout.ng
     x = np.array(x0, dtype=float)
+    perm = None
+    if len(J) > 1 and np.any(np.diff(J) < 0):  # the sender sweep needs sender-major rows
+        perm = np.argsort(J, kind="stable")
+        I, J, z = I[perm], J[perm], z[perm]
     fr = np.ones((m, pr)) if free is None else free[:nr].reshape(m, pr).astype(float)
     fs = np.ones((n, ps)) if free is None else free[nr:ng].reshape(n, ps).astype(float)
     fg = np.ones(nq) if free is None else free[ng:].astype(float)
@@ -172,12 +379,11 @@ def schur_lm(
         gg = evaluate_devices(x, layout, I, J) * fg[None] if nq else None
         e = v - z
         w = rho1((e / f_scale) ** 2, loss)
-        if free is None:
-            return e, gr, gs, w, gg
         return e, gr * fr[I], gs * fs[J], w, gg
 
     e, gr, gs, w, gg = residual(x)
     cost = robust_cost(e, loss, f_scale)
+    dist0 = sender_ranges(x, layout)[0]
     K = len(z)
     ones = np.ones(K)
     Pr = sp.csr_matrix((ones, (I, np.arange(K))), shape=(m, K))  # sums per receiver
@@ -189,72 +395,117 @@ def schur_lm(
     mr = m * pr
     if not len(z):
         return LMResult(x, e, cost, 0, nfev, 3, _MESSAGES[3])
+    rel = np.inf
     while it < max_iter:
         if cost == 0.0:
             status = 3
             break
-        wr, ws = w[:, None] * gr, w[:, None] * gs
-        Hrr = (Pr @ (wr[:, :, None] * gr[:, None, :]).reshape(K, -1)).reshape(m, pr, pr)
-        Hss = (Ps @ (ws[:, :, None] * gs[:, None, :]).reshape(K, -1)).reshape(n, ps, ps)
-        g_r = Pr @ (wr * e[:, None])
-        g_s = Ps @ (ws * e[:, None])
-        A = np.zeros((n * m, pr, ps))  # couplings, sender-major
-        A[flat] = wr[:, :, None] * gs[:, None, :]
-        A = A.reshape(n, mr, ps)
-        if nq:  # device parameters join the receivers in the reduced system
-            wg = w[:, None] * gg
-            Hrg = (Pr @ (wr[:, :, None] * gg[:, None, :]).reshape(K, -1)).reshape(mr, nq)
-            Hgg = gg.T @ wg + np.diag(fixed_g.astype(float))
-            g_g = wg.T @ e
-            Ags = (Ps @ (wg[:, :, None] * gs[:, None, :]).reshape(K, -1)).reshape(n, nq, ps)
-            A = np.concatenate([A, Ags], axis=1)
-        ny = mr + nq
-        Af = A.transpose(1, 0, 2).reshape(ny, n * ps)
-        # fixed parameters (zero Jacobian columns): unit diagonal, zero step
-        Hrr[:, np.arange(pr), np.arange(pr)] += fixed_r
-        Hss[:, np.arange(ps), np.arange(ps)] += fixed_s
-        d_r = np.einsum("kaa->ka", Hrr)
-        d_s = np.einsum("kaa->ka", Hss)
+        we = w * e
+        g_r = Pr @ (we[:, None] * gr)
+        g_s = Ps @ (we[:, None] * gs)
+        g_g = gg.T @ we if nq else None
+        # Newton steps (exact Hessian) once the re-weighted ones converge slowly; a
+        # Newton step that fails falls back to the re-weighted one at the same damping
+        modes = [True, False] if (nq == 0 and NEWTON_REL and rel < NEWTON_REL) else [False]
         accepted = False
-        for _try in range(MAX_TRIES):
-            Hss_inv = np.linalg.inv(Hss + (lam * d_s + 1e-12)[:, :, None] * eye_s)
-            HW = A @ Hss_inv  # (n, ny, ps)
-            HWf = HW.transpose(1, 0, 2).reshape(ny, n * ps)
-            Sch = -(HWf @ Af.T)
-            Hd = Hrr + (lam * d_r + 1e-12)[:, :, None] * eye_r
-            for i in range(m):
-                Sch[i * pr : (i + 1) * pr, i * pr : (i + 1) * pr] += Hd[i]
-            g_y = g_r.reshape(-1)
-            if nq:
-                Sch[:mr, mr:] += Hrg
-                Sch[mr:, :mr] += Hrg.T
-                Sch[mr:, mr:] += Hgg + np.diag(lam * np.diag(Hgg) + 1e-12)
-                g_y = np.concatenate([g_y, g_g])
-            rhs = -g_y + HWf @ g_s.reshape(-1)
-            try:
-                dy = np.linalg.solve(Sch, rhs)
-            except np.linalg.LinAlgError:
-                dy = np.linalg.lstsq(Sch, rhs, rcond=None)[0]
-            t = -g_s - (Af.T @ dy).reshape(n, ps)
-            dsx = np.einsum("jcb,jb->jc", Hss_inv, t)
-            x1 = x + np.concatenate([dy[:mr], dsx.reshape(-1), dy[mr:]])
-            e1, gr1, gs1, w1, gg1 = residual(x1)
-            nfev += 1
-            cost1 = robust_cost(e1, loss, f_scale)
-            if cost1 < cost:
-                rel = (cost - cost1) / max(cost, 1e-300)
-                x, e, gr, gs, w, gg, cost = x1, e1, gr1, gs1, w1, gg1, cost1
-                lam = max(lam / 3, LAMBDA_MIN)
-                accepted = True
+        lam_start = lam
+        for newton in modes:
+            lam = lam_start
+            wh = newton_weight((e / f_scale) ** 2, loss) if newton else w
+            wr, ws = wh[:, None] * gr, wh[:, None] * gs
+            Hrr_k = wr[:, :, None] * gr[:, None, :]
+            Hss_k = ws[:, :, None] * gs[:, None, :]
+            A_k = wr[:, :, None] * gs[:, None, :]
+            d_r = Pr @ (wr * gr) + fixed_r  # Marquardt scaling: Gauss-Newton diagonals
+            d_s = Ps @ (ws * gs) + fixed_s
+            if newton:  # + rho' e times the model's curvature
+                Q = _sender_curvature(x, layout, I, J) * we[:, None, None]
+                mr_k, ms_k = fr[I], fs[J, :d]
+                Hrr_k += Q[:, :pr, :pr] * (mr_k[:, :, None] * mr_k[:, None, :])
+                Hss_k[:, :d, :d] += Q * (ms_k[:, :, None] * ms_k[:, None, :])
+                A_k[:, :, :d] -= Q[:, :pr, :] * (mr_k[:, :, None] * ms_k[:, None, :])
+            Hrr = (Pr @ Hrr_k.reshape(K, -1)).reshape(m, pr, pr)
+            Hss = (Ps @ Hss_k.reshape(K, -1)).reshape(n, ps, ps)
+            A = np.zeros((n * m, pr, ps))  # couplings, sender-major
+            A[flat] = A_k
+            A = A.reshape(n, mr, ps)
+            if nq:  # device parameters join the receivers in the reduced system
+                wg = wh[:, None] * gg
+                Hrg = (Pr @ (wr[:, :, None] * gg[:, None, :]).reshape(K, -1)).reshape(mr, nq)
+                Hgg = gg.T @ wg + np.diag(fixed_g.astype(float))
+                Ags = (Ps @ (wg[:, :, None] * gs[:, None, :]).reshape(K, -1)).reshape(n, nq, ps)
+                A = np.concatenate([A, Ags], axis=1)
+            ny = mr + nq
+            Af = A.transpose(1, 0, 2).reshape(ny, n * ps)
+            # fixed parameters (zero Jacobian columns): unit diagonal, zero step
+            Hrr[:, np.arange(pr), np.arange(pr)] += fixed_r
+            Hss[:, np.arange(ps), np.arange(ps)] += fixed_s
+            for _try in range(NEWTON_TRIES if newton else MAX_TRIES):
+                try:
+                    Hss_inv = np.linalg.inv(Hss + (lam * d_s + 1e-12)[:, :, None] * eye_s)
+                except np.linalg.LinAlgError:
+                    lam *= 4
+                    continue
+                HW = A @ Hss_inv  # (n, ny, ps)
+                HWf = HW.transpose(1, 0, 2).reshape(ny, n * ps)
+                Sch = -(HWf @ Af.T)
+                Hd = Hrr + (lam * d_r + 1e-12)[:, :, None] * eye_r
+                for i in range(m):
+                    Sch[i * pr : (i + 1) * pr, i * pr : (i + 1) * pr] += Hd[i]
+                g_y = g_r.reshape(-1)
+                if nq:
+                    Sch[:mr, mr:] += Hrg
+                    Sch[mr:, :mr] += Hrg.T
+                    Sch[mr:, mr:] += Hgg + np.diag(lam * np.diag(Hgg) + 1e-12)
+                    g_y = np.concatenate([g_y, g_g])
+                rhs = -g_y + HWf @ g_s.reshape(-1)
+                try:
+                    dy = np.linalg.solve(Sch, rhs)
+                except np.linalg.LinAlgError:
+                    dy = np.linalg.lstsq(Sch, rhs, rcond=None)[0]
+                t = -g_s - (Af.T @ dy).reshape(n, ps)
+                dsx = np.einsum("jcb,jb->jc", Hss_inv, t)
+                x1 = x + np.concatenate([dy[:mr], dsx.reshape(-1), dy[mr:]])
+                e1, gr1, gs1, w1, gg1 = residual(x1)
+                nfev += 1
+                cost1 = robust_cost(e1, loss, f_scale)
+                if cost1 < cost:
+                    accepted = True
+                    break
+                lam *= 4
+            if accepted:
                 break
-            lam *= 4
         if not accepted:
             status = 2
             break
+        k = 0
+        # a Newton step has the senders' curvature already; after a failed one (a flat
+        # valley, e.g. senders drifting towards the far field) the sweep would only follow
+        if SENDER_ITER and len(modes) == 1 and it < SWEEP_STEPS:
+            x1, k = _sender_sweep(
+                x1, layout, I, J, z, e1, gs1, w1, fs, loss, f_scale, tol, SENDER_ITER
+            )
+            if k:
+                e1, gr1, gs1, w1, gg1 = residual(x1)
+                nfev += k
+                cost1 = robust_cost(e1, loss, f_scale)
+        rel = (cost - cost1) / max(cost, 1e-300)
+        dist, spread = sender_ranges(x1, layout)
+        far = (dist > FAR_K * spread) & (dist > dist0) & fs.any(axis=1)
+        dist0 = dist
+        if far.any():  # held from now on (see FAR_K)
+            fs[far] = 0.0
+            fixed_s = fs == 0
+            gs1 = gs1 * fs[J]
+        x, e, gr, gs, w, gg, cost = x1, e1, gr1, gs1, w1, gg1, cost1
+        lam = max(lam / 3, LAMBDA_MIN)
         it += 1
         if rel < tol:
             status = 1
             break
+    if perm is not None:
+        e0, e = e, np.empty_like(e)
+        e[perm] = e0
     return LMResult(x, e, cost, it, nfev, status, _MESSAGES[status])
 
 

@@ -64,6 +64,13 @@ POLISH = False
 #: Entries beyond GROSS_K inlier thresholds leave the final Huber fit (a single gross
 #: entry then moves nothing: the result equals the one with that entry missing).
 GROSS_K = 25.0
+#: With more senders than this, sampling, scoring, local optimisation and the polish of
+#: the candidate hypotheses run on this many senders drawn at random; the best candidate's
+#: receivers then place every sender in one vectorised pass and only that hypothesis is
+#: polished on all senders. Every hypothesis is extended to all senders otherwise, which
+#: made the calibration grow faster than the number of senders (issue 15: 8 x 10,000 took
+#: 289 s). The real sets have at most 180 senders and are unaffected.
+SUBSET_SENDERS = 500
 
 
 @dataclass
@@ -139,6 +146,19 @@ def _replace_weak(model: NodeModel, h: Hypothesis, thr: float, rng, accept: floa
     return h, changed, drop
 
 
+def _lift(model: NodeModel, h: Hypothesis, cols: np.ndarray) -> Hypothesis:
+    """A hypothesis of a sender subset (:meth:`NodeModel.sender_subset`) on all senders:
+    the subset's senders where they were, the others not placed."""
+    out = model.empty(h.problem)
+    out.R = h.R.copy()
+    out.S[cols] = h.S
+    if out.o is not None:
+        out.o[cols] = h.o
+    if h.u is not None:
+        out.u, out.e = h.u.copy(), h.e.copy()
+    return out
+
+
 def _polish(model: NodeModel, h: Hypothesis, thr: float, opt: Options, rng):
     """Robust bundle adjustment of one hypothesis: (cost, hypothesis, noise, thr_in, c)."""
     obs = model.obs
@@ -206,6 +226,12 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         raise InputError(f"sigma must be a positive number of metres, got {opt.sigma!r}")
     rng = opt.seed if isinstance(opt.seed, np.random.Generator) else np.random.default_rng(opt.seed)
     probe_seed = int(opt.seed) if isinstance(opt.seed, (int, np.integer)) else 0
+    full = model
+    cols = None
+    if model.n > SUBSET_SENDERS:  # sample and score on a random subset of the senders
+        pick = np.random.default_rng(probe_seed).permutation(model.n)[:SUBSET_SENDERS]
+        cols = np.sort(pick)
+        model = full.sender_subset(cols)
     sampler = BlockSampler(model.obs, model.problems(), seed=probe_seed)
     thr = (
         float(opt.threshold)
@@ -278,6 +304,10 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         cand = _polish(model, model.reextend(h, thr, rng), thr, opt, rng)
         if best is None or cand[0] < best[0]:
             best = cand
+    if cols is not None:  # the best candidate's receivers place every sender
+        model, h = full, _lift(full, best[1], cols)
+        best = _polish(model, model.reextend(h, thr, rng), thr, opt, rng)
+    obs = model.obs
     _, h, noise, thr_in, huber_c = best
     # final fit without the gross entries: a single gross entry then moves nothing
     res = model.residuals(h)
@@ -343,6 +373,7 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
             "ransac_iterations": iterations,
             "ransac_solved": solved_samples,
             "ransac_passes": passes,
+            "ransac_senders": model.n if cols is None else len(cols),
             "ransac_threshold_m": thr_ransac,
             "inlier_threshold_m": scoring.INLIER_K * noise if fixed is None else fixed,
             "sigma_m": float(noise),

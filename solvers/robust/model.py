@@ -13,6 +13,7 @@ the residual, placement, refinement, parameter-count and covariance methods.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -211,6 +212,19 @@ class NodeModel:
     def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
         """Model-specific :class:`Geometry` fields of a final fit (none)."""
         return {}
+
+    def sender_subset(self, cols: np.ndarray) -> NodeModel:
+        """The same model on the senders ``cols`` only (a shallow copy with the sender
+        columns sliced): the robust estimator samples and scores there when there are
+        many senders. Models holding more per-sender state extend it."""
+        sub = copy.copy(self)
+        sub.M = self.M[:, cols]
+        sub.observed = self.observed[:, cols]
+        sub.obs = self.obs[:, cols]
+        sub.screened = self.screened[:, cols]
+        sub.n = len(cols)
+        sub.last_error = ""
+        return sub
 
     # ------------------------------------------------------------ shared machinery
     def residuals(self, h: Hypothesis, M: np.ndarray | None = None) -> np.ndarray:

@@ -66,6 +66,12 @@ class TdoaModel(NodeModel):
         h.o = h.o + self.shift
         return h
 
+    def sender_subset(self, cols: np.ndarray) -> TdoaModel:
+        """The model on the senders ``cols`` (with their column shifts)."""
+        sub = super().sender_subset(cols)
+        sub.shift = self.shift[cols]
+        return sub
+
     def problems(self) -> list[MinimalProblem]:
         """The linear problem first, then the polynomial ones of :data:`SMALL_SIZES`."""
         K = self.K

@@ -176,6 +176,13 @@ class AsyncTdoaModel(TdoaModel):
         Zc = (Z - self.u0[self.dev][:, None]) / (1 + self.e0[self.dev])[:, None]
         return super().prepare(Zc)  # also sets self.shift (medians of the columns)
 
+    def sender_subset(self, cols: np.ndarray) -> AsyncTdoaModel:
+        """The model on the senders ``cols`` (raw matrix and shifts sliced too)."""
+        sub = super().sender_subset(cols)
+        sub.Z = self.Z[:, cols]
+        sub.raw_shift = self.raw_shift[cols]
+        return sub
+
     def _raw(self) -> np.ndarray:
         return self.Z
 
