@@ -12,8 +12,9 @@ Baselines in the same run, at every size: ``calibrate`` with the code path befor
 15 (full SVD of the long factorization matrices, multi-threaded BLAS, every RANSAC
 hypothesis extended to all senders, the Schur LM without sender sweeps) and
 ``bundle_adjust`` with the Schur LM before issue 15 (joint re-weighted steps only). A
-case still running after ``--timeout`` seconds is stopped and shown as ``> T``. The growth exponent is
-``log(t(n_max) / t(n_min)) / log(n_max / n_min)`` per microphone count.
+case still running after ``--timeout`` seconds is stopped and shown as ``> T``. The
+growth exponent is ``log(t(n_max) / t(n_min)) / log(n_max / n_min)`` per microphone
+count.
 
 **Batch.** ``pipeline.batch.process_many`` on copies of ``fixtures/demo`` at 1 and 2
 workers (a ``LocalCluster``) against the serial in-process loop of ``process_one``:
