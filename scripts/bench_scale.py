@@ -113,6 +113,7 @@ def _one(kind: str, m: int, n: int) -> dict:
     from soundgeom.solvers.align import procrustes, rmse
 
     truth, Z, start = _problem(m, n)
+    c0 = time.process_time()
     if kind in ("calibrate", "calibrate-old"):
         from soundgeom.solvers.tdoa import calibrate
 
@@ -136,6 +137,7 @@ def _one(kind: str, m: int, n: int) -> dict:
         err = 100 * rmse(procrustes(est, ref, reflection=True).apply(est), ref)
     return {
         "time": dt,
+        "cpu": time.process_time() - c0,
         "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "mic_rmse_cm": err,
     }
@@ -212,6 +214,7 @@ def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
                         m,
                         n,
                         _fmt_time(r),
+                        _fmt(r.get("cpu"), 2),
                         _fmt(r.get("peak_mb"), 0),
                         _fmt(r.get("mic_rmse_cm"), 2),
                         "–" if b is None else _fmt_time(b),
@@ -224,6 +227,7 @@ def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
             "mics",
             "senders",
             "time (s)",
+            "CPU (s)",
             "peak RSS (MB)",
             "mic RMSE (cm)",
             "baseline (s)",
@@ -234,9 +238,12 @@ def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
     grow = []
     kinds = ("calibrate", "calibrate-old", "ba", "ba-old")
     for m in mics:
-        t = {k: [res[k, m, n].get("time") for n in (senders[0], senders[-1])] for k in kinds}
+        t = {k: [res[k, m, n].get("cpu") for n in (senders[0], senders[-1])] for k in kinds}
         grow.append([m] + [_exponent(*t[k], senders[0], senders[-1]) for k in kinds])
-    body += f"\n\nGrowth exponents from {senders[0]:,} to {senders[-1]:,} senders:\n\n"
+    body += (
+        f"\n\nGrowth exponents from {senders[0]:,} to {senders[-1]:,} senders "
+        "(CPU time: wall times on the shared machine follow its load):\n\n"
+    )
     body += table(["mics", "calibrate", "(baseline)", "bundle adjustment", "(baseline)"], grow)
     return body, res
 
