@@ -212,15 +212,16 @@ def test_unplaced_nodes_are_left_out(rng):
 
 
 def test_sparse_path_matches_dense_and_is_robust(rng, monkeypatch):
+    # the two paths of method="trf" (the default is "schur")
     import soundgeom.solvers.refine.bundle as bundle
 
     g = _scene(rng, 12, 40, tdoa=True)
     M = g.tdoa() + 1e-3 * rng.normal(size=(12, 40))
     M[rng.random(M.shape) < 0.1] = np.nan
     start = _perturbed(rng, g, 0.03)
-    dense = bundle_adjust(M, start, model="tdoa")
+    dense = bundle_adjust(M, start, model="tdoa", method="trf")
     monkeypatch.setattr(bundle, "DENSE_PARAMS", 0)  # force the sparse lsmr path
-    sparse = bundle_adjust(M, start, model="tdoa")
+    sparse = bundle_adjust(M, start, model="tdoa", method="trf")
     assert sparse.geometry.metadata["refine"]["jacobian"] == "sparse" and sparse.success
     assert abs(sparse.cost_after - dense.cost_after) <= 1e-6 * dense.cost_after
     assert np.allclose(sparse.geometry.sender_cov, dense.geometry.sender_cov, rtol=1e-3)
@@ -232,10 +233,10 @@ def test_sparse_path_matches_dense_and_is_robust(rng, monkeypatch):
     Mo = M.copy()
     Mo[out] += rng.choice([-1, 1], out.sum()) * rng.uniform(0.2, 2.0, out.sum())
     for loss in ("huber", "cauchy"):
-        rob = bundle_adjust(Mo, start, model="tdoa", loss=loss, sigma=1e-3)
+        rob = bundle_adjust(Mo, start, model="tdoa", loss=loss, sigma=1e-3, method="trf")
         assert "IRLS" in rob.info["passes"][0]["kind"]
         assert (~rob.inliers[out]).all()
         clean = M.copy()
         clean[out] = np.nan
-        base = compare(bundle_adjust(clean, start, model="tdoa").geometry, g).rmse
+        base = compare(bundle_adjust(clean, start, model="tdoa", method="trf").geometry, g).rmse
         assert compare(rob.geometry, g).rmse <= 1.2 * base
