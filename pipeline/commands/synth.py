@@ -40,9 +40,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--snr",
+        "--snr-db",
+        dest="snr",
         type=float,
         default=None,
-        help=f"sensor SNR, dB (default {DEFAULTS['snr_db']}; inf = none)",
+        help=f"sensor SNR, dB (default {DEFAULTS['snr_db']}; inf = none; talker, music: "
+        "of the diffuse background noise)",
     )
     p.add_argument(
         "--fs", type=int, default=None, help=f"sample rate, Hz (default {DEFAULTS['fs']})"
@@ -61,7 +64,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="table: seeded random layout or the real experiment's geometry",
     )
     p.add_argument(
-        "--mics", type=int, default=None, help="claps, chirps: microphones, >= 6 (8, 12)"
+        "--mics",
+        type=int,
+        default=None,
+        help="claps, chirps, talker, music: microphones, >= 6 (8, 12, 8, 12)",
     )
     p.add_argument(
         "--sounds",
@@ -75,7 +81,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--duration",
         type=float,
         default=None,
-        help="claps, chirps: recording length, s (sounds spread over it; default ~20 s, ~10 s)",
+        help="recording length, s (claps, chirps: sounds spread over it, default ~20 s, ~10 s; "
+        "talker, music: 20 s)",
+    )
+    p.add_argument(
+        "--segment",
+        type=float,
+        default=None,
+        help="talker, music: the moving source is rendered as static segments of this "
+        "many seconds, cross-faded (default 0.1)",
     )
     p.add_argument("--per-channel", action="store_true", help="one mono file per channel")
     p.add_argument("--level", type=float, default=-6.0, help="peak level, dBFS (>0 clips)")
@@ -104,6 +118,10 @@ def run(args: argparse.Namespace) -> int:
         v is not None for v in (args.mics, args.sounds, args.duration)
     ):
         raise InputError("--mics, --sounds/--claps and --duration are for claps and chirps")
+    if args.segment is not None and args.scenario not in ("talker", "music"):
+        raise InputError("--segment is for the moving continuous sources (talker, music)")
+    if args.segment is not None and not (math.isfinite(args.segment) and args.segment > 0):
+        raise InputError(f"--segment must be positive seconds, got {args.segment}")
     subtype = {"16": "PCM_16", "24": "PCM_24", "float": "FLOAT"}[args.bit_depth]
     if subtype == "FLOAT" and args.format == "flac":
         raise InputError("--bit-depth float needs --format wav (FLAC stores integers)")
@@ -128,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
         mics=args.mics,
         sounds=args.sounds,
         duration=args.duration,
+        segment=args.segment,
     )
     print(f"wrote {args.scenario} recording to {out}")
     return 0

@@ -14,6 +14,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import fft as sfft
+from scipy import signal as sps
 from scipy.signal import oaconvolve
 
 from soundgeom._optional import require
@@ -22,6 +24,7 @@ from soundgeom.errors import InputError
 pra = require("pyroomacoustics", extra="synth", purpose="room simulation (soundgeom synth)")
 
 __all__ = [
+    "DiffuseNoise",
     "Emission",
     "RoomSpec",
     "acoustics",
@@ -362,3 +365,92 @@ def add_sensor_noise(
         "noise_rms": noise_rms,
         "clipped_fraction": clipped,
     }
+
+
+class DiffuseNoise:
+    """Diffuse background noise at the microphones: plane waves from every direction.
+
+    ``directions`` independent noise signals arrive as plane waves from directions drawn
+    uniformly on the sphere (a spherically isotropic field: the coherence between two
+    microphones approaches ``sinc(2 pi f d / c)`` as directions are added), each delayed
+    to every microphone by its position along the direction (fractional delays applied
+    in the frequency domain over padded blocks). Each signal is white noise through a
+    first-order low-pass at ``corner_hz`` plus a white floor 20 dB down (room noise
+    weighted to low frequencies). The sum has unit power per microphone (in expectation).
+
+    Blocks are produced in time order (:meth:`blocks`); the same generator state gives
+    the same noise whatever the consumer, so streamed and in-memory renders agree.
+
+    Parameters
+    ----------
+    mics : ndarray, shape (m, 3)
+        Metres.
+    fs : int
+        Hz.
+    c : float
+        Speed of sound, m/s.
+    rng : numpy.random.Generator
+    directions : int
+        Number of plane waves.
+    corner_hz : float
+        Corner of the low-pass, Hz.
+    """
+
+    TAPS = 64  # fractional-delay margin beyond the largest delay, samples
+    FRAME = 8192  # new samples per transform
+
+    def __init__(
+        self,
+        mics: np.ndarray,
+        fs: int,
+        c: float,
+        rng: np.random.Generator,
+        *,
+        directions: int = 24,
+        corner_hz: float = 800.0,
+    ) -> None:
+        mics = np.asarray(mics, dtype=float).reshape(-1, 3)
+        if directions < 1:
+            raise InputError(f"directions must be >= 1, got {directions}")
+        self.fs, self.rng, self.directions = int(fs), rng, int(directions)
+        u = rng.standard_normal((directions, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        self.tau = -((mics - mics.mean(axis=0)) @ u.T) / c * fs  # (m, D) samples
+        self.pad = int(np.ceil(np.max(np.abs(self.tau)))) + self.TAPS
+        b, a = sps.butter(1, min(corner_hz, 0.45 * fs), fs=fs)
+        self._b, self._a = b + 0.1 * a, a  # low-pass plus a white floor 20 dB down
+        h = sps.lfilter(self._b, self._a, np.r_[1.0, np.zeros(8 * fs // max(int(corner_hz), 1))])
+        self._scale = 1.0 / np.sqrt(float(np.sum(h * h)) * directions)
+        self._zi = np.zeros((directions, max(len(self._a), len(self._b)) - 1))
+        self._tail = self._draw(2 * self.pad)
+        self._delay: np.ndarray | None = None
+        self._nfft = 0
+
+    def _draw(self, k: int) -> np.ndarray:
+        w = self.rng.standard_normal((k, self.directions))  # time-major: any chunking
+        y, self._zi = sps.lfilter(self._b, self._a, w, axis=0, zi=self._zi.T)
+        self._zi = self._zi.T
+        return y.T * self._scale
+
+    def next(self, k: int) -> np.ndarray:
+        """The next ``k`` samples of every microphone, shape (m, k)."""
+        return np.concatenate(
+            [self._frame(min(self.FRAME, k - a)) for a in range(0, k, self.FRAME)], axis=1
+        ) if k > 0 else np.zeros((self.tau.shape[0], 0))  # fmt: skip
+
+    def _frame(self, k: int) -> np.ndarray:
+        p = self.pad
+        win = np.concatenate([self._tail, self._draw(k)], axis=1)  # samples [-p, k + p)
+        self._tail = win[:, -2 * p :]
+        if self._delay is None:  # the plane waves' delays, (bins, m, D), once
+            self._nfft = sfft.next_fast_len(self.FRAME + 2 * p, real=True)
+            w = 2 * np.pi * np.arange(self._nfft // 2 + 1) / self._nfft
+            self._delay = np.exp(-1j * w[:, None, None] * self.tau[None, :, :])
+        spec = sfft.rfft(win, self._nfft, axis=1)  # (D, bins)
+        out = np.matmul(self._delay, spec.T[:, :, None])[:, :, 0]  # (bins, m)
+        return sfft.irfft(out.T, self._nfft, axis=1)[:, p : p + k]
+
+    def blocks(self, n: int, block: int) -> Iterator[np.ndarray]:
+        """``n`` samples in blocks of ``block`` (the last may be shorter), shape (m, <= block)."""
+        for a in range(0, n, block):
+            yield self.next(min(block, n - a))

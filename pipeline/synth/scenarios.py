@@ -1,4 +1,5 @@
-"""Seeded synthetic scenarios (``table``, ``claps``, ``chirps``) and their recording folders.
+"""Seeded synthetic scenarios (``table``, ``claps``, ``chirps``; ``talker`` and ``music`` in
+:mod:`pipeline.synth.ambient`) and their recording folders.
 
 A scenario is built in two steps: :func:`build_scene` draws the geometry and the sounds
 (no audio yet), :func:`synthesize` renders the room and the sensor and returns everything
@@ -56,7 +57,9 @@ class Scene:
     """A scenario's geometry and sounds (metres, seconds), before rendering.
 
     ``n_samples`` fixes the recording's length (default: until the last reverberation
-    tail ends).
+    tail ends). ``background = "diffuse"`` replaces the white sensor noise by diffuse
+    background noise at the SNR (:class:`rooms.DiffuseNoise`); ``truth`` holds what
+    ``truth.json`` carries besides the standard keys (an ambient scene's source path).
     """
 
     name: str
@@ -69,6 +72,8 @@ class Scene:
     receiver_dim: int | None = None
     params: dict[str, Any] = field(default_factory=dict)
     n_samples: int | None = None
+    background: str | None = None
+    truth: dict[str, Any] = field(default_factory=dict)
 
     @property
     def mic_names(self) -> list[str]:
@@ -207,6 +212,32 @@ def _check_counts(name: str, n_mics: int, n_sounds: int, duration: float | None,
             )
 
 
+def cluster_mics(seed: int, n_mics: int, dims: np.ndarray) -> tuple[np.ndarray, float]:
+    """The ``claps`` microphones: a non-planar 3-D cluster near the room centre.
+
+    Spaced 0.3 m or more, within ``1.5 * grow`` m of each other, where
+    ``grow = max(1, (n_mics / 8) ** (1/3))`` (returned); they depend on ``seed`` only.
+    """
+    centre = np.array([dims[0] / 2, dims[1] / 2, 1.3])
+    rng = _rng("claps", seed, 0)  # microphones: shared by every take
+    grow = max(1.0, (n_mics / 8) ** (1 / 3))
+
+    def spaced(pts, p):
+        if pts.size == 0:
+            return True
+        d = np.linalg.norm(pts - p, axis=1)
+        return bool(np.all((d >= 0.3) & (d <= 1.5 * grow)))
+
+    while True:
+        half = np.minimum(
+            np.array([0.7, 0.7, 0.45]) * grow, [dims[0] / 2 - 0.4, dims[1] / 2 - 0.4, 0.8]
+        )
+        mics = _spread(rng, n_mics, centre - half, centre + half, spaced)
+        if np.linalg.svd(mics - mics.mean(0), compute_uv=False)[-1] > 0.25:  # non-planar
+            break
+    return mics, grow
+
+
 def _claps(
     seed: int,
     take: int,
@@ -225,23 +256,7 @@ def _claps(
     """
     _check_counts("claps", n_mics, n_sounds, duration, 0.3)
     dims = np.asarray(room.dims)
-    centre = np.array([dims[0] / 2, dims[1] / 2, 1.3])
-    rng = _rng("claps", seed, 0)  # microphones: shared by every take
-    grow = max(1.0, (n_mics / 8) ** (1 / 3))
-
-    def spaced(pts, p):
-        if pts.size == 0:
-            return True
-        d = np.linalg.norm(pts - p, axis=1)
-        return bool(np.all((d >= 0.3) & (d <= 1.5 * grow)))
-
-    while True:
-        half = np.minimum(
-            np.array([0.7, 0.7, 0.45]) * grow, [dims[0] / 2 - 0.4, dims[1] / 2 - 0.4, 0.8]
-        )
-        mics = _spread(rng, n_mics, centre - half, centre + half, spaced)
-        if np.linalg.svd(mics - mics.mean(0), compute_uv=False)[-1] > 0.25:  # non-planar
-            break
+    mics, grow = cluster_mics(seed, n_mics, dims)
     rng = _rng("claps", seed, 1, take)
     mid = mics.mean(0)
     claps, times = [], []
@@ -269,25 +284,13 @@ def _claps(
     return Scene("claps", room, mics, sources, sig, fs, "tdoa", params=params, n_samples=n)
 
 
-def _chirps(
-    seed: int,
-    take: int,
-    fs: int,
-    room: rooms.RoomSpec,
-    n_mics: int = 12,
-    n_sounds: int = 40,
-    duration: float | None = None,
-) -> Scene:
-    """Microphones over a 4 x 4.6 x 1.5 m volume, a speaker carried through it emitting chirps.
+def volume_mics(
+    seed: int, n_mics: int, dims: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``chirps`` microphones over a 4 x 4.6 x 1.5 m volume, and that volume.
 
-    The first 12 microphones are a jittered structured layout (low corners, high corners,
-    mid-height edge midpoints; fewer microphones take the first ones of that list); more
-    are drawn uniformly in the volume at least 0.3 m from the others. Chirps are 0.25 s
-    apart (up to 20 ms later) or, with ``duration``, spread evenly over it, the path
-    sweeping the volume about 1.5 times per 10 s.
+    Returns the microphones (n_mics, 3), the volume's low corner and its span, metres.
     """
-    _check_counts("chirps", n_mics, n_sounds, duration, 0.1)
-    dims = np.asarray(room.dims)
     rng = _rng("chirps", seed, 0)
     low = np.array([(dims[0] - 4.0) / 2, (dims[1] - 4.6) / 2, 0.4])
     span = np.array([4.0, 4.6, 1.5])
@@ -311,6 +314,29 @@ def _chirps(
             extra, n_mics, low, low + span, lambda pts, p: far(np.vstack([mics, pts]), p)
         )
         mics = np.vstack([mics, more[: n_mics - len(mics)]])
+    return mics, low, span
+
+
+def _chirps(
+    seed: int,
+    take: int,
+    fs: int,
+    room: rooms.RoomSpec,
+    n_mics: int = 12,
+    n_sounds: int = 40,
+    duration: float | None = None,
+) -> Scene:
+    """Microphones over a 4 x 4.6 x 1.5 m volume, a speaker carried through it emitting chirps.
+
+    The first 12 microphones are a jittered structured layout (low corners, high corners,
+    mid-height edge midpoints; fewer microphones take the first ones of that list); more
+    are drawn uniformly in the volume at least 0.3 m from the others. Chirps are 0.25 s
+    apart (up to 20 ms later) or, with ``duration``, spread evenly over it, the path
+    sweeping the volume about 1.5 times per 10 s.
+    """
+    _check_counts("chirps", n_mics, n_sounds, duration, 0.1)
+    dims = np.asarray(room.dims)
+    mics, low, span = volume_mics(seed, n_mics, dims)
     rng = _rng("chirps", seed, 1, take)
     inset_lo, inset_hi = np.array([0.6, 0.6, 0.5]), np.array([0.6, 0.6, 0.2])
     turns = 1.5 if duration is None else 1.5 * max(1.0, duration / 10.0)
@@ -345,12 +371,13 @@ def build_scene(
     mics: int | None = None,
     sounds: int | None = None,
     duration: float | None = None,
+    segment: float | None = None,
 ) -> Scene:
     """Draw a scenario's geometry and sounds.
 
     Parameters
     ----------
-    name : {"table", "claps", "chirps"}
+    name : {"table", "claps", "chirps", "talker", "music"}
     seed : int
         Geometry and sound seed.
     take : int
@@ -375,12 +402,21 @@ def build_scene(
         it; default about 20 s of claps, or chirps every 0.25 s. With a duration the
         file is exactly ``round(duration * fs)`` samples long.
 
+    segment : float, optional
+        ``talker``, ``music``: the moving source's static segment length, seconds
+        (0.1; see :mod:`pipeline.synth.ambient`). Their ``duration`` defaults to 20 s and
+        ``mics`` to 8 (talker, the claps cluster) and 12 (music, the chirps layout).
+
     Raises
     ------
     InputError
         For an unknown scenario or out-of-range options.
     """
-    if name not in BUILDERS:
+    from .ambient import BUILDERS as AMBIENT
+    from .ambient import ROOMS as AMBIENT_ROOMS
+
+    builders, dims = {**BUILDERS, **AMBIENT}, {**ROOMS, **AMBIENT_ROOMS}
+    if name not in builders:
         raise InputError(f"unknown scenario {name!r} (choose from {', '.join(SCENARIOS)})")
     fs = int(DEFAULTS["fs"] if fs is None else fs)
     if fs < 8000 or fs > 384000:
@@ -388,7 +424,7 @@ def build_scene(
     if take < 0:
         raise InputError(f"take must be >= 0, got {take}")
     room = rooms.RoomSpec(
-        ROOMS[name],
+        dims[name],
         rt60=float(DEFAULTS["rt60"] if rt60 is None else rt60),
         max_order=max_order,
         ray_tracing=ray_tracing,
@@ -402,8 +438,15 @@ def build_scene(
     sized = {"n_mics": mics, "n_sounds": sounds, "duration": duration}
     if name == "table" and any(v is not None for v in sized.values()):
         raise InputError("mics, sounds and duration are for the claps and chirps scenarios")
+    if name in AMBIENT:
+        if sounds is not None:
+            raise InputError(f"{name} sounds continuously: sounds is for claps and chirps")
+        if segment is not None:
+            extra["segment_s"] = float(segment)
+    elif segment is not None:
+        raise InputError("segment is for the moving continuous sources (talker, music)")
     extra.update({k: v for k, v in sized.items() if v is not None})
-    scene = BUILDERS[name](int(seed), int(take), fs, room, **extra)
+    scene = builders[name](int(seed), int(take), fs, room, **extra)
     scene.params.update({"seed": int(seed), "take": int(take)})
     return scene
 
@@ -473,13 +516,37 @@ class StreamedAudio:
         if peak == 0:
             raise InputError("the clean signal is silent")
         self.n_samples = n
-        gain = 10 ** (level_dbfs / 20) / peak
         noise_rms = 0.0
         if snr_db is not None and np.isfinite(snr_db):
-            p = gain**2 * (power / count if count else everything / (m * n))
+            p = power / count if count else everything / (m * n)
             noise_rms = float(np.sqrt(p / 10 ** (snr_db / 10)))
+        if scene.background is not None and noise_rms > 0:  # added into the spool, in place
+            peak = self._add_background(scene, rng, noise_rms)
+        gain = 10 ** (level_dbfs / 20) / peak
+        noise_rms *= gain
         self.noise = {"gain": gain, "noise_rms": noise_rms, "clipped_fraction": None}
+        if scene.background is not None:
+            self.noise["background_rms"], self.noise["noise_rms"] = noise_rms, 0.0
         self.sensor: dict | None = None
+
+    def _add_background(self, scene, rng, rms: float) -> float:
+        """Add the diffuse background (``rms`` in clean units) to the spool; the new peak."""
+        bg = rooms.DiffuseNoise(scene.mics, scene.fs, self.info["c"], rng)
+        handles = [open(f, "r+b") for f in self._files]
+        peak, at = 0.0, 0
+        try:
+            for x in bg.blocks(self.n_samples, self.BLOCK):
+                for i, h in enumerate(handles):
+                    h.seek(8 * at)
+                    y = np.fromfile(h, np.float64, count=x.shape[1]) + rms * x[i]
+                    h.seek(8 * at)
+                    y.tofile(h)
+                    peak = max(peak, float(np.max(np.abs(y))))
+                at += x.shape[1]
+        finally:
+            for h in handles:
+                h.close()
+        return peak
 
     def _noisy(self, i: int):
         """Channel ``i``'s final samples, block by block (draws its noise: call in order)."""
@@ -528,6 +595,24 @@ class StreamedAudio:
             self._dir.cleanup()
 
 
+def _with_background(scene, clean, active, rng, c, snr_db, level_dbfs):
+    """In memory: diffuse background at ``snr_db`` over the active samples, then scaled.
+
+    The same noise, in the same blocks, as :meth:`StreamedAudio._add_background`.
+    """
+    rms = 0.0
+    if np.isfinite(snr_db):
+        p = float(np.mean(clean[active] ** 2)) if active.any() else float(np.mean(clean**2))
+        rms = float(np.sqrt(p / 10 ** (snr_db / 10)))
+        bg = rooms.DiffuseNoise(scene.mics, scene.fs, c, rng)
+        clean = clean + rms * np.concatenate(
+            list(bg.blocks(clean.shape[1], StreamedAudio.BLOCK)), axis=1
+        )
+    audio, noise = rooms.add_sensor_noise(clean, rng, snr_db=None, level_dbfs=level_dbfs)
+    noise["background_rms"] = rms * noise["gain"]
+    return audio, noise
+
+
 def synthesize(
     scene: Scene,
     *,
@@ -543,7 +628,8 @@ def synthesize(
     ----------
     scene : Scene
     snr_db : float, optional
-        Sensor SNR in dB over the direct sound (30); ``inf`` for none.
+        Sensor SNR in dB over the direct sound (30); ``inf`` for none. For a scene with a
+        ``background``, the SNR of the diffuse background noise instead (no white noise).
     level_dbfs : float
         Peak level of the loudest channel before noise, dBFS; above 0 clips.
     subtype : str
@@ -586,9 +672,12 @@ def synthesize(
         c = info["c"]
         arrival = rooms.arrival_times(scene.mics, pos, emit, c)
         active = _active(arrival, emissions, fs, 0, clean.shape[1])
-        audio, noise = rooms.add_sensor_noise(
-            clean, rng, snr_db=snr_db, active=active, level_dbfs=level_dbfs
-        )
+        if scene.background is not None:
+            audio, noise = _with_background(scene, clean, active, rng, c, snr_db, level_dbfs)
+        else:
+            audio, noise = rooms.add_sensor_noise(
+                clean, rng, snr_db=snr_db, active=active, level_dbfs=level_dbfs
+            )
         n_samples = audio.shape[1]
     m = len(scene.mics)
     session = rec.Session(speed_of_sound=c)
@@ -650,6 +739,11 @@ def synthesize(
             "level_dbfs": level_dbfs,
             "clipped_fraction": noise["clipped_fraction"],
             "subtype": subtype,
+            **(
+                {"background": scene.background, "background_rms": noise["background_rms"]}
+                if scene.background is not None
+                else {}
+            ),
         },
         "microphones": [
             {"name": n, "channel": i, "position": p.tolist()}
@@ -677,6 +771,7 @@ def synthesize(
             f"simulator's {info['fd_offset']}-sample fractional-delay offset is compensated."
         ),
     }
+    truth.update(scene.truth)
     if isinstance(audio, StreamedAudio):
         audio.sensor = truth["sensor"]
     return Synthesis(audio, fs, session, reference, truth, signal_files)
@@ -704,6 +799,7 @@ def make_scenario(
     mics: int | None = None,
     sounds: int | None = None,
     duration: float | None = None,
+    segment: float | None = None,
     stream: bool | None = None,
     extra_files: dict[str, str] | None = None,
 ) -> Path:
@@ -738,6 +834,7 @@ def make_scenario(
         mics=mics,
         sounds=sounds,
         duration=duration,
+        segment=segment,
     )
     if stream is None:
         last = max(s.emit_s for s in scene.sources) + 1.0  # a reverberation tail or so
