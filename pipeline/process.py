@@ -4,7 +4,8 @@
 
 1. read the folder (:func:`pipeline.recording.read_folder`);
 2. detect: known-signal times of flight when ``session.toml`` lists speakers (TOA), else
-   sound events (TDOA);
+   sound events (TDOA), or delays of continuous sound (talk, music) when the events are
+   too few or ``sources = "ambient"`` (:mod:`pipeline.ambient`);
 3. solve with :func:`soundgeom.solvers.calibrate`: the microphones' dimension comes from
    the ``receiver_dim`` hint of the session when given, else the sub-model (3-D, coplanar
    or collinear microphones, coplanar speakers) is chosen by evidence;
@@ -33,6 +34,7 @@ from soundgeom.errors import InputError, SolveError
 from soundgeom.solvers import Geometry
 from soundgeom.solvers.align import compare, robust_procrustes
 
+from . import ambient
 from .atomic import staged_dir, write_text
 from .progress import Steps
 from .recording import (
@@ -79,7 +81,7 @@ PLAUSIBLE_TEMP = (-30.0, 50.0)
 OUTPUTS = (
     "positions.csv", "geometry.json", "arrivals.csv", "toa.csv", "tdoa.csv",
     "confidence.csv", "detection.json", "geometry.png", "residuals.png",
-    "uncertainty.png", "timeline.png", "report.html", "view3d.html",
+    "uncertainty.png", "timeline.png", "report.html", "view3d.html", "path.png", "tracks.png",
 )  # fmt: skip
 #: Inlier residual RMS (m) above which the chosen model is reported as doubtful.
 RESIDUAL_WARN = 0.005
@@ -117,6 +119,9 @@ class Summary:
     undetermined : tuple of str
         ``"name: reason"`` for each node whose position is not (fully) determined.
     warnings : tuple of str
+    frames, tracks : int or None
+        Ambient sound (:mod:`pipeline.ambient`): the frames given to the solver and the
+        tracked stretches of sound; None for onsets and speakers.
     """
 
     mode: str
@@ -138,6 +143,8 @@ class Summary:
     rmse_all_m: float | None = None
     undetermined: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
+    frames: int | None = None
+    tracks: int | None = None
 
     def rows(self) -> list[tuple[str, str]]:
         """(label, formatted value) pairs of the display table (CLI and report)."""
@@ -154,6 +161,10 @@ class Summary:
             ("sources", str(self.sources)),
             ("coplanar microphones", str(self.coplanar_microphones)),
         ]
+        if self.frames is not None:
+            out.append(("ambient frames used", str(self.frames)))
+        if self.tracks is not None:
+            out.append(("ambient delay tracks", str(self.tracks)))
         if self.model:
             out.append(("model", self.model))
         out += [
@@ -234,6 +245,8 @@ class Result:
         ``start_s`` (TOA), ``offset / c`` (TDOA; NaN where undetermined).
     command : str or None
         The command line or Python call that produced the result (provenance).
+    ambient : detectors.AmbientTDOA or None
+        The ambient detector's frames, delays and tracks (continuous sound only).
     """
 
     geometry: Geometry
@@ -250,6 +263,7 @@ class Result:
     out: Path | None = None
     emission_s: np.ndarray | None = None
     command: str | None = None
+    ambient: Any = None
 
     def __repr__(self) -> str:
         s = self.summary
@@ -368,6 +382,21 @@ def _detect_tdoa(
     return ev.times, ev.confidence, settings
 
 
+def _detect_sources(rec: Recording, mics: list[int], max_delay: float | None):
+    """TDOA: onset events, or continuous sound (``sources`` in session.toml; "auto":
+    ambient when the onsets are too few, :func:`pipeline.ambient.too_few_onsets`)."""
+    how = rec.session.sources or "auto"
+    stream = _streamed(rec, len(mics))
+    if how == "ambient":
+        return ambient.detect_ambient(rec, mics, max_delay, block=STREAM_BLOCK, stream=stream)
+    arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
+    if how == "auto" and ambient.too_few_onsets(arrivals):
+        n = int(arrivals.shape[1])
+        return ambient.detect_ambient(rec, mics, max_delay, block=STREAM_BLOCK, stream=stream,
+                                      onsets=n)  # fmt: skip
+    return arrivals, conf, settings
+
+
 def _enough_mics(mics: list[int], mode: str) -> None:
     if len(mics) < MIN_MICS[mode]:
         raise InputError(
@@ -466,6 +495,7 @@ def _reference_arrays(
             normal = np.linalg.svd(g.receivers[ok] - c0)[2][-1]
             src -= 2.0 * ((src - c0) @ normal)[:, None] * normal
         cost = np.linalg.norm(T.apply(src)[:, None, :] - cand[None, :, :], axis=2)
+        cost = np.where(np.isfinite(cost), cost, np.inf)  # an undetermined source: no match
         rows, cols = linear_sum_assignment(np.minimum(cost, 0.5))
         score = float(np.minimum(cost[rows, cols], 0.5).sum())
         if best is None or score < best[0]:
@@ -637,7 +667,8 @@ class Detection:
         """The speakers' session names (TOA), else ``event1`` ... ``eventN``."""
         if self.mode == "toa":
             return [s.name for s in self.recording.session.speakers]
-        return [f"event{j + 1}" for j in range(self.arrivals.shape[1])]
+        kind = "frame" if ambient.is_ambient(self.settings) else "event"
+        return [f"{kind}{j + 1}" for j in range(self.arrivals.shape[1])]
 
 
 def _aperture_delay(rec: Recording, c: float) -> float | None:
@@ -807,7 +838,7 @@ def detect(
                 else:
                     if max_delay is None:
                         max_delay = _aperture_delay(rec, c)
-                    arrivals, conf, settings = _detect_tdoa(rec, mics, max_delay)
+                    arrivals, conf, settings = _detect_sources(rec, mics, max_delay)
                 break
             except detectors.SilentChannelError as exc:
                 dead = [mics[i] for i in exc.channels]
@@ -856,7 +887,7 @@ def detect(
         with staged_dir(Path(out), owned=OUTPUTS) as tmp:
             _write_matrices(tmp, mode, arrivals, det.matrix, conf,
                             det.receiver_names, det.sender_names)  # fmt: skip
-            info = {"mode": mode, "microphone_channels": mics, **settings}
+            info = {"mode": mode, "microphone_channels": mics, **ambient.public(settings)}
             write_text(tmp / "detection.json", json.dumps(info, indent=2) + "\n")
     return det
 
@@ -1005,10 +1036,8 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     steps.done("solve + refine")
     g = g.padded(3)
     g.receiver_names = det.receiver_names
-    if mode == "toa":
-        g.sender_names = [s.name for s in sess.speakers]
-    else:
-        g.sender_names = [f"event{j + 1}" for j in range(g.n)]
+    g.sender_names = det.sender_names
+    amb = det.settings.pop("_ambient", None)
     ref_r, ref_s = _reference_arrays(rec, g, mode)
     cmp_ = None
     for w in undetermined_warnings(g):
@@ -1042,6 +1071,8 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         log.warning("warning: %s", notes[-1])
     if notes:
         summary = dataclasses.replace(summary, warnings=tuple(notes))
+    if amb is not None:
+        summary = dataclasses.replace(summary, frames=amb.n, tracks=amb.n_tracks)
     g.metadata.update(
         {
             "solver_chain": chain,
@@ -1057,7 +1088,7 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         }
     )
     res = Result(g, mode, arrivals, M, conf, p, chain, summary, ref_r, ref_s, det.settings,
-                 command=command)  # fmt: skip
+                 command=command, ambient=amb)  # fmt: skip
     res.emission_s = _emission_times(g, mode, sess, c)
     if mode == "toa":
         res.emission_s = res.emission_s + shifts / c
@@ -1200,7 +1231,7 @@ def _write_figures(res: Result, rec: Recording, mics: list[int], tmp: Path) -> N
     from .view3d import write_view3d
 
     g = res.geometry
-    sender_label = "speakers" if res.mode == "toa" else "claps"
+    sender_label = "speakers" if res.mode == "toa" else "frames" if res.ambient else "claps"
     plot_geometry(
         g,
         tmp / "geometry.png",
@@ -1219,8 +1250,24 @@ def _write_figures(res: Result, rec: Recording, mics: list[int], tmp: Path) -> N
         starts = np.array([s.start_s for s in rec.session.speakers])
         arr = arr + starts[None, :]
         emis = starts if res.emission_s is None else res.emission_s
+    if res.ambient is not None:  # a frame's sound reaches the microphones at its time
+        arr = res.ambient.times[None, :] + res.arrivals
+        _ambient_figures(res, rec, tmp)
     env, env_fs = _envelope(rec, mics)
     plot_timeline(env, env_fs, arr, tmp / "timeline.png", channel_names=g.receiver_names,
                   emissions=emis)  # fmt: skip
     write_view3d(tmp / "view3d.html", res, title=rec.path.name)
     write_report(tmp / "report.html", res, rec)
+
+
+def _ambient_figures(res: Result, rec: Recording, tmp: Path) -> None:
+    """``path.png`` (the recovered source path) and ``tracks.png`` (delays per pair)."""
+    g = res.geometry
+    ref_path = None
+    if res.reference_receivers is not None and rec.reference is not None:
+        _, ref_path = rec.reference.select(("speaker", "clap"))
+        ref_path = ref_path if len(ref_path) else None
+    ambient.plot_path(g, res.ambient.times, tmp / "path.png", reference_path=ref_path,
+                      reference_receivers=res.reference_receivers,
+                      title=f"{rec.path.name}: source path ({g.n} frames)")  # fmt: skip
+    ambient.plot_tracks(res.ambient, rec.fs, tmp / "tracks.png", channel_names=g.receiver_names)

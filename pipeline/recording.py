@@ -21,6 +21,7 @@ name comparing numerically (``ch2`` before ``ch10``). Hidden files (``.name``) a
     microphones = [0, 1, 2, 3]      # channel indices that are microphones (default: all)
     loopback = 7                    # channel carrying the emitted signal, if recorded
     receiver_dim = 2                # hint: microphones lie in a plane (1 = on a line)
+    sources = "ambient"             # TDOA: "onsets", "ambient" (continuous sound) or "auto"
     [[speakers]]                    # present -> TOA mode (emission times known)
     name = "spk1"
     signal = "signals/sweep.wav"    # what was played, mono, relative to the folder
@@ -100,7 +101,11 @@ KINDS = ("mic", "speaker", "clap")
 POSITION_EXTRAS = ("offset", "emission_s", "sx", "sy", "sz")
 SESSION_KEYS = (
     "speed_of_sound", "temperature_c", "humidity_pct", "microphones", "loopback", "receiver_dim",
+    "sources",
 )  # fmt: skip
+#: Values of ``sources`` in ``session.toml``: onsets (claps and other sound events),
+#: ambient (continuous sound: windowed TDOA tracks), auto (ambient when onsets are too few).
+SOURCES = ("auto", "onsets", "ambient")
 SPEAKER_KEYS = ("name", "signal", "start_s")
 SUBTYPES = {".wav": ("PCM_16", "PCM_24", "FLOAT"), ".flac": ("PCM_16", "PCM_24")}
 FLAC_MAX_CHANNELS = 8
@@ -224,6 +229,7 @@ class Session:
     microphones: list[int] | None = None
     loopback: int | None = None
     receiver_dim: int | None = None
+    sources: str | None = None
     speakers: list[Speaker] = field(default_factory=list)
 
     @property
@@ -374,6 +380,12 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
         if isinstance(rd, bool) or rd not in (1, 2, 3):
             raise RecordingError(f"{p}receiver_dim must be 1, 2 or 3, got {rd!r}")
         s.receiver_dim = int(rd)
+    if "sources" in data:
+        src = data["sources"]
+        if src not in SOURCES:
+            raise RecordingError(f"{p}sources must be one of {', '.join(map(repr, SOURCES))}, "
+                                 f"got {src!r}")  # fmt: skip
+        s.sources = src
     if n_channels is not None:
         for k, ch in enumerate(s.microphones or []):
             if ch >= n_channels:
@@ -411,6 +423,10 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
                 raise RecordingError(f"{w}.signal must be a path inside the folder, got {sig!r}")
             start = _number(f"{w}.start_s", entry["start_s"], nonneg=True)
             s.speakers.append(Speaker(name=name, signal=sig, start_s=start))
+        if s.sources is not None and s.sources != "auto" and s.speakers:
+            raise RecordingError(
+                f"{p}sources = {s.sources!r} is for recordings without [[speakers]] (TDOA)"
+            )
     return s
 
 

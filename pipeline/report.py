@@ -337,6 +337,8 @@ def write_report(path: Path, res: Result, rec: Recording) -> None:
         ("geometry.png", "Geometry (hollow markers: reference, grey lines: errors)"),
         ("residuals.png", "Residuals"),
         ("uncertainty.png", "Uncertainty (top view, ellipses magnified)"),
+        ("path.png", "Source path (ambient sound: frames coloured by time)"),
+        ("tracks.png", "Delay tracks per microphone pair"),
         ("timeline.png", "Detections per channel"),
     ):
         parts.append(_img(out, name, title))
@@ -353,6 +355,8 @@ def write_report(path: Path, res: Result, rec: Recording) -> None:
             "residuals.png",
             "uncertainty.png",
             "timeline.png",
+            "path.png",
+            "tracks.png",
         )
         if (out / n).exists() or n in ("positions.csv", "geometry.json")
     ]
