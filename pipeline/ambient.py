@@ -55,6 +55,12 @@ ONSET_MICS = 6
 AMBIENT_FRAMES = 300
 #: Fewest microphones a frame needs (a TDOA sender has 4 unknowns: 6 leave 2 to spare).
 MIN_CHANNELS = 6
+#: Whether ``ambient_tdoa`` follows the pair delays across frames (its stage 2). Off:
+#: measured on ``synth talker`` (8 microphones, 10 s, 48 kHz), speech leaves about one
+#: frame in ten consistent, too few for the detector's local tracks (30 % of a 1 s
+#: window), and every frame was lost with them (0 of 499) against 51 frames without, 88 %
+#: of their delays within 0.25 samples of the truth.
+TRACK = False
 #: Largest inter-microphone delay searched without a reference, seconds (6.9 m).
 DEFAULT_MAX_DELAY = 0.02
 #: Analysis frame and hop, seconds (``ambient_tdoa`` defaults).
@@ -123,7 +129,7 @@ def detect_ambient(
     audio = rec.blocks(mics, block) if stream else rec.audio[mics]
     res = detectors.ambient_tdoa(
         audio, rec.fs, max_delay=md, frame_s=FRAME_S, hop_s=HOP_S, n_frames=AMBIENT_FRAMES,
-        min_channels=min(len(mics), MIN_CHANNELS),
+        min_channels=min(len(mics), MIN_CHANNELS), track=TRACK,
     )  # fmt: skip
     reason = (
         "session.toml: sources = 'ambient'"

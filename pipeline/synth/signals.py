@@ -371,20 +371,23 @@ def speech(
     return _normalize(out)
 
 
-def _note(rng, fs, n, freq, decay_s, partials=8, stretch=0.0008) -> np.ndarray:
-    """A plucked tone: slightly inharmonic partials under a fast attack and exponential decay."""
+def _note(rng, fs, n, freq, decay_s, fmax=10000.0, stretch=0.0008) -> np.ndarray:
+    """A plucked tone: a pick noise (3 ms) then slightly inharmonic partials up to ``fmax``
+    (amplitude 1/k, the higher ones dying sooner) under an exponential decay."""
     t = np.arange(n) / fs
     out = np.zeros(n)
-    for k in range(1, partials + 1):
+    for k in range(1, int(min(fmax, 0.45 * fs) / freq) + 1):
         fk = k * freq * np.sqrt(1 + stretch * k * k)
         if fk >= 0.45 * fs:
             break
         out += (
-            k**-1.2
-            * np.exp(-t * k / (decay_s * 2.5))
+            np.exp(-t * k / (decay_s * 2.5))
             * np.sin(2 * np.pi * fk * t + rng.uniform(0, 2 * np.pi))
+            / k
         )
-    return out * np.exp(-t / decay_s) * _ramp_env(n, fs, 0.004, 0.01)
+    pick = min(n, round(0.003 * fs))
+    out[:pick] += 0.5 * rng.standard_normal(pick) * np.exp(-np.arange(pick) / (0.2 * pick))
+    return out * np.exp(-t / decay_s) * _ramp_env(n, fs, 0.001, 0.01)
 
 
 def music(rng: np.random.Generator, fs: float, duration: float) -> np.ndarray:
@@ -394,8 +397,9 @@ def music(rng: np.random.Generator, fs: float, duration: float) -> np.ndarray:
     a four-chord progression, one chord (three notes, octave 3-4) per bar of four beats
     struck on beats 1 and 3; a melody of eighth and quarter notes from the scale (octave
     4-5) with rests; a kick drum (a 150 -> 50 Hz falling tone) on beats 1 and 3, a snare
-    (band-passed noise and a 190 Hz tone) on 2 and 4, and a hi-hat (high-passed noise) on
-    every eighth. Notes are partials of a slightly stretched harmonic series under a
+    (band-passed noise and a 190 Hz tone) on 2 and 4, a hi-hat (high-passed noise) on
+    every eighth and a softer shaker on the sixteenths between. Notes are a pick noise and
+    partials (up to 10 kHz, amplitude 1/k) of a slightly stretched harmonic series under a
     plucked envelope.
 
     Parameters
@@ -440,7 +444,7 @@ def music(rng: np.random.Generator, fs: float, duration: float) -> np.ndarray:
             if b in (0, 2):
                 for d in (chord, chord + 2, chord + 4):
                     f = hz(pitch(d, 1 if b == 0 else 0))
-                    add(_note(rng, fs, round(1.8 * beat * fs), f, 0.9 * beat, 6), at, 0.18)
+                    add(_note(rng, fs, round(1.8 * beat * fs), f, 0.9 * beat), at, 0.18)
                 m = round(0.25 * fs)
                 tt = np.arange(m) / fs
                 kick = np.sin(2 * np.pi * np.cumsum(50 + 100 * np.exp(-tt / 0.03)) / fs)
@@ -451,11 +455,15 @@ def music(rng: np.random.Generator, fs: float, duration: float) -> np.ndarray:
                 noise = sps.sosfilt(snare, rng.standard_normal(m))
                 tone = np.sin(2 * np.pi * 190 * tt)
                 add((noise / max(np.std(noise), 1e-12) * 0.3 + tone) * np.exp(-tt / 0.05), at, 0.35)
-            for h in (0.0, 0.5):
+            for h in (0.0, 0.25, 0.5, 0.75):  # hi-hat on the eighths, shaker between
                 m = round(0.06 * fs)
                 noise = sps.sosfilt(hat, rng.standard_normal(m))
                 env = np.exp(-np.arange(m) / (0.012 * fs))
-                add(noise / max(np.std(noise), 1e-12) * env, at + h * beat, 0.06)
+                add(
+                    noise / max(np.std(noise), 1e-12) * env,
+                    at + h * beat,
+                    0.15 if h in (0.0, 0.5) else 0.06,
+                )
             for h in (0.0, 0.5):
                 if rng.random() < 0.2:  # a rest
                     continue
