@@ -42,6 +42,7 @@ __all__ = [
     "MIN_ONSET_EVENTS",
     "detect_ambient",
     "is_ambient",
+    "path_errors",
     "plot_path",
     "plot_tracks",
     "too_few_onsets",
@@ -156,6 +157,44 @@ def detect_ambient(
 def public(settings: dict[str, Any]) -> dict[str, Any]:
     """``settings`` without the in-memory entries (those starting with ``_``), for JSON."""
     return {k: v for k, v in settings.items() if not k.startswith("_")}
+
+
+def path_errors(geometry: Geometry, times: np.ndarray, truth: dict[str, Any],
+                reference: int = 0) -> np.ndarray:  # fmt: skip
+    """Distance of each solved frame to the true source position at its time, metres.
+
+    For synthetic recordings (``truth.json`` with a ``path``, :mod:`pipeline.synth.ambient`):
+    a frame centred at ``t`` on the recording clock hears the segment emitted at about
+    ``t - |s - r_ref| / c``; the truth is the segment whose centre time is nearest.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        Solved senders (n, 3), metres, in the truth's frame (aligned to the reference).
+    times : ndarray, shape (n,)
+        The frames' centre times, seconds.
+    truth : dict
+        The parsed ``truth.json``.
+    reference : int
+        The reference microphone's row in ``truth["microphones"]``.
+
+    Returns
+    -------
+    ndarray, shape (k,)
+        One distance per frame with a position (NaN senders are left out).
+    """
+    c = float(truth["speed_of_sound"])
+    P = np.asarray(truth["path"]["positions"], float)
+    T = np.asarray(truth["path"]["times_s"], float)
+    r0 = np.asarray(truth["microphones"][reference]["position"], float)
+    t = np.asarray(times, float)
+    k = np.argmin(np.abs(T[None] - t[:, None]), axis=1)
+    for _ in range(2):
+        emit = t - np.linalg.norm(P[k] - r0, axis=1) / c
+        k = np.argmin(np.abs(T[None] - emit[:, None]), axis=1)
+    S = np.asarray(geometry.senders, float)
+    ok = np.isfinite(S).all(axis=1)
+    return np.linalg.norm(S[ok] - P[k][ok], axis=1)
 
 
 # ------------------------------------------------------------------------- figures

@@ -22,24 +22,7 @@ from soundgeom.pipeline.synth import make_scenario
 
 
 def path_errors(res, rec) -> np.ndarray:
-    """Distance (m) of each solved frame to the true source position at its time.
-
-    A frame at time t (its centre, on the recording clock) hears the segment emitted at
-    ``t - |s - r_ref| / c``: the truth is the segment whose centre time is nearest.
-    """
-    tr = rec.truth
-    c = tr["speed_of_sound"]
-    P = np.array(tr["path"]["positions"])
-    T = np.array(tr["path"]["times_s"])
-    r0 = np.array(tr["microphones"][res.ambient.reference]["position"])
-    t = np.asarray(res.ambient.times)
-    k = np.argmin(np.abs(T[None] - t[:, None]), axis=1)
-    for _ in range(2):
-        emit = t - np.linalg.norm(P[k] - r0, axis=1) / c
-        k = np.argmin(np.abs(T[None] - emit[:, None]), axis=1)
-    S = res.geometry.senders
-    ok = np.isfinite(S).all(axis=1)
-    return np.linalg.norm(S[ok] - P[k][ok], axis=1)
+    return ambient.path_errors(res.geometry, res.ambient.times, rec.truth, res.ambient.reference)
 
 
 def test_session_sources_key():
