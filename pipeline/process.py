@@ -189,8 +189,12 @@ class Summary:
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dictionary with the field names as keys (NaN as ``None``)."""
+        """JSON-ready dictionary with the field names as keys (NaN as ``None``; ``frames``
+        and ``tracks`` only for ambient sound)."""
         d = dataclasses.asdict(self)
+        for k in ("frames", "tracks"):
+            if d[k] is None:
+                del d[k]
         for k, v in d.items():
             if isinstance(v, float) and not math.isfinite(v):
                 d[k] = None

@@ -61,6 +61,7 @@ def test_talker_chosen_automatically_end_to_end(talker, tmp_path):
     assert s.frames == res.geometry.n and s.frames >= 30 and s.tracks >= 1
     labels = dict(s.rows())
     assert labels["ambient frames used"] == str(s.frames)
+    assert s.to_dict()["frames"] == s.frames and s.to_dict()["tracks"] == s.tracks
     assert res.geometry.sender_names[0] == "frame1"
     assert s.rmse_mics_m < 0.02
     rec = read_folder(talker)
