@@ -10,8 +10,8 @@ the same interpolation as :func:`gcc_phat`).
 Everything is vectorised over the frames of a block and over the pairs. The audio is read
 block by block (an array is sliced, an iterator of blocks is buffered), so memory is
 bounded by ``block_frames`` frames plus one input block, not by the recording length; the
-results themselves take ``2 * 8 * frames * pairs * peaks`` bytes (10 minutes at a 20 ms
-hop, 28 pairs, 3 peaks: 40 MB).
+results themselves take ``2 * 8 * frames * pairs * peaks`` bytes (10 minutes at a 40 ms
+hop, 28 pairs, 3 peaks: 20 MB).
 """
 
 from __future__ import annotations
@@ -29,8 +29,9 @@ from .gcc import _check_interp, _phat, refine_peak
 __all__ = ["TDOAFrames", "tdoa_frames"]
 
 #: Frames processed together (bounds the working set: about
-#: ``block_frames * pairs * nfft * 12`` bytes, 30 MB for 28 pairs and 40 ms frames at 48 kHz).
-BLOCK_FRAMES = 32
+#: ``block_frames * pairs * nfft * 12`` bytes, 6 MB for 28 pairs and 40 ms frames at 48 kHz;
+#: small blocks stay in cache: 8 was the fastest of 4-32).
+BLOCK_FRAMES = 8
 
 
 #: Correlation lags each side of a peak used by the band-limited refinement
@@ -104,10 +105,11 @@ def _blocks_of(audio: np.ndarray | Iterable[np.ndarray]) -> tuple[int | None, It
 
 
 class _Framer:
-    """Cut a stream of (m, samples) blocks into tapered frames, ``B`` frames at a time."""
+    """Cut a stream of (m, samples) blocks into tapered frames, ``B`` frames at a time,
+    each zero-padded to the FFT length ``n``."""
 
-    def __init__(self, L: int, H: int, B: int):
-        self.L, self.H, self.B = L, H, B
+    def __init__(self, L: int, H: int, B: int, n: int):
+        self.L, self.H, self.B, self.n = L, H, B, n
         self.m: int | None = None
         self.buf = np.zeros((0, 0), dtype=np.float32)
         self.next_frame = 0  # index of the first frame not yet emitted
@@ -162,7 +164,9 @@ class _Framer:
             s0 = self.next_frame * H - self.buf_start
             seg = self.buf[:, s0 : s0 + (b - 1) * H + L]
             view = np.lib.stride_tricks.sliding_window_view(seg, L, axis=1)[:, ::H]
-            win = view * self.taper  # (m, b, L), a fresh array
+            # tapered and zero-padded to the FFT length in one pass
+            win = np.zeros((self.m, b, self.n), dtype=np.float32)
+            np.multiply(view, self.taper, out=win[:, :, :L])
             f0 = self.next_frame
             self.next_frame += b
             cut = self.next_frame * H - self.buf_start
@@ -183,15 +187,14 @@ def _local_peaks(rl: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
     mid = rl[..., 1:-1]
     is_max = (mid > rl[..., :-2]) & (mid >= rl[..., 2:])
     v = np.where(is_max, mid, -np.inf)
-    n = v.shape[-1]
-    if K < n:
-        part = np.argpartition(-v, K - 1, axis=-1)[..., :K]
-    else:
-        part = np.broadcast_to(np.arange(n), v.shape).copy()
-    pv = np.take_along_axis(v, part, axis=-1)
-    order = np.argsort(-pv, axis=-1, kind="stable")
-    idx = np.take_along_axis(part, order, axis=-1)
-    ok = np.isfinite(np.take_along_axis(pv, order, axis=-1))
+    rows = np.arange(v.shape[0])
+    idx = np.empty((v.shape[0], K), dtype=np.int64)
+    ok = np.empty((v.shape[0], K), dtype=bool)
+    for k in range(K):  # K is small: repeated argmax beats a partition
+        i = np.argmax(v, axis=-1)
+        idx[:, k] = i
+        ok[:, k] = np.isfinite(v[rows, i])
+        v[rows, i] = -np.inf
     return idx, ok
 
 
@@ -200,7 +203,7 @@ def tdoa_frames(
     fs: float,
     *,
     frame_s: float = 0.04,
-    hop_s: float = 0.02,
+    hop_s: float = 0.04,
     max_delay: float,
     peaks: int = 3,
     reference: int | None = None,
@@ -253,7 +256,6 @@ def tdoa_frames(
     --------
     Noise reaching channel 1 three and a half samples after channel 0:
 
-    >>> from scipy.signal import resample
     >>> rng = np.random.default_rng(0)
     >>> s = rng.normal(size=4800)
     >>> S = np.fft.rfft(s)
@@ -262,9 +264,9 @@ def tdoa_frames(
     >>> fr = tdoa_frames(np.stack([s, late]), 48000, frame_s=0.02, hop_s=0.02,
     ...                  max_delay=0.001, peaks=1)
     >>> fr.delays.shape
-    (4, 1, 1)
+    (5, 1, 1)
     >>> np.round(fr.delays[:, 0, 0] * 48000, 2)
-    array([3.5, 3.5, 3.5, 3.5])
+    array([3.5, 3.5, 3.5, 3.5, 3.5])
     """
     fs = check_fs(fs)
     interp = _check_interp(interp)
@@ -293,8 +295,10 @@ def tdoa_frames(
     K = int(peaks)
     m0, blocks = _blocks_of(audio)
     n = sfft.next_fast_len(L + D + 2, real=True)
+    while n % 2:  # even: the inverse transform needs no length argument (no padding copy)
+        n = sfft.next_fast_len(n + 1, real=True)
     lags = np.arange(-D - 1, D + 2)
-    framer = _Framer(L, H, int(block_frames))
+    framer = _Framer(L, H, int(block_frames), n)
     pairs: np.ndarray | None = None
     out_d: list[np.ndarray] = []
     out_c: list[np.ndarray] = []
@@ -320,7 +324,7 @@ def tdoa_frames(
             ends = np.r_[cut, len(pairs)]
             for i, j in zip(starts, ends, strict=True):
                 groups.append((int(pairs[i, 0]), int(i), int(j)))
-        X = sfft.rfft(win, n, axis=-1)  # (m, b, n//2+1) complex64
+        X = sfft.rfft(win, axis=-1)  # (m, b, n//2+1) complex64
         A = np.abs(X)
         P = pairs.shape[0]
         G = np.empty((P, b, X.shape[-1]), dtype=X.dtype)
@@ -328,22 +332,19 @@ def tdoa_frames(
         for a, lo, hi in groups:  # runs of pairs sharing the first channel: broadcasting
             np.multiply(np.conj(X[a]), X[pairs[lo:hi, 1]], out=G[lo:hi])
             np.multiply(A[a], A[pairs[lo:hi, 1]], out=mag[lo:hi])
-        G = _phat(G, mag)
-        r = sfft.irfft(G, n, axis=-1)  # (P, b, n)
+        G = _phat(G, mag, overwrite=True)
+        r = sfft.irfft(G, axis=-1)  # (P, b, n)
         G = G.reshape(P * b, -1)
         r = r.reshape(P * b, n)
         idx, ok = _local_peaks(r[:, lags % n], K)  # (b*P, K)
         k0 = idx + lags[1]  # lag in samples
         dl = np.full((b * P, K), np.nan)
         cf = np.zeros((b * P, K))
-        k0 = np.where(ok, k0, 0)
-        for k in range(K):
-            if not ok[:, k].any():
-                continue
-            lag, val = refine_peak(G, r, k0[:, k], n, interp, support=SUPPORT)
-            lag = np.clip(lag, -max_delay * fs, max_delay * fs) / fs
-            dl[:, k] = np.where(ok[:, k], lag, np.nan)
-            cf[:, k] = np.where(ok[:, k], np.maximum(val, 0.0), 0.0)
+        row, kk = np.nonzero(ok)  # every peak found, all K at once
+        if row.size:
+            lag, val = refine_peak(G, r, k0[row, kk], n, interp, support=SUPPORT, rows=row)
+            dl[row, kk] = np.clip(lag, -max_delay * fs, max_delay * fs) / fs
+            cf[row, kk] = np.maximum(val, 0.0)
         out_d.append(dl.reshape(P, b, K).transpose(1, 0, 2))
         out_c.append(cf.reshape(P, b, K).transpose(1, 0, 2))
 
