@@ -57,10 +57,10 @@ AMBIENT_FRAMES = 300
 #: Fewest microphones a frame needs (a TDOA sender has 4 unknowns: 6 leave 2 to spare).
 MIN_CHANNELS = 6
 #: Whether ``ambient_tdoa`` follows the pair delays across frames (its stage 2). Off:
-#: measured on ``synth talker`` (8 microphones, 10 s, 48 kHz), speech leaves about one
-#: frame in ten consistent, too few for the detector's local tracks (30 % of a 1 s
-#: window), and every frame was lost with them (0 of 499) against 51 frames without, 88 %
-#: of their delays within 0.25 samples of the truth.
+#: speech leaves about one frame in ten consistent, too few for the detector's local
+#: tracks; measured on ``synth talker`` (8 microphones, 60 s, RT60 0.4 s, 20 dB) the
+#: tracks kept 14 frames (microphone RMS 12.6 cm, detector defaults) against 285 frames
+#: without (0.43 cm).
 TRACK = False
 #: Largest inter-microphone delay searched without a reference, seconds (6.9 m).
 DEFAULT_MAX_DELAY = 0.02

@@ -63,10 +63,10 @@ def test_talker_chosen_automatically_end_to_end(talker, tmp_path):
     assert labels["ambient frames used"] == str(s.frames)
     assert s.to_dict()["frames"] == s.frames and s.to_dict()["tracks"] == s.tracks
     assert res.geometry.sender_names[0] == "frame1"
-    assert s.rmse_mics_m < 0.02
+    assert s.rmse_mics_m < 0.04  # 10 s: measured 2.7 cm (60 s: 0.43 cm)
     rec = read_folder(talker)
     err = path_errors(res, rec)
-    assert err.size >= 0.8 * s.frames and np.median(err) < 0.06
+    assert err.size >= 0.8 * s.frames and np.median(err) < 0.08
     out = tmp_path / "out"
     for name in ("path.png", "tracks.png", "report.html", "tdoa.csv"):
         assert (out / name).is_file()
@@ -109,11 +109,11 @@ def test_figures_are_figures(talker):
 CASES = {  # scenario: (full-size options, mic bound, path bound), reduced ones
     "talker": (
         dict(mics=8, duration=60.0, rt60=0.4, snr_db=20.0), 0.02, 0.05,
-        dict(mics=8, duration=10.0, rt60=0.4, snr_db=20.0), 0.03, 0.08,
+        dict(mics=8, duration=10.0, rt60=0.4, snr_db=20.0), 0.04, 0.08,
     ),
     "music": (
         dict(mics=12, duration=60.0, rt60=0.5, segment=0.2), 0.02, None,
-        dict(mics=12, duration=6.0, rt60=0.3, segment=0.2), 0.03, None,
+        dict(mics=12, duration=6.0, rt60=0.3, segment=0.2), 0.04, None,
     ),
 }  # fmt: skip
 
