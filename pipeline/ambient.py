@@ -58,10 +58,17 @@ AMBIENT_FRAMES = 300
 MIN_CHANNELS = 6
 #: Whether ``ambient_tdoa`` follows the pair delays across frames (its stage 2). Off:
 #: speech leaves about one frame in ten consistent, too few for the detector's local
-#: tracks; measured on ``synth talker`` (8 microphones, 60 s, RT60 0.4 s, 20 dB) the
-#: tracks kept 14 frames (microphone RMS 12.6 cm, detector defaults) against 285 frames
-#: without (0.43 cm).
+#: tracks; measured on ``synth talker`` (8 microphones, 60 s, RT60 0.4 s, 20 dB, the
+#: detector's defaults otherwise) the tracks kept 14 frames (microphone RMS 12.6 cm)
+#: against 285 frames without (0.43 cm).
 TRACK = False
+#: Consistency tolerance (samples) and lowest peak used, stricter than the detector's
+#: defaults (1, 0.02): fewer frames, better ones. Measured (seed 0 unless said): talker
+#: 60 s (8 mics, RT60 0.4 s, 20 dB) 0.29 cm microphone RMS against 0.43 cm; talker 10 s
+#: 0.78 cm against no solution; talker 10 s seed 1 (RT60 0.25 s) 0.55 against 2.7 cm;
+#: music 60 s (12 mics, RT60 0.5 s) 0.02 against 0.04 cm.
+TOL = 0.5
+MIN_PEAK = 0.05
 #: Largest inter-microphone delay searched without a reference, seconds (6.9 m).
 DEFAULT_MAX_DELAY = 0.02
 #: Analysis frame and hop, seconds (``ambient_tdoa`` defaults).
@@ -130,7 +137,7 @@ def detect_ambient(
     audio = rec.blocks(mics, block) if stream else rec.audio[mics]
     res = detectors.ambient_tdoa(
         audio, rec.fs, max_delay=md, frame_s=FRAME_S, hop_s=HOP_S, n_frames=AMBIENT_FRAMES,
-        min_channels=min(len(mics), MIN_CHANNELS), track=TRACK,
+        min_channels=min(len(mics), MIN_CHANNELS), track=TRACK, tol=TOL, min_peak=MIN_PEAK,
     )  # fmt: skip
     reason = (
         "session.toml: sources = 'ambient'"

@@ -63,7 +63,7 @@ def test_talker_chosen_automatically_end_to_end(talker, tmp_path):
     assert labels["ambient frames used"] == str(s.frames)
     assert s.to_dict()["frames"] == s.frames and s.to_dict()["tracks"] == s.tracks
     assert res.geometry.sender_names[0] == "frame1"
-    assert s.rmse_mics_m < 0.04  # 10 s: measured 2.7 cm (60 s: 0.43 cm)
+    assert s.rmse_mics_m < 0.03  # 10 s: measured 0.55 cm (60 s: 0.29 cm)
     rec = read_folder(talker)
     err = path_errors(res, rec)
     assert err.size >= 0.8 * s.frames and np.median(err) < 0.08
