@@ -23,6 +23,7 @@ name comparing numerically (``ch2`` before ``ch10``). Hidden files (``.name``) a
     receiver_dim = 2                # hint: microphones lie in a plane (1 = on a line)
     dim = 2                         # every node in one plane (a 2-D scene); default 3
     latency_s = "estimate"          # TOA: output-to-input delay, seconds, or "estimate"
+    sources = "ambient"             # TDOA: "onsets", "ambient" (continuous sound) or "auto"
     [[speakers]]                    # present -> TOA mode (emission times known)
     name = "spk1"
     signal = "signals/sweep.wav"    # what was played, mono, relative to the folder
@@ -109,7 +110,11 @@ POSITION_EXTRAS = ("offset", "emission_s", "sx", "sy", "sz")
 SESSION_KEYS = (
     "speed_of_sound", "temperature_c", "humidity_pct", "microphones", "loopback", "receiver_dim",
     "dim", "latency_s",
+    "sources",
 )  # fmt: skip
+#: Values of ``sources`` in ``session.toml``: onsets (claps and other sound events),
+#: ambient (continuous sound: windowed TDOA tracks), auto (ambient when onsets are too few).
+SOURCES = ("auto", "onsets", "ambient")
 SPEAKER_KEYS = ("name", "signal", "start_s")
 DEVICE_KEYS = ("name", "files")
 SUBTYPES = {".wav": ("PCM_16", "PCM_24", "FLOAT"), ".flac": ("PCM_16", "PCM_24")}
@@ -281,6 +286,7 @@ class Session:
     receiver_dim: int | None = None
     dim: int | None = None
     latency_s: float | str | None = None
+    sources: str | None = None
     speakers: list[Speaker] = field(default_factory=list)
     devices: list[DeviceSpec] = field(default_factory=list)
     drift: bool | None = None
@@ -451,6 +457,12 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
             if abs(lat) > 10:
                 raise RecordingError(f"{p}latency_s must be seconds within +-10, got {lat:g}")
         s.latency_s = lat
+    if "sources" in data:
+        src = data["sources"]
+        if src not in SOURCES:
+            raise RecordingError(f"{p}sources must be one of {', '.join(map(repr, SOURCES))}, "
+                                 f"got {src!r}")  # fmt: skip
+        s.sources = src
     if n_channels is not None:
         for k, ch in enumerate(s.microphones or []):
             if ch >= n_channels:
@@ -503,6 +515,10 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
         if not s.devices:
             raise RecordingError(f"{p}drift is about device clocks: it needs [[devices]]")
         s.drift = data["drift"]
+    if s.sources is not None and s.sources != "auto" and s.speakers:
+        raise RecordingError(
+            f"{p}sources = {s.sources!r} is for recordings without [[speakers]] (TDOA)"
+        )
     return s
 
 

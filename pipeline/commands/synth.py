@@ -47,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         dest="snr",
         type=float,
         default=None,
-        help=f"sensor SNR, dB (default {DEFAULTS['snr_db']}; inf = none)",
+        help=f"sensor SNR, dB (default {DEFAULTS['snr_db']}; inf = none; talker, music: "
+        "of the diffuse background noise)",
     )
     p.add_argument(
         "--fs", type=int, default=None, help=f"sample rate, Hz (default {DEFAULTS['fs']})"
@@ -67,7 +68,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "on a line, 6 speakers in 3-D) or 'planar' (every node at one height)",
     )
     p.add_argument(
-        "--mics", type=int, default=None, help="claps, chirps: microphones, >= 6 (8, 12)"
+        "--mics",
+        type=int,
+        default=None,
+        help="claps, chirps, talker, music: microphones, >= 6 (8, 12, 8, 12)",
     )
     p.add_argument(
         "--sounds",
@@ -81,7 +85,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--duration",
         type=float,
         default=None,
-        help="claps, chirps: recording length, s (sounds spread over it; default ~20 s, ~10 s)",
+        help="recording length, s (claps, chirps: sounds spread over it, default ~20 s, ~10 s; "
+        "talker, music: 20 s)",
+    )
+    p.add_argument(
+        "--segment",
+        type=float,
+        default=None,
+        help="talker, music: the moving source is rendered as static segments of this "
+        "many seconds, cross-faded (default 0.1)",
     )
     p.add_argument("--per-channel", action="store_true", help="one mono file per channel")
     p.add_argument(
@@ -166,6 +178,10 @@ def run(args: argparse.Namespace) -> int:
             device_fs = [int(v) for v in args.device_fs.split(",")]
         except ValueError:
             raise InputError(f"--device-fs must be integers (Hz), got {args.device_fs!r}") from None
+    if args.segment is not None and args.scenario not in ("talker", "music"):
+        raise InputError("--segment is for the moving continuous sources (talker, music)")
+    if args.segment is not None and not (math.isfinite(args.segment) and args.segment > 0):
+        raise InputError(f"--segment must be positive seconds, got {args.segment}")
     subtype = {"16": "PCM_16", "24": "PCM_24", "float": "FLOAT"}[args.bit_depth]
     if subtype == "FLOAT" and args.format == "flac":
         raise InputError("--bit-depth float needs --format wav (FLAC stores integers)")
@@ -213,6 +229,7 @@ def run(args: argparse.Namespace) -> int:
                 device_fs=device_fs,
             )
         ),
+        segment=args.segment,
     )
     print(f"wrote {args.scenario} recording to {out}")
     return 0
