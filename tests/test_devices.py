@@ -159,10 +159,17 @@ def test_geometry_device_fields_roundtrip():
 @pytest.mark.slow
 def test_monte_carlo_ba_reaches_crlb():
     """Bundle-adjustment RMS (positions after rigid alignment, offsets, drift) is within
-    10 % of the Cramér–Rao bound."""
+    10 % of the Cramér–Rao bound, for each of the three.
+
+    How many trials 10 % needs: the RMS over ``N`` trials of ``k`` squared errors has a
+    relative standard error of about ``1 / sqrt(2 N k)``; the three device offsets (and
+    drifts) of this 4-device scene have ``k = 3``, so a 10 % tolerance at three standard
+    errors needs ``2 N k >= 900``, i.e. ``N >= 150`` (the positions, ``k = 24``, far
+    fewer). The reduced run is those 150 trials (Schur-complement BA, a few seconds);
+    ``SOUNDGEOM_FULL=1`` runs 400."""
     truth, Z = scene(8)
     sigma = 1e-3
-    trials = 200 if FULL else 40
+    trials = 400 if FULL else 150
     rng = np.random.default_rng(3)
     b = crlb(truth, "tdoa-async", sigma=sigma, drift=True)
     pos, du, de = [], [], []
@@ -178,4 +185,4 @@ def test_monte_carlo_ba_reaches_crlb():
     assert abs(rms / b.receiver_rms - 1) < 0.1
     for est, bound in ((du, b.device_offset_std[1:]), (de, b.device_drift_std[1:])):
         ratio = np.sqrt(np.mean(est)) / np.sqrt(np.mean(bound**2))
-        assert abs(ratio - 1) < 0.1 + (0.1 if not FULL else 0.0)
+        assert abs(ratio - 1) < 0.1, ratio

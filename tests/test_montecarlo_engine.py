@@ -43,7 +43,12 @@ def test_crlb_montecarlo_same_on_a_cluster(dask_client):
 
 def test_reproduce_engine_options(tmp_path, capsys):
     exps = load_all()
-    assert {n for n, e in exps.items() if e.trials} == {"toa-fig2", "tdoa-fig2", "crlb-montecarlo"}
+    assert {n for n, e in exps.items() if e.trials} == {
+        "toa-fig2",
+        "tdoa-fig2",
+        "crlb-montecarlo",
+        "async",
+    }
     out = ["--out", str(tmp_path)]
     assert main(["reproduce", "toa-fig1", "--workers", "2", *out]) == 2
     err = capsys.readouterr().err

@@ -19,6 +19,7 @@ MODULES = [
     "soundgeom.pipeline.experiments.audio",
     "soundgeom.pipeline.experiments.tdoa_paper",
     "soundgeom.pipeline.experiments.crlb_montecarlo",
+    "soundgeom.pipeline.experiments.async_devices",
 ]
 
 
