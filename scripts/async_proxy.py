@@ -138,13 +138,25 @@ def main(argv: list[str] | None = None) -> int:
             if not args.no_oracle:
                 S, o = ref.senders[cols], ref.offsets[cols] + u[0]
                 fit = refine_nodes(
-                    Zs, Rgt, S, o, mask & np.isfinite(Zs), loss="huber", f_scale=4 * sigma,
-                    devices=np.arange(m), device_offsets=u - u[0], device_drift=np.zeros(m),
+                    Zs,
+                    Rgt,
+                    S,
+                    o,
+                    mask & np.isfinite(Zs),
+                    loss="huber",
+                    f_scale=4 * sigma,
+                    devices=np.arange(m),
+                    device_offsets=u - u[0],
+                    device_drift=np.zeros(m),
                 )
                 res["oracle"].append(float(np.sqrt(np.mean(errors(Rgt, fit.receivers) ** 2))))
                 G = Geometry(
-                    ref.receivers, S, offsets=o, receiver_devices=np.arange(m),
-                    device_offsets=np.zeros(m), device_drift=np.zeros(m),
+                    ref.receivers,
+                    S,
+                    offsets=o,
+                    receiver_devices=np.arange(m),
+                    device_offsets=np.zeros(m),
+                    device_drift=np.zeros(m),
                 )
                 res["crlb"].append(crlb(G, "tdoa-async", sigma=sigma, mask=mask).receiver_rms)
         line = [setting, args.trials, summary(res["mean"]), summary(res["median"])]
@@ -163,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     text = markdown_table(heads, rows)
     note = (
         "Each cell: mean / median / worst over the trials of the per-trial figure; "
-        f"noise {sigma * 100:.2f} cm ({'Gaussian' if args.noise else 'reference fit'}), offsets +-{args.offset_s:g} s, "
+        f"noise {sigma * 100:.2f} cm ({'Gaussian' if args.noise else 'reference fit'}), "
+        f"offsets +-{args.offset_s:g} s, "
         f"{args.missing:.0%} missing, seed {args.seed}."
     )
     print(text + "\n" + note)

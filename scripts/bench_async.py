@@ -54,10 +54,10 @@ def run(quick: bool = False, repeat: int = 3) -> str:
         dev = truth.receiver_devices
         out = {}
 
-        def cal_async(Z=Z, dev=dev, drift=drift):
+        def cal_async(Z=Z, dev=dev, drift=drift, out=out):
             out["a"] = solvers.calibrate(Z, model="tdoa", devices=dev, drift=drift)
 
-        def cal_plain(Zs=Zs):
+        def cal_plain(Zs=Zs, out=out):
             out["p"] = solvers.calibrate(Zs, model="tdoa")
 
         reps = 1 if n >= 1000 else repeat
@@ -76,7 +76,7 @@ def run(quick: bool = False, repeat: int = 3) -> str:
         f"## Asynchronous devices\n\n{machine()}; one core (BLAS threads = 1); "
         f"`python scripts/bench_async.py`. Random scenes (offsets up to 5 s, drift up to "
         f"50 ppm, {SIGMA * 1e3:g} mm noise); the baseline is the plain per-source-offset "
-        "`calibrate(Z, model=\"tdoa\")` of the same scene without device clocks, in the "
+        '`calibrate(Z, model="tdoa")` of the same scene without device clocks, in the '
         f"same run; best of {repeat} (1 for 1000 sounds).\n\n{body}\n"
     )
     print(body)
