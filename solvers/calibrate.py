@@ -300,6 +300,10 @@ def calibrate(
         try:
             g = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, **kw)
         except (InputError, SolveError) as exc:
+            if devices is not None and receiver_dim is None and isinstance(exc, InputError):
+                # too few entries, sounds or shared sounds for the devices in full
+                # dimension: refused (a coplanar fit would hide it), unless asked for
+                raise
             log.info("model %s not fitted: %s", c.name, exc)
             errors.append((c, exc))
             evidence.append({"model": c.name, "error": f"{type(exc).__name__}: {exc}"})

@@ -76,6 +76,11 @@ def test_too_few_refused():
     Z[truth.receiver_devices != 0, :2] = np.nan  # ... that no other device hears
     with pytest.raises(InputError, match="shares 0 sounds"):
         calibrate_devices(Z, truth.receiver_devices)
+    # one microphone per device (the xtdoa set-up): 12 x 5 has 60 entries for 61 unknowns;
+    # refused, not fitted by the coplanar sub-model instead
+    truth, Z = scene(3, K=12, per=1, n=5, drift=False)
+    with pytest.raises(InputError, match="60 observed entries for 61 unknowns"):
+        solvers.calibrate(Z, model="tdoa", devices=truth.receiver_devices)
     with pytest.raises(InputError, match="one entry per receiver"):
         calibrate_devices(Z, [0, 1])
     with pytest.raises(InputError, match="model='tdoa'"):
