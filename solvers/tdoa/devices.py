@@ -42,6 +42,9 @@ Initialisation (no starting guess)
    device offsets (and drifts). A first pass with a wide threshold
    (:data:`COARSE_THRESHOLD`) repairs the coarse clocks; a second pass from its clocks
    with the caller's settings gives the result.
+3. **Restarts**: with a single microphone per device (every microphone and every sound
+   with its own unknown offset) the two passes run :data:`RESTARTS` times with different
+   seeds and the lowest Huber cost at one common scale wins.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ from ..refine.crlb import covariance
 from ..refine.gauge import Layout
 from ..refine.schur import refine_nodes
 from ..robust import Hypothesis, Options, robust_calibrate
+from ..robust.estimator import _huber_cost
 from ._common import check_dim
 from .calibrate import TdoaModel, _check_Z
 
@@ -66,6 +70,11 @@ MIN_SHARED = 4
 COARSE_THRESHOLD = 0.5
 #: Passes of the alternation after the coarse pass.
 PASSES = 1
+#: Independent runs (seeds) when every device has a single microphone (the xtdoa set-up:
+#: unknown offsets of every microphone and sound); the lowest robust cost wins. Measured
+#: on pyramic subsets (12 microphones x 23 directions, docs/async.md): one run in three
+#: ended in a wrong minimum (19 cm against 2 mm from another seed).
+RESTARTS = 3
 
 
 def _device_index(devices, m: int) -> tuple[np.ndarray, list[str]]:
@@ -397,21 +406,33 @@ def calibrate_devices(
             f"{ndev} devices{' with drift' if drift else ''}): more microphones per device "
             "or more sounds are needed"
         )
-    u0, e0 = coarse_clocks(Z, dev, bool(drift))
+    u_c, e_c = coarse_clocks(Z, dev, bool(drift))
     steps = [
         (COARSE_THRESHOLD if threshold is None else max(threshold, COARSE_THRESHOLD), None)
     ] * (1 + PASSES - 1) + [(threshold, sigma)]
-    g = None
-    for thr, sig in steps:
-        model = AsyncTdoaModel(Z, K, p, dev, bool(drift), u0, e0)
-        opt = Options(sig, thr, max_iter, confidence, seed, keep)
-        g = robust_calibrate(model, opt, "tdoa.calibrate_devices")
-        u0, e0 = g.device_offsets, g.device_drift
-    assert g is not None
+    runs = RESTARTS if ndev == m else 1
+    fits = []
+    for r in range(runs):
+        seed_r = seed + 7919 * r if isinstance(seed, (int, np.integer)) else seed
+        u0, e0 = u_c, e_c
+        for thr, sig in steps:
+            model = AsyncTdoaModel(Z, K, p, dev, bool(drift), u0, e0)
+            opt = Options(sig, thr, max_iter, confidence, seed_r, keep)
+            g = robust_calibrate(model, opt, "tdoa.calibrate_devices")
+            u0, e0 = g.device_offsets, g.device_drift
+        fits.append(g)
+    # the lowest Huber cost at one scale (the smallest of the runs'); a residual of an
+    # entry a run left unexplained counts as 3 scales
+    c = min(float(f.metadata["huber_scale_m"]) for f in fits)
+    obs = np.isfinite(Z)
+    costs = [_huber_cost(np.abs(f.residuals), obs, c) for f in fits]
+    g = fits[int(np.argmin(costs))]
     g.device_names = names
     g.metadata["devices"] = {
         "names": names,
         "drift": bool(drift),
         "coarse_threshold_m": COARSE_THRESHOLD,
+        "restarts": runs,
+        "restart_costs": [float(v) for v in costs],
     }
     return g
