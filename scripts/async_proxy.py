@@ -21,6 +21,11 @@ microphones and sounds: data1's real geometry) plus i.i.d. Gaussian noise of SIG
 and errors are measured against the reference fit's microphones: the same subsets at a
 chosen noise level (how low the noise must be for a given accuracy).
 
+``--set pyramic``: the bundled pyramic set (48 microphones of a 30 cm array, TDOA to
+microphone 0, every 3rd turntable angle: 540 directions) instead; per trial 12 random
+microphones x 23 random directions, each microphone with its own offset, errors against
+the calibrated microphone positions (no oracle / CRLB columns: the sources are not known).
+
 Every subset is calibrated with ``calibrate(Z, model="tdoa", devices=range(12))``; the
 microphones are aligned rigidly (rotation, reflection, translation) onto ``rgt`` and the
 per-microphone errors ``||r_i - r_i,gt||`` summarised per trial as their mean (the
@@ -61,6 +66,56 @@ def load() -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(d["z"], float), np.asarray(d["rgt"], float).T
 
 
+def load_pyramic() -> tuple[np.ndarray, np.ndarray]:
+    """pyramic's TDOA matrix (48, 540), metres, and the calibrated microphones (48, 3)."""
+    import json
+
+    from soundgeom._resources import fixture
+
+    with open(fixture("pyramic", "pyramic_tdoa.json")) as f:
+        d = json.load(f)
+    delays = np.asarray(d["delays"], float)[:, ::3, :]
+    c = float(d["sound_speed_mps"])
+    Z = np.vstack([np.zeros((1, delays[0].size)), c * delays.reshape(47, -1)])
+    with open(fixture("pyramic", "calibrated_locations.json")) as f:
+        return Z, np.asarray(json.load(f)["microphones"], float)
+
+
+def pyramic(trials: int, seed: int, offset_s: float) -> list:
+    """The pyramic rows of the table (see the module docstring)."""
+    from soundgeom import solvers
+
+    Z, cal = load_pyramic()
+    rng = np.random.default_rng(seed)
+    res: dict[str, list[float]] = {"mean": [], "median": [], "rms": []}
+    t_sum = 0.0
+    for _ in range(trials):
+        rows = np.sort(rng.choice(Z.shape[0], 12, replace=False))
+        cols = np.sort(rng.choice(Z.shape[1], 23, replace=False))
+        u = rng.uniform(-offset_s, offset_s, 12) * 343.0
+        t0 = time.perf_counter()
+        try:
+            g = solvers.calibrate(
+                Z[np.ix_(rows, cols)] + u[:, None], model="tdoa", devices=range(12)
+            )
+            e = errors(cal[rows], g.receivers)
+        except Exception as exc:
+            print(f"  pyramic: {type(exc).__name__}: {exc}", file=sys.stderr)
+            e = np.full(12, np.inf)
+        t_sum += time.perf_counter() - t0
+        res["mean"].append(float(np.mean(e)))
+        res["median"].append(float(np.median(e)))
+        res["rms"].append(float(np.sqrt(np.mean(e**2))))
+    return [
+        "pyramic 12 x 23",
+        trials,
+        summary(res["mean"]),
+        summary(res["median"]),
+        summary(res["rms"]),
+        f"{t_sum / trials:.2f}",
+    ]
+
+
 def errors(R: np.ndarray, P: np.ndarray) -> np.ndarray:
     """Per-microphone error (m) after rigid alignment of P onto R (NaN rows: infinite)."""
     ok = np.isfinite(P).all(axis=1)
@@ -94,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--offset-s", type=float, default=2.0, help="microphone offsets, +- s")
     ap.add_argument("--missing", type=float, default=0.15, help="fraction of entries removed")
     ap.add_argument("--noise", type=float, help="semi-synthetic: reference geometry + noise (m)")
+    ap.add_argument("--set", default="data1", choices=("data1", "pyramic"))
     ap.add_argument("--settings", default=",".join(SETTINGS))
     ap.add_argument("--no-oracle", action="store_true", help="skip the oracle / CRLB columns")
     ap.add_argument("--write", type=Path, help="replace the table in this Markdown file")
@@ -104,6 +160,13 @@ def main(argv: list[str] | None = None) -> int:
     from soundgeom.solvers.refine.crlb import crlb
     from soundgeom.solvers.refine.schur import refine_nodes
 
+    if args.set == "pyramic":
+        from soundgeom.pipeline.tables import markdown_table
+
+        heads = ["set", "trials", "mean error (cm)", "median error (cm)", "RMS error (cm)"]
+        line = pyramic(args.trials, args.seed, args.offset_s)
+        print(markdown_table([*heads, "s / trial"], [line]))
+        return 0
     Z, Rgt = load()
     m, n_all = Z.shape
     ref = solvers.calibrate(Z, model="tdoa")
