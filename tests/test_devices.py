@@ -191,3 +191,21 @@ def test_monte_carlo_ba_reaches_crlb():
     for est, bound in ((du, b.device_offset_std[1:]), (de, b.device_drift_std[1:])):
         ratio = np.sqrt(np.mean(est)) / np.sqrt(np.mean(bound**2))
         assert abs(ratio - 1) < 0.1, ratio
+
+
+def test_one_microphone_per_device_restarts_keep_the_lowest_cost():
+    """Every microphone on its own clock (the xtdoa set-up): RESTARTS seeded runs, the
+    lowest robust cost wins; devices with several microphones run once."""
+    from soundgeom.solvers.tdoa.devices import RESTARTS
+
+    truth, Z = scene(9, K=12, per=1, n=20, drift=False)
+    Zn = Z + 1e-3 * np.random.default_rng(0).normal(size=Z.shape)
+    g = solvers.calibrate(Zn, model="tdoa", devices=truth.receiver_devices)
+    meta = g.metadata["devices"]
+    assert meta["restarts"] == RESTARTS > 1
+    assert len(meta["restart_costs"]) == RESTARTS
+    assert meta["restart_costs"][meta["restart_chosen"]] == min(meta["restart_costs"])
+    assert compare(g, truth).receiver_rmse < 5e-3
+    truth, Z = scene(9, K=6, per=2, n=20, drift=False)
+    g = calibrate_devices(Z, truth.receiver_devices)
+    assert g.metadata["devices"]["restarts"] == 1

@@ -426,7 +426,8 @@ def calibrate_devices(
     c = min(float(f.metadata["huber_scale_m"]) for f in fits)
     obs = np.isfinite(Z)
     costs = [_huber_cost(np.abs(f.residuals), obs, c) for f in fits]
-    g = fits[int(np.argmin(costs))]
+    best = int(np.argmin(costs))
+    g = fits[best]
     g.device_names = names
     g.metadata["devices"] = {
         "names": names,
@@ -434,5 +435,6 @@ def calibrate_devices(
         "coarse_threshold_m": COARSE_THRESHOLD,
         "restarts": runs,
         "restart_costs": [float(v) for v in costs],
+        "restart_chosen": best,
     }
     return g
