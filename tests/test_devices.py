@@ -76,6 +76,11 @@ def test_too_few_refused():
     Z[truth.receiver_devices != 0, :2] = np.nan  # ... that no other device hears
     with pytest.raises(InputError, match="shares 0 sounds"):
         calibrate_devices(Z, truth.receiver_devices)
+    # one microphone per device (the xtdoa set-up): 12 x 5 has 60 entries for 61 unknowns;
+    # refused, not fitted by the coplanar sub-model instead
+    truth, Z = scene(3, K=12, per=1, n=5, drift=False)
+    with pytest.raises(InputError, match="60 observed entries for 61 unknowns"):
+        solvers.calibrate(Z, model="tdoa", devices=truth.receiver_devices)
     with pytest.raises(InputError, match="one entry per receiver"):
         calibrate_devices(Z, [0, 1])
     with pytest.raises(InputError, match="model='tdoa'"):
@@ -159,10 +164,17 @@ def test_geometry_device_fields_roundtrip():
 @pytest.mark.slow
 def test_monte_carlo_ba_reaches_crlb():
     """Bundle-adjustment RMS (positions after rigid alignment, offsets, drift) is within
-    10 % of the Cramér–Rao bound."""
+    10 % of the Cramér–Rao bound, for each of the three.
+
+    How many trials 10 % needs: the RMS over ``N`` trials of ``k`` squared errors has a
+    relative standard error of about ``1 / sqrt(2 N k)``; the three device offsets (and
+    drifts) of this 4-device scene have ``k = 3``, so a 10 % tolerance at three standard
+    errors needs ``2 N k >= 900``, i.e. ``N >= 150`` (the positions, ``k = 24``, far
+    fewer). The reduced run is those 150 trials (Schur-complement BA, a few seconds);
+    ``SOUNDGEOM_FULL=1`` runs 400."""
     truth, Z = scene(8)
     sigma = 1e-3
-    trials = 200 if FULL else 40
+    trials = 400 if FULL else 150
     rng = np.random.default_rng(3)
     b = crlb(truth, "tdoa-async", sigma=sigma, drift=True)
     pos, du, de = [], [], []
@@ -178,4 +190,22 @@ def test_monte_carlo_ba_reaches_crlb():
     assert abs(rms / b.receiver_rms - 1) < 0.1
     for est, bound in ((du, b.device_offset_std[1:]), (de, b.device_drift_std[1:])):
         ratio = np.sqrt(np.mean(est)) / np.sqrt(np.mean(bound**2))
-        assert abs(ratio - 1) < 0.1 + (0.1 if not FULL else 0.0)
+        assert abs(ratio - 1) < 0.1, ratio
+
+
+def test_one_microphone_per_device_restarts_keep_the_lowest_cost():
+    """Every microphone on its own clock (the xtdoa set-up): RESTARTS seeded runs, the
+    lowest robust cost wins; devices with several microphones run once."""
+    from soundgeom.solvers.tdoa.devices import RESTARTS
+
+    truth, Z = scene(9, K=12, per=1, n=20, drift=False)
+    Zn = Z + 1e-3 * np.random.default_rng(0).normal(size=Z.shape)
+    g = solvers.calibrate(Zn, model="tdoa", devices=truth.receiver_devices)
+    meta = g.metadata["devices"]
+    assert meta["restarts"] == RESTARTS > 1
+    assert len(meta["restart_costs"]) == RESTARTS
+    assert meta["restart_costs"][meta["restart_chosen"]] == min(meta["restart_costs"])
+    assert compare(g, truth).receiver_rmse < 5e-3
+    truth, Z = scene(9, K=6, per=2, n=20, drift=False)
+    g = calibrate_devices(Z, truth.receiver_devices)
+    assert g.metadata["devices"]["restarts"] == 1
