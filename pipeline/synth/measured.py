@@ -324,16 +324,6 @@ def make_measured(
         raise rec.RecordingError(f"output folder {out_dir} is not empty (use --force to overwrite)")
     rec._check_subtype("." + audio_format.lower(), subtype)
     syn = synthesize_measured(load_rirs(rirs_file), subtype=subtype, **kwargs)
-    return rec.write_folder(
-        out_dir,
-        syn.audio,
-        syn.fs,
-        session=syn.session,
-        reference=syn.reference,
-        truth=syn.truth,
-        signals=syn.signal_files,
-        audio_format=audio_format,
-        subtype=subtype,
-        per_channel=per_channel,
-        force=force,
+    return syn.write(
+        out_dir, audio_format=audio_format, subtype=subtype, per_channel=per_channel, force=force
     )

@@ -95,6 +95,20 @@ class Synthesis:
     truth: dict[str, Any]
     signal_files: dict[str, np.ndarray]
 
+    def write(self, out_dir: str | Path, **kw: Any) -> Path:
+        """Write it as a recording folder (:func:`pipeline.recording.write_folder`; ``kw``:
+        ``audio_format``, ``subtype``, ``per_channel``, ``force``, ``extra_files``)."""
+        return rec.write_folder(
+            out_dir,
+            self.audio,
+            self.fs,
+            session=self.session,
+            reference=self.reference,
+            truth=self.truth,
+            signals=self.signal_files,
+            **kw,
+        )
+
 
 def _rng(name: str, seed: int, stream: int, take: int = 0) -> np.random.Generator:
     code = zlib.crc32(name.encode())
@@ -937,14 +951,8 @@ def make_scenario(
         loopback=loopback,
         stream=stream,
     )
-    return rec.write_folder(
+    return syn.write(
         out_dir,
-        syn.audio,
-        syn.fs,
-        session=syn.session,
-        reference=syn.reference,
-        truth=syn.truth,
-        signals=syn.signal_files,
         audio_format=audio_format,
         subtype=subtype,
         per_channel=per_channel,
