@@ -522,6 +522,24 @@ class NodeFit:
     latency: float | None = None
 
 
+def _plane_shift(R: np.ndarray, pr: int) -> np.ndarray:
+    """Translation (d,) that puts receivers ``R`` (k, d), kept in ``pr < d`` coordinates, on
+    the plane ``x_d = 0`` of the packed layout (zeros when ``pr = d``); raises when they do
+    not share their last coordinates."""
+    d = R.shape[1]
+    shift = np.zeros(d)
+    if pr < d:
+        h = R[:, pr:]
+        scale = max(float(np.abs(R).max()), 1.0)
+        if np.ptp(h, axis=0).max() > 1e-9 * scale:
+            raise InputError(
+                f"receiver_dim={pr}: the receivers must share their last coordinate "
+                "(lie in a plane x_d = const)"
+            )
+        shift[pr:] = h.mean(axis=0)
+    return shift
+
+
 def refine_nodes(
     M: np.ndarray,
     receivers: np.ndarray,
@@ -622,16 +640,7 @@ def refine_nodes(
     sub = use[np.ix_(rows, cols)]
     Jk, Ik = np.nonzero(sub.T)
     z = M[np.ix_(rows, cols)][Ik, Jk]
-    shift = np.zeros(d)
-    if pr < d:  # the packed layout has the receivers' plane at x_d = 0
-        h = R[rows][:, pr:]
-        scale = max(float(np.abs(R[rows]).max()), 1.0)
-        if np.ptp(h, axis=0).max() > 1e-9 * scale:
-            raise InputError(
-                f"receiver_dim={pr}: the receivers must share their last coordinate "
-                "(lie in a plane x_d = const)"
-            )
-        shift[pr:] = h.mean(axis=0)
+    shift = _plane_shift(R[rows], pr)  # the packed layout has their plane at x_d = 0
     free = None
     if dev is not None:
         x0 = layout.pack(R[rows] - shift, S[cols] - shift, o[cols], du, de)
@@ -687,16 +696,7 @@ def _refine_latency(M, receivers, senders, mask, latency, receiver_dim, loss, f_
     sub = use[np.ix_(rows, cols)]
     Jk, Ik = np.nonzero(sub.T)
     z = M[np.ix_(rows, cols)][Ik, Jk]
-    shift = np.zeros(d)
-    if pr < d:
-        h = R[rows][:, pr:]
-        scale = max(float(np.abs(R[rows]).max()), 1.0)
-        if np.ptp(h, axis=0).max() > 1e-9 * scale:
-            raise InputError(
-                f"receiver_dim={pr}: the receivers must share their last coordinate "
-                "(lie in a plane x_d = const)"
-            )
-        shift[pr:] = h.mean(axis=0)
+    shift = _plane_shift(R[rows], pr)
     ns = int(cols.sum())
     x0 = layout.pack(R[rows] - shift, S[cols] - shift, np.zeros(ns), np.array([0.0, latency]))
     free = np.ones(layout.size, dtype=bool)
