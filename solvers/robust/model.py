@@ -352,7 +352,7 @@ class NodeModel:
         of the placed nodes at a final fit (:func:`.scoring.node_covariances`)."""
         from .scoring import node_covariances
 
-        return node_covariances(h.R, h.S, h.o, inliers, noise, self.p)
+        return node_covariances(h.R, h.S, h.o, inliers, noise, self.p)[:3]
 
     def extend(
         self, h: Hypothesis, problem: MinimalProblem, thr: float, rng: np.random.Generator

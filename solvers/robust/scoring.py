@@ -168,44 +168,98 @@ def node_covariances(
     inl: np.ndarray,
     noise: float,
     receiver_dim: int | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    *,
+    devices: np.ndarray | None = None,
+    n_devices: int = 0,
+    drift: bool = False,
+    device_offsets: np.ndarray | None = None,
+    device_drift: np.ndarray | None = None,
+    fixed_offsets: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Per-node covariances (m^2) of the placed nodes at the final fit (NaN elsewhere).
 
     Gauss–Newton information of the inlier entries times ``noise^2``
-    (:func:`solvers.refine.crlb.covariance`, error after the best rigid alignment).
+    (:func:`solvers.refine.crlb.covariance`, error after the best rigid alignment). Device
+    parameters (the asynchronous-device clocks, or a TOA latency written as the offset of
+    a second "device") are nuisance parameters of the same joint information.
+
+    Parameters
+    ----------
+    R, S : ndarray, shapes (m, d), (n, d)
+        Receivers and senders (metres; NaN = not placed).
+    o : ndarray, shape (n,), or None
+        Sender offsets (metres) of a TDOA model; None for TOA.
+    inl : ndarray of bool, shape (m, n)
+        Inlier entries.
+    noise : float
+        Noise scale (metres).
+    receiver_dim : int or None
+        ``p`` when the receivers span a lower-dimensional space.
+    devices : ndarray of int, shape (m,), optional
+        Device of each receiver (0 = reference), for device parameters ``u_k`` (and drifts
+        ``eps_k`` with ``drift``) entering as in :class:`solvers.refine.gauge.Layout`.
+    n_devices : int
+        Number of devices.
+    drift : bool
+        Device drifts are unknowns.
+    device_offsets, device_drift : ndarray, shape (n_devices,), optional
+        Their values at the fit (metres; dimensionless).
+    fixed_offsets : bool
+        The offsets ``o`` are known (held fixed): a TOA model written in TDOA form.
+
+    Returns
+    -------
+    receiver_cov : ndarray, shape (m, d, d)
+    sender_cov : ndarray, shape (n, d, d)
+    offset_std : ndarray, shape (n,), or None
+        Offset 1-sigma (metres); None for TOA.
+    device_cov : ndarray, shape (q, q), or None
+        Covariance of the free device parameters (offsets of devices 1.., then drifts);
+        None without devices or when the information is singular.
     """
     m, d = R.shape
     n = S.shape[0]
     rc = np.full((m, d, d), np.nan)
     sc = np.full((n, d, d), np.nan)
-    os_ = np.full(n, np.nan) if o is not None else None
+    os_ = np.full(n, np.nan) if o is not None and not fixed_offsets else None
     vr = np.isfinite(R).all(axis=1) & inl.any(axis=1)
     vs = np.isfinite(S).all(axis=1) & inl.any(axis=0)
     if o is not None:
         vs &= np.isfinite(o)
     if vr.sum() < 2 or not vs.any():
-        return rc, sc, os_
+        return rc, sc, os_, None
     pr = receiver_dim if receiver_dim is not None and receiver_dim < d else d
     shift = np.zeros(d)
     if pr < d:
         shift[pr:] = R[vr][:, pr:].mean(axis=0)
-    layout = Layout(int(vr.sum()), int(vs.sum()), d, pr, o is not None)
+    sub_dev = None if devices is None else tuple(int(v) for v in np.asarray(devices)[vr])
+    layout = Layout(int(vr.sum()), int(vs.sum()), d, pr, o is not None, sub_dev, drift, n_devices)
     sub = inl[np.ix_(vr, vs)]
     Jk, Ik = np.nonzero(sub.T)
-    x = layout.pack(R[vr] - shift, S[vs] - shift, o[vs] if o is not None else None)
+    ov = o[vs] if o is not None else None
+    x = layout.pack(R[vr] - shift, S[vs] - shift, ov, device_offsets, device_drift)
     free = np.ones(layout.size, dtype=bool)
+    if fixed_offsets:
+        free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], layout.n)
+    if sub_dev is not None:
+        k = layout.ndev
+        seen = np.zeros(k, dtype=bool)
+        seen[list(set(sub_dev))] = True
+        free[layout.ng : layout.ng + k - 1] = seen[1:]
+        if drift:
+            free[layout.ng + k - 1 :] = seen[1:]
     with single_thread(), np.errstate(all="ignore"):
         try:
             cov = covariance(
                 x, layout, Ik, Jk, np.ones(len(Ik)), free, sigma=noise, fix_gauge=True, dense=False
             )
         except (np.linalg.LinAlgError, ValueError):
-            return rc, sc, os_
+            return rc, sc, os_, None
     rc[vr] = cov["receiver_cov"]
     sc[vs] = cov["sender_cov"]
     if os_ is not None:
         os_[vs] = cov["offset_std"]
-    return rc, sc, os_
+    return rc, sc, os_, cov.get("device_cov")
 
 
 def range_undetermined(R: np.ndarray, S: np.ndarray, sender_cov: np.ndarray) -> np.ndarray:

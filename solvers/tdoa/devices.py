@@ -53,11 +53,10 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import Geometry
-from ..refine.crlb import covariance
-from ..refine.gauge import Layout
 from ..refine.schur import refine_nodes
 from ..robust import Hypothesis, Options, robust_calibrate
 from ..robust.estimator import _huber_cost
+from ..robust.scoring import node_covariances
 from ._common import check_dim
 from .calibrate import TdoaModel, _check_Z
 
@@ -264,54 +263,20 @@ class AsyncTdoaModel(TdoaModel):
 
     def covariances(self, h: Hypothesis, inliers: np.ndarray, noise: float):
         """Node covariances with the device parameters as nuisance (joint information)."""
-        self._dev_cov = None
-        return self._joint_cov(h, inliers, noise)
-
-    def _joint_cov(self, h: Hypothesis, inl: np.ndarray, noise: float):
-        m, n, d = self.m, self.n, self.K
-        rc, sc, ostd = np.full((m, d, d), np.nan), np.full((n, d, d), np.nan), np.full(n, np.nan)
-        vr = h.placed_receivers & inl.any(axis=1)
-        vs = h.placed_senders & inl.any(axis=0)
-        if vr.sum() < 2 or not vs.any():
-            return rc, sc, ostd
-        pr = self.p if self.planar else d
-        shift = np.zeros(d)
-        if pr < d:
-            shift[pr:] = h.R[vr][:, pr:].mean(axis=0)
-        sub_dev = tuple(int(v) for v in self.dev[vr])
-        layout = Layout(int(vr.sum()), int(vs.sum()), d, pr, True, sub_dev, self.drift, self.ndev)
-        Jk, Ik = np.nonzero(inl[np.ix_(vr, vs)].T)
-        o = (h.o + self.shift)[vs]
-        x = layout.pack(h.R[vr] - shift, h.S[vs] - shift, o, h.u, h.e)
-        free = np.ones(layout.size, dtype=bool)
-        seen = np.zeros(self.ndev, dtype=bool)
-        seen[list(set(sub_dev))] = True
         k = self.ndev
-        free[layout.ng : layout.ng + k - 1] = seen[1:]
-        if self.drift:
-            free[layout.ng + k - 1 :] = seen[1:]
-        with np.errstate(all="ignore"):
-            try:
-                cov = covariance(
-                    x,
-                    layout,
-                    Ik,
-                    Jk,
-                    np.ones(len(Ik)),
-                    free,
-                    sigma=noise,
-                    fix_gauge=True,
-                    dense=False,
-                )
-            except (np.linalg.LinAlgError, ValueError):
-                return rc, sc, ostd
-        rc[vr], sc[vs], ostd[vs] = cov["receiver_cov"], cov["sender_cov"], cov["offset_std"]
-        dc = cov["device_cov"]
-        sd = np.sqrt(np.maximum(np.diag(dc), 0.0))
+        rc, sc, ostd, dc = node_covariances(
+            h.R, h.S, h.o + self.shift, inliers, noise, self.p,
+            devices=self.dev, n_devices=k, drift=self.drift, device_offsets=h.u,
+            device_drift=h.e,
+        )  # fmt: skip
         us, es = np.zeros(k), np.zeros(k)
-        us[1:] = sd[: k - 1]
-        if self.drift:
-            es[1:] = sd[k - 1 :]
+        if dc is not None:
+            sd = np.sqrt(np.maximum(np.diag(dc), 0.0))
+            us[1:] = sd[: k - 1]
+            if self.drift:
+                es[1:] = sd[k - 1 :]
+        else:
+            us[1:] = es[1:] = np.nan
         self._dev_std = (us, es)
         return rc, sc, ostd
 

@@ -188,36 +188,16 @@ class LatencyToaModel(ToaModel):
         return super().free_parameters(h) + 1
 
     def covariances(self, h: Hypothesis, inliers: np.ndarray, noise: float):
-        """Node covariances with the latency as a nuisance parameter (joint information)."""
-        from ..refine.crlb import covariance
-        from ..refine.gauge import Layout
+        """Node covariances with the latency as a nuisance parameter (joint information):
+        the latency is the clock offset of a second "device" holding every receiver."""
+        from ..robust.scoring import node_covariances
 
-        m, n, d = self.m, self.n, self.K
-        rc, sc = np.full((m, d, d), np.nan), np.full((n, d, d), np.nan)
-        self._lat_std = math.nan
-        vr = h.placed_receivers & inliers.any(axis=1)
-        vs = h.placed_senders & inliers.any(axis=0)
-        if vr.sum() < 2 or not vs.any():
-            return rc, sc, None
-        pr = self.p if self.planar else d
-        shift = np.zeros(d)
-        if pr < d:
-            shift[pr:] = h.R[vr][:, pr:].mean(axis=0)
-        nr, ns = int(vr.sum()), int(vs.sum())
-        layout = Layout(nr, ns, d, pr, True, (1,) * nr, False, 2)
-        Jk, Ik = np.nonzero(inliers[np.ix_(vr, vs)].T)
-        x = layout.pack(h.R[vr] - shift, h.S[vs] - shift, np.zeros(ns), h.u)
-        free = np.ones(layout.size, dtype=bool)
-        free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], ns)
-        with np.errstate(all="ignore"):
-            try:
-                cov = covariance(x, layout, Ik, Jk, np.ones(len(Ik)), free, sigma=noise,
-                                 fix_gauge=True, dense=False)  # fmt: skip
-            except (np.linalg.LinAlgError, ValueError):
-                return rc, sc, None
-        rc[vr], sc[vs] = cov["receiver_cov"], cov["sender_cov"]
-        dc = cov["device_cov"]
-        self._lat_std = float(np.sqrt(max(float(dc[0, 0]), 0.0)))
+        rc, sc, _, dc = node_covariances(
+            h.R, h.S, np.zeros(self.n), inliers, noise, self.p,
+            devices=np.ones(self.m, dtype=int), n_devices=2, device_offsets=h.u,
+            fixed_offsets=True,
+        )  # fmt: skip
+        self._lat_std = math.nan if dc is None else float(np.sqrt(max(float(dc[0, 0]), 0.0)))
         return rc, sc, None
 
     def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
