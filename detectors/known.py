@@ -149,8 +149,12 @@ def _arrival(
         lo -= 1
     while hi < env.size - 1 and env[hi + 1] >= half:
         hi += 1
-    ah = np.abs(h[lags[lo : hi + 1] % n])
+    hl = h[lags[lo : hi + 1] % n]
+    ah = np.abs(hl)
     pk = _local_max(np.r_[0.0, ah, 0.0])[1:-1] & (ah >= lobe_ratio * ah.max())
+    # of the lobe's polarity: on a band-limited response (a chirp) the carrier's
+    # half-cycles of the other sign are as tall, and half a carrier period off
+    pk &= np.sign(hl) == np.sign(hl[np.argmax(ah)])
     k0 = lags[lo + int(np.flatnonzero(pk)[0])]
     sign = 1.0 if h[k0 % n] >= 0 else -1.0
     lag, _ = refine_peak(sign * G[None, :], sign * h[None, :], np.array([k0]), n, interp)
@@ -166,7 +170,7 @@ def detect_known(
     max_tof: float = 0.05,
     loopback: int | None = None,
     first_ratio: float = 0.4,
-    min_snr_db: float = 20.0,
+    min_snr_db: float = FLOOR_DB,
     reg: float = 1e-3,
     interp: str = "bandlimited",
     full_output: bool = False,
