@@ -8,7 +8,12 @@ impulse response from the speaker to the microphone. The **first** lobe of its e
 within ``first_ratio`` of the strongest and :data:`FLOOR_DB` above the noise floor is the
 direct path (reflections come later and can be stronger; noise before it does not stand
 out); it is timed at the response's first peak within :data:`LOBE_RATIO` of the lobe's
-largest and refined to sub-sample resolution on the continuous band-limited response.
+largest and of the same sign (on a band-limited response the half-cycles of the other sign
+are as tall), refined to sub-sample resolution on the continuous band-limited response.
+That is the peak of the direct path, as hand annotations mark it: on the measured
+responses of ``fixtures/dechorate`` the peak is within 0.02 ms RMS of the annotations, the
+onset (the lobe's leading half-height) 0.08 ms early and scattered 0.03 ms
+(``scripts/bench_rir_detect.py``).
 
 With a loopback channel (the sound card output wired back to an input), each emission's
 electrical arrival on that channel is measured the same way and the times of flight are
@@ -196,7 +201,9 @@ def detect_known(
         The direct path is the first envelope peak at least this fraction of the strongest.
     min_snr_db : float
         Entries whose strongest peak is less than this above the noise floor (see
-        :attr:`Known.snr_db`) are NaN.
+        :attr:`Known.snr_db`) are NaN. The default, :data:`FLOOR_DB`, is what the direct
+        path must reach anyway; the envelope of noise alone peaks about 9 dB over its rms
+        in the 50 ms searched (11 dB in one case of a hundred).
     reg : float
         Regularization of the deconvolution relative to the template's peak power.
     interp : {"bandlimited", "parabolic", "none"}

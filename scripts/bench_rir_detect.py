@@ -11,6 +11,14 @@ filter). Errors are against the annotations; the annotations themselves disagree
 geometry (``distance / c``) by about 2.4 cm, so the geometry columns remove one common
 delay (the loudspeaker's latency, which the TOA model absorbs) before the RMS.
 
+An entry is *within* when its error is at most 0.05 ms, *wrong* when it was detected but is
+farther, *missing* when the method gave no arrival. The column "common delay removed"
+takes each run's median error (12 entries, one loudspeaker) out first, for every method
+alike: what a latency parameter of the TOA model absorbs. The overall table pools every
+row, once on the responses as measured and once with run ``k`` of each row delayed by
+``k / 5`` of a sample (band-limited): the integer-sample baseline's errors depend on where
+the annotations fall between samples, the sub-sample detector's do not.
+
     python scripts/bench_rir_detect.py            # prints the tables, writes the docs section
     python scripts/bench_rir_detect.py --no-write
 """
@@ -18,11 +26,13 @@ delay (the loudspeaker's latency, which the TOA model absorbs) before the RMS.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
 import numpy as np
 import scipy.fft as sfft
+from scipy.signal import hilbert
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _bench import machine, table, write_section
@@ -49,6 +59,25 @@ def first_peak(h: np.ndarray) -> float:
     return float(np.flatnonzero(ismax & (e >= 0.5 * top))[0])
 
 
+def onset(h: np.ndarray, up: int = 16) -> float:
+    """Sample position of the leading half-height of the first lobe of ``h``'s envelope.
+
+    The envelope (of ``h`` interpolated ``up`` times, band-limited) is taken at its first
+    local maximum at least half its largest; the onset is where it last rose through half
+    of that maximum. The issue's "onset of the compressed pulse" in place of its peak.
+    """
+    h = np.asarray(h, dtype=float)
+    n = h.size
+    spec = np.zeros(n * up // 2 + 1, dtype=complex)
+    spec[: n // 2 + 1] = sfft.rfft(h) * up
+    env = np.abs(hilbert(sfft.irfft(spec, n * up)))
+    k = int(first_peak(env))
+    lo = k
+    while lo > 0 and env[lo - 1] >= 0.5 * env[k]:
+        lo -= 1
+    return lo / up
+
+
 def matched_filter_ir(x: np.ndarray, s: np.ndarray, start: int, length: int) -> np.ndarray:
     """Impulse-response estimate of ``x`` after ``start`` by correlation with ``s``."""
     seg = x[start : start + len(s) + length]
@@ -56,6 +85,14 @@ def matched_filter_ir(x: np.ndarray, s: np.ndarray, start: int, length: int) -> 
     S = sfft.rfft(s, n)
     h = sfft.irfft(sfft.rfft(seg, n) * np.conj(S) / np.sum(s * s), n)
     return h[:length]
+
+
+def delayed(rirs, d: float):
+    """``rirs`` with every response and annotation delayed by ``d`` samples (band-limited)."""
+    h = rirs.rirs
+    f = np.fft.rfftfreq(h.shape[-1])
+    out = sfft.irfft(sfft.rfft(h, axis=-1) * np.exp(-2j * np.pi * f * d), h.shape[-1], axis=-1)
+    return dataclasses.replace(rirs, rirs=out, direct_s=rirs.direct_s + d / rirs.fs)
 
 
 def run_case(rirs, signal: str, snr_db: float, seed: int) -> dict[str, np.ndarray]:
@@ -73,12 +110,23 @@ def run_case(rirs, signal: str, snr_db: float, seed: int) -> dict[str, np.ndarra
     return {"detect_known": det, "first peak (recording)": base}
 
 
-def stats(err: np.ndarray) -> tuple[str, str, str, str]:
+def stats(err: np.ndarray) -> list[str]:
+    """Table cells of errors ``err`` (seconds, shape (runs, entries), NaN = missing)."""
     ok = np.isfinite(err)
-    within = np.mean(np.abs(np.where(ok, err, np.inf)) <= TOL_S)
+    e = np.where(ok, err, np.inf)
+    within = np.abs(e) <= TOL_S
+    med = np.array([np.median(r[np.isfinite(r)]) if np.isfinite(r).any() else 0.0 for r in err])
+    centred = np.abs(e - med[:, None]) <= TOL_S
     rms = np.sqrt(np.mean(err[ok] ** 2)) * 1e3 if ok.any() else np.nan
     mx = np.max(np.abs(err[ok])) * 1e3 if ok.any() else np.nan
-    return f"{100 * within:.0f} %", f"{rms:.3f}", f"{mx:.3f}", str(int((~ok).sum()))
+    return [
+        f"{100 * np.mean(within):.0f} %",
+        f"{100 * np.mean(centred):.0f} %",
+        f"{rms:.3f}",
+        f"{mx:.3f}",
+        str(int((ok & ~within).sum())),
+        str(int((~ok).sum())),
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,20 +139,48 @@ def main(argv: list[str] | None = None) -> int:
     geo = np.linalg.norm(rirs.mics - rirs.sources[0], axis=1) / c
     clean = np.array([first_peak(h) for h in rirs.rirs[:, 0]]) / fs
 
-    rows = [["(any)", "(none)", "first peak (clean response)", *stats(clean - ann)]]
+    rise = np.array([onset(h) for h in rirs.rirs[:, 0]]) / fs
+    rows = [
+        ["(any)", "(none)", "first peak (clean response)", *stats((clean - ann)[None])],
+        ["(any)", "(none)", "onset (clean response)", *stats((rise - ann)[None])],
+    ]
     keep: dict[str, np.ndarray] = {}
-    for signal in SIGNALS:
-        for snr in SNRS:
-            runs = [run_case(rirs, signal, snr, seed) for seed in SEEDS]
-            for method in runs[0]:
-                est = np.concatenate([r[method] for r in runs])
-                rows.append([signal, f"{snr:g} dB", method, *stats(est - np.tile(ann, len(runs)))])
-                if signal == "sweep" and snr == 30.0 and method == "detect_known":
-                    keep["detected"] = runs[0][method]
-    head = ["signal", "SNR", "method", "within 0.05 ms", "RMS (ms)", "max (ms)", "missing"]
+    pooled: dict[tuple[str, str], list[np.ndarray]] = {}
+    for alignment, shift in (
+        ("as measured", 0.0),
+        (f"delayed k / {len(SEEDS)} sample", 1.0 / len(SEEDS)),
+    ):
+        for signal in SIGNALS:
+            for snr in SNRS:
+                err: dict[str, list[np.ndarray]] = {}
+                for k, seed in enumerate(SEEDS):
+                    rk = delayed(rirs, k * shift) if shift else rirs
+                    for method, t in run_case(rk, signal, snr, seed).items():
+                        err.setdefault(method, []).append(t - rk.direct_s[:, 0])
+                        if (signal, snr, k, shift) == ("sweep", 30.0, 0, 0.0):
+                            keep.setdefault(method, t)
+                for method, e in err.items():
+                    pooled.setdefault((alignment, method), []).extend(e)
+                    if not shift:
+                        rows.append([signal, f"{snr:g} dB", method, *stats(np.array(e))])
+    head = [
+        "signal",
+        "SNR",
+        "method",
+        "within 0.05 ms",
+        "within, common delay removed",
+        "RMS (ms)",
+        "max (ms)",
+        "wrong",
+        "missing",
+    ]
     summary = table(head, rows)
+    overall = table(
+        ["responses", "method", *head[3:]],
+        [[a, m, *stats(np.array(e))] for (a, m), e in pooled.items()],
+    )
 
-    det = keep["detected"]
+    det = keep["detect_known"]
 
     def centred(t):
         e = t - geo
@@ -146,8 +222,18 @@ def main(argv: list[str] | None = None) -> int:
         "2–10 kHz), white noise at the SNR over the direct sound, "
         f"{len(SEEDS)} noise seeds per row; errors against the hand annotations "
         "(`direct_s`). Baselines: the first peak above half the maximum of the clean "
-        "response, and of the response estimated from the recording by a matched filter.\n\n"
+        "response, and of the response estimated from the recording by a matched filter; "
+        "the onset row times the clean response at the leading half-height of its "
+        "envelope's first lobe instead (the annotations mark the peak). *Wrong*: detected "
+        "but more than 0.05 ms off; *common delay removed*: each run's median error "
+        "(12 entries) taken out first, what the TOA model's latency absorbs.\n\n"
         f"{summary}\n\n"
+        f"All {len(SIGNALS) * len(SNRS)} signal/SNR rows pooled "
+        f"({len(SIGNALS) * len(SNRS) * len(SEEDS) * ann.size} entries per line), on the "
+        f"responses as measured and with run k of every row delayed by k / {len(SEEDS)} "
+        "of a sample (band-limited, annotations alike): where the annotations fall between "
+        "samples moves the integer-sample baseline's errors, not the detector's.\n\n"
+        f"{overall}\n\n"
         "Per entry (sweep, 30 dB, seed 0). The geometry columns (× c, mm) remove one common "
         "delay (the median, what the TOA model's latency absorbs): the annotations' own "
         "disagreement with the geometry (pairs of neighbouring microphones alike: the "

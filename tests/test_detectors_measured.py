@@ -56,16 +56,34 @@ def test_direct_paths_within_0_05_ms_of_the_annotations(rirs, signal):
 
 def test_band_limited_signal_beats_first_peak_picking(rirs):
     """A 2-10 kHz chirp: the first peak above half the maximum slips a carrier cycle on
-    every entry; the envelope's first lobe keeps most entries on the annotated peak."""
+    every entry; the envelope's first lobe, timed at a peak of the lobe's polarity, keeps
+    all but the two double-peaked direct paths on the annotated peak (a peak of either
+    sign loses two more to the opposite half-cycle in front of it)."""
     e = _errors(rirs, "chirp", 30.0, 0)
     within = {k: np.mean(np.abs(np.nan_to_num(v, nan=1.0)) <= TOL) for k, v in e.items()}
     assert within["first peak (recording)"] <= 0.1
-    assert within["detect_known"] >= 0.6
+    assert within["detect_known"] >= 0.8
+
+
+@pytest.mark.parametrize(
+    ("signal", "snr_db"), [("sweep", -10.0), ("mls", -10.0), ("mls", 0.0), ("chirp", 0.0)]
+)
+def test_detect_known_is_never_worse_than_first_peak_picking(rirs, signal, snr_db):
+    """Where the rows of the benchmark differ most (low SNR, band-limited signal): at
+    least as many entries within 0.05 ms as the first-peak baseline, no more wrong ones
+    (detected but farther), and at most one entry missing."""
+    e = _errors(rirs, signal, snr_db, 0)
+    within = {k: int(np.sum(np.abs(np.nan_to_num(v, nan=1.0)) <= TOL)) for k, v in e.items()}
+    wrong = {k: int(np.sum(np.isfinite(v))) - within[k] for k, v in e.items()}
+    det, base = "detect_known", "first peak (recording)"
+    assert within[det] >= within[base]
+    assert wrong[det] <= wrong[base]
+    assert np.sum(np.isnan(e[det])) <= 1
 
 
 def test_low_snr_gives_missing_entries_not_wrong_ones(rirs):
-    """At -10 dB over the direct sound (MLS) the direct path does not stand out: the
-    detector says so (NaN) where the baseline picks noise milliseconds early."""
+    """At -10 dB over the direct sound (MLS) the direct path barely stands out: the
+    detector finds it or says so (NaN), where the baseline picks noise milliseconds early."""
     e = _errors(rirs, "mls", -10.0, 0)
     det, base = e["detect_known"], e["first peak (recording)"]
     assert np.all(np.isnan(det) | (np.abs(det) <= 2 * TOL))
