@@ -8,7 +8,12 @@ impulse response from the speaker to the microphone. The **first** lobe of its e
 within ``first_ratio`` of the strongest and :data:`FLOOR_DB` above the noise floor is the
 direct path (reflections come later and can be stronger; noise before it does not stand
 out); it is timed at the response's first peak within :data:`LOBE_RATIO` of the lobe's
-largest and refined to sub-sample resolution on the continuous band-limited response.
+largest and of the same sign (on a band-limited response the half-cycles of the other sign
+are as tall), refined to sub-sample resolution on the continuous band-limited response.
+That is the peak of the direct path, as hand annotations mark it: on the measured
+responses of ``fixtures/dechorate`` the peak is within 0.02 ms RMS of the annotations, the
+onset (the lobe's leading half-height) 0.08 ms early and scattered 0.03 ms
+(``scripts/bench_rir_detect.py``).
 
 With a loopback channel (the sound card output wired back to an input), each emission's
 electrical arrival on that channel is measured the same way and the times of flight are
@@ -149,8 +154,12 @@ def _arrival(
         lo -= 1
     while hi < env.size - 1 and env[hi + 1] >= half:
         hi += 1
-    ah = np.abs(h[lags[lo : hi + 1] % n])
+    hl = h[lags[lo : hi + 1] % n]
+    ah = np.abs(hl)
     pk = _local_max(np.r_[0.0, ah, 0.0])[1:-1] & (ah >= lobe_ratio * ah.max())
+    # of the lobe's polarity: on a band-limited response (a chirp) the carrier's
+    # half-cycles of the other sign are as tall, and half a carrier period off
+    pk &= np.sign(hl) == np.sign(hl[np.argmax(ah)])
     k0 = lags[lo + int(np.flatnonzero(pk)[0])]
     sign = 1.0 if h[k0 % n] >= 0 else -1.0
     lag, _ = refine_peak(sign * G[None, :], sign * h[None, :], np.array([k0]), n, interp)
@@ -166,7 +175,7 @@ def detect_known(
     max_tof: float = 0.05,
     loopback: int | None = None,
     first_ratio: float = 0.4,
-    min_snr_db: float = 20.0,
+    min_snr_db: float = FLOOR_DB,
     reg: float = 1e-3,
     interp: str = "bandlimited",
     full_output: bool = False,
@@ -192,7 +201,9 @@ def detect_known(
         The direct path is the first envelope peak at least this fraction of the strongest.
     min_snr_db : float
         Entries whose strongest peak is less than this above the noise floor (see
-        :attr:`Known.snr_db`) are NaN.
+        :attr:`Known.snr_db`) are NaN. The default, :data:`FLOOR_DB`, is what the direct
+        path must reach anyway; the envelope of noise alone peaks about 9 dB over its rms
+        in the 50 ms searched (11 dB in one case of a hundred).
     reg : float
         Regularization of the deconvolution relative to the template's peak power.
     interp : {"bandlimited", "parabolic", "none"}
