@@ -20,6 +20,7 @@ It is chosen by ``sources = "ambient"`` in ``session.toml``, or automatically
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -104,6 +105,7 @@ def detect_ambient(
     block: int = 1 << 16,
     stream: bool = False,
     onsets: int | None = None,
+    audio: Iterable[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Delays of the recording's continuous sound: (m, frames) seconds, confidence, settings.
 
@@ -121,6 +123,9 @@ def detect_ambient(
     onsets : int, optional
         How many onset events the onset detector found (recorded when the ambient path
         was chosen automatically).
+    audio : iterable of ndarray (len(mics), samples), optional
+        The microphones' audio in blocks at ``rec.fs`` instead of the recording's (the
+        devices on a common clock, :mod:`pipeline.devices_ambient`).
 
     Returns
     -------
@@ -134,7 +139,8 @@ def detect_ambient(
         :class:`detectors.AmbientTDOA`, for the figures; not written to JSON).
     """
     md = DEFAULT_MAX_DELAY if max_delay is None else float(max_delay)
-    audio = rec.blocks(mics, block) if stream else rec.audio[mics]
+    if audio is None:
+        audio = rec.blocks(mics, block) if stream else rec.audio[mics]
     res = detectors.ambient_tdoa(
         audio, rec.fs, max_delay=md, frame_s=FRAME_S, hop_s=HOP_S, n_frames=AMBIENT_FRAMES,
         min_channels=min(len(mics), MIN_CHANNELS), track=TRACK, tol=TOL, min_peak=MIN_PEAK,

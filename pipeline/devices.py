@@ -34,6 +34,7 @@ The matrix handed to the solver holds arrival times on each microphone's own dev
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -44,7 +45,17 @@ from soundgeom.solvers import Geometry
 
 from .recording import Recording, _read_audio, resample
 
-__all__ = ["DRIFT_BOUND", "MIN_MATCHED", "detect_devices", "device_rows", "match_clock", "solve"]
+__all__ = [
+    "DRIFT_BOUND",
+    "MIN_MATCHED",
+    "clock_shifts",
+    "common_blocks",
+    "detect_devices",
+    "device_audio",
+    "device_rows",
+    "match_clock",
+    "solve",
+]
 
 #: Largest clock drift assumed when widening association windows (dimensionless).
 DRIFT_BOUND = 200e-6
@@ -155,6 +166,106 @@ def match_clock(
     return offset, drift, int(a.size)
 
 
+def device_audio(
+    rec: Recording, mics: list[int], feature: Callable[[np.ndarray, int], Any]
+) -> tuple[list[Any], list[np.ndarray | None], list[int]]:
+    """Each device's audio, read once: a feature of it on its own clock, and its audio at
+    the reference device's rate when that differs (held resampled; others are read again
+    in blocks by :func:`common_blocks`).
+
+    Parameters
+    ----------
+    rec : Recording
+    mics : list of int
+        Microphone channels (recording order).
+    feature : callable
+        ``feature(x, fs)`` of a device's channels ``x`` (len, samples) at its rate ``fs``.
+
+    Returns
+    -------
+    features : list
+        ``feature`` of each device of :func:`device_rows`, in order.
+    audio : list of (ndarray or None)
+        The resampled audio (rows of the device's microphones), None at the reference rate.
+    lengths : list of int
+        Samples of each device at the reference rate.
+    """
+    groups = device_rows(rec, mics)
+    fs0 = rec.devices[groups[0][0]].fs
+    feats: list[Any] = []
+    audio: list[np.ndarray | None] = []
+    lengths: list[int] = []
+    for k, rows in groups:
+        dev = rec.devices[k]
+        x = _device_audio(rec, k, [mics[r] for r in rows])
+        feats.append(feature(x, dev.fs))
+        if dev.fs != fs0:
+            x = np.vstack([resample(ch, dev.fs, fs0) for ch in x])
+            audio.append(x)
+            lengths.append(x.shape[1])
+        else:
+            audio.append(None)
+            lengths.append(dev.frames)
+        del x
+    return feats, audio, lengths
+
+
+def clock_shifts(
+    rec: Recording, mics: list[int], clocks: list[tuple[float, float]]
+) -> tuple[list[int], float]:
+    """Whole-sample shifts onto an approximately common clock, from coarse clocks.
+
+    Parameters
+    ----------
+    clocks : list of (offset, drift)
+        Per device of :func:`device_rows` ``t_device ≈ offset + (1 + drift) t_reference``
+        (seconds, dimensionless); the reference's is (0, 0).
+
+    Returns
+    -------
+    shifts : list of int
+        Per device ``s``: common sample ``n`` is the device's sample ``n + s`` (its coarse
+        offset at mid-recording, reference-rate samples).
+    residual : float
+        Largest clock difference the drift leaves over the recording, seconds.
+    """
+    groups = device_rows(rec, mics)
+    ref = rec.devices[groups[0][0]]
+    mid = 0.5 * ref.duration
+    shifts, residual = [], 0.0
+    for off, eps in clocks:
+        shifts.append(round((off + eps * mid) * ref.fs))
+        residual = max(residual, abs(eps) * max(mid, ref.duration - mid))
+    return shifts, residual
+
+
+def common_blocks(
+    rec: Recording,
+    mics: list[int],
+    audio: list[np.ndarray | None],
+    lengths: list[int],
+    shifts: list[int],
+) -> Iterator[np.ndarray]:
+    """The devices' microphones on the common clock, block by block (``len(mics)``,
+    :data:`STREAM_BLOCK`): each device shifted by its whole-sample shift (zeros where it
+    did not record). Memory: a block per channel (and the resampled devices)."""
+    groups = device_rows(rec, mics)
+    n_common = max(n - s for n, s in zip(lengths, shifts, strict=True))
+    for b0 in range(0, n_common, STREAM_BLOCK):
+        b1 = min(b0 + STREAM_BLOCK, n_common)
+        out = np.zeros((len(mics), b1 - b0))
+        for (_, rows), x, n, s in zip(groups, audio, lengths, shifts, strict=True):
+            a, b = max(b0, -s), min(b1, n - s)  # common samples the device covers
+            if a >= b:
+                continue
+            if x is None:
+                seg = rec.read(a + s, b + s, [mics[r] for r in rows])
+            else:
+                seg = x[:, a + s : b + s]
+            out[rows, a - b0 : b - b0] = seg
+        yield out
+
+
 def detect_devices(
     rec: Recording, mics: list[int], max_delay: float | None
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
@@ -185,29 +296,14 @@ def detect_devices(
     """
     md = float(detectors.stream.DEFAULT_MAX_DELAY if max_delay is None else max_delay)
     groups = device_rows(rec, mics)
-    fs0 = rec.devices[groups[0][0]].fs
-    audio: list[np.ndarray | None] = []  # resampled devices only (others read in blocks)
-    times, lengths = [], []
-    for k, rows in groups:
-        dev = rec.devices[k]
-        x = _device_audio(rec, k, [mics[r] for r in rows])
-        times.append(_event_times(x, dev.fs, md))
-        if dev.fs != fs0:
-            x = np.vstack([resample(ch, dev.fs, fs0) for ch in x])
-            audio.append(x)
-            lengths.append(x.shape[1])
-        else:
-            audio.append(None)
-            lengths.append(dev.frames)
-        del x
+    times, audio, lengths = device_audio(rec, mics, lambda x, fs: _event_times(x, fs, md))
     ref = rec.devices[groups[0][0]]
     if times[0].size < MIN_MATCHED:
         raise InputError(
             f"device {ref.name} (the time reference) has {times[0].size} sounds detected: "
             f"at least {MIN_MATCHED} are needed to tie the other devices' clocks to it"
         )
-    info, shifts = [], []
-    residual = 0.0
+    clocks, info = [], []
     for (k, _), t in zip(groups, times, strict=True):
         dev = rec.devices[k]
         if k == groups[0][0]:
@@ -220,32 +316,16 @@ def detect_devices(
                     f"device {ref.name}'s {times[0].size} (at least {MIN_MATCHED} needed): do "
                     "the devices record the same sounds, at irregular intervals?"
                 )
-        mid = 0.5 * ref.duration
-        s = round((off + eps * mid) * fs0)  # common sample n = device sample n + s
-        residual = max(residual, abs(eps) * max(mid, ref.duration - mid))
-        shifts.append(s)
-        info.append({"name": dev.name, "fs": dev.fs, "sounds": int(t.size),
-                     "matched": n, "coarse_offset_s": off, "coarse_drift_ppm": 1e6 * eps,
-                     "shift_samples": s})  # fmt: skip
-    n_common = max(n - s for n, s in zip(lengths, shifts, strict=True))
-
-    def blocks():  # the common clock, block by block (memory: a block per channel)
-        for b0 in range(0, n_common, STREAM_BLOCK):
-            b1 = min(b0 + STREAM_BLOCK, n_common)
-            out = np.zeros((len(mics), b1 - b0))
-            for (_, rows), x, n, s in zip(groups, audio, lengths, shifts, strict=True):
-                a, b = max(b0, -s), min(b1, n - s)  # common samples the device covers
-                if a >= b:
-                    continue
-                if x is None:
-                    seg = rec.read(a + s, b + s, [mics[r] for r in rows])
-                else:
-                    seg = x[:, a + s : b + s]
-                out[rows, a - b0 : b - b0] = seg
-            yield out
-
+        clocks.append((off, eps))
+        info.append({"name": dev.name, "fs": dev.fs, "sounds": int(t.size), "matched": n,
+                     "coarse_offset_s": off, "coarse_drift_ppm": 1e6 * eps})  # fmt: skip
+    shifts, residual = clock_shifts(rec, mics, clocks)
+    for d, s in zip(info, shifts, strict=True):
+        d["shift_samples"] = s
+    fs0 = ref.fs
+    blocks = common_blocks(rec, mics, audio, lengths, shifts)
     delay = md + residual + SLACK_S
-    ev = detectors.detect_events_stream(blocks(), fs0, channels=len(mics), max_delay=delay)
+    ev = detectors.detect_events_stream(blocks, fs0, channels=len(mics), max_delay=delay)
     arrivals = ev.times.copy()
     for (_, rows), s in zip(groups, shifts, strict=True):
         arrivals[rows] += s / fs0

@@ -903,9 +903,9 @@ def detect(
                     if max_delay is None:
                         max_delay = _aperture_delay(rec, c)
                     if rec.devices:  # recorders with their own clocks
-                        from .devices import detect_devices
+                        from .devices_ambient import detect_devices_sources
 
-                        arrivals, conf, settings = detect_devices(rec, mics, max_delay)
+                        arrivals, conf, settings = detect_devices_sources(rec, mics, max_delay)
                     else:
                         arrivals, conf, settings = _detect_sources(rec, mics, max_delay)
                 break
@@ -1368,7 +1368,7 @@ def _write_figures(res: Result, rec: Recording, mics: list[int], tmp: Path) -> N
         arr = arr + starts[None, :]
         emis = starts if res.emission_s is None else res.emission_s
     if res.ambient is not None:  # a frame's sound reaches the microphones at its time
-        arr = res.ambient.times[None, :] + res.arrivals
+        arr = res.arrivals if rec.devices else res.ambient.times[None, :] + res.arrivals
         _ambient_figures(res, rec, tmp)
     env, env_fs = _envelope(rec, mics)
     plot_timeline(env, env_fs, arr, tmp / "timeline.png", channel_names=g.receiver_names,

@@ -101,7 +101,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         metavar="K",
-        help="claps, chirps: record on K recorders with their own clocks (per-device files)",
+        help="claps, chirps, talker, music: record on K recorders with their own clocks "
+        "(per-device files)",
     )
     p.add_argument(
         "--device-offset-s",

@@ -1,13 +1,17 @@
 """Synthetic recordings on several recorders, each with its own clock (issue 13).
 
-:func:`make_device_scenario` renders a ``claps`` / ``chirps`` scene once on the true
-timeline (:func:`scenarios.synthesize`, noise-free), then plays the part of each recorder:
+:func:`make_device_scenario` renders a ``claps`` / ``chirps`` scene (or a continuous
+``talker`` / ``music`` scene, :mod:`pipeline.synth.ambient`) once on the true timeline
+(:func:`scenarios.synthesize`, noise-free; the continuous scenes with their diffuse
+background, which is one sound field heard by every device), then plays the part of each
+recorder:
 device ``d`` presses record at true time ``T_d`` (drawn in ``[0, S]``, stratified so
 that the devices start seconds apart) and its clock runs
 ``1 + eps_d`` times as fast as the true one, so its sample ``k`` (rate ``fs_d``) is the
 true signal at ``T_d + k / (fs_d (1 + eps_d))``, obtained by windowed-sinc interpolation
 (:func:`drifted_resample`); its sensor noise and level are then added as for one sound
-card (:func:`rooms.add_sensor_noise`). The first device is the time reference (its clock
+card (:func:`rooms.add_sensor_noise`; for ``talker`` / ``music`` the level only, their
+noise being the diffuse background). The first device is the time reference (its clock
 is the reference clock, ``eps_0 = 0``). Times on device ``d``'s clock are
 
 .. math::
@@ -18,6 +22,8 @@ is the reference clock, ``eps_0 = 0``). Times on device ``d``'s clock are
 so that in metres (times ``c``) ``z_ij = (1 + eps_d)(||r_i - s_j|| + o_j) + u_d`` with
 ``u_d = c delta_d`` and ``o_j = c`` times the emission on the reference clock: the model
 of :mod:`soundgeom.solvers.tdoa.devices`. The sounds start after every device started.
+For ``talker`` / ``music`` the path's times in ``truth.json`` (``path.times_s``,
+``path.start_s``) are on the reference clock as the emissions are.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from soundgeom.errors import InputError
 
 from .. import recording as rec
 from . import rooms
+from .ambient import BUILDERS as AMBIENT
 from .catalog import DEFAULTS
 from .scenarios import _active, _rng, build_scene, synthesize
 
@@ -138,19 +145,21 @@ def make_device_scenario(
     mics: int | None = None,
     sounds: int | None = None,
     duration: float | None = None,
+    segment: float | None = None,
     **room: Any,
 ) -> Path:
     """Render scenario ``name`` as recorded by ``devices`` recorders and write the folder.
 
     Parameters
     ----------
-    name : {"claps", "chirps"}
+    name : {"claps", "chirps", "talker", "music"}
     out_dir : path
         Output folder (must be empty unless ``force``).
     devices : int
         Number of recorders ``K`` >= 2; the microphones are split over them in order
         (``numpy.array_split``: 8 microphones on 4 devices are 2 each). Default
-        microphones: ``max(scenario default, 2 K)``.
+        microphones: ``max(scenario default, 2 K)`` (claps 8, chirps 12, talker 8,
+        music 12).
     device_offset_s : float
         Start offsets are up to this many seconds (each device presses record at a time
         drawn uniformly in ``[0, S]``; offsets relative to the first device).
@@ -158,9 +167,10 @@ def make_device_scenario(
         Clock drifts drawn uniformly in ``[-P, P]`` ppm (the first device: 0).
     device_fs : list of int, optional
         Sample rate of each device (one value: all); default the scenario's ``fs``.
-    seed, take, rt60, snr_db, fs, mics, sounds, duration, room
+    seed, take, rt60, snr_db, fs, mics, sounds, duration, segment, room
         As in :func:`scenarios.make_scenario` (``room``: ``max_order``, ``ray_tracing``,
-        ``air_absorption``).
+        ``air_absorption``; ``segment``: talker, music; ``snr_db``: for talker, music the
+        diffuse background's).
     audio_format, subtype, per_channel, level_dbfs, force
         Output: one file per device (``dev1.flac``, all its channels), or with
         ``per_channel`` one mono file per channel (``dev1_ch1.flac``, ...).
@@ -180,8 +190,10 @@ def make_device_scenario(
         Fewer than 2 devices, more devices than microphones, negative offsets or drift,
         a scenario without unknown emission times (``table``).
     """
-    if name not in ("claps", "chirps"):
-        raise InputError(f"devices: the {name} scenario has one sound card (claps, chirps only)")
+    if name not in ("claps", "chirps", *AMBIENT):
+        raise InputError(
+            f"devices: the {name} scenario has one sound card (claps, chirps, talker, music only)"
+        )
     K = int(devices)
     if K < 2:
         raise InputError(f"devices must be >= 2 (several recorders), got {K}")
@@ -193,13 +205,14 @@ def make_device_scenario(
     if out_dir.exists() and out_dir.is_dir() and any(out_dir.iterdir()) and not force:
         raise rec.RecordingError(f"output folder {out_dir} is not empty (use --force to overwrite)")
     rec._check_subtype("." + audio_format.lower(), subtype)
-    n_mics = mics if mics is not None else max(8 if name == "claps" else 12, 2 * K)
+    n_mics = mics if mics is not None else max(8 if name in ("claps", "talker") else 12, 2 * K)
     if K > n_mics:
         raise InputError(f"{K} devices for {n_mics} microphones: each device needs one")
     scene = build_scene(
         name, seed=seed, take=take, fs=fs, rt60=rt60, mics=n_mics, sounds=sounds,
-        duration=duration, **room,
+        duration=duration, segment=segment, **room,
     )  # fmt: skip
+    ambient = scene.background is not None  # continuous sound in a diffuse background
     rates = _device_fs(scene.fs, K, device_fs)
     rng = _rng(name, seed, 4, take)
     S = float(device_offset_s)
@@ -213,12 +226,14 @@ def make_device_scenario(
         s.emit_s = round((s.emit_s + lead) * scene.fs) / scene.fs
     if scene.n_samples is not None:
         scene.n_samples += round(lead * scene.fs)
-    syn = synthesize(scene, snr_db=np.inf, level_dbfs=0.0, subtype=subtype)
+    snr = float(DEFAULTS["snr_db"] if snr_db is None else snr_db)
+    # the diffuse background is one sound field on the true timeline (heard by every
+    # device); white sensor noise is each device's own
+    syn = synthesize(scene, snr_db=snr if ambient else np.inf, level_dbfs=0.0, subtype=subtype)
     clean, c, truth = syn.audio, syn.truth["speed_of_sound"], syn.truth
     true_arrival = np.asarray(truth["arrival_s"])
     groups = np.array_split(np.arange(n_mics), K)
     dev_names = [f"dev{d + 1}" for d in range(K)]
-    snr = float(DEFAULTS["snr_db"] if snr_db is None else snr_db)
     files: dict[str, tuple[int, np.ndarray]] = {}
     specs, dev_truth, mic_names = [], [], []
     arrival = np.empty_like(true_arrival)
@@ -230,11 +245,14 @@ def make_device_scenario(
         x = drifted_resample(clean[rows], scene.fs, starts[d], 1 + eps[d], rates[d], n_out)
         arr = (1 + eps[d]) * (true_arrival[rows] - starts[d])  # on the device's clock
         arrival[rows] = arr
-        sig_len = [e["signal_samples"] * rates[d] / scene.fs for e in truth["sources"]]
-        emis = [rooms.Emission(np.zeros(3), np.zeros(max(1, round(n))), 0) for n in sig_len]
-        active = _active(arr, emis, rates[d], 0, n_out)
+        if ambient:  # the background is in the sound field already: the level only
+            active, dev_snr = None, None
+        else:
+            sig_len = [e["signal_samples"] * rates[d] / scene.fs for e in truth["sources"]]
+            emis = [rooms.Emission(np.zeros(3), np.zeros(max(1, round(n))), 0) for n in sig_len]
+            active, dev_snr = _active(arr, emis, rates[d], 0, n_out), snr
         noisy, noise = rooms.add_sensor_noise(
-            x, _rng(name, seed, 5 + d, take), snr_db=snr, active=active, level_dbfs=level_dbfs
+            x, _rng(name, seed, 5 + d, take), snr_db=dev_snr, active=active, level_dbfs=level_dbfs
         )
         names = (
             [f"{dev_names[d]}_ch{k + 1}" for k in range(len(rows))]
@@ -289,6 +307,10 @@ def make_device_scenario(
     for j, src in enumerate(truth["sources"]):
         src["emission_s"] = float(emit_ref[j])
         src.pop("emission_sample", None)
+    if "path" in truth:  # the moving source's path, on the reference clock
+        path = truth["path"] = dict(truth["path"])
+        for key in ("times_s", "start_s"):
+            path[key] = [t + lead - starts[0] for t in path[key]]
     for k, m in enumerate(truth["microphones"]):
         m["name"], m["device"] = mic_names[k], dev_names[dev_idx[k]]
     session = rec.Session(speed_of_sound=c, devices=specs)

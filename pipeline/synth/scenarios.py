@@ -916,8 +916,8 @@ def make_scenario(
             drift_ppm=drift_ppm, device_fs=device_fs, seed=seed, take=take, rt60=rt60,
             snr_db=snr_db, fs=fs, force=force, audio_format=audio_format, subtype=subtype,
             per_channel=per_channel, level_dbfs=level_dbfs, mics=mics, sounds=sounds,
-            duration=duration, max_order=max_order, ray_tracing=ray_tracing,
-            air_absorption=air_absorption,
+            duration=duration, segment=segment, max_order=max_order,
+            ray_tracing=ray_tracing, air_absorption=air_absorption,
         )  # fmt: skip
     out_dir = Path(out_dir)
     if out_dir.exists() and out_dir.is_dir() and any(out_dir.iterdir()) and not force:
