@@ -16,7 +16,8 @@ clocks together. The steps (issue 17, item 5):
    reference rate when its rate differs) as for onsets (:func:`pipeline.devices.common_blocks`).
 3. **Frames**: :func:`pipeline.ambient.detect_ambient` (:func:`detectors.ambient_tdoa`) on
    the common clock, all channel pairs, across devices too, with the delay search widened
-   by the coarse clock's uncertainty. Within a device a frame's delays are exact TDOAs;
+   by the windows' lag spread about the shift (the drift and the source's delay between
+   the devices' first microphones). Within a device a frame's delays are exact TDOAs;
    across devices they carry the remaining clock difference (the offset's error and the
    drift since mid-recording), the same in every pair of the two devices within the frame
    (40 ms), so the triplet checks hold across devices as within one.
@@ -72,6 +73,10 @@ ANALYSIS_FS = 8000
 #: enough that a walking source's delay between two devices moves little (<= ~2 ms/s).
 WINDOW_S = 2.0
 HOP_S = 1.0
+#: Margin on the windows' lag spread for a frame's delay search, seconds: how far a
+#: frame's delay can stray from its window's average as the source moves (~2 ms/s at
+#: most for a walking talker, over half a window's hop).
+LAG_MARGIN_S = 1e-3
 #: The windows' jitter: fractional parts of multiples of the golden ratio.
 GOLDEN = 0.5 * (1 + 5**0.5)
 #: Largest start offset between two devices searched, seconds.
@@ -275,10 +280,11 @@ def detect_devices_ambient(
     shifts, _ = clock_shifts(rec, mics, clocks)
     for d, s in zip(info, shifts, strict=True):
         d["shift_samples"] = s
-    # a window's lag is the clock plus the source's delay between the two microphones
-    # (within md): a constant shift is off the clock by at most md plus the lags'
-    # spread about it (which holds the drift); a frame's delays add up to md more
-    delay = 2 * md + spread + SLACK_S
+    # a frame's delay of microphone i (device d, first microphone a) against the
+    # reference microphone 0 is (clock_d - shift_d) + tau_a0 + tau_ia: the first two are
+    # what the windows' lags measure about the shift (within the spread, plus what the
+    # source moves within a window), the last is within md
+    delay = md + spread + LAG_MARGIN_S + SLACK_S
     blocks = common_blocks(rec, mics, audio, lengths, shifts)
     Z, conf, settings = ambient.detect_ambient(rec, mics, delay, onsets=onsets, audio=blocks)
     res = settings["_ambient"]

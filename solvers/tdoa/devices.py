@@ -413,7 +413,15 @@ def calibrate_devices(
             f"{ndev} devices{' with drift' if drift else ''}): more microphones per device "
             "or more sounds are needed"
         )
-    u_c, e_c = coarse_clocks(Z, dev, bool(drift))
+    # with drift, every run starts twice: from the coarse clocks' drift (the slope of the
+    # inter-device arrival differences over time) and from no drift; the lower robust
+    # cost wins. The slope is biased when the sources move smoothly (the delay between two
+    # devices' microphones trends as a drift would): measured on ``synth talker --devices
+    # 3`` (12 microphones, 8 s, ambient frames, issue 17) it started at -77 and -176 ppm
+    # (true 2 and 16) and the fit ended 1.5 m off, against 2.1 mm from no drift
+    starts = [coarse_clocks(Z, dev, bool(drift))]
+    if drift:
+        starts.append(coarse_clocks(Z, dev, False))
     steps = [
         (COARSE_THRESHOLD if threshold is None else max(threshold, COARSE_THRESHOLD), None)
     ] * (1 + PASSES - 1) + [(threshold, sigma)]
@@ -421,13 +429,13 @@ def calibrate_devices(
     fits = []
     for r in range(runs):
         seed_r = seed + 7919 * r if isinstance(seed, (int, np.integer)) else seed
-        u0, e0 = u_c, e_c
-        for thr, sig in steps:
-            model = AsyncTdoaModel(Z, K, p, dev, bool(drift), u0, e0)
-            opt = Options(sig, thr, max_iter, confidence, seed_r, keep)
-            g = robust_calibrate(model, opt, "tdoa.calibrate_devices")
-            u0, e0 = g.device_offsets, g.device_drift
-        fits.append(g)
+        for u0, e0 in starts:
+            for thr, sig in steps:
+                model = AsyncTdoaModel(Z, K, p, dev, bool(drift), u0, e0)
+                opt = Options(sig, thr, max_iter, confidence, seed_r, keep)
+                g = robust_calibrate(model, opt, "tdoa.calibrate_devices")
+                u0, e0 = g.device_offsets, g.device_drift
+            fits.append(g)
     # the lowest Huber cost at one scale (the smallest of the runs'); a residual of an
     # entry a run left unexplained counts as 3 scales
     c = min(float(f.metadata["huber_scale_m"]) for f in fits)
@@ -441,6 +449,7 @@ def calibrate_devices(
         "drift": bool(drift),
         "coarse_threshold_m": COARSE_THRESHOLD,
         "restarts": runs,
+        "drift_starts": len(starts),
         "restart_costs": [float(v) for v in costs],
         "restart_chosen": best,
     }
