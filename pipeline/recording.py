@@ -770,7 +770,7 @@ class Recording:
         much as the decoding for FLAC); the samples are those of :meth:`read`.
         """
         chans = list(range(self.n_channels)) if channels is None else list(channels)
-        if self._audio is not None or not self.files:
+        if self._audio is not None or not self.files or self.devices:  # devices: own clocks
             for b0 in range(0, self.frames, blocksize):
                 yield self.read(b0, b0 + blocksize, chans)
             return

@@ -126,6 +126,16 @@ def test_synth_talker_devices_truth(meeting):
     assert [d.name for d in rec.devices] == ["dev1", "dev2"]
 
 
+def test_blocks_of_a_device_recording(meeting):
+    """``Recording.blocks`` reads each channel on its own device's clock, as ``read`` does
+    (it read the files as one clock before; the report's envelope of a long recording on
+    devices failed)."""
+    rec = read_folder(meeting)
+    chans = rec.mic_channels[::3]
+    got = np.concatenate(list(rec.blocks(chans, 4096)), axis=1)
+    np.testing.assert_array_equal(got, rec.read(0, rec.frames, chans))
+
+
 def test_detect_frames_on_device_clocks(meeting):
     """The frames' arrivals are on each device's own clock: a microphone's entry minus the
     reference microphone's is the true one (seconds apart across devices) within a
