@@ -327,9 +327,11 @@ def detect_devices_sources(
         arrivals, conf, settings = detect_devices(rec, mics, max_delay)
     except InputError as exc:  # the onsets cannot tie the clocks: the sound may
         try:
-            return detect_devices_ambient(rec, mics, max_delay, onsets=0)
+            arrivals, conf, settings = detect_devices_ambient(rec, mics, max_delay, onsets=0)
         except InputError:
             raise exc from None
+        settings["reason"] = f"the onsets cannot tie the devices' clocks ({exc}): continuous sound"
+        return arrivals, conf, settings
     if ambient.too_few_onsets(arrivals):
         n = int(arrivals.shape[1])
         return detect_devices_ambient(rec, mics, max_delay, onsets=n)

@@ -168,6 +168,33 @@ def test_detect_frames_on_device_clocks(meeting):
     assert np.median(np.abs(err)) < 1e-4 and np.mean(np.abs(err) < 3e-4) > 0.9, err
 
 
+def test_sources_choice_on_devices(meeting, monkeypatch):
+    """``sources = "auto"``: the sound when the onsets cannot tie the clocks; the onsets'
+    error when neither can (the onset path's message names the reference device)."""
+    from soundgeom.pipeline import devices
+
+    rec = read_folder(meeting)
+    mics = rec.mic_channels
+
+    def no_onsets(*args):
+        raise InputError("device dev1 (the time reference) has 2 sounds detected")
+
+    monkeypatch.setattr(devices, "detect_devices", no_onsets)
+    arr, _, s = devices_ambient.detect_devices_sources(rec, mics, None)
+    assert ambient.is_ambient(s) and "cannot tie the devices' clocks" in s["reason"]
+    assert arr.shape[1] == s["frames"]
+
+    def no_sound(*args, **kwargs):
+        raise InputError("device dev2: only 1 of its 5 windows of sound line up")
+
+    monkeypatch.setattr(devices_ambient, "detect_devices_ambient", no_sound)
+    with pytest.raises(InputError, match="the time reference"):
+        devices_ambient.detect_devices_sources(rec, mics, None)
+    rec.session.sources = "ambient"
+    with pytest.raises(InputError, match="windows of sound"):
+        devices_ambient.detect_devices_sources(rec, mics, None)
+
+
 # ------------------------------------------------------------------- end to end
 @pytest.mark.slow
 def test_meeting_target(tmp_path, capsys):
