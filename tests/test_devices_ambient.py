@@ -199,8 +199,9 @@ def test_sources_choice_on_devices(meeting, monkeypatch):
 @pytest.mark.slow
 def test_meeting_target(tmp_path, capsys):
     """3 devices x 4 microphones, talker, RT60 0.4 s, 20 dB, offsets up to 2 s, drift up to
-    20 ppm, no clap: microphones <= 2 cm RMS over 60 s (SOUNDGEOM_FULL=1); reduced: 8 s,
-    RT60 0.2 s, 30 dB (measured 1.1 cm), offsets within 0.1 ms."""
+    20 ppm, no clap: microphones <= 2 cm RMS over 60 s (SOUNDGEOM_FULL=1; measured 0.33 cm,
+    offsets within 0.5 us); reduced: 8 s, RT60 0.2 s, 30 dB (measured 1.8 cm, offsets
+    within 7 us), offsets within 0.1 ms."""
     pytest.importorskip("pyroomacoustics")
     rec = tmp_path / "rec"
     size = (["--duration", "60", "--rt60", "0.4", "--snr", "20"] if FULL
