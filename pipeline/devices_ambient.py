@@ -285,10 +285,17 @@ def detect_devices_ambient(
     # what the windows' lags measure about the shift (within the spread, plus what the
     # source moves within a window), the last is within md
     delay = md + spread + LAG_MARGIN_S + SLACK_S
+    fs0 = ref.fs
+    if math.ceil(delay * fs0) + 1 >= round(ambient.FRAME_S * fs0):
+        raise InputError(
+            f"the delay to search in a frame ({1e3 * delay:.1f} ms: the inter-microphone "
+            f"bound {1e3 * md:.1f} ms plus the clock lags' spread {1e3 * spread:.1f} ms) is "
+            f"not shorter than the {1e3 * ambient.FRAME_S:.0f} ms frame: give reference.csv "
+            "(the aperture) or check that the devices record the same sound"
+        )
     blocks = common_blocks(rec, mics, audio, lengths, shifts)
     Z, conf, settings = ambient.detect_ambient(rec, mics, delay, onsets=onsets, audio=blocks)
     res = settings["_ambient"]
-    fs0 = ref.fs
     arrivals = res.times[None, :] + Z
     for (_, rows), s in zip(groups, shifts, strict=True):
         arrivals[rows] += s / fs0

@@ -195,6 +195,12 @@ def test_sources_choice_on_devices(meeting, monkeypatch):
         devices_ambient.detect_devices_sources(rec, mics, None)
 
 
+def test_frame_too_short_for_the_delays(meeting, monkeypatch):
+    monkeypatch.setattr(ambient, "FRAME_S", 0.008)
+    with pytest.raises(InputError, match="not shorter than the 8 ms frame"):
+        devices_ambient.detect_devices_ambient(read_folder(meeting), list(range(8)), None)
+
+
 # ------------------------------------------------------------------- end to end
 @pytest.mark.slow
 def test_meeting_target(tmp_path, capsys):
