@@ -7,7 +7,10 @@ the ``peaks`` strongest local maxima of the correlation within ``±max_delay`` a
 refined to sub-sample lags by :func:`detectors.gcc.refine_peak` (band-limited by default,
 the same interpolation as :func:`gcc_phat`).
 
-Everything is vectorised over the frames of a block and over the pairs. The audio is read
+Everything is vectorised over the frames of a block and over the pairs: the cross spectra
+are weighted and transformed a few pairs at a time (they stay in the core's cache), and
+only the correlation lags that the peak search and the local refinement read (the
+``±max_delay`` range plus :data:`SUPPORT` lags) are kept. The audio is read
 block by block (an array is sliced, an iterator of blocks is buffered), so memory is
 bounded by ``block_frames`` frames plus one input block, not by the recording length; the
 results themselves take ``2 * 8 * frames * pairs * peaks`` bytes (10 minutes at a 40 ms
@@ -16,6 +19,7 @@ hop, 28 pairs, 3 peaks: 20 MB).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -28,10 +32,16 @@ from .gcc import _check_interp, _phat, refine_peak
 
 __all__ = ["TDOAFrames", "tdoa_frames"]
 
-#: Frames processed together (bounds the working set: about
-#: ``block_frames * pairs * nfft * 12`` bytes, 6 MB for 28 pairs and 40 ms frames at 48 kHz;
-#: small blocks stay in cache: 8 was the fastest of 4-32).
+#: Frames processed together: their spectra are made at once, then the pairs are
+#: correlated :data:`CHUNK_ROWS` rows at a time and the peaks of the whole block are
+#: searched and refined together (8 and 16 were the fastest of 4-32).
 BLOCK_FRAMES = 8
+
+
+#: Correlation rows (pairs x frames) whose spectra are weighted and transformed together
+#: within a block: about ``CHUNK_ROWS * nfft * 12`` bytes, small enough to stay in the
+#: core's cache between the steps.
+CHUNK_ROWS = 64
 
 
 #: Correlation lags each side of a peak used by the band-limited refinement
@@ -117,6 +127,7 @@ class _Framer:
         self.nonzero: np.ndarray | None = None
         self.seen = 0
         self.taper = np.hanning(L + 2)[1:-1].astype(np.float32)
+        self.win: np.ndarray | None = None  # (m, B, n), the zero tail written once
 
     def _check(self, b: object) -> np.ndarray:
         if not isinstance(b, np.ndarray):
@@ -141,7 +152,8 @@ class _Framer:
             self.buf = np.zeros((self.m, 0), dtype=np.float32)
             self.nonzero = np.zeros(self.m, dtype=bool)
         check_finite(b, "audio", f" (block starting at sample {self.seen})" if self.seen else "")
-        self.nonzero |= np.any(b != 0, axis=1)
+        if not self.nonzero.all():  # once every channel had sound, no more passes
+            self.nonzero |= np.any(b != 0, axis=1)
         self.seen += b.shape[1]
         return b
 
@@ -164,8 +176,11 @@ class _Framer:
             s0 = self.next_frame * H - self.buf_start
             seg = self.buf[:, s0 : s0 + (b - 1) * H + L]
             view = np.lib.stride_tricks.sliding_window_view(seg, L, axis=1)[:, ::H]
-            # tapered and zero-padded to the FFT length in one pass
-            win = np.zeros((self.m, b, self.n), dtype=np.float32)
+            # tapered into the zero-padded buffer (reused: the consumer is done with it
+            # before the next block is emitted)
+            if self.win is None:
+                self.win = np.zeros((self.m, self.B, self.n), dtype=np.float32)
+            win = self.win[:, :b]
             np.multiply(view, self.taper, out=win[:, :, :L])
             f0 = self.next_frame
             self.next_frame += b
@@ -174,6 +189,37 @@ class _Framer:
                 self.buf = self.buf[:, cut:]
                 self.buf_start += cut
             yield f0, win
+
+
+def _pairs(m: int, reference: int | None) -> np.ndarray:
+    """All ``a < b`` pairs of ``m`` channels, or ``(reference, b)`` for every other ``b``."""
+    if reference is None:
+        return np.stack(np.triu_indices(m, 1), axis=1)
+    if not isinstance(reference, (int, np.integer)) or not 0 <= reference < m:
+        raise DetectorError(f"reference must be a channel in 0..{m - 1}, got {reference!r}")
+    others = np.array([c for c in range(m) if c != reference])
+    return np.stack([np.full(m - 1, int(reference)), others], axis=1)
+
+
+def _chunks(pairs: np.ndarray, size: int) -> list[tuple[int, int, list]]:
+    """Consecutive runs of about ``size`` pairs: ``(p0, p1, runs)``, each run
+    ``(a, lo, hi, second)`` the pairs ``p0 + lo .. p0 + hi`` sharing the first channel
+    ``a``, ``second`` their second channels (a slice when consecutive: no copy)."""
+    out = []
+    for p0 in range(0, len(pairs), size):
+        p1 = min(len(pairs), p0 + size)
+        pc = pairs[p0:p1]
+        cut = np.r_[0, np.flatnonzero(np.diff(pc[:, 0])) + 1, len(pc)]
+        runs = []
+        for lo, hi in itertools.pairwise(cut):
+            bs = pc[lo:hi, 1]
+            if np.all(np.diff(bs) == 1):
+                second: slice | np.ndarray = slice(int(bs[0]), int(bs[-1]) + 1)
+            else:
+                second = bs
+            runs.append((int(pc[lo, 0]), int(lo), int(hi), second))
+        out.append((p0, p1, runs))
+    return out
 
 
 def _local_peaks(rl: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
@@ -297,53 +343,57 @@ def tdoa_frames(
     n = sfft.next_fast_len(L + D + 2, real=True)
     while n % 2:  # even: the inverse transform needs no length argument (no padding copy)
         n = sfft.next_fast_len(n + 1, real=True)
-    lags = np.arange(-D - 1, D + 2)
+    # Peaks are searched at lags -D-1..D+1; their refinement reads the SUPPORT lags each
+    # side (refine_peak's local evaluation), so only lags -E..E are kept, the rest is not
+    # needed: compact rows, indexed lag + E (passed to refine_peak shifted by E, which
+    # then never wraps around).
+    E = D + 1 + SUPPORT
+    compact = 2 * E + 1 < n
+    width, shift = (2 * E + 1, E) if compact else (n, 0)
+    window = np.arange(-D - 1, D + 2) % n  # not compact: the searched lags, circularly
     framer = _Framer(L, H, int(block_frames), n)
+    chunk_rows = CHUNK_ROWS
     pairs: np.ndarray | None = None
     out_d: list[np.ndarray] = []
     out_c: list[np.ndarray] = []
-    groups: list[tuple[int, int, int]] = []
+    chunks: list[tuple[int, int, list]] = []
 
     def process(win: np.ndarray) -> None:
         nonlocal pairs
-        m = win.shape[0]
+        m, b = win.shape[0], win.shape[1]
         if pairs is None:
-            if reference is None:
-                pairs = np.stack(np.triu_indices(m, 1), axis=1)
-            else:
-                if not isinstance(reference, (int, np.integer)) or not 0 <= reference < m:
-                    raise DetectorError(
-                        f"reference must be a channel in 0..{m - 1}, got {reference!r}"
-                    )
-                others = np.array([c for c in range(m) if c != reference])
-                pairs = np.stack([np.full(m - 1, int(reference)), others], axis=1)
-        b = win.shape[1]
-        if not groups:
-            cut = np.flatnonzero(np.diff(pairs[:, 0])) + 1
-            starts = np.r_[0, cut]
-            ends = np.r_[cut, len(pairs)]
-            for i, j in zip(starts, ends, strict=True):
-                groups.append((int(pairs[i, 0]), int(i), int(j)))
+            pairs = _pairs(m, reference)
+            size = max(1, chunk_rows // b) if compact else len(pairs)
+            chunks.extend(_chunks(pairs, size))
         X = sfft.rfft(win, axis=-1)  # (m, b, n//2+1) complex64
         A = np.abs(X)
         P = pairs.shape[0]
-        G = np.empty((P, b, X.shape[-1]), dtype=X.dtype)
-        mag = np.empty(G.shape, dtype=A.dtype)
-        for a, lo, hi in groups:  # runs of pairs sharing the first channel: broadcasting
-            np.multiply(np.conj(X[a]), X[pairs[lo:hi, 1]], out=G[lo:hi])
-            np.multiply(A[a], A[pairs[lo:hi, 1]], out=mag[lo:hi])
-        G = _phat(G, mag, overwrite=True)
-        r = sfft.irfft(G, axis=-1)  # (P, b, n)
-        G = G.reshape(P * b, -1)
-        r = r.reshape(P * b, n)
-        idx, ok = _local_peaks(r[:, lags % n], K)  # (b*P, K)
-        k0 = idx + lags[1]  # lag in samples
-        dl = np.full((b * P, K), np.nan)
-        cf = np.zeros((b * P, K))
+        # the correlation at lags -E..E of every pair and frame (all lags if not compact)
+        R = np.empty((P, b, width), dtype=np.float32)
+        Gs = None if compact else np.empty((P, b, X.shape[-1]), dtype=X.dtype)
+        for p0, p1, runs in chunks:  # a few pairs at a time: the spectra stay in cache
+            G = np.empty((p1 - p0, b, X.shape[-1]), dtype=X.dtype) if compact else Gs
+            mag = np.empty(G.shape, dtype=A.dtype)
+            for a, lo, hi, second in runs:  # pairs sharing the first channel: broadcasting
+                np.multiply(X[second], np.conj(X[a]), out=G[lo:hi])
+                np.multiply(A[second], A[a], out=mag[lo:hi])
+            G = _phat(G, mag, overwrite=True)
+            r = sfft.irfft(G, axis=-1)  # (pairs, b, n)
+            if compact:  # lags -E..-1 (the end of the circular correlation), then 0..E
+                R[p0:p1, :, :E] = r[..., n - E :]
+                R[p0:p1, :, E:] = r[..., : E + 1]
+            else:
+                R[p0:p1] = r
+        R = R.reshape(P * b, -1)
+        idx, ok = _local_peaks(R[:, shift - D - 1 : shift + D + 2] if compact else R[:, window], K)
+        dl = np.full((P * b, K), np.nan)
+        cf = np.zeros((P * b, K))
         row, kk = np.nonzero(ok)  # every peak found, all K at once
         if row.size:
-            lag, val = refine_peak(G, r, k0[row, kk], n, interp, support=SUPPORT, rows=row)
-            dl[row, kk] = np.clip(lag, -max_delay * fs, max_delay * fs) / fs
+            Gr = None if compact else Gs.reshape(P * b, -1)
+            k0 = idx[row, kk] - D + shift  # index into R's rows
+            lag, val = refine_peak(Gr, R, k0, n, interp, support=SUPPORT, rows=row)
+            dl[row, kk] = np.clip(lag - shift, -max_delay * fs, max_delay * fs) / fs
             cf[row, kk] = np.maximum(val, 0.0)
         out_d.append(dl.reshape(P, b, K).transpose(1, 0, 2))
         out_c.append(cf.reshape(P, b, K).transpose(1, 0, 2))
