@@ -20,7 +20,11 @@ Three stages, all in samples internally:
    pair's track around that time; where too few frames support it there is none.
 3. **Re-solve**: per frame and pair the peak nearest the track (within ``tol``), the
    triplet check and least squares again; a frame keeps the channels whose delays agree
-   with the tracks.
+   with the tracks. A pair without a track at that frame (too few consistent frames
+   nearby: speech with pauses leaves about one frame in ten consistent) keeps its stage-1
+   delay, so tracking never loses a frame for want of neighbours: on ``synth talker``
+   (8 microphones, 60 s, RT60 0.4 s, 20 dB, 20 ms hop) dropping such pairs kept 48 of
+   the 197 frames the per-frame stage selects, keeping them 178.
 
 **Frame selection** (``n_frames``): among frames with at least ``min_channels`` channels,
 greedy farthest-point sampling in delay space (each frame's vector of channel delays is a
@@ -43,7 +47,10 @@ from .gcc import solve_pairwise, triplet_consistency
 __all__ = ["AmbientTDOA", "ambient_tdoa", "select_frames", "solve_frames", "track_pairs"]
 
 
-#: Fewest inlier frames a piece of track needs.
+#: Fewest inlier frames a piece of track needs. Measured with 4 and 5, pieces of 1 and
+#: 2 s (``track_s``): the same on the bench's continuous-motion scenes
+#: (``scripts/bench_ambient.py``, 8 s) except 2 s pieces, which lose 1-10 points of
+#: frames fully within 0.25 samples; on ``synth talker`` 4 kept fewer frames (171 of 178).
 MIN_SUPPORT = 5
 
 
@@ -477,12 +484,15 @@ def ambient_tdoa(
             min_fraction=min_support,
         )
         tracks /= fr.fs
-        t, kept, cc = solve_frames(fr, tol=tol, min_peak=min_peak, predicted=tracks)
+        # a track, where there is one, picks each pair's peak; where a pair has none (too
+        # few consistent frames nearby: pauses, weak sound) its stage-1 delay stands
+        pred = np.where(np.isfinite(tracks), tracks, kept)
+        t, kept, cc = solve_frames(fr, tol=tol, min_peak=min_peak, predicted=pred)
     u = t - t[reference]  # (m, F) relative to the reference
     if track and smooth:
         # every channel's delay follows a smooth track too: its fit at the frame (the
         # pieces average ~track_s of frames) replaces the measurement; off-track entries
-        # are dropped
+        # are dropped, entries where the channel has no track are kept as measured
         fit = track_pairs(
             fr.times,
             u.T * fr.fs,
@@ -495,7 +505,7 @@ def ambient_tdoa(
         ).T
         fit /= fr.fs
         on = np.abs(u - fit) <= tol / fr.fs
-        u = np.where(on, fit, np.nan)
+        u = np.where(np.isfinite(fit), np.where(on, fit, np.nan), u)
         u[reference] = np.where(np.isfinite(t[reference]), 0.0, np.nan)
         cc = np.where(np.isfinite(u), cc, 0.0)
     nsol = np.isfinite(u).sum(axis=0)

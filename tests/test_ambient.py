@@ -278,3 +278,25 @@ def test_ambient_tdoa_feeds_the_tdoa_solver():
     T = procrustes(g.receivers, sc.mics, reflection=True)
     assert rmse(T.apply(g.receivers), sc.mics) < 0.01
     assert rmse(T.apply(g.senders), sc.positions(res.times)) < 0.03
+
+
+def test_ambient_tracking_keeps_isolated_frames(rng):
+    """Short bursts far apart (speech with pauses: one sounding frame in ten): too few
+    frames nearby for any track, so each keeps its per-frame consistent delays instead
+    of being dropped; the tracks still decide where they exist (a reflection-free case:
+    the same numbers)."""
+    fs, L = 16000, 640
+    delays = np.array([0.0, 2.5, -4.25, 6.0, 1.75])
+    x = 1e-3 * rng.normal(size=(5, 80 * L))
+    for f in range(0, 80, 10):  # one 40 ms burst every 0.4 s
+        s = rng.normal(size=4 * L)
+        burst = np.stack([fractional(s, d) for d in delays])[:, L : 2 * L]
+        x[:, f * L : (f + 1) * L] += burst * np.hanning(L)
+    fr = D.tdoa_frames(x, fs, max_delay=0.001, peaks=3)
+    per_frame = D.ambient_tdoa(fr, track=False)
+    tracked = D.ambient_tdoa(fr)
+    assert per_frame.n_solved == 8
+    assert tracked.n_solved == per_frame.n_solved
+    assert not np.isfinite(tracked.tracks).any()  # no track anywhere: 1 frame per 0.4 s
+    np.testing.assert_allclose(tracked.Z * fs, per_frame.Z * fs, atol=1e-9)
+    assert np.abs(tracked.Z * fs - (delays - delays[0])[:, None]).max() < 0.1
