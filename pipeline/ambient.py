@@ -57,12 +57,12 @@ AMBIENT_FRAMES = 300
 #: Fewest microphones a frame needs (a TDOA sender has 4 unknowns: 6 leave 2 to spare).
 MIN_CHANNELS = 6
 #: Whether ``ambient_tdoa`` follows the pair delays across frames (its stage 2). Off: on
-#: ``synth talker`` (8 microphones, 60 s, RT60 0.4 s, 20 dB; ``scripts/ambient_targets.py``)
+#: ``synth talker`` (8 microphones, 60 s, RT60 0.4 s, 20 dB; scripts/ambient_targets.py)
 #: tracking now keeps 178 frames (pairs without a track keep their per-frame delays;
-#: dropping them, as before, kept 48) at microphone RMS 0.27 cm, path median 0.67 cm, against 197 frames,
-#: 0.26 cm, 0.58 cm without: the synthetic source moves in static segments (0.12 s), so
-#: its delays step by up to ~4 samples, which the smooth tracks average over. On
-#: continuous motion (``scripts/bench_ambient.py``) the tracks help.
+#: dropping them, as before, kept 48) at microphone RMS 0.27 cm, path median 0.67 cm,
+#: against 197 frames, 0.26 cm, 0.58 cm without: the synthetic source moves in static
+#: segments (0.12 s), so its delays step by up to ~4 samples, which the smooth tracks
+#: average over. On continuous motion (scripts/bench_ambient.py) the tracks help.
 TRACK = False
 #: Consistency tolerance (samples) and lowest peak used, stricter than the detector's
 #: defaults (1, 0.02): fewer frames, better ones. Measured (seed 0 unless said): talker
