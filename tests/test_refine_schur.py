@@ -232,3 +232,81 @@ def test_default_is_schur_and_reaches_the_trf_cost(rng, model, noise):
         assert d.cost_after <= 1e-20 * scale and a.cost_after <= 1e-20 * scale
         T = procrustes(d.geometry.receivers, g.receivers, reflection=True)
         assert np.abs(T.apply(d.geometry.receivers) - g.receivers).max() < 1e-9
+
+
+def test_saddles_flags_indefinite_sender_blocks_only():
+    # PD, rank-deficient PSD (a TDOA sender with 3 entries: its pivots are rounding-level,
+    # not a saddle) and indefinite blocks, under a non-trivial Marquardt scaling
+    rng = np.random.default_rng(0)
+    Q = np.linalg.qr(rng.normal(size=(4, 4)))[0]
+    dg = np.array([[2.0, 0.5, 1.0, 3.0]] * 3)
+    eig = np.array([[0.3, 1.0, 2.0, 4.0], [1e-13, 1.0, 2.0, 4.0], [-0.25, 1.0, 2.0, 4.0]])
+    Hs = np.einsum("ab,kb,cb->kac", Q, eig, Q)  # scaled blocks with these eigenvalues
+    H = Hs * np.sqrt(dg)[:, :, None] * np.sqrt(dg)[:, None, :]
+    bad, shift = schur_mod._saddles(H, dg)
+    assert bad.tolist() == [False, False, True]
+    assert np.allclose(shift, [0.0, 0.0, schur_mod.NEWTON_SHIFT * 0.25], rtol=1e-9, atol=0)
+    # the shifted block is positive definite
+    Hd = H[2] + shift[2] * np.diag(dg[2])
+    assert np.linalg.eigvalsh(Hd).min() > 0
+
+
+def test_sender_started_on_a_saddle_reaches_its_minimum():
+    # TDOA sender alone (receivers held), started near a receiver where its exact block is
+    # indefinite: the sweep's damping is shifted to positive definite at once. Without the
+    # shift (NEWTON_SHIFT = 0) one of these starts ran off to 778 m.
+    from soundgeom.solvers.refine.gauge import Layout
+    from soundgeom.solvers.refine.model import evaluate
+
+    rng = np.random.default_rng(1)
+    m = 8
+    R = rng.uniform(-1, 1, (m, 3))
+    s_true = np.array([0.3, -0.2, 0.4])
+    z = np.linalg.norm(R - s_true, axis=1) + 0.5
+    layout = Layout(m, 1, 3, 3, True)
+    I, J = np.arange(m), np.zeros(m, dtype=int)
+    free = np.zeros(layout.size, dtype=bool)
+    free[layout.nr : layout.ng] = True
+    saddles = 0
+    while saddles < 11:
+        s0 = R[rng.integers(m)] + 0.3 * rng.normal(size=3)
+        o0 = np.median(z - np.linalg.norm(R - s0, axis=1))
+        x = layout.pack(R, s0[None], np.array([o0]))
+        v, _, gs = evaluate(x, layout, I, J)
+        H = np.einsum("ka,kb->ab", gs, gs)
+        dg = np.diag(H).copy()
+        H[:3, :3] += np.einsum("kab,k->ab", schur_mod._sender_curvature(x, layout, I, J), v - z)
+        if not schur_mod._saddles(H[None], dg[None])[0][0]:
+            continue
+        saddles += 1
+        r = schur_mod.schur_lm(x, layout, I, J, z, free=free, max_iter=100, tol=1e-14)
+        assert np.abs(r.fun).max() < 1e-9
+        assert np.linalg.norm(layout.unpack(r.x)[1][0] - s_true) < 1e-9
+
+
+def test_far_field_sender_is_held_in_the_tail(rng):
+    # one sender's TDOAs are a plane wave: its cost decreases all the way to infinity. In
+    # the tail it is held beyond FAR_TAIL_K receiver spreads: 12 steps (with the hold at
+    # FAR_K alone the pass ran to max_iter = 200, the sender crawling outward)
+    m, n = 8, 40
+    R = rng.uniform(-1, 1, (m, 3))
+    S = rng.uniform(-2, 2, (n, 3))
+    o = rng.uniform(-1, 1, n)
+    Z = np.linalg.norm(R[:, None] - S[None], axis=2) + o + 1e-3 * rng.normal(size=(m, n))
+    u = np.array([0.6, 0.8, 0.0])
+    Z[:, 0] = -R @ u + 0.3 + 1e-3 * rng.normal(size=m)
+    S0 = S + 0.03 * rng.normal(size=S.shape)
+    S0[0] = 20 * u
+    o0 = o.copy()
+    o0[0] = 0.3 - 20
+    R0 = R + 0.03 * rng.normal(size=R.shape)
+    fit = refine_nodes(Z, R0, S0, o0, loss="huber", f_scale=1.345e-3, max_iter=200, tol=1e-12)
+    assert fit.result.status in (1, 2) and fit.result.iterations <= 40
+    c = fit.receivers.mean(axis=0)
+    spread = np.sqrt(np.mean(np.sum((fit.receivers - c) ** 2, axis=1)))
+    assert np.linalg.norm(fit.senders[0] - c) > schur_mod.FAR_TAIL_K * spread
+    # its direction is the plane wave's, the rest is fitted to the noise
+    T = procrustes(fit.receivers, R, reflection=True)
+    assert rmse(T.apply(fit.receivers), R) < 5e-3
+    d = T.apply(fit.senders[:1])[0] - T.apply(c[None])[0]
+    assert np.dot(d / np.linalg.norm(d), u) > 0.99

@@ -67,6 +67,15 @@ SWEEP_WORK = 4
 #: large enough to contain one. 100 spreads changed the pyramic set (senders at 13-375
 #: spreads, range undetermined: microphones 0.21 -> 0.76 cm); 1,000 leaves it as it was.
 FAR_K = 1000.0
+#: ... and in the tail (a joint step decreased the cost by less than NEWTON_REL), a sender
+#: beyond FAR_TAIL_K spreads that moves farther away is held too: there the receivers have
+#: converged and the outward crawl of such a sender (its range undetermined) is all that
+#: keeps the decrease above ``tol``. Measured at 8 microphones, sigma = 1 cm, 5 % outliers:
+#: ``bundle_adjust`` 8 x 3,000 10.1 -> 2.1 s CPU, 8 x 10,000 94 -> 7.2 s (the passes ran
+#: to ``max_iter`` with 2-6 senders crawling at 400-1,000 spreads), microphones unchanged
+#: (0.098 -> 0.096 cm, 0.0607 -> 0.0607 cm); pyramic 0.23 -> 0.22 cm. Holding them from
+#: the first step on (FAR_K = 100) moved the pyramic microphones to 0.76 cm.
+FAR_TAIL_K = 100.0
 #: Joint steps switch to Newton's (exact Hessian: weights ``rho' + 2 z rho''`` and the
 #: model's curvature) once a step decreased the cost by less than this fraction; the
 #: re-weighted Gauss–Newton steps converge linearly in the receivers when weakly
@@ -74,6 +83,15 @@ FAR_K = 1000.0
 NEWTON_REL = 1e-5
 #: Damping increases a Newton step gets before the re-weighted step is tried instead.
 NEWTON_TRIES = 2
+#: A sender whose exact (Newton) block has an LDL^T pivot (Marquardt-scaled) below
+#: -NEWTON_PD is a saddle (:func:`_saddles`; rank-deficient blocks, e.g. a TDOA sender with
+#: 3 entries, have pivots at the rounding level and are not): the joint Newton step gives
+#: it the Gauss–Newton piece and a sweep (own damping, carried between sweeps) moves it,
+#: damped by at least NEWTON_SHIFT times its most negative scaled eigenvalue. Measured on a
+#: robust pass of ``calibrate`` at 8 x 10,000: one sender on a saddle made every joint
+#: Newton step fail and the re-weighted fallback crawled for 40 steps (50 -> 8 steps).
+NEWTON_PD = 1e-6
+NEWTON_SHIFT = 2.0
 #: Floor of the Newton weights relative to the IRLS weight ``rho'``.
 NEWTON_FLOOR = 1e-3
 
@@ -194,6 +212,8 @@ def _sender_sweep(
     f_scale: float,
     tol: float,
     max_iter: int,
+    only: np.ndarray | None = None,
+    lam: np.ndarray | None = None,
 ) -> tuple[np.ndarray, int]:
     """Damped Newton on every sender alone, the receivers (and devices) held.
 
@@ -222,6 +242,11 @@ def _sender_sweep(
         As in :func:`schur_lm`.
     max_iter : int
         Iterations of the sweep.
+    only : ndarray of bool, shape (n,), optional
+        Sweep only these senders (default: all).
+    lam : ndarray, shape (n,), optional
+        Every sender's Marquardt damping, updated in place (carried from sweep to sweep;
+        default: ``LAMBDA0`` each).
 
     Returns
     -------
@@ -242,8 +267,11 @@ def _sender_sweep(
     # a decrease below tol of the sender's cost, or of the mean sender cost, is converged
     # (exactly fitted senders have costs at the rounding level)
     mean_cost = cost_s.sum() / max(int(active.sum()), 1)
+    if only is not None:
+        active &= only
     fixed_s = fs == 0
-    lam = np.full(n, LAMBDA0)
+    if lam is None:
+        lam = np.full(n, LAMBDA0)
     fails = np.zeros(n, dtype=int)
     eye = np.eye(ps)
     diag = np.arange(ps)
@@ -271,7 +299,10 @@ def _sender_sweep(
         fa = fs[act]
         H *= fa[:, :, None] * fa[:, None, :]
         H[:, diag, diag] += fixed_s[act]
-        Hd = H + (lam[act, None] * (dgn * fa + fixed_s[act]) + 1e-12)[:, :, None] * eye
+        dg = dgn * fa + fixed_s[act]
+        # a saddle (indefinite block) is damped to positive definite at once
+        lam_a = lam[act] + _saddles(H, dg)[1]
+        Hd = H + (lam_a[:, None] * dg + 1e-12)[:, :, None] * eye
         try:
             step = -np.linalg.solve(Hd, g[:, :, None])[:, :, 0]
         except np.linalg.LinAlgError:
@@ -310,6 +341,70 @@ def _sender_sweep(
         done = (ok & ((rel < tol) | (c1 == 0))) | (~ok & (fails[act] >= MAX_TRIES))
         active[act[done]] = False
     return x, it
+
+
+def _arrow_pieces(
+    gr: np.ndarray,
+    gs: np.ndarray,
+    wh: np.ndarray,
+    Q: np.ndarray | None,
+    mr: np.ndarray,
+    ms: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-measurement pieces of the arrow matrix: receiver (K, pr, pr), sender (K, ps, ps)
+    and coupling (K, pr, ps) blocks ``wh g g^T``, plus the curvature ``Q`` (K, d, d) (the
+    Newton step; None for Gauss–Newton), and the Gauss–Newton diagonals (K, pr), (K, ps)
+    of the Marquardt scaling. ``mr`` (K, pr), ``ms`` (K, ps): 1 for free parameters."""
+    wr, ws = wh[:, None] * gr, wh[:, None] * gs
+    Hrr_k = wr[:, :, None] * gr[:, None, :]
+    Hss_k = ws[:, :, None] * gs[:, None, :]
+    A_k = wr[:, :, None] * gs[:, None, :]
+    if Q is not None:  # + rho' e times the model's curvature
+        pr, d = gr.shape[1], Q.shape[1]
+        msd = ms[:, :d]
+        Hrr_k += Q[:, :pr, :pr] * (mr[:, :, None] * mr[:, None, :])
+        Hss_k[:, :d, :d] += Q * (msd[:, :, None] * msd[:, None, :])
+        A_k[:, :, :d] -= Q[:, :pr, :] * (mr[:, :, None] * msd[:, None, :])
+    return Hrr_k, Hss_k, A_k, wr * gr, ws * gs
+
+
+def _saddles(H: np.ndarray, dg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sender blocks of an exact (Newton) Hessian that are indefinite (saddles).
+
+    Parameters
+    ----------
+    H : ndarray, shape (n, ps, ps)
+        Symmetric blocks.
+    dg : ndarray, shape (n, ps)
+        Their Marquardt scaling (Gauss–Newton diagonals), positive.
+
+    Returns
+    -------
+    bad : ndarray of bool, shape (n,)
+        An LDL^T pivot of ``D^-1/2 H D^-1/2`` (``D = diag(dg)``) below ``-NEWTON_PD``:
+        a negative eigenvalue, a saddle of the sender's cost (Sylvester: a negative
+        pivot exists exactly when the block is indefinite).
+    shift : ndarray, shape (n,)
+        Marquardt damping that makes a bad block positive definite: ``NEWTON_SHIFT``
+        times its most negative scaled eigenvalue (0 where there is none).
+    """
+    sc = 1.0 / np.sqrt(np.maximum(dg, 1e-300))
+    Hs = H * sc[:, :, None] * sc[:, None, :]
+    A = Hs.copy()
+    low = np.full(len(H), np.inf)
+    ps = H.shape[1]
+    for k in range(ps):  # vectorized LDL^T of the small blocks
+        p = A[:, k, k]
+        low = np.minimum(low, p)
+        if k + 1 < ps:
+            col = A[:, k + 1 :, k] / np.where(p > 0, p, 1.0)[:, None]
+            A[:, k + 1 :, k + 1 :] -= col[:, :, None] * A[:, None, k, k + 1 :]
+    bad = ~(low >= -NEWTON_PD)
+    shift = np.zeros(len(H))
+    if bad.any():
+        lmin = np.linalg.eigvalsh(Hs[bad])[:, 0]
+        shift[bad] = np.maximum(-NEWTON_SHIFT * lmin, 0.0)
+    return bad, shift
 
 
 def sender_ranges(x: np.ndarray, layout: Layout) -> tuple[np.ndarray, float]:
@@ -360,7 +455,7 @@ def schur_lm(
     -------
     LMResult
     """
-    m, n, pr, ps, d = layout.m, layout.n, layout.pr, layout.ps, layout.d
+    m, n, pr, ps = layout.m, layout.n, layout.pr, layout.ps
     nr, nq, ng = layout.nr, layout.nq, layout.ng
     x = np.array(x0, dtype=float)
     perm = None
@@ -396,6 +491,7 @@ def schur_lm(
     if not len(z):
         return LMResult(x, e, cost, 0, nfev, 3, _MESSAGES[3])
     rel = np.inf
+    lam_s = np.full(n, LAMBDA0)  # the sweeps' per-sender damping, carried between them
     while it < max_iter:
         if cost == 0.0:
             status = 3
@@ -409,23 +505,26 @@ def schur_lm(
         modes = [True, False] if (nq == 0 and NEWTON_REL and rel < NEWTON_REL) else [False]
         accepted = False
         lam_start = lam
+        bad = None
         for newton in modes:
             lam = lam_start
             wh = newton_weight((e / f_scale) ** 2, loss) if newton else w
-            wr, ws = wh[:, None] * gr, wh[:, None] * gs
-            Hrr_k = wr[:, :, None] * gr[:, None, :]
-            Hss_k = ws[:, :, None] * gs[:, None, :]
-            A_k = wr[:, :, None] * gs[:, None, :]
-            d_r = Pr @ (wr * gr) + fixed_r  # Marquardt scaling: Gauss-Newton diagonals
-            d_s = Ps @ (ws * gs) + fixed_s
-            if newton:  # + rho' e times the model's curvature
-                Q = _sender_curvature(x, layout, I, J) * we[:, None, None]
-                mr_k, ms_k = fr[I], fs[J, :d]
-                Hrr_k += Q[:, :pr, :pr] * (mr_k[:, :, None] * mr_k[:, None, :])
-                Hss_k[:, :d, :d] += Q * (ms_k[:, :, None] * ms_k[:, None, :])
-                A_k[:, :, :d] -= Q[:, :pr, :] * (mr_k[:, :, None] * ms_k[:, None, :])
-            Hrr = (Pr @ Hrr_k.reshape(K, -1)).reshape(m, pr, pr)
+            Q = _sender_curvature(x, layout, I, J) * we[:, None, None] if newton else None
+            Hrr_k, Hss_k, A_k, d_r, d_s = _arrow_pieces(gr, gs, wh, Q, fr[I], fs[J])
             Hss = (Ps @ Hss_k.reshape(K, -1)).reshape(n, ps, ps)
+            if newton:
+                # a sender whose exact block is indefinite (a saddle of its own cost)
+                # gets the re-weighted Gauss-Newton piece: else it spoils every joint step
+                bad, _ = _saddles(Hss + fixed_s[:, :, None] * eye_s, Ps @ d_s + fixed_s)
+                if bad.any():
+                    rb = bad[J]
+                    wh = np.where(rb, w, wh)
+                    Q[rb] = 0.0
+                    Hrr_k, Hss_k, A_k, d_r, d_s = _arrow_pieces(gr, gs, wh, Q, fr[I], fs[J])
+                    Hss = (Ps @ Hss_k.reshape(K, -1)).reshape(n, ps, ps)
+            d_r, d_s = Pr @ d_r + fixed_r, Ps @ d_s + fixed_s
+            wr = wh[:, None] * gr
+            Hrr = (Pr @ Hrr_k.reshape(K, -1)).reshape(m, pr, pr)
             A = np.zeros((n * m, pr, ps))  # couplings, sender-major
             A[flat] = A_k
             A = A.reshape(n, mr, ps)
@@ -481,9 +580,26 @@ def schur_lm(
         k = 0
         # a Newton step has the senders' curvature already; after a failed one (a flat
         # valley, e.g. senders drifting towards the far field) the sweep would only follow
-        if SENDER_ITER and len(modes) == 1 and it < SWEEP_STEPS:
+        # the senders a Newton step gave their Gauss-Newton piece (saddles) are swept
+        # alone: their own damping finds the way down a negative curvature direction
+        only = bad if (newton and bad is not None and bad.any()) else None
+        if SENDER_ITER and ((len(modes) == 1 and it < SWEEP_STEPS) or only is not None):
             x1, k = _sender_sweep(
-                x1, layout, I, J, z, e1, gs1, w1, fs, loss, f_scale, tol, SENDER_ITER
+                x1,
+                layout,
+                I,
+                J,
+                z,
+                e1,
+                gs1,
+                w1,
+                fs,
+                loss,
+                f_scale,
+                tol,
+                SENDER_ITER,
+                only,
+                lam_s,
             )
             if k:
                 e1, gr1, gs1, w1, gg1 = residual(x1)
@@ -491,7 +607,8 @@ def schur_lm(
                 cost1 = robust_cost(e1, loss, f_scale)
         rel = (cost - cost1) / max(cost, 1e-300)
         dist, spread = sender_ranges(x1, layout)
-        far = (dist > FAR_K * spread) & (dist > dist0) & fs.any(axis=1)
+        kfar = FAR_TAIL_K if rel < NEWTON_REL else FAR_K
+        far = (dist > kfar * spread) & (dist > dist0) & fs.any(axis=1)
         dist0 = dist
         if far.any():  # held from now on (see FAR_K)
             fs[far] = 0.0
