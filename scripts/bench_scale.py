@@ -228,6 +228,7 @@ def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
                         _fmt(r.get("peak_mb"), 0),
                         _fmt(r.get("mic_rmse_cm"), 2),
                         "–" if b is None else _fmt_time(b),
+                        "–" if b is None else _fmt(b.get("mic_rmse_cm"), 2),
                         ratio,
                     ]
                 )
@@ -241,6 +242,7 @@ def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
             "peak RSS (MB)",
             "mic RMSE (cm)",
             "baseline (s)",
+            "baseline mic RMSE (cm)",
             "speed-up",
         ],
         rows,

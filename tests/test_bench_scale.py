@@ -31,9 +31,10 @@ def test_quick_run_prints_both_tables_with_baselines():
     assert len(rows) == 4  # 2 sizes x (calibrate, bundle adjustment), 1 microphone count
     for line in rows:
         cells = [c.strip() for c in line.strip("|").split("|")]
-        assert len(cells) == 9
+        assert len(cells) == 10
         assert all(float(cells[k]) > 0 for k in (3, 4, 5))  # time, CPU, peak RSS measured
         assert np.isfinite(float(cells[6]))  # microphone error computed
+        assert np.isfinite(float(cells[8]))  # ... and the baseline's, same problem
     # each solver's smallest size has its baseline and a speed-up
     first = [r for r in rows if re.search(r"\| 8 \| 60 \|", r)]
     assert len(first) == 2 and all(r.rstrip(" |").endswith("x") for r in first)

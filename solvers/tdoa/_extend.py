@@ -204,8 +204,17 @@ def _unpack_lin(
 
 
 def _residuals(X: np.ndarray, Pc: np.ndarray, M0: np.ndarray, tdoa: bool) -> np.ndarray:
+    """Absolute residuals (..., k) of targets X (..., d [+1]) to anchors Pc (k, d), metres.
+
+    Distances from ``|x|^2 - 2 x.p + |p|^2`` (one matrix product, no (..., k, d)
+    difference array: 185 MB and most of the time of ``reextend`` at 32 x 10,000); they
+    only count the entries within the threshold, so rounding at the 1e-8 m level near
+    zero distance does not matter."""
     d = Pc.shape[1]
-    dist = np.linalg.norm(X[..., None, :d] - Pc, axis=-1)
+    Xp = X[..., :d]
+    d2 = np.einsum("...a,...a->...", Xp, Xp)[..., None] - 2.0 * (Xp @ Pc.T)
+    d2 += np.einsum("ka,ka->k", Pc, Pc)
+    dist = np.sqrt(np.maximum(d2, 0.0))
     return np.abs(dist + (X[..., d : d + 1] if tdoa else 0.0) - M0)
 
 
@@ -223,7 +232,8 @@ def _sample_starts(X, A, b, w, Pc, M0, tdoa, plane, target_in_plane, threshold, 
     q = q1 - (2 if tdoa else 1)
     # random subsets of each bad target's observed anchors (q1 rows: exactly determined)
     keys = rng.random((len(bad), samples, k)) + np.where(w[bad], 0.0, 2.0)[:, None, :]
-    idx = np.argsort(keys, axis=2)[:, :, :q1]  # (B, s, q1)
+    # the q1 smallest keys (their order does not matter): O(k), not a sort of k anchors
+    idx = np.sort(np.argpartition(keys, q1 - 1, axis=2)[:, :, :q1], axis=2)  # (B, s, q1)
     Ab = np.take_along_axis(A[bad][:, None], idx[..., None], axis=2)
     bb = np.take_along_axis(b[bad][:, None], idx, axis=2)
     try:
