@@ -188,8 +188,12 @@ def _exponent(t0: float | None, t1: float | None, n0: int, n1: int) -> str:
     return f"{math.log(t1 / t0) / math.log(n1 / n0):.2f}"
 
 
-def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
-    """The calibration / bundle-adjustment table and the raw results."""
+def solver_tables(
+    mics, senders, timeout: float, baseline_timeout: float | None = None
+) -> tuple[str, dict]:
+    """The calibration / bundle-adjustment table and the raw results (``baseline_timeout``:
+    the baselines' own limit, default ``timeout``)."""
+    t_base = timeout if baseline_timeout is None else baseline_timeout
     from _bench import table
 
     res: dict = {}
@@ -201,7 +205,7 @@ def solver_tables(mics, senders, timeout: float) -> tuple[str, dict]:
     for kind in ("calibrate-old", "ba-old"):
         for m in mics:
             for n in senders:
-                res[kind, m, n] = _spawn(kind, m, n, timeout)
+                res[kind, m, n] = _spawn(kind, m, n, t_base)
                 print(kind, m, n, res[kind, m, n], file=sys.stderr, flush=True)
     rows = []
     for kind, base, label in (
@@ -530,6 +534,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, no doc update")
     ap.add_argument("--timeout", type=float, default=60.0, help="seconds per case")
+    ap.add_argument(
+        "--baseline-timeout", type=float, help="seconds per baseline case (default: --timeout)"
+    )
     ap.add_argument("--copies", type=int, default=4, help="demo copies of the batch table")
     ap.add_argument("--no-batch", action="store_true", help="skip the batch table")
     ap.add_argument("--no-solvers", action="store_true", help="skip the calibration tables")
@@ -552,11 +559,17 @@ def main(argv: list[str] | None = None) -> int:
     mics, senders = (QUICK_MICS, QUICK_SENDERS) if args.quick else (MICS, SENDERS)
     text = ""
     if not args.no_solvers:
-        body, _ = solver_tables(mics, senders, args.timeout)
+        body, _ = solver_tables(mics, senders, args.timeout, args.baseline_timeout)
         text = "## Scale: calibration and bundle adjustment (issue 15)\n\n" + body
         text += (
             f"\n\nTDOA, sigma = {100 * SIGMA:.0f} cm, {100 * OUTLIERS:.0f} % gross outliers; "
-            f"one BLAS thread per case, timeout {args.timeout:.0f} s; baselines: `calibrate` "
+            f"one BLAS thread per case, timeout {args.timeout:.0f} s"
+            + (
+                f" ({args.baseline_timeout:.0f} s for the baselines)"
+                if args.baseline_timeout is not None
+                else ""
+            )
+            + "; baselines: `calibrate` "
             "before issue 15 (full SVDs, threaded BLAS, all senders in RANSAC, Schur LM "
             "without sweeps), `bundle_adjust` with the Schur LM before issue 15. "
             f"Measured on {machine()}."
