@@ -59,9 +59,9 @@ _taylor_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For the rfft bins k of length ``n`` (cached per n): the roots of unity
     ``exp(2j pi j / n)`` (n + 1,) -- or, for short lengths, the table (n, K) of
-    ``exp(2j pi j k / n)`` --, the bins as floats (K,), and the real matrix (K, Q)
-    ``[P_even | P_odd]`` with ``c_q = Re H @ P_even`` for even q and ``Im H @ P_odd`` for
-    odd q, ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)`` (``Re(1j**q H) = Re H,
+    ``exp(2j pi j k / n)`` --, the bins as floats (K,), and the real matrix P (2 K, Q)
+    with ``c = H.view(float) @ P`` (rows Re H_k, Im H_k interleaved), i.e.
+    ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)`` (``Re(1j**q H) = Re H,
     -Im H, -Re H, Im H`` for q = 0, 1, 2, 3 mod 4)."""
     got = _taylor_cache.get(n)
     if got is not None:
@@ -78,8 +78,12 @@ def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for q in range(1, _TAYLOR_TERMS):
         P[:, q] = P[:, q - 1] * om / q
     P *= np.array([1.0, -1.0, -1.0, 1.0])[np.arange(_TAYLOR_TERMS) % 4]
-    # even q take Re H, odd q take Im H: [P_even | P_odd]
-    P = np.ascontiguousarray(np.concatenate((P[:, 0::2], P[:, 1::2]), axis=1))
+    # even q take Re H, odd q take Im H: rows (Re H_k, Im H_k) interleaved as in memory,
+    # so that ``c = H.view(float) @ P`` (one contiguous product)
+    P2 = np.zeros((2 * K, _TAYLOR_TERMS))
+    P2[0::2, 0::2] = P[:, 0::2]
+    P2[1::2, 1::2] = P[:, 1::2]
+    P = P2
     roots = np.exp(2j * np.pi * np.arange(n + 1) / n)  # roots[n] = roots[0]
     if n * K <= _PHASOR_TABLE:  # short windows: every exp(1j omega_k j), j = 0..n-1
         j = np.arange(n)
@@ -98,7 +102,6 @@ def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
     ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)``: one matrix product for all pairs.
     """
     roots, k, P = _taylor_basis(n)
-    Q = P.shape[1]
     if roots.ndim == 2:  # the phasor table of a short window: one row per lag
         H = G * roots[k0 % n]
     else:
@@ -107,11 +110,7 @@ def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
         a = np.multiply.outer((k0 % n).astype(float), k)
         a -= n * np.floor(a * (1.0 / n))
         H = G * roots[a.astype(np.intp)]
-    h = Q // 2
-    c = np.empty((H.shape[0], Q))
-    c[:, 0::2] = H.real @ P[:, :h]
-    c[:, 1::2] = H.imag @ P[:, h:]
-    return c
+    return np.ascontiguousarray(H).view(np.float64) @ P
 
 
 #: Order of the Taylor expansion of the interpolation kernel in the local refinement:
@@ -449,39 +448,65 @@ def _pairwise_windows(
     lag_hi: np.ndarray,
     interp: str,
     nfft: int | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """GCC-PHAT between all channel pairs of ``win`` (m, L); lags in samples.
 
     ``lag_lo``/``lag_hi`` (m, m) bound the integer lag searched for each pair.
     Returns (ia, ib, lag, peak, polarity) for the pairs a < b; ``polarity`` (m,) is +1 or
     -1 per channel (see :func:`channel_polarity`) and the pairs are correlated after it.
+
+    Several windows at once: ``win`` (E, m, L) and bounds (E, m, m) give ``lag``, ``peak``
+    (E, p) and ``polarity`` (E, m), the same numbers as E separate calls (one FFT, one
+    peak search and one sub-sample refinement over all E * p pairs).
     """
-    m, L = win.shape
+    one = win.ndim == 2
+    if one:
+        win, lag_lo, lag_hi = win[None], lag_lo[None], lag_hi[None]
+    E, m, L = win.shape
     n = nfft or _fast_len(2 * L)
-    X = sfft.rfft(win, n, axis=1)
+    X = sfft.rfft(win, n, axis=-1)
     ia, ib = _pairs(m)
-    G = _phat(np.conj(X[ia]) * X[ib])
-    r = sfft.irfft(G, n, axis=1)
-    lo, hi = lag_lo[ia, ib], lag_hi[ia, ib]
+    # |conj(X_a) X_b| = |X_a| |X_b|: magnitudes of m spectra instead of m (m - 1) / 2
+    A = np.abs(X)
+    G = np.conj(X)[:, ia]
+    G *= X[:, ib]
+    mag = A[:, ia]
+    mag *= A[:, ib]
+    G = _phat(G, mag, overwrite=True)
+    r = sfft.irfft(G, n, axis=-1)
+    lo, hi = lag_lo[:, ia, ib], lag_hi[:, ia, ib]  # (E, p)
     # only the lags some pair searches (within the +-(L - 1) that overlap)
     a = min(max(int(lo.min()), -(L - 1)), L - 1)
     lags = np.arange(a, max(min(int(hi.max()), L - 1), a) + 1)
-    inside = (lags >= lo[:, None]) & (lags <= hi[:, None])
-    rl = r[:, lags % n]
-    rin = np.where(inside, rl, -np.inf)
-    pos = rin.max(axis=1)
-    neg = -np.where(inside, rl, np.inf).min(axis=1)
-    vote = np.where(neg > pos, -1.0, 1.0)
-    if (vote < 0).any():
-        pol = channel_polarity(m, ia, ib, vote, np.maximum(pos, neg))
-        sign = pol[ia] * pol[ib]
-        if (sign < 0).any():
-            G, r = G * sign[:, None], r * sign[:, None]
-            rin = np.where(inside, rl * sign[:, None], -np.inf)
+    rl = r[..., lags % n] if lags[0] < 0 else r[..., lags[0] : lags[-1] + 1]
+    if (lo <= lags[0]).all() and (hi >= lags[-1]).all():  # every pair searches every lag
+        inside = np.ones(lags.size, dtype=bool)
+        rin = rl
+        pos, neg = rl.max(axis=-1), -rl.min(axis=-1)
     else:
-        pol = np.ones(m)
-    k0 = lags[np.argmax(rin, axis=1)]
-    lag, val = refine_peak(G, r, k0, n, interp)
+        inside = (lags >= lo[..., None]) & (lags <= hi[..., None])  # (E, p, lags)
+        rin = np.where(inside, rl, -np.inf)
+        pos = rin.max(axis=-1)
+        neg = -np.where(inside, rl, np.inf).min(axis=-1)
+    pol = np.ones((E, m))
+    for e in np.flatnonzero((neg > pos).any(axis=1)):  # some pair's strongest peak is negative
+        vote = np.where(neg[e] > pos[e], -1.0, 1.0)
+        pol[e] = channel_polarity(m, ia, ib, vote, np.maximum(pos[e], neg[e]))
+        sign = pol[e, ia] * pol[e, ib]
+        if (sign < 0).any():
+            if rin is rl:
+                rin = rl.copy()
+            rin[e] = np.where(
+                inside if inside.ndim == 1 else inside[e], rl[e] * sign[:, None], -np.inf
+            )
+            G[e] *= sign[:, None]
+            r[e] *= sign[:, None]  # (after rin: rl may be a view of r)
+    k0 = lags[np.argmax(rin, axis=-1)]
+    p = ia.size
+    lag, val = refine_peak(G.reshape(E * p, -1), r.reshape(E * p, n), k0.reshape(-1), n, interp)
+    lag, val = lag.reshape(E, p), val.reshape(E, p)
+    if one:
+        return ia, ib, lag[0], val[0], pol[0]
     return ia, ib, lag, val, pol
 
 
@@ -537,24 +562,26 @@ def triplet_consistency(tau: np.ndarray, valid: np.ndarray, tol: float) -> np.nd
 
     Parameters
     ----------
-    tau : ndarray, shape (m, m)
-        Antisymmetric pairwise delays (``tau[b, a] = -tau[a, b]``).
-    valid : ndarray of bool, shape (m, m)
+    tau : ndarray, shape (m, m) or (E, m, m)
+        Antisymmetric pairwise delays (``tau[b, a] = -tau[a, b]``); a stack of E such
+        matrices is checked matrix by matrix.
+    valid : ndarray of bool, shape like ``tau``
         Symmetric mask of measured pairs.
     tol : float
 
     Returns
     -------
-    ndarray of bool, shape (m, m), symmetric: pairs kept.
+    ndarray of bool, shape like ``tau``, symmetric: pairs kept.
     """
     t = np.where(valid, tau, 0.0)
+    tT, vT = np.swapaxes(t, -1, -2), np.swapaxes(valid, -1, -2)
     # res[a, b, c] = tau[a, b] - tau[a, c] - tau[c, b]
-    res = t[:, :, None] - t[:, None, :] - t.T[None, :, :]
-    have = valid[:, None, :] & valid.T[None, :, :]
+    res = t[..., :, :, None] - t[..., :, None, :] - tT[..., None, :, :]
+    have = valid[..., :, None, :] & vT[..., None, :, :]
     good = have & (np.abs(res) <= tol)
-    nh, ng = have.sum(axis=2), good.sum(axis=2)
+    nh, ng = have.sum(axis=-1), good.sum(axis=-1)
     keep = valid & ((nh == 0) | (2 * ng >= nh))
-    return keep & keep.T
+    return keep & np.swapaxes(keep, -1, -2)
 
 
 def solve_pairwise(
@@ -606,6 +633,51 @@ def solve_pairwise(
         a, b = divmod(worst, m)
         keep[a, b] = keep[b, a] = False
     return np.full(m, np.nan), np.zeros_like(keep)
+
+
+def _solve_pairwise_many(
+    tau: np.ndarray, weight: np.ndarray, keep: np.ndarray, tol: float, *, min_pairs: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`solve_pairwise` of a stack of E problems, ``tau``, ``weight``, ``keep``
+    (E, m, m): returns ``t`` (E, m) and ``keep`` (E, m, m).
+
+    The common case -- the kept pairs connect every channel they touch and no residual
+    exceeds ``tol`` at the first solve -- is solved for all problems at once (one batched
+    linear solve, channels outside the component given an identity row); the others run
+    :func:`solve_pairwise` one by one. Same results up to rounding.
+    """
+    E, m, _ = tau.shape
+    keep_in, keep = keep, keep.copy()
+    deg = keep.sum(axis=2)
+    alive = deg >= min_pairs
+    keep &= alive[:, :, None] & alive[:, None, :]
+    deg = keep.sum(axis=2) - keep.diagonal(axis1=1, axis2=2)
+    comp = deg > 0
+    k = comp.sum(axis=1)
+    dmin = np.where(comp, deg, m).min(axis=1)
+    # every linked node reaches at least half of the others: one component
+    fast = (k >= 2) & (2 * dmin >= k - 1)
+    upper = np.triu(np.ones((m, m), dtype=bool), 1)
+    cc = comp[:, :, None] & comp[:, None, :]
+    pairs = keep & cc & upper
+    w = np.where(pairs, np.maximum(weight, 1e-6), 0.0)
+    wt = w * tau
+    g = wt.sum(axis=1) - wt.sum(axis=2)
+    w = w + np.swapaxes(w, 1, 2)
+    eye = np.eye(m, dtype=bool)
+    lap = np.where(cc, -w + 1.0, 0.0)
+    lap[:, eye] = np.where(comp, w.sum(axis=2) - w[:, eye] + 1.0, 1.0)
+    g = np.where(comp, g, 0.0)
+    t = np.linalg.solve(lap, g[:, :, None])[:, :, 0]
+    t[~comp] = np.nan
+    with np.errstate(invalid="ignore"):
+        res = np.where(pairs, np.abs(t[:, None, :] - t[:, :, None] - tau), -1.0)
+    fast &= res.reshape(E, -1).max(axis=1) <= tol
+    keep &= cc
+    t[keep.sum(axis=2) < min_pairs] = np.nan
+    for e in np.flatnonzero(~fast):
+        t[e], keep[e] = solve_pairwise(tau[e], weight[e], keep_in[e], tol, min_pairs=min_pairs)
+    return t, keep
 
 
 def _largest_component(adj: np.ndarray) -> np.ndarray:

@@ -38,13 +38,25 @@ from ._validate import (
     warn_polarity,
 )
 from .associate import Associator
-from .gcc import INTERP, _pairs, _pairwise_windows, solve_pairwise, triplet_consistency
+from .gcc import (
+    INTERP,
+    _pairs,
+    _pairwise_windows,
+    _solve_pairwise_many,
+    solve_pairwise,
+    triplet_consistency,
+)
 from .onset import FrontEnd, OnsetParams, refine_onset
 
 __all__ = ["Events", "StreamingDetector", "detect_events", "detect_events_stream"]
 
 DEFAULT_MAX_DELAY = 0.01
 _CHUNK = 1 << 17
+#: Most events whose GCC-PHAT runs as one batch (:meth:`StreamingDetector._solve_many`);
+#: 1 refines event by event (the same numbers up to rounding) ...
+_BATCH = 32
+#: ... and most channel pairs in one batch (its arrays stay in cache).
+_BATCH_PAIRS = 1024
 
 
 @dataclass(frozen=True)
@@ -264,6 +276,9 @@ class StreamingDetector:
         self.rejected = 0
         self.finished = False
         self.peak_buffer = 0  # largest buffer length seen (samples), for memory checks
+        # complete events wait up to this many samples to be GCC-refined in one batch with
+        # later ones (0: each block's events at once; then the samples stay buffered)
+        self.batch_samples = 0
 
     # -- public -------------------------------------------------------------------------
     @property
@@ -504,13 +519,16 @@ class StreamingDetector:
             e.hi = int(e.starts.max()) + self.Lmax + self.pad
             self.ready.append(e)
         # 3. GCC-refine events whose windows are complete
-        out, waiting = [], []
+        done, waiting = [], []
         for e in self.ready:
-            if e.hi <= end or final:
-                out.append(self._refine(e))
-            else:
-                waiting.append(e)
-        self.ready = waiting
+            (done if e.hi <= end or final else waiting).append(e)
+        if (
+            done and not final and len(done) < _BATCH and done[0].hi + self.batch_samples > end
+        ):  # wait for more events to batch with
+            done = []
+        else:
+            self.ready = waiting
+        out = self._refine_many(done)
         # 4. drop samples nobody needs any more
         # (an event needs pre + pad samples before its earliest onset)
         back = self.pre + 1 + self.pad
@@ -530,13 +548,14 @@ class StreamingDetector:
         ev = Events.concatenate(self.m, parts)
         return ev
 
-    def _solve_adaptive(self, chs: np.ndarray, onsets: np.ndarray):
+    def _solve_adaptive(self, chs: np.ndarray, onsets: np.ndarray, first=None):
         """:meth:`_solve` with the window grown for band-limited events.
 
+        ``first``: the result of ``_solve(chs, onsets, self.L)`` when the caller has it.
         Returns (t, keep, peak, polarity, L) with L the window length used (samples).
         """
         L = self.L
-        best = (*self._solve(chs, onsets, L), L)
+        best = (*(self._solve(chs, onsets, L) if first is None else first), L)
         med = _median_pair_peak(best[2])
         if med >= self.min_peak:
             return best
@@ -554,50 +573,67 @@ class StreamingDetector:
         Returns (t, keep, peak, polarity): per-channel times in samples (mean 0, NaN if
         rejected), kept pairs, PHAT peaks and each channel's polarity (+1 / -1).
         """
+        return self._solve_many(chs[None], onsets[None], L)[0]
+
+    def _solve_many(self, chs: np.ndarray, onsets: np.ndarray, L: int) -> list[tuple]:
+        """:meth:`_solve` of E events with the same number of channels k at once.
+
+        ``chs`` (E, k) channels and ``onsets`` (E, k) their onsets (samples). The FFTs,
+        peak searches, refinements, triplet checks and least-squares solves run over all
+        events together; returns the E results of :meth:`_solve`.
+        """
+        E, k = chs.shape
         starts = np.floor(onsets).astype(np.int64) - self.pre
-        if starts.min() >= self.buf_start and starts.max() + L <= self.samples_seen:
-            idx = (starts - self.buf_start)[:, None] + np.arange(L)
-            win = self.buf[chs[:, None], idx]
+        inb = (starts.min(axis=1) >= self.buf_start) & (starts.max(axis=1) + L <= self.samples_seen)
+        if inb.all():
+            idx = (starts - self.buf_start)[:, :, None] + np.arange(L)
+            win = self.buf[chs[:, :, None], idx]
         else:
-            win = np.stack(
-                [self._get(int(c), int(s), int(s) + L) for c, s in zip(chs, starts, strict=True)]
-            )
+            win = np.empty((E, k, L))
+            for j in range(E):
+                if inb[j]:
+                    win[j] = self.buf[chs[j, :, None], (starts[j] - self.buf_start)[:, None]
+                                      + np.arange(L)]  # fmt: skip
+                else:
+                    win[j] = [self._get(int(c), int(s), int(s) + L)
+                              for c, s in zip(chs[j], starts[j], strict=True)]  # fmt: skip
         win *= self._taper(L)
-        k = chs.size
-        ds = starts[None, :] - starts[:, None]  # start offset of b relative to a
+        ds = starts[:, None, :] - starts[:, :, None]  # start offset of b relative to a
         Dm = math.ceil(self.D) + 2
         lo = np.maximum(-(L // 2), -Dm - ds)
         hi = np.minimum(L // 2, Dm - ds)
         ia, ib, lag, val, pol = _pairwise_windows(win, lo, hi, self.interp)
-        tau = np.zeros((k, k))
-        peak = np.zeros((k, k))
-        tau[ia, ib] = ds[ia, ib] + lag
-        tau[ib, ia] = -tau[ia, ib]
-        peak[ia, ib] = peak[ib, ia] = val
+        tau = np.zeros((E, k, k))
+        peak = np.zeros((E, k, k))
+        tau[:, ia, ib] = ds[:, ia, ib] + lag
+        tau[:, ib, ia] = -tau[:, ia, ib]
+        peak[:, ia, ib] = peak[:, ib, ia] = val
         # band-limited sounds peak low however clean they are: relative threshold
-        floor = min(self.min_peak, self.peak_rel * _median_pair_peak(peak))
-        valid = (peak >= floor) & (lo <= hi)
-        valid &= valid.T
-        np.fill_diagonal(valid, False)
+        floor = np.minimum(self.min_peak, self.peak_rel * _median_rows(val))
+        valid = (peak >= floor[:, None, None]) & (lo <= hi)
+        valid &= np.swapaxes(valid, 1, 2)
+        valid[:, np.arange(k), np.arange(k)] = False
         keep = triplet_consistency(tau, valid, self.tol)
         # a channel held by a single pair cannot be cross-checked: needs two (m >= 3)
         mp = 2 if k >= 3 else 1
-        t, keep = solve_pairwise(tau, np.where(keep, peak, 0.0), keep, self.tol, min_pairs=mp)
-        if self.rel_peak > 0 and keep.any():
+        t, keep = _solve_pairwise_many(tau, np.where(keep, peak, 0.0), keep, self.tol, min_pairs=mp)
+        if self.rel_peak > 0:
             # A window without the direct sound (onset captured by a precursor) gives
             # weak but mutually consistent peaks -- triplets cannot see a per-channel
             # error. Channels far below the event's typical peak are dropped (and left
             # to the recovery pass).
-            n = keep.sum(axis=1)
-            chan_peak = (peak * keep).sum(axis=1) / np.maximum(n, 1)
-            weak = (n > 0) & (chan_peak < self.rel_peak * _median(peak[keep]))
-            if weak.any():
-                keep[weak, :] = False
-                keep[:, weak] = False
-                t, keep = solve_pairwise(
-                    tau, np.where(keep, peak, 0.0), keep, self.tol, min_pairs=mp
+            n = keep.sum(axis=2)
+            chan_peak = (peak * keep).sum(axis=2) / np.maximum(n, 1)
+            kept = np.where(keep, peak, np.nan).reshape(E, -1)
+            weak = (n > 0) & (chan_peak < self.rel_peak * _median_rows(kept)[:, None])
+            for j in np.flatnonzero(weak.any(axis=1)):
+                kj = keep[j]
+                kj[weak[j], :] = False
+                kj[:, weak[j]] = False
+                t[j], keep[j] = solve_pairwise(
+                    tau[j], np.where(kj, peak[j], 0.0), kj, self.tol, min_pairs=mp
                 )
-        return t, keep, peak, pol
+        return [(t[j], keep[j], peak[j], pol[j]) for j in range(E)]
 
     def _recover(self, c: int, t_good: np.ndarray) -> float | None:
         """Onset of channel ``c`` searched where the consistent channels allow it.
@@ -612,7 +648,28 @@ class StreamingDetector:
             return None
         return lo + refine_onset(self._get(c, lo, hi), "edge")
 
-    def _refine(self, e: _Event) -> Events | None:
+    def _refine_many(self, events: list[_Event]) -> list[Events | None]:
+        """:meth:`_refine` of each event, the first GCC-PHAT solve of events with the same
+        number of channels batched (:meth:`_solve_many`, at most :data:`_BATCH` at once)."""
+        first: list = [None] * len(events)
+        if _BATCH > 1 and len(events) > 1:
+            groups: dict[int, list[int]] = {}
+            for i, e in enumerate(events):
+                groups.setdefault(len(e.onsets), []).append(i)
+            for k, idx in groups.items():
+                size = max(1, min(_BATCH, _BATCH_PAIRS * 2 // max(k * (k - 1), 2)))
+                for j in range(0, len(idx), size):
+                    sub = idx[j : j + size]
+                    chs = np.array([sorted(events[i].onsets) for i in sub])
+                    ons = np.array(
+                        [[events[i].onsets[c][0] for c in row] for i, row in zip(sub, chs)]
+                    )
+                    for i, res in zip(sub, self._solve_many(chs, ons, self.L), strict=True):
+                        first[i] = res
+        return [self._refine(e, f) for e, f in zip(events, first, strict=True)]
+
+    def _refine(self, e: _Event, first: tuple | None = None) -> Events | None:
+        """GCC-refine one event (``first``: its :meth:`_solve` at the default window)."""
         m, fs = self.m, self.fs
         self.n_candidates += 1
         cid = self.n_candidates - 1
@@ -620,7 +677,7 @@ class StreamingDetector:
         onsets = np.array([e.onsets[c][0] for c in chs])
         raw = np.full(m, np.nan)
         raw[chs] = onsets
-        t, keep, peak, pol, L = self._solve_adaptive(chs, onsets)
+        t, keep, peak, pol, L = self._solve_adaptive(chs, onsets, first)
         ok = np.isfinite(t)
         if ok.sum() < self.min_channels:
             self.rejected += 1
@@ -661,6 +718,18 @@ def _median_pair_peak(peak: np.ndarray) -> float:
     if k < 2:
         return 0.0
     return _median(peak[_pairs(k)])
+
+
+def _median_rows(a: np.ndarray) -> np.ndarray:
+    """:func:`_median` of each row of ``a`` (E, p), NaN entries left out (NaN for a row of
+    NaN only)."""
+    v = np.sort(a, axis=1)  # NaN last
+    c = (~np.isnan(v)).sum(axis=1)
+    h = c // 2
+    rows = np.arange(v.shape[0])
+    hi = v[rows, np.minimum(h, v.shape[1] - 1)]
+    lo = v[rows, np.maximum(h - 1, 0)]
+    return np.where(c % 2 == 1, hi, (lo + hi) / 2)
 
 
 def _median(a: np.ndarray) -> float:
@@ -716,9 +785,9 @@ def detect_events(
     fs = check_fs(fs)
     a = check_audio(audio, finite=False)  # the detector checks every sample it is fed
     det = StreamingDetector(fs, a.shape[0], max_delay=max_delay, **kwargs)
+    det.batch_samples = n = a.shape[1]  # the samples are in memory anyway
     # Feeding chunks gives the same result as one block (the detector is block-size
     # invariant) and keeps the working set in cache; the buffer is a view of ``a``.
-    n = a.shape[1]
     parts = [det._feed_view(a, min(i + _CHUNK, n)) for i in range(0, n, _CHUNK)]
     return _finish(det, parts)
 
