@@ -1,0 +1,110 @@
+"""The batched event refinement (several events' GCC-PHAT at once) equals the per-event one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_detectors import FS, clap, clap_scene, delayed
+
+import soundgeom.detectors as D
+import soundgeom.detectors.stream as S
+from soundgeom.detectors.gcc import (
+    _pairwise_windows,
+    _solve_pairwise_many,
+    solve_pairwise,
+    triplet_consistency,
+)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(15)
+
+
+def _windows(rng, E=5, m=5, L=240):
+    """E events of m channels: a clap delayed by a few samples per channel, 30 dB."""
+    win = np.empty((E, m, L))
+    for e in range(E):
+        s = clap(rng, 200)
+        d = 30 + rng.uniform(-8, 8, m)
+        win[e] = [delayed(s, di, L) for di in d]
+    win += 0.03 * rng.standard_normal(win.shape)
+    win[1, 2] *= -1.0  # a miswired channel in event 1
+    return win
+
+
+def test_pairwise_windows_of_a_batch_equal_one_by_one(rng):
+    win = _windows(rng)
+    E, m, L = win.shape
+    lo = np.full((E, m, m), -(L // 2))
+    hi = -lo.copy()
+    lo[3], hi[3] = -12, 9  # a narrower search in event 3
+    ia, ib, lag, val, pol = _pairwise_windows(win, lo, hi, "bandlimited")
+    assert lag.shape == val.shape == (E, ia.size) and pol.shape == (E, m)
+    assert pol[1, 2] == -1 and (np.delete(pol, 2, axis=1) == 1).all()
+    for e in range(E):
+        ja, jb, lag1, val1, pol1 = _pairwise_windows(win[e], lo[e], hi[e], "bandlimited")
+        np.testing.assert_array_equal((ja, jb), (ia, ib))
+        np.testing.assert_allclose(lag[e], lag1, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(val[e], val1, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(pol[e], pol1)
+    assert (lag[3] >= -12 - 1).all() and (lag[3] <= 9 + 1).all()
+
+
+def _pair_problems(rng, m=6):
+    """Stacked (tau, weight, keep) problems: clean, one gross outlier, a channel without
+    pairs, a channel held by one pair, two components, nothing kept."""
+    t = rng.normal(0, 5, (6, m))
+    tau = t[:, None, :] - t[:, :, None] + 0.01 * rng.standard_normal((6, m, m))
+    tau = (tau - np.swapaxes(tau, 1, 2)) / 2
+    keep = np.broadcast_to(~np.eye(m, dtype=bool), (6, m, m)).copy()
+    tau[1, 0, 3] += 4.0
+    tau[1, 3, 0] -= 4.0
+    keep[2, 4, :] = keep[2, :, 4] = False
+    keep[3, 5, :] = keep[3, :, 5] = False
+    keep[3, 5, 1] = keep[3, 1, 5] = True
+    keep[4, :3, 3:] = keep[4, 3:, :3] = False
+    keep[5] = False
+    weight = np.where(keep, rng.uniform(0.3, 1.0, keep.shape), 0.0)
+    weight = (weight + np.swapaxes(weight, 1, 2)) / 2
+    return tau, weight, keep
+
+
+def test_solve_pairwise_of_a_stack_equals_one_by_one(rng):
+    tau, weight, keep = _pair_problems(rng)
+    for mp in (1, 2):
+        t, kept = _solve_pairwise_many(tau, weight, keep, 0.5, min_pairs=mp)
+        for e in range(tau.shape[0]):
+            t1, k1 = solve_pairwise(tau[e], weight[e], keep[e], 0.5, min_pairs=mp)
+            np.testing.assert_allclose(t[e], t1, rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(kept[e], k1)
+    assert np.isnan(t[5]).all() and not kept[1, 0, 3]  # nothing kept; the outlier dropped
+
+
+def test_triplet_consistency_of_a_stack_equals_one_by_one(rng):
+    tau, _, keep = _pair_problems(rng)
+    got = triplet_consistency(tau, keep, 0.5)
+    for e in range(tau.shape[0]):
+        np.testing.assert_array_equal(got[e], triplet_consistency(tau[e], keep[e], 0.5))
+    assert not got[1, 0, 3] and got[0].sum() == keep[0].sum()
+
+
+def test_detect_events_batched_equals_event_by_event(rng, monkeypatch):
+    """Missing, inverted and recovered channels included: the same events, times within
+    1e-9 samples."""
+    x, truth, md = clap_scene(rng, m=6, n_claps=8, snr_db=30, spacing_s=0.25)
+    x[4] *= -1.0  # inverted microphone
+    j, ch = 2, 1
+    lo = int((truth[ch, j] - 0.005) * FS)
+    x[ch, lo : lo + int(0.05 * FS)] = 1e-4 * rng.standard_normal(int(0.05 * FS))
+    with pytest.warns(D.DetectorWarning):
+        batched = D.detect_events(x, FS, max_delay=md)
+    monkeypatch.setattr(S, "_BATCH", 1)
+    with pytest.warns(D.DetectorWarning):
+        single = D.detect_events(x, FS, max_delay=md)
+    assert batched.n == single.n == truth.shape[1]
+    np.testing.assert_array_equal(np.isnan(batched.times), np.isnan(single.times))
+    np.testing.assert_allclose(batched.times * FS, single.times * FS, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(batched.confidence, single.confidence, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(batched.inverted, single.inverted)
+    assert batched.inverted[4].all()
