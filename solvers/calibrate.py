@@ -193,6 +193,7 @@ def calibrate(
     devices: Any = None,
     drift: bool = False,
     latency: bool | str = False,
+    receiver_delays: bool | str = False,
 ) -> Geometry:
     """Robust self-calibration of a TOA or TDOA matrix, the sub-model chosen by evidence.
 
@@ -243,6 +244,16 @@ def calibrate(
         ``"auto"``: the sub-model is chosen without it, then refitted with it, and the
         latency is kept when the criterion says it pays for its parameter (recorded in
         ``metadata["model_choice"]["latency"]``). Default False: the plain TOA model.
+    receiver_delays : bool or "auto"
+        TDOA only: estimate a constant delay per receiver,
+        ``M_ij = ||r_i - s_j|| + d_i + o_j`` (a channel's latency or acoustic centre times
+        the speed of sound; receiver 0 the reference, ``d_0 = 0``;
+        :mod:`soundgeom.solvers.tdoa.delays`), ``m - 1`` more free parameters. The result
+        carries ``receiver_delays_m`` and ``receiver_delays_std_m`` (metres). ``"auto"``:
+        as ``latency="auto"``, the chosen sub-model is refitted with them and they are kept
+        when the criterion says they pay for their parameters (recorded in
+        ``metadata["model_choice"]["receiver_delays"]``); senders that do not surround the
+        receivers leave the delays undetermined and the criterion keeps the plain model.
 
     Returns
     -------
@@ -318,6 +329,16 @@ def calibrate(
             )
         kw["latency"] = True
         n_device_params = 1
+    if receiver_delays not in (True, False, "auto"):
+        raise InputError(f"receiver_delays must be True, False or 'auto', got {receiver_delays!r}")
+    auto_delays = receiver_delays == "auto" and model == "tdoa" and devices is None
+    if receiver_delays is True:
+        if model != "tdoa":
+            raise InputError("receiver_delays is a parameter of the TDOA model")
+        if devices is not None:
+            raise InputError("receiver_delays and devices are exclusive (device clocks are delays)")
+        kw["receiver_delays"] = True
+        n_device_params = M.shape[0] - 1
     if devices is not None:
         if model != "tdoa":
             raise InputError("devices (asynchronous recorders) need model='tdoa'")
@@ -416,27 +437,40 @@ def calibrate(
     evidence.sort(key=lambda e: order.index(e["model"]))
     best = int(np.argmin(costs))  # ties: the first, i.e. the simplest
     c, g, k = fits[best]
-    lat_choice: dict[str, Any] | None = None
-    if auto_latency:  # the chosen sub-model again, with the latency: kept when it pays
+    # the chosen sub-model again with each extra parameter set asked for "auto": kept when
+    # the criterion says it pays (cost with the extra parameters below the cost without)
+    extensions = []
+    if auto_latency:
+        extensions.append(("latency", "latency", 1))
+    if auto_delays:
+        extensions.append(("receiver_delays", "receiver_delays", M.shape[0] - 1))
+    choices: dict[str, dict[str, Any]] = {}
+    cost_now = costs[best]
+    for key, arg, extra in extensions:
         A = M.T if c.swapped else M
         try:
-            gl = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, latency=True, **kw)
+            # receiver delays start from the chosen fit (they are small; no new sampling)
+            warm = {"start": g} if key == "receiver_delays" else {}
+            ge = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, **{arg: True}, **warm,
+                        **kw)  # fmt: skip
         except (InputError, SolveError) as exc:
-            log.info("latency not fitted: %s", exc)
-            lat_choice = {"estimated": False, "error": f"{type(exc).__name__}: {exc}"}
+            log.info("%s not fitted: %s", key, exc)
+            choices[key] = {"estimated": False, "error": f"{type(exc).__name__}: {exc}"}
+            continue
+        re_ = ge.residuals.T if c.swapped else ge.residuals
+        el = score(c, ge, re_, k + extra, math.nan)
+        keep_it = el["cost"] < cost_now
+        choices[key] = {"estimated": bool(keep_it), "cost_without": cost_now,
+                        "cost_with": el["cost"]}  # fmt: skip
+        if key == "latency":
+            choices[key].update(latency_m=ge.latency_m, latency_std_m=ge.latency_std_m)
         else:
-            rl = gl.residuals.T if c.swapped else gl.residuals
-            el = score(c, gl, rl, k + 1, math.nan)
-            keep_it = el["cost"] < costs[best]
-            lat_choice = {
-                "estimated": bool(keep_it),
-                "cost_without": costs[best],
-                "cost_with": el["cost"],
-                "latency_m": gl.latency_m,
-                "latency_std_m": gl.latency_std_m,
-            }
-            if keep_it:
-                g = gl
+            choices[key].update(
+                receiver_delays_m=ge.receiver_delays_m.tolist(),
+                receiver_delays_std_m=ge.receiver_delays_std_m.tolist(),
+            )
+        if keep_it:
+            g, k, cost_now = ge, k + extra, el["cost"]
     if covariances and g.inliers is not None:
         _try_covariances(g, model, float(g.metadata.get("sigma_m", scale)))
     if c.swapped:
@@ -460,8 +494,7 @@ def calibrate(
         "entries": N,
         "candidates": evidence,
     }
-    if lat_choice is not None:
-        g.metadata["model_choice"]["latency"] = lat_choice
+    g.metadata["model_choice"].update(choices)
     return g
 
 

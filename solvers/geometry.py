@@ -83,6 +83,11 @@ class Geometry:
         TOA with a latency (``calibrate(..., latency=True)``): the delay common to every
         entry, ``D_ij = ||r_i - s_j|| + latency_m`` (metres: seconds times the speed of
         sound), and its 1-sigma.
+    receiver_delays_m, receiver_delays_std_m : ndarray, shape (m,), optional
+        TDOA with a constant delay per receiver (``calibrate(..., receiver_delays=True)``):
+        ``z_ij = ||r_i - s_j|| + d_i + o_j`` (metres: a channel's latency or acoustic
+        centre times the speed of sound), receiver 0 the reference (``d_0 = 0``), and
+        their 1-sigma.
     metadata : dict
         Free-form provenance: solver chain, settings, stopping reasons.
 
@@ -120,6 +125,8 @@ class Geometry:
     device_drift_std: np.ndarray | None = None
     latency_m: float | None = None
     latency_std_m: float | None = None
+    receiver_delays_m: np.ndarray | None = None
+    receiver_delays_std_m: np.ndarray | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -159,6 +166,13 @@ class Geometry:
                     f"shape {dev.shape}"
                 )
             self.receiver_devices = dev
+        for name in _RECEIVER_ARRAYS:
+            v = getattr(self, name)
+            if v is not None:
+                v = np.array(v, dtype=float).reshape(-1)
+                if v.size != self.m:
+                    raise InputError(f"{name} must have {self.m} entries (one per receiver)")
+                setattr(self, name, v)
         k = None
         for name in _DEVICE_ARRAYS:
             v = getattr(self, name)
@@ -257,6 +271,10 @@ class Geometry:
             out.latency_m = scale * self.latency_m
         if self.latency_std_m is not None:
             out.latency_std_m = abs(scale) * self.latency_std_m
+        if self.receiver_delays_m is not None:
+            out.receiver_delays_m = scale * self.receiver_delays_m
+        if self.receiver_delays_std_m is not None:
+            out.receiver_delays_std_m = abs(scale) * self.receiver_delays_std_m
         for name in ("receiver_cov", "sender_cov"):
             cov = getattr(self, name)
             if cov is not None:
@@ -336,6 +354,10 @@ class Geometry:
             rows.append(("offsets", f"{int(np.isfinite(self.offsets).sum())} (TDOA)"))
         if self.device_offsets is not None:
             rows.append(("devices", f"{self.device_offsets.size} (own clocks)"))
+        if self.receiver_delays_m is not None:
+            d = self.receiver_delays_m[np.isfinite(self.receiver_delays_m)]
+            big = f"largest {_mm(float(np.abs(d).max()))}" if d.size else "none finite"
+            rows.append(("receiver delays", f"{d.size} ({big}, receiver 1 the reference)"))
         for side, flags in (("receiver", self.receiver_flags), ("sender", self.sender_flags)):
             names = self.receiver_names if side == "receiver" else self.sender_names
             noted = [(i, f) for i, f in enumerate(flags or []) if f]
@@ -373,7 +395,7 @@ class Geometry:
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if v is None and (f.name in _DEVICE_ARRAYS or f.name in _DEVICE_OTHER):
+            if v is None and f.name in (*_DEVICE_ARRAYS, *_DEVICE_OTHER, *_RECEIVER_ARRAYS):
                 continue
             out[f.name] = _jsonable(v)
         return out
@@ -392,6 +414,7 @@ class Geometry:
             "sender_cov",
             "offset_std",
             *_DEVICE_ARRAYS,
+            *_RECEIVER_ARRAYS,
         }
         for f in dataclasses.fields(cls):
             if f.name not in data or data[f.name] is None:
@@ -407,6 +430,8 @@ class Geometry:
 #: Per-device arrays (float) and the other device fields, written only when set.
 _DEVICE_ARRAYS = ("device_offsets", "device_drift", "device_offset_std", "device_drift_std")
 _DEVICE_OTHER = ("receiver_devices", "device_names", "latency_m", "latency_std_m")
+#: Per-receiver arrays (float), written only when set.
+_RECEIVER_ARRAYS = ("receiver_delays_m", "receiver_delays_std_m")
 
 
 def _mm(x: float) -> str:

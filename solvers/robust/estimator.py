@@ -83,6 +83,10 @@ class Options:
     confidence: float = 0.999
     seed: int | np.random.Generator | None = 0
     keep: int = 3
+    #: A hypothesis in the model's frame to start from instead of sampling (a refit of an
+    #: earlier solution with more parameters, e.g. receiver delays): only the polish, the
+    #: final fit and the classification run.
+    start: Hypothesis | None = None
 
 
 def _noise(model: NodeModel, res: np.ndarray, thr: float, n_params: int = 0) -> float:
@@ -228,7 +232,9 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
     probe_seed = int(opt.seed) if isinstance(opt.seed, (int, np.integer)) else 0
     full = model
     cols = None
-    if model.n > SUBSET_SENDERS:  # sample and score on a random subset of the senders
+    if (
+        model.n > SUBSET_SENDERS and opt.start is None
+    ):  # sample and score on a random subset of the senders
         pick = np.random.default_rng(probe_seed).permutation(model.n)[:SUBSET_SENDERS]
         cols = np.sort(pick)
         model = full.sender_subset(cols)
@@ -261,7 +267,9 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
     thr0 = thr
     pool: list[Hypothesis] = []  # the best hypotheses of every pass compete at the end
     iterations = solved_samples = passes = 0
-    for _ in range(THRESHOLD_PASSES):
+    if opt.start is not None:
+        pool.append(opt.start.copy())
+    for _ in range(THRESHOLD_PASSES if opt.start is None else 0):
         try:
             rs = ransac(
                 sampler.draw,

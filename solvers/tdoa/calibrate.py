@@ -138,6 +138,8 @@ def calibrate(
     confidence: float = 0.999,
     seed: int | np.random.Generator | None = 0,
     keep: int = 3,
+    receiver_delays: bool = False,
+    start: Geometry | None = None,
 ) -> Geometry:
     """Robust TDOA self-calibration: RANSAC, extension, robust bundle adjustment.
 
@@ -167,6 +169,15 @@ def calibrate(
     keep : int
         Number of best RANSAC hypotheses that are bundle-adjusted; the one with the lowest
         robust cost wins (guards against a local minimum).
+    receiver_delays : bool
+        Estimate a constant delay per receiver, ``z_ij = ||r_i - s_j|| + d_i + o_j``
+        (receiver 0 the reference, ``d_0 = 0``; :mod:`soundgeom.solvers.tdoa.delays`),
+        jointly in every bundle adjustment; the result's ``receiver_delays_m`` and
+        ``receiver_delays_std_m``. Determined when the senders surround the receivers.
+    start : Geometry, optional
+        A solution of ``Z`` (receivers, senders, offsets) to refine instead of sampling:
+        only the robust bundle adjustment, the final fit and the classification run (how
+        :func:`soundgeom.solvers.calibrate` refits its chosen model with receiver delays).
 
     Returns
     -------
@@ -205,7 +216,19 @@ def calibrate(
         p = int(receiver_dim)
         if p != K - 1:
             raise InputError(f"receiver_dim={p} needs dim={p + 1}, got dim={K}")
-    model = TdoaModel(Z, K, p)
+    if receiver_delays:
+        from .delays import DelayTdoaModel
+
+        obs = int(np.isfinite(Z).sum())
+        unknowns = (p or K) * m + (K + 1) * n + m - 1 - (p or K) * ((p or K) + 1) // 2
+        if obs <= unknowns:
+            raise InputError(
+                f"too few entries to estimate receiver delays: {obs} observed entries for "
+                f"{unknowns} unknowns ({m} receivers with a delay each, {n} senders)"
+            )
+        model: TdoaModel = DelayTdoaModel(Z, K, p)
+    else:
+        model = TdoaModel(Z, K, p)
     if not any(pb.rows <= m and pb.cols <= n for pb in model.problems()):
         raise InputError(
             f"too few receivers or senders for robust TDOA calibration in {K}-D"
@@ -213,4 +236,13 @@ def calibrate(
             + f": need at least {model.too_few()}; got {m} x {n}"
         )
     opt = Options(sigma, threshold, max_iter, confidence, seed, keep)
+    if start is not None:
+        if start.offsets is None or start.receivers.shape != (m, K) or start.n != n:
+            raise InputError(
+                f"start must be a TDOA geometry of {m} receivers and {n} senders in {K}-D"
+            )
+        h = model.empty("start")
+        h.R, h.S = np.array(start.receivers, float), np.array(start.senders, float)
+        h.o = np.array(start.offsets, float) - model.shift
+        opt.start = h
     return robust_calibrate(model, opt, "tdoa.calibrate")
