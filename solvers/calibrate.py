@@ -74,6 +74,15 @@ TRUNCATION = 3.0
 #: are thinner than this (smallest / largest principal spread). It is a cost gate only,
 #: the choice is made by the criterion; 3-D arrays (data1: 0.42) are far above it.
 TDOA_THIN = 0.15
+#: Receiver delays (``receiver_delays="auto"``) are a candidate only when every one is
+#: determined to within DELAY_STD_K noise scales (its 1-sigma from the joint information;
+#: the criterion then decides). Measured (docs/real-sets.md): Pyramic 0.12-0.22 mm at
+#: 1.1 mm noise (ratio 0.2); data1 4.8-8.1 cm and its 55-chirp subsets 5.6-11.5 cm at
+#: 1.7 cm noise (3-7: the speaker moves inside the array, so every microphone hears it
+#: from one side, the mean of its unit directions 0.60-0.94 long, and a delay trades
+#: against a move towards it). Without this gate the criterion took delays of up to 42 and
+#: 32 cm on two of the 8 subsets (8.6 -> 15.4 cm and 7.2 -> 21.3 cm microphone RMS).
+DELAY_STD_K = 1.0
 _SUFFIX = {1: "collinear", 2: "planar"}
 #: A planar-scene TOA fit whose receivers are all within LINE_K of their 1-sigma of their
 #: best-fit line does not determine its receivers' second coordinate: the collinear model
@@ -193,7 +202,7 @@ def calibrate(
     devices: Any = None,
     drift: bool = False,
     latency: bool | str = False,
-    receiver_delays: bool | str = False,
+    receiver_delays: bool | str = "auto",
 ) -> Geometry:
     """Robust self-calibration of a TOA or TDOA matrix, the sub-model chosen by evidence.
 
@@ -252,8 +261,11 @@ def calibrate(
         carries ``receiver_delays_m`` and ``receiver_delays_std_m`` (metres). ``"auto"``:
         as ``latency="auto"``, the chosen sub-model is refitted with them and they are kept
         when the criterion says they pay for their parameters (recorded in
-        ``metadata["model_choice"]["receiver_delays"]``); senders that do not surround the
-        receivers leave the delays undetermined and the criterion keeps the plain model.
+        ``metadata["model_choice"]["receiver_delays"]``), and only when every delay is
+        determined to within :data:`DELAY_STD_K` noise scales (senders that do not
+        surround the receivers leave them undetermined: the plain model is kept). Default
+        ``"auto"`` (measured on every real set: ``docs/real-sets.md``); ignored for TOA
+        and with ``devices`` (device clocks are delays).
 
     Returns
     -------
@@ -460,8 +472,19 @@ def calibrate(
         re_ = ge.residuals.T if c.swapped else ge.residuals
         el = score(c, ge, re_, k + extra, math.nan)
         keep_it = el["cost"] < cost_now
-        choices[key] = {"estimated": bool(keep_it), "cost_without": cost_now,
-                        "cost_with": el["cost"]}  # fmt: skip
+        choices[key] = {"cost_without": cost_now, "cost_with": el["cost"]}
+        if key == "receiver_delays":  # only delays the data determine are candidates
+            sd = np.asarray(ge.receiver_delays_std_m, float)[1:]
+            worst = float(sd.max()) if sd.size and np.isfinite(sd).all() else math.inf
+            limit = DELAY_STD_K * float(ge.noise_m)
+            choices[key]["determined"] = worst <= limit
+            if worst > limit:
+                keep_it = False
+                choices[key]["reason"] = (
+                    f"delays undetermined: largest 1-sigma {1000 * worst:.3g} mm > "
+                    f"{DELAY_STD_K:g} noise scale ({1000 * limit:.3g} mm)"
+                )
+        choices[key]["estimated"] = bool(keep_it)
         if key == "latency":
             choices[key].update(latency_m=ge.latency_m, latency_std_m=ge.latency_std_m)
         else:
