@@ -12,8 +12,9 @@ script measures what that does, in three steps:
    made the data is the far-field method's own error on this layout.
 2. **Synthetic, noisy**: the same data with the real set's noise (``sigma`` below) through
    :func:`soundgeom.solvers.calibrate` (near field, the product's model).
-3. **Real**: the product's calibration and a far-field fit of the same inlier entries,
-   each against the published positions.
+3. **Real**: the product's calibration without and with (its default, chosen by the
+   criterion) a constant delay per microphone (:mod:`soundgeom.solvers.tdoa.delays`), and a
+   far-field fit of the inlier entries of the former, each against the published positions.
 
 Run ``python scripts/pyramic_reference.py`` (about a minute); ``--write docs/real-sets.md``
 replaces the section between its markers there. Rigid alignment (rotation, reflection,
@@ -109,7 +110,8 @@ def summary(name: str, e: np.ndarray) -> str:
 
 def run() -> tuple[list[str], float]:
     Z, cal, U = load()
-    g = calibrate(Z, model="tdoa")
+    g = calibrate(Z, model="tdoa", receiver_delays=False)
+    gd = calibrate(Z, model="tdoa")  # default: receiver delays when the criterion says so
     sigma = float(g.noise_m)
     rng = np.random.default_rng(0)
     ranges = np.tile(DISTANCES, Z.shape[1] // 3) / np.sqrt(1 - U[:, 2] ** 2)
@@ -126,7 +128,12 @@ def run() -> tuple[list[str], float]:
     rows.append(summary("synthetic noisy, soundgeom calibrate", errors(near, cal)))
     far = far_field_fit(noisy, full, cal, U)
     rows.append(summary("synthetic noisy, far-field fit", errors(far, cal)))
-    rows.append(summary("real, soundgeom calibrate", errors(g.receivers, cal)))
+    rows.append(
+        summary("real, soundgeom calibrate without receiver delays", errors(g.receivers, cal))
+    )
+    delays = "with" if gd.receiver_delays_m is not None else "without (not chosen)"
+    rows.append(summary(f"real, soundgeom calibrate (default: {delays} receiver delays)",
+                        errors(gd.receivers, cal)))  # fmt: skip
     c0 = g.receivers.mean(0)
     Ug = g.senders - c0
     Ug /= np.linalg.norm(Ug, axis=1, keepdims=True)

@@ -74,15 +74,19 @@ TRUNCATION = 3.0
 #: are thinner than this (smallest / largest principal spread). It is a cost gate only,
 #: the choice is made by the criterion; 3-D arrays (data1: 0.42) are far above it.
 TDOA_THIN = 0.15
-#: Receiver delays (``receiver_delays="auto"``) are a candidate only when every one is
-#: determined to within DELAY_STD_K noise scales (its 1-sigma from the joint information;
-#: the criterion then decides). Measured (docs/real-sets.md): Pyramic 0.12-0.22 mm at
-#: 1.1 mm noise (ratio 0.2); data1 4.8-8.1 cm and its 55-chirp subsets 5.6-11.5 cm at
-#: 1.7 cm noise (3-7: the speaker moves inside the array, so every microphone hears it
-#: from one side, the mean of its unit directions 0.60-0.94 long, and a delay trades
-#: against a move towards it). Without this gate the criterion took delays of up to 42 and
-#: 32 cm on two of the 8 subsets (8.6 -> 15.4 cm and 7.2 -> 21.3 cm microphone RMS).
-DELAY_STD_K = 1.0
+#: Receiver delays (``receiver_delays="auto"``) are a candidate only when the data
+#: determine them: every delay's 1-sigma (from the joint information) at most
+#: DELAY_INFLATION times ``sigma / sqrt(n_i)``, the 1-sigma it would have as the only
+#: unknown of its row (``n_i`` inlier entries); the criterion then decides. The ratio
+#: measures how much a delay trades against the receiver's position, whatever the noise
+#: and the number of senders. Measured (docs/real-sets.md): Pyramic 2.7 (senders in every
+#: azimuth); data1 45 and its 55-chirp subsets 40-51 (the speaker moves inside the array,
+#: so every microphone hears it from one side, the mean of its unit directions 0.60-0.94
+#: long); random synthetic scenes, 1 mm noise: TDOA 10 x 30 4.3, TOA 8 x 40 6.2 and 8 x 20
+#: 18 (the common part of TOA delays is a latency, weakly fixed by the data); senders on
+#: one side 2,700. Without this gate the criterion took delays of up to 42 and 32 cm on two
+#: of the 8 data1 subsets (8.6 -> 15.4 cm and 7.2 -> 21.3 cm microphone RMS).
+DELAY_INFLATION = 10.0
 _SUFFIX = {1: "collinear", 2: "planar"}
 #: A planar-scene TOA fit whose receivers are all within LINE_K of their 1-sigma of their
 #: best-fit line does not determine its receivers' second coordinate: the collinear model
@@ -262,7 +266,7 @@ def calibrate(
         as ``latency="auto"``, the chosen sub-model is refitted with them and they are kept
         when the criterion says they pay for their parameters (recorded in
         ``metadata["model_choice"]["receiver_delays"]``), and only when every delay is
-        determined to within :data:`DELAY_STD_K` noise scales (senders that do not
+        determined (:data:`DELAY_INFLATION`) (senders that do not
         surround the receivers leave them undetermined: the plain model is kept). Default
         ``"auto"`` (measured on every real set: ``docs/real-sets.md``); ignored for TOA
         and with ``devices`` (device clocks are delays).
@@ -343,14 +347,17 @@ def calibrate(
         n_device_params = 1
     if receiver_delays not in (True, False, "auto"):
         raise InputError(f"receiver_delays must be True, False or 'auto', got {receiver_delays!r}")
-    auto_delays = receiver_delays == "auto" and model == "tdoa" and devices is None
+    auto_delays = receiver_delays == "auto" and devices is None and latency is not True
+    n_delays = M.shape[0] - (1 if model == "tdoa" else 0)  # TDOA: receiver 0 the reference
     if receiver_delays is True:
-        if model != "tdoa":
-            raise InputError("receiver_delays is a parameter of the TDOA model")
+        if latency is True:
+            raise InputError(
+                "receiver_delays and latency are exclusive (the delays include the latency)"
+            )
         if devices is not None:
             raise InputError("receiver_delays and devices are exclusive (device clocks are delays)")
         kw["receiver_delays"] = True
-        n_device_params = M.shape[0] - 1
+        n_device_params = n_delays
     if devices is not None:
         if model != "tdoa":
             raise InputError("devices (asynchronous recorders) need model='tdoa'")
@@ -455,11 +462,15 @@ def calibrate(
     if auto_latency:
         extensions.append(("latency", "latency", 1))
     if auto_delays:
-        extensions.append(("receiver_delays", "receiver_delays", M.shape[0] - 1))
+        extensions.append(("receiver_delays", "receiver_delays", n_delays))
     choices: dict[str, dict[str, Any]] = {}
     cost_now = costs[best]
+    k0 = k  # the chosen sub-model's parameters, before any extension
     for key, arg, extra in extensions:
         A = M.T if c.swapped else M
+        if key == "receiver_delays" and c.swapped:
+            choices[key] = {"estimated": False, "error": "the fit's rows are the senders"}
+            continue
         try:
             # receiver delays start from the chosen fit (they are small; no new sampling)
             warm = {"start": g} if key == "receiver_delays" else {}
@@ -470,19 +481,19 @@ def calibrate(
             choices[key] = {"estimated": False, "error": f"{type(exc).__name__}: {exc}"}
             continue
         re_ = ge.residuals.T if c.swapped else ge.residuals
-        el = score(c, ge, re_, k + extra, math.nan)
+        el = score(c, ge, re_, k0 + extra, math.nan)  # the delays include a latency
         keep_it = el["cost"] < cost_now
         choices[key] = {"cost_without": cost_now, "cost_with": el["cost"]}
         if key == "receiver_delays":  # only delays the data determine are candidates
-            sd = np.asarray(ge.receiver_delays_std_m, float)[1:]
-            worst = float(sd.max()) if sd.size and np.isfinite(sd).all() else math.inf
-            limit = DELAY_STD_K * float(ge.noise_m)
-            choices[key]["determined"] = worst <= limit
-            if worst > limit:
+            infl = _delay_inflation(ge, model)
+            choices[key]["inflation"] = infl
+            choices[key]["determined"] = infl <= DELAY_INFLATION
+            if not infl <= DELAY_INFLATION:
                 keep_it = False
                 choices[key]["reason"] = (
-                    f"delays undetermined: largest 1-sigma {1000 * worst:.3g} mm > "
-                    f"{DELAY_STD_K:g} noise scale ({1000 * limit:.3g} mm)"
+                    f"delays undetermined: a delay's 1-sigma is {infl:.3g} times that of a "
+                    f"row mean (> {DELAY_INFLATION:g}; senders on one side of a receiver "
+                    "trade its delay against a move towards them)"
                 )
         choices[key]["estimated"] = bool(keep_it)
         if key == "latency":
@@ -493,7 +504,7 @@ def calibrate(
                 receiver_delays_std_m=ge.receiver_delays_std_m.tolist(),
             )
         if keep_it:
-            g, k, cost_now = ge, k + extra, el["cost"]
+            g, k, cost_now = ge, k0 + extra, el["cost"]
     if covariances and g.inliers is not None:
         _try_covariances(g, model, float(g.metadata.get("sigma_m", scale)))
     if c.swapped:
@@ -519,6 +530,18 @@ def calibrate(
     }
     g.metadata["model_choice"].update(choices)
     return g
+
+
+def _delay_inflation(g: Geometry, model: str) -> float:
+    """Largest ratio of a receiver delay's 1-sigma to ``noise / sqrt(n_i)`` (inf: a delay
+    without a finite 1-sigma); TDOA's reference receiver (delay 0 by the gauge) is left out."""
+    sd = np.asarray(g.receiver_delays_std_m, float)
+    n_i = g.inliers.sum(axis=1) if g.inliers is not None else np.isfinite(g.residuals).sum(1)
+    start = 1 if model == "tdoa" else 0
+    sd, n_i = sd[start:], n_i[start:]
+    if not sd.size or not np.isfinite(sd).all() or not g.noise_m or (n_i == 0).any():
+        return math.inf
+    return float(np.max(sd * np.sqrt(n_i) / float(g.noise_m)))
 
 
 def _off_line(g: Geometry) -> bool | None:

@@ -8,6 +8,7 @@ import pytest
 from soundgeom.errors import InputError
 from soundgeom.solvers import Geometry, calibrate
 from soundgeom.solvers.align import compare
+from soundgeom.solvers.refine.schur import refine_nodes
 from soundgeom.solvers.tdoa import calibrate as tdoa_calibrate
 
 
@@ -79,12 +80,26 @@ def test_no_delays_or_senders_on_one_side_keep_the_plain_model(rng):
     assert "undetermined" in ch["reason"]
 
 
+def test_toa_delays_exact_and_too_few_entries(rng):
+    R, S = rng.uniform(-1, 1, (8, 3)), rng.uniform(-3, 3, (40, 3))
+    d = rng.uniform(0.005, 0.02, 8)  # a common latency plus each channel's own
+    D = np.linalg.norm(R[:, None] - S[None], axis=2)
+    f = refine_nodes(D + d[:, None], R + 0.01 * rng.standard_normal(R.shape), S, latency=d * 0)
+    assert np.abs(f.latency - d).max() < 1e-9
+    g = calibrate(D + d[:, None], "toa")  # default "auto": chosen
+    assert g.metadata["model_choice"]["receiver_delays"]["estimated"]
+    assert np.abs(g.receiver_delays_m - d).max() < 1e-9
+    assert compare(g, Geometry(R, S)).rmse < 1e-8
+    # a table's 7 x 4: more unknowns than entries, the plain model with the reason
+    g = calibrate(D[:7, :4], "toa", receiver_dim=None)
+    assert "too few entries" in g.metadata["model_choice"]["receiver_delays"]["error"]
+    with pytest.raises(InputError, match="exclusive"):
+        calibrate(D, "toa", latency=True, receiver_delays=True)
+
+
 def test_receiver_delays_arguments(rng):
     R, S, o, d = _scene(rng)
     Z = _Z(R, S, o, d)
-    D = np.linalg.norm(R[:, None] - S[None], axis=2)
-    with pytest.raises(InputError, match="TDOA"):
-        calibrate(D, "toa", receiver_delays=True)
     with pytest.raises(InputError, match="receiver_delays must be"):
         calibrate(Z, "tdoa", receiver_delays="yes")
     with pytest.raises(InputError, match="exclusive"):
@@ -93,6 +108,3 @@ def test_receiver_delays_arguments(rng):
         tdoa_calibrate(Z[:9, :5], receiver_delays=True)
     with pytest.raises(InputError, match="start"):
         tdoa_calibrate(Z, start=Geometry(R[:3], S))
-    # "auto" on TOA: nothing tried (no TOA delay model), the plain fit
-    g = calibrate(D, "toa", receiver_delays="auto")
-    assert "receiver_delays" not in g.metadata["model_choice"]

@@ -519,7 +519,7 @@ class NodeFit:
     result: LMResult | None
     device_offsets: np.ndarray | None = None
     device_drift: np.ndarray | None = None
-    latency: float | None = None
+    latency: float | np.ndarray | None = None
 
 
 def _plane_shift(R: np.ndarray, pr: int) -> np.ndarray:
@@ -556,7 +556,7 @@ def refine_nodes(
     device_offsets: np.ndarray | None = None,
     device_drift: np.ndarray | None = None,
     drift: bool = False,
-    latency: float | None = None,
+    latency: float | np.ndarray | None = None,
 ) -> NodeFit:
     """Refine positions (and offsets) on the entries ``mask`` of ``M`` (lean, no covariances).
 
@@ -594,7 +594,9 @@ def refine_nodes(
     latency : float, optional
         TOA only: the start (metres) of one delay common to every entry,
         ``M_ij = ||r_i - s_j|| + latency`` (a sound card's output-to-input latency times
-        the speed of sound), refined jointly; the result's ``latency``.
+        the speed of sound), refined jointly; the result's ``latency``. An array (m,): one
+        delay per receiver, ``M_ij = ||r_i - s_j|| + latency_i`` (the result's ``latency``
+        is then an array too; receivers without a fitted entry keep theirs).
 
     Returns
     -------
@@ -606,7 +608,8 @@ def refine_nodes(
     if latency is not None:
         if offsets is not None or devices is not None:
             raise InputError("latency is a parameter of the TOA model (no offsets, no devices)")
-        return _refine_latency(M, receivers, senders, mask, float(latency), receiver_dim,
+        lat = float(latency) if np.ndim(latency) == 0 else np.array(latency, float)
+        return _refine_latency(M, receivers, senders, mask, lat, receiver_dim,
                                loss, f_scale, max_iter, tol)  # fmt: skip
     M = np.asarray(M, dtype=float)
     R = np.array(receivers, dtype=float)
@@ -678,7 +681,8 @@ def refine_nodes(
 def _refine_latency(M, receivers, senders, mask, latency, receiver_dim, loss, f_scale,
                     max_iter, tol) -> NodeFit:  # fmt: skip
     """TOA with one shared delay: the device layout with every receiver on one device whose
-    offset is the delay, the senders' offsets held at zero (no second optimizer)."""
+    offset is the delay, the senders' offsets held at zero (no second optimizer). With an
+    array of delays (one per receiver) every receiver is on a device of its own."""
     M = np.asarray(M, dtype=float)
     R = np.array(receivers, dtype=float)
     S = np.array(senders, dtype=float)
@@ -691,14 +695,17 @@ def _refine_latency(M, receivers, senders, mask, latency, receiver_dim, loss, f_
         return NodeFit(R, S, None, None, latency=latency)
     rows, cols = use.any(axis=1), use.any(axis=0)
     pr = receiver_dim if receiver_dim is not None and receiver_dim < d else d
-    layout = Layout(int(rows.sum()), int(cols.sum()), d, pr, True, (1,) * int(rows.sum()),
-                    False, 2)  # fmt: skip
+    nr = int(rows.sum())
+    per = np.ndim(latency) == 1  # one delay per receiver
+    devs = tuple(range(1, nr + 1)) if per else (1,) * nr
+    layout = Layout(nr, int(cols.sum()), d, pr, True, devs, False, nr + 1 if per else 2)
     sub = use[np.ix_(rows, cols)]
     Jk, Ik = np.nonzero(sub.T)
     z = M[np.ix_(rows, cols)][Ik, Jk]
     shift = _plane_shift(R[rows], pr)
     ns = int(cols.sum())
-    x0 = layout.pack(R[rows] - shift, S[cols] - shift, np.zeros(ns), np.array([0.0, latency]))
+    u0 = np.r_[0.0, latency[rows]] if per else np.array([0.0, latency])
+    x0 = layout.pack(R[rows] - shift, S[cols] - shift, np.zeros(ns), u0)
     free = np.ones(layout.size, dtype=bool)
     free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], ns)  # offsets 0
     with single_thread():
@@ -707,4 +714,8 @@ def _refine_latency(M, receivers, senders, mask, latency, receiver_dim, loss, f_
     R1, S1, _ = layout.unpack(res.x)
     R[rows], S[cols] = R1 + shift, S1 + shift
     u, _ = layout.unpack_devices(res.x)
+    if per:
+        lat = np.array(latency, float)
+        lat[rows] = u[1:]
+        return NodeFit(R, S, None, res, latency=lat)
     return NodeFit(R, S, None, res, latency=float(u[1]))

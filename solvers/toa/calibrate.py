@@ -87,6 +87,8 @@ def calibrate(
     seed: int | np.random.Generator | None = 0,
     keep: int = 3,
     latency: bool = False,
+    receiver_delays: bool = False,
+    start: Geometry | None = None,
 ) -> Geometry:
     """Robust TOA self-calibration: RANSAC over minimal solvers, extension, bundle adjustment.
 
@@ -116,6 +118,15 @@ def calibrate(
         Estimate one delay common to every entry, ``D_ij = ||r_i - s_j|| + l``
         (:mod:`soundgeom.solvers.toa.latency`: started by a 1-D search, refined jointly in
         every bundle adjustment); the result's ``latency_m`` and ``latency_std_m``.
+    receiver_delays : bool
+        Estimate one delay per receiver instead, ``D_ij = ||r_i - s_j|| + d_i``
+        (:class:`soundgeom.solvers.toa.latency.DelayToaModel`, started from the common
+        latency); the result's ``receiver_delays_m`` and ``receiver_delays_std_m``.
+    start : Geometry, optional
+        A solution of ``D`` (with no latency) to refine instead of sampling: only the
+        robust bundle adjustment, the final fit and the classification run (the latency
+        or every delay starts at the start's ``latency_m``, else 0; how
+        :func:`soundgeom.solvers.calibrate` refits its chosen model with receiver delays).
 
     Returns
     -------
@@ -159,19 +170,22 @@ def calibrate(
         p = int(receiver_dim)
         if p != K - 1:
             raise InputError(f"receiver_dim={p} needs dim={p + 1}, got dim={K}")
-    if latency:
-        from .latency import LatencyToaModel, latency_start
+    if latency or receiver_delays:
+        from .latency import DelayToaModel, LatencyToaModel, latency_start
 
         obs = int(np.isfinite(D).sum())
         m, n = D.shape
-        unknowns = (p or K) * m + K * n + 1 - (p or K) * ((p or K) + 1) // 2
+        extra = m if receiver_delays else 1
+        unknowns = (p or K) * m + K * n + extra - (p or K) * ((p or K) + 1) // 2
+        what = "receiver delays" if receiver_delays else "a latency"
         if obs <= unknowns:
             raise InputError(
-                f"too few entries to estimate a latency: {obs} observed entries for "
-                f"{unknowns} unknowns ({m} receivers, {n} senders and the latency); add "
+                f"too few entries to estimate {what}: {obs} observed entries for "
+                f"{unknowns} unknowns ({m} receivers, {n} senders and {what}); add "
                 "receivers or senders, or give the latency"
             )
-        model: ToaModel = LatencyToaModel(D, K, p, latency_start(D, dim=K, receiver_dim=p))
+        cls = DelayToaModel if receiver_delays else LatencyToaModel
+        model: ToaModel = cls(D, K, p, latency_start(D, dim=K, receiver_dim=p))
     else:
         model = ToaModel(D, K, p)
     m, n = D.shape
@@ -182,4 +196,13 @@ def calibrate(
             f"{model.too_few()}; got {m} x {n}"
         )
     opt = Options(sigma, threshold, max_iter, confidence, seed, keep)
+    if start is not None:
+        if start.receivers.shape != (m, K) or start.n != n:
+            raise InputError(f"start must be a geometry of {m} receivers and {n} senders in {K}-D")
+        h = model.empty("start")
+        h.R, h.S = np.array(start.receivers, float), np.array(start.senders, float)
+        if h.u is not None:  # the start's latency (or none) for the latency or every delay
+            h.u = np.zeros_like(h.u)
+            h.u[1:] = start.latency_m or 0.0
+        opt.start = h
     return robust_calibrate(model, opt, "toa.calibrate")

@@ -33,7 +33,7 @@ from .calibrate import ToaModel
 from .factorization import solve_factorization
 from .lower_dim import solve_lower_dim
 
-__all__ = ["LatencyToaModel", "latency_start"]
+__all__ = ["DelayToaModel", "LatencyToaModel", "latency_start"]
 
 #: Grid points of the 1-D search and golden-section iterations after it.
 GRID = 161
@@ -204,9 +204,10 @@ class LatencyToaModel(ToaModel):
         if pr < d:
             shift[pr:] = h.R[vr][:, pr:].mean(axis=0)
         nr, ns = int(vr.sum()), int(vs.sum())
-        layout = Layout(nr, ns, d, pr, True, (1,) * nr, False, 2)
+        devs, ndev, u = self._devices(h, vr)
+        layout = Layout(nr, ns, d, pr, True, devs, False, ndev)
         Jk, Ik = np.nonzero(inliers[np.ix_(vr, vs)].T)
-        x = layout.pack(h.R[vr] - shift, h.S[vs] - shift, np.zeros(ns), h.u)
+        x = layout.pack(h.R[vr] - shift, h.S[vs] - shift, np.zeros(ns), u)
         free = np.ones(layout.size, dtype=bool)
         free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], ns)
         with np.errstate(all="ignore"):
@@ -216,10 +217,90 @@ class LatencyToaModel(ToaModel):
             except (np.linalg.LinAlgError, ValueError):
                 return rc, sc, None
         rc[vr], sc[vs] = cov["receiver_cov"], cov["sender_cov"]
-        dc = cov["device_cov"]
-        self._lat_std = float(np.sqrt(max(float(dc[0, 0]), 0.0)))
+        self._store_std(np.sqrt(np.maximum(np.diag(cov["device_cov"]), 0.0)), vr)
         return rc, sc, None
+
+    def _devices(self, h: Hypothesis, vr: np.ndarray) -> tuple[tuple[int, ...], int, np.ndarray]:
+        """Device of each placed receiver, the device count and the device offsets of the
+        packed layout: one device (the latency) for all."""
+        return (1,) * int(vr.sum()), 2, h.u
+
+    def _store_std(self, sd: np.ndarray, vr: np.ndarray) -> None:
+        self._lat_std = float(sd[0])
 
     def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
         """The latency (metres) and its 1-sigma."""
         return {"latency_m": float(h.u[1]), "latency_std_m": getattr(self, "_lat_std", math.nan)}
+
+
+class DelayToaModel(LatencyToaModel):
+    """``D_ij = ||r_i - s_j|| + d_i``: one unknown delay per receiver (metres).
+
+    A channel's own latency (or its acoustic centre) on top of the card's: the common
+    latency model with every receiver on a device of its own (``Hypothesis.u =
+    [0, d_1, ..., d_m]``), started from the common latency ``l0`` of
+    :func:`latency_start` for every receiver. Determined when the senders surround the
+    receivers (otherwise a delay trades against a move of its receiver towards them).
+    """
+
+    name = "toa-delays"
+
+    def _u0(self) -> np.ndarray:
+        return np.r_[0.0, np.full(self.m, self.l0)]
+
+    def measured(self, h: Hypothesis) -> np.ndarray:
+        """``D - d_i`` under the hypothesis' delays."""
+        return self.raw - h.u[1:, None]
+
+    def residuals(self, h: Hypothesis, M: np.ndarray | None = None) -> np.ndarray:
+        """Measured minus modelled, metres (``M``: prepared, as ``self.M``)."""
+        raw = self.raw if M is None else M + self.l0
+        return raw - h.u[1:, None] - np.linalg.norm(h.R[:, None] - h.S[None], axis=2)
+
+    def refine(self, h, mask, loss, f_scale, max_iter=100) -> Hypothesis:
+        """Joint robust bundle adjustment of the nodes and the delays."""
+        from ..refine.schur import refine_nodes
+
+        fit = refine_nodes(self.raw, h.R, h.S, None, mask, receiver_dim=self.p, loss=loss,
+                           f_scale=f_scale, max_iter=max_iter, latency=h.u[1:])  # fmt: skip
+        return Hypothesis(fit.receivers, fit.senders, None, h.problem, np.r_[0.0, fit.latency])
+
+    def solve(self, problem, rows, cols) -> list[Hypothesis]:
+        """The TOA minimal problems on ``D - l0``."""
+        out = super().solve(problem, rows, cols)
+        for h in out:
+            h.u = self._u0()
+        return out
+
+    def empty(self, problem: str = "") -> Hypothesis:
+        """Nothing placed; the starting delays."""
+        h = super().empty(problem)
+        h.u = self._u0()
+        return h
+
+    @property
+    def receiver_unknowns(self) -> int:
+        """Position and delay of one receiver."""
+        return super().receiver_unknowns + 1
+
+    def free_parameters(self, h: Hypothesis) -> int:
+        """Node parameters plus one delay per receiver."""
+        return super().free_parameters(h) - 1 + self.m
+
+    def covariances(self, h: Hypothesis, inliers: np.ndarray, noise: float):
+        """Node covariances with the delays as nuisance parameters (joint information)."""
+        self._delay_std = np.full(self.m, np.nan)
+        return super().covariances(h, inliers, noise)
+
+    def _devices(self, h: Hypothesis, vr: np.ndarray) -> tuple[tuple[int, ...], int, np.ndarray]:
+        nr = int(vr.sum())
+        return tuple(range(1, nr + 1)), nr + 1, np.r_[0.0, h.u[1:][vr]]
+
+    def _store_std(self, sd: np.ndarray, vr: np.ndarray) -> None:
+        self._delay_std = np.full(self.m, np.nan)
+        self._delay_std[vr] = sd
+
+    def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
+        """The delays (metres) and their 1-sigma."""
+        sd = getattr(self, "_delay_std", np.full(self.m, np.nan))
+        return {"receiver_delays_m": h.u[1:].copy(), "receiver_delays_std_m": sd}
