@@ -258,18 +258,20 @@ def calibrate(
         latency is kept when the criterion says it pays for its parameter (recorded in
         ``metadata["model_choice"]["latency"]``). Default False: the plain TOA model.
     receiver_delays : bool or "auto"
-        TDOA only: estimate a constant delay per receiver,
-        ``M_ij = ||r_i - s_j|| + d_i + o_j`` (a channel's latency or acoustic centre times
-        the speed of sound; receiver 0 the reference, ``d_0 = 0``;
-        :mod:`soundgeom.solvers.tdoa.delays`), ``m - 1`` more free parameters. The result
-        carries ``receiver_delays_m`` and ``receiver_delays_std_m`` (metres). ``"auto"``:
-        as ``latency="auto"``, the chosen sub-model is refitted with them and they are kept
-        when the criterion says they pay for their parameters (recorded in
-        ``metadata["model_choice"]["receiver_delays"]``), and only when every delay is
-        determined (:data:`DELAY_INFLATION`) (senders that do not
-        surround the receivers leave them undetermined: the plain model is kept). Default
-        ``"auto"`` (measured on every real set: ``docs/real-sets.md``); ignored for TOA
-        and with ``devices`` (device clocks are delays).
+        Estimate a constant delay per receiver (a channel's latency or acoustic centre
+        times the speed of sound): TDOA ``M_ij = ||r_i - s_j|| + d_i + o_j`` with receiver
+        0 the reference, ``d_0 = 0`` (:mod:`soundgeom.solvers.tdoa.delays`, ``m - 1`` more
+        free parameters); TOA ``M_ij = ||r_i - s_j|| + d_i``
+        (:class:`soundgeom.solvers.toa.latency.DelayToaModel`, ``m`` more: their common
+        part is a latency). The result carries ``receiver_delays_m`` and
+        ``receiver_delays_std_m`` (metres). ``"auto"`` (default): as ``latency="auto"``, the
+        chosen sub-model is refitted with them (started from its fit) and they are kept
+        when every delay is determined (:data:`DELAY_INFLATION`; senders on one side of
+        the receivers leave them undetermined) and the criterion says they pay for their
+        parameters (recorded in ``metadata["model_choice"]["receiver_delays"]``). Measured
+        on every real set: ``docs/real-sets.md``. Not with ``devices`` (device clocks are
+        delays) nor ``latency=True``; a fit whose rows are the senders (TOA
+        ``toa-senders-...``) keeps the plain model.
 
     Returns
     -------
@@ -350,6 +352,7 @@ def calibrate(
     auto_delays = receiver_delays == "auto" and devices is None and latency is not True
     n_delays = M.shape[0] - (1 if model == "tdoa" else 0)  # TDOA: receiver 0 the reference
     if receiver_delays is True:
+        auto_latency = False  # the delays include a latency
         if latency is True:
             raise InputError(
                 "receiver_delays and latency are exclusive (the delays include the latency)"
@@ -481,7 +484,7 @@ def calibrate(
             choices[key] = {"estimated": False, "error": f"{type(exc).__name__}: {exc}"}
             continue
         re_ = ge.residuals.T if c.swapped else ge.residuals
-        el = score(c, ge, re_, k0 + extra, math.nan)  # the delays include a latency
+        el = score(c, ge, re_, k0 + extra, math.nan)  # delays replace a kept latency
         keep_it = el["cost"] < cost_now
         choices[key] = {"cost_without": cost_now, "cost_with": el["cost"]}
         if key == "receiver_delays":  # only delays the data determine are candidates
