@@ -232,9 +232,8 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
     probe_seed = int(opt.seed) if isinstance(opt.seed, (int, np.integer)) else 0
     full = model
     cols = None
-    if (
-        model.n > SUBSET_SENDERS and opt.start is None
-    ):  # sample and score on a random subset of the senders
+    # sample and score on a random subset of the senders (a given start is refined on all)
+    if model.n > SUBSET_SENDERS and opt.start is None:
         pick = np.random.default_rng(probe_seed).permutation(model.n)[:SUBSET_SENDERS]
         cols = np.sort(pick)
         model = full.sender_subset(cols)
