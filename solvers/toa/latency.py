@@ -188,45 +188,25 @@ class LatencyToaModel(ToaModel):
         return super().free_parameters(h) + 1
 
     def covariances(self, h: Hypothesis, inliers: np.ndarray, noise: float):
-        """Node covariances with the latency as a nuisance parameter (joint information)."""
-        from ..refine.crlb import covariance
-        from ..refine.gauge import Layout
+        """Node covariances with the latency as a nuisance parameter (joint information):
+        the latency is the clock offset of a second "device" holding every receiver."""
+        from ..robust.scoring import node_covariances
 
-        m, n, d = self.m, self.n, self.K
-        rc, sc = np.full((m, d, d), np.nan), np.full((n, d, d), np.nan)
-        self._lat_std = math.nan
-        vr = h.placed_receivers & inliers.any(axis=1)
-        vs = h.placed_senders & inliers.any(axis=0)
-        if vr.sum() < 2 or not vs.any():
-            return rc, sc, None
-        pr = self.p if self.planar else d
-        shift = np.zeros(d)
-        if pr < d:
-            shift[pr:] = h.R[vr][:, pr:].mean(axis=0)
-        nr, ns = int(vr.sum()), int(vs.sum())
-        devs, ndev, u = self._devices(h, vr)
-        layout = Layout(nr, ns, d, pr, True, devs, False, ndev)
-        Jk, Ik = np.nonzero(inliers[np.ix_(vr, vs)].T)
-        x = layout.pack(h.R[vr] - shift, h.S[vs] - shift, np.zeros(ns), u)
-        free = np.ones(layout.size, dtype=bool)
-        free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], ns)
-        with np.errstate(all="ignore"):
-            try:
-                cov = covariance(x, layout, Ik, Jk, np.ones(len(Ik)), free, sigma=noise,
-                                 fix_gauge=True, dense=False)  # fmt: skip
-            except (np.linalg.LinAlgError, ValueError):
-                return rc, sc, None
-        rc[vr], sc[vs] = cov["receiver_cov"], cov["sender_cov"]
-        self._store_std(np.sqrt(np.maximum(np.diag(cov["device_cov"]), 0.0)), vr)
+        devs, ndev = self._devices()
+        rc, sc, _, dc = node_covariances(
+            h.R, h.S, np.zeros(self.n), inliers, noise, self.p,
+            devices=devs, n_devices=ndev, device_offsets=h.u, fixed_offsets=True,
+        )  # fmt: skip
+        self._store_std(dc, h, inliers)
         return rc, sc, None
 
-    def _devices(self, h: Hypothesis, vr: np.ndarray) -> tuple[tuple[int, ...], int, np.ndarray]:
-        """Device of each placed receiver, the device count and the device offsets of the
-        packed layout: one device (the latency) for all."""
-        return (1,) * int(vr.sum()), 2, h.u
+    def _devices(self) -> tuple[np.ndarray, int]:
+        """Device of each receiver and the device count of the joint information: one
+        device (the latency) holding every receiver."""
+        return np.ones(self.m, dtype=int), 2
 
-    def _store_std(self, sd: np.ndarray, vr: np.ndarray) -> None:
-        self._lat_std = float(sd[0])
+    def _store_std(self, dc: np.ndarray | None, h: Hypothesis, inliers: np.ndarray) -> None:
+        self._lat_std = math.nan if dc is None else float(np.sqrt(max(float(dc[0, 0]), 0.0)))
 
     def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
         """The latency (metres) and its 1-sigma."""
@@ -287,18 +267,14 @@ class DelayToaModel(LatencyToaModel):
         """Node parameters plus one delay per receiver."""
         return super().free_parameters(h) - 1 + self.m
 
-    def covariances(self, h: Hypothesis, inliers: np.ndarray, noise: float):
-        """Node covariances with the delays as nuisance parameters (joint information)."""
-        self._delay_std = np.full(self.m, np.nan)
-        return super().covariances(h, inliers, noise)
+    def _devices(self) -> tuple[np.ndarray, int]:
+        return np.arange(1, self.m + 1), self.m + 1
 
-    def _devices(self, h: Hypothesis, vr: np.ndarray) -> tuple[tuple[int, ...], int, np.ndarray]:
-        nr = int(vr.sum())
-        return tuple(range(1, nr + 1)), nr + 1, np.r_[0.0, h.u[1:][vr]]
-
-    def _store_std(self, sd: np.ndarray, vr: np.ndarray) -> None:
+    def _store_std(self, dc: np.ndarray | None, h: Hypothesis, inliers: np.ndarray) -> None:
         self._delay_std = np.full(self.m, np.nan)
-        self._delay_std[vr] = sd
+        vr = h.placed_receivers & inliers.any(axis=1)  # the receivers of the information
+        if dc is not None and dc.shape[0] == int(vr.sum()):
+            self._delay_std[vr] = np.sqrt(np.maximum(np.diag(dc), 0.0))
 
     def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
         """The delays (metres) and their 1-sigma."""
