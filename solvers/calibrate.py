@@ -87,6 +87,11 @@ TDOA_THIN = 0.15
 #: one side 2,700. Without this gate the criterion took delays of up to 42 and 32 cm on two
 #: of the 8 data1 subsets (8.6 -> 15.4 cm and 7.2 -> 21.3 cm microphone RMS).
 DELAY_INFLATION = 10.0
+#: ... and only when every delay is below DELAY_MAX_FRACTION of the receivers' RMS spread:
+#: a channel's latency or acoustic centre is small against the array (Pyramic: 5 mm at a
+#: 0.12 m spread, 0.04); delays as large as the array are model error absorbed (measured:
+#: 3-D data fitted in 2-D took delays of up to 4.6 m at a 2 m spread).
+DELAY_MAX_FRACTION = 0.25
 _SUFFIX = {1: "collinear", 2: "planar"}
 #: A planar-scene TOA fit whose receivers are all within LINE_K of their 1-sigma of their
 #: best-fit line does not determine its receivers' second coordinate: the collinear model
@@ -491,12 +496,21 @@ def calibrate(
             infl = _delay_inflation(ge, model)
             choices[key]["inflation"] = infl
             choices[key]["determined"] = infl <= DELAY_INFLATION
+            R = ge.receivers[np.isfinite(ge.receivers).all(axis=1)]
+            spread = float(np.sqrt(np.mean(np.sum((R - R.mean(axis=0)) ** 2, axis=1))))
+            big = float(np.nanmax(np.abs(ge.receiver_delays_m)))
             if not infl <= DELAY_INFLATION:
                 keep_it = False
                 choices[key]["reason"] = (
                     f"delays undetermined: a delay's 1-sigma is {infl:.3g} times that of a "
                     f"row mean (> {DELAY_INFLATION:g}; senders on one side of a receiver "
                     "trade its delay against a move towards them)"
+                )
+            elif not big <= DELAY_MAX_FRACTION * spread:
+                keep_it = False
+                choices[key]["reason"] = (
+                    f"delays of up to {big:.3g} m against a receiver spread of {spread:.3g} m "
+                    f"(> {DELAY_MAX_FRACTION:g}): model error, not channel delays"
                 )
         choices[key]["estimated"] = bool(keep_it)
         if key == "latency":
