@@ -74,6 +74,24 @@ TRUNCATION = 3.0
 #: are thinner than this (smallest / largest principal spread). It is a cost gate only,
 #: the choice is made by the criterion; 3-D arrays (data1: 0.42) are far above it.
 TDOA_THIN = 0.15
+#: Receiver delays (``receiver_delays="auto"``) are a candidate only when the data
+#: determine them: every delay's 1-sigma (from the joint information) at most
+#: DELAY_INFLATION times ``sigma / sqrt(n_i)``, the 1-sigma it would have as the only
+#: unknown of its row (``n_i`` inlier entries); the criterion then decides. The ratio
+#: measures how much a delay trades against the receiver's position, whatever the noise
+#: and the number of senders. Measured (docs/real-sets.md): Pyramic 2.7 (senders in every
+#: azimuth); data1 45 and its 55-chirp subsets 40-51 (the speaker moves inside the array,
+#: so every microphone hears it from one side, the mean of its unit directions 0.60-0.94
+#: long); random synthetic scenes, 1 mm noise: TDOA 10 x 30 4.3, TOA 8 x 40 6.2 and 8 x 20
+#: 18 (the common part of TOA delays is a latency, weakly fixed by the data); senders on
+#: one side 2,700. Without this gate the criterion took delays of up to 42 and 32 cm on two
+#: of the 8 data1 subsets (8.6 -> 15.4 cm and 7.2 -> 21.3 cm microphone RMS).
+DELAY_INFLATION = 10.0
+#: ... and only when every delay is below DELAY_MAX_FRACTION of the receivers' RMS spread:
+#: a channel's latency or acoustic centre is small against the array (Pyramic: 5 mm at a
+#: 0.12 m spread, 0.04); delays as large as the array are model error absorbed (measured:
+#: 3-D data fitted in 2-D took delays of up to 4.6 m at a 2 m spread).
+DELAY_MAX_FRACTION = 0.25
 _SUFFIX = {1: "collinear", 2: "planar"}
 #: A planar-scene TOA fit whose receivers are all within LINE_K of their 1-sigma of their
 #: best-fit line does not determine its receivers' second coordinate: the collinear model
@@ -193,6 +211,7 @@ def calibrate(
     devices: Any = None,
     drift: bool = False,
     latency: bool | str = False,
+    receiver_delays: bool | str = "auto",
 ) -> Geometry:
     """Robust self-calibration of a TOA or TDOA matrix, the sub-model chosen by evidence.
 
@@ -243,6 +262,21 @@ def calibrate(
         ``"auto"``: the sub-model is chosen without it, then refitted with it, and the
         latency is kept when the criterion says it pays for its parameter (recorded in
         ``metadata["model_choice"]["latency"]``). Default False: the plain TOA model.
+    receiver_delays : bool or "auto"
+        Estimate a constant delay per receiver (a channel's latency or acoustic centre
+        times the speed of sound): TDOA ``M_ij = ||r_i - s_j|| + d_i + o_j`` with receiver
+        0 the reference, ``d_0 = 0`` (:mod:`soundgeom.solvers.tdoa.delays`, ``m - 1`` more
+        free parameters); TOA ``M_ij = ||r_i - s_j|| + d_i``
+        (:class:`soundgeom.solvers.toa.latency.DelayToaModel`, ``m`` more: their common
+        part is a latency). The result carries ``receiver_delays_m`` and
+        ``receiver_delays_std_m`` (metres). ``"auto"`` (default): as ``latency="auto"``, the
+        chosen sub-model is refitted with them (started from its fit) and they are kept
+        when every delay is determined (:data:`DELAY_INFLATION`; senders on one side of
+        the receivers leave them undetermined) and the criterion says they pay for their
+        parameters (recorded in ``metadata["model_choice"]["receiver_delays"]``). Measured
+        on every real set: ``docs/real-sets.md``. Not with ``devices`` (device clocks are
+        delays) nor ``latency=True``; a fit whose rows are the senders (TOA
+        ``toa-senders-...``) keeps the plain model.
 
     Returns
     -------
@@ -318,6 +352,20 @@ def calibrate(
             )
         kw["latency"] = True
         n_device_params = 1
+    if receiver_delays not in (True, False, "auto"):
+        raise InputError(f"receiver_delays must be True, False or 'auto', got {receiver_delays!r}")
+    auto_delays = receiver_delays == "auto" and devices is None and latency is not True
+    n_delays = M.shape[0] - (1 if model == "tdoa" else 0)  # TDOA: receiver 0 the reference
+    if receiver_delays is True:
+        auto_latency = False  # the delays include a latency
+        if latency is True:
+            raise InputError(
+                "receiver_delays and latency are exclusive (the delays include the latency)"
+            )
+        if devices is not None:
+            raise InputError("receiver_delays and devices are exclusive (device clocks are delays)")
+        kw["receiver_delays"] = True
+        n_device_params = n_delays
     if devices is not None:
         if model != "tdoa":
             raise InputError("devices (asynchronous recorders) need model='tdoa'")
@@ -416,27 +464,64 @@ def calibrate(
     evidence.sort(key=lambda e: order.index(e["model"]))
     best = int(np.argmin(costs))  # ties: the first, i.e. the simplest
     c, g, k = fits[best]
-    lat_choice: dict[str, Any] | None = None
-    if auto_latency:  # the chosen sub-model again, with the latency: kept when it pays
+    # the chosen sub-model again with each extra parameter set asked for "auto": kept when
+    # the criterion says it pays (cost with the extra parameters below the cost without)
+    extensions = []
+    if auto_latency:
+        extensions.append(("latency", "latency", 1))
+    if auto_delays:
+        extensions.append(("receiver_delays", "receiver_delays", n_delays))
+    choices: dict[str, dict[str, Any]] = {}
+    cost_now = costs[best]
+    k0 = k  # the chosen sub-model's parameters, before any extension
+    for key, arg, extra in extensions:
         A = M.T if c.swapped else M
+        if key == "receiver_delays" and c.swapped:
+            choices[key] = {"estimated": False, "error": "the fit's rows are the senders"}
+            continue
         try:
-            gl = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, latency=True, **kw)
+            # receiver delays start from the chosen fit (they are small; no new sampling)
+            warm = {"start": g} if key == "receiver_delays" else {}
+            ge = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, **{arg: True}, **warm,
+                        **kw)  # fmt: skip
         except (InputError, SolveError) as exc:
-            log.info("latency not fitted: %s", exc)
-            lat_choice = {"estimated": False, "error": f"{type(exc).__name__}: {exc}"}
+            log.info("%s not fitted: %s", key, exc)
+            choices[key] = {"estimated": False, "error": f"{type(exc).__name__}: {exc}"}
+            continue
+        re_ = ge.residuals.T if c.swapped else ge.residuals
+        el = score(c, ge, re_, k0 + extra, math.nan)  # delays replace a kept latency
+        keep_it = el["cost"] < cost_now
+        choices[key] = {"cost_without": cost_now, "cost_with": el["cost"]}
+        if key == "receiver_delays":  # only delays the data determine are candidates
+            infl = _delay_inflation(ge, model)
+            choices[key]["inflation"] = infl
+            choices[key]["determined"] = infl <= DELAY_INFLATION
+            R = ge.receivers[np.isfinite(ge.receivers).all(axis=1)]
+            spread = float(np.sqrt(np.mean(np.sum((R - R.mean(axis=0)) ** 2, axis=1))))
+            big = float(np.nanmax(np.abs(ge.receiver_delays_m)))
+            if not infl <= DELAY_INFLATION:
+                keep_it = False
+                choices[key]["reason"] = (
+                    f"delays undetermined: a delay's 1-sigma is {infl:.3g} times that of a "
+                    f"row mean (> {DELAY_INFLATION:g}; senders on one side of a receiver "
+                    "trade its delay against a move towards them)"
+                )
+            elif not big <= DELAY_MAX_FRACTION * spread:
+                keep_it = False
+                choices[key]["reason"] = (
+                    f"delays of up to {big:.3g} m against a receiver spread of {spread:.3g} m "
+                    f"(> {DELAY_MAX_FRACTION:g}): model error, not channel delays"
+                )
+        choices[key]["estimated"] = bool(keep_it)
+        if key == "latency":
+            choices[key].update(latency_m=ge.latency_m, latency_std_m=ge.latency_std_m)
         else:
-            rl = gl.residuals.T if c.swapped else gl.residuals
-            el = score(c, gl, rl, k + 1, math.nan)
-            keep_it = el["cost"] < costs[best]
-            lat_choice = {
-                "estimated": bool(keep_it),
-                "cost_without": costs[best],
-                "cost_with": el["cost"],
-                "latency_m": gl.latency_m,
-                "latency_std_m": gl.latency_std_m,
-            }
-            if keep_it:
-                g = gl
+            choices[key].update(
+                receiver_delays_m=ge.receiver_delays_m.tolist(),
+                receiver_delays_std_m=ge.receiver_delays_std_m.tolist(),
+            )
+        if keep_it:
+            g, k, cost_now = ge, k0 + extra, el["cost"]
     if covariances and g.inliers is not None:
         _try_covariances(g, model, float(g.metadata.get("sigma_m", scale)))
     if c.swapped:
@@ -460,9 +545,20 @@ def calibrate(
         "entries": N,
         "candidates": evidence,
     }
-    if lat_choice is not None:
-        g.metadata["model_choice"]["latency"] = lat_choice
+    g.metadata["model_choice"].update(choices)
     return g
+
+
+def _delay_inflation(g: Geometry, model: str) -> float:
+    """Largest ratio of a receiver delay's 1-sigma to ``noise / sqrt(n_i)`` (inf: a delay
+    without a finite 1-sigma); TDOA's reference receiver (delay 0 by the gauge) is left out."""
+    sd = np.asarray(g.receiver_delays_std_m, float)
+    n_i = g.inliers.sum(axis=1) if g.inliers is not None else np.isfinite(g.residuals).sum(1)
+    start = 1 if model == "tdoa" else 0
+    sd, n_i = sd[start:], n_i[start:]
+    if not sd.size or not np.isfinite(sd).all() or not g.noise_m or (n_i == 0).any():
+        return math.inf
+    return float(np.max(sd * np.sqrt(n_i) / float(g.noise_m)))
 
 
 def _off_line(g: Geometry) -> bool | None:
