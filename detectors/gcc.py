@@ -246,27 +246,48 @@ def refine_peak(
         else _taylor_coefficients(G, k0, n)
     )
     Q = c.shape[1]
-    q = np.arange(Q)
-    c12 = np.zeros((k0.size, 2, Q - 1))
-    c12[:, 0] = c[:, 1:] * q[1:]  # r'(k0 + x) = sum_q c12[:, 0, q] x**q
-    c12[:, 1, :-1] = c12[:, 0, 1:] * q[1:-1]  # r''
+    q = np.arange(Q, dtype=float)[:, None]
+    ct = np.ascontiguousarray(c.T)  # (Q, p): one row per power, vectorised over peaks
+    c1 = ct[1:] * q[1:]  # r'(k0 + x) = sum_q c1[q] x**q
+    c2 = c1[1:] * q[1:-1]  # r''
     x = d.copy()
-    V = np.empty((x.size, Q))
-    V[:, 0] = 1.0
+    V = np.empty((Q, x.size))
+    act, xa, c1a, c2a, Va = None, x, c1, c2, V  # the peaks still moving (all at first)
     for _ in range(6):  # quadratic convergence from the parabolic estimate: ~3 steps
-        V[:, 1:] = x[:, None]
-        np.cumprod(V, axis=1, out=V)  # powers of x
-        f = np.einsum("ikj,ij->ik", c12, V[:, : Q - 1])
+        _powers(xa, Va)
+        f1 = np.einsum("ji,ji->i", c1a, Va[: Q - 1])
+        f2 = np.einsum("ji,ji->i", c2a, Va[: Q - 2])
         # Newton where r is concave, else a half-sample step uphill
-        step = np.clip(-f[:, 0] / np.minimum(f[:, 1], -1e-300), -0.5, 0.5)
-        x += step
-        if np.abs(step).max() < 1e-5:  # the error is now ~|step|**2 / 20: 1e-11
+        step = np.clip(-f1 / np.minimum(f2, -1e-300), -0.5, 0.5)
+        xa += step
+        moving = np.abs(step) >= 1e-5  # else the error is ~|step|**2 / 20: 1e-11
+        if not moving.any():
             break
+        if moving.mean() < 0.5:  # iterate on the peaks still moving only
+            if act is not None:
+                x[act] = xa
+            act = np.flatnonzero(moving) if act is None else act[moving]
+            xa, c1a, c2a, Va = x[act], c1[:, act], c2[:, act], V[:, act]
+    if act is not None:
+        x[act] = xa
     # Stay within one sample of the integer peak (otherwise keep the parabolic estimate).
     x = np.where(np.abs(x) > 1.0, d, x)
-    V[:, 1:] = x[:, None]
-    np.cumprod(V, axis=1, out=V)
-    return k0 + x, np.einsum("ij,ij->i", c, V)
+    return k0 + x, np.einsum("ji,ji->i", ct, _powers(x, V))
+
+
+def _powers(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out[q] = x**q`` for q = 0..Q-1 (out shape (Q, p)), by doubling: log2(Q) products
+    of whole blocks instead of a cumulative product along the short axis."""
+    Q = out.shape[0]
+    out[0] = 1.0
+    if Q > 1:
+        out[1] = x
+    k = 2
+    while k < Q:
+        h = min(k, Q - k)
+        np.multiply(out[:h], out[k - 1] * x, out=out[k : k + h])
+        k += h
+    return out
 
 
 def _refine_one(G: np.ndarray, r: np.ndarray, k0: int, n: int) -> tuple[np.ndarray, np.ndarray]:
