@@ -36,7 +36,7 @@ from soundgeom.solvers.align import compare, robust_procrustes
 
 from . import ambient
 from .atomic import staged_dir, write_text
-from .lowdim import axial_frame, scene_dim
+from .lowdim import axial_frame, compare_axial, scene_dim
 from .progress import Steps
 from .recording import (
     Recording,
@@ -1142,8 +1142,12 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         )
         log.warning("warning: %s", notes[-1])
         ref_r = ref_s = None
-    if ref_r is not None:
+    if ref_r is not None and p == 1 and scene_dim(g) == 3:  # the axis stays in place
+        cmp_ = compare_axial(g, ref_r, ref_s, robust=True)
+        ref_r, ref_s = cmp_.reference.receivers, cmp_.reference.senders
+    elif ref_r is not None:
         cmp_ = compare(g, Geometry(ref_r, ref_s), reflection=True, robust=True)
+    if cmp_ is not None:
         if not _reference_notes(cmp_, g, notes):
             cmp_ = ref_r = ref_s = None
         else:  # the rows left out are not drawn or compared

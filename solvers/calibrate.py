@@ -91,6 +91,7 @@ class _Candidate:
     swapped: bool  # rows of the fit are the senders
     scene_dim: int | None = None  # every node in a subspace of this dimension
     drift: bool | None = None  # asynchronous devices: fit the clock drift
+    latency: bool = False  # TOA: one common delay fitted (latency="auto")
 
 
 def _candidates(model: str, dim: int, receiver_dim: int | None, m: int, n: int) -> list[_Candidate]:
@@ -240,9 +241,12 @@ def calibrate(
         ``M_ij = ||r_i - s_j|| + l`` (a sound card's output-to-input latency times the
         speed of sound; :mod:`soundgeom.solvers.toa.latency`), in every candidate (one more
         free parameter). The result carries ``latency_m`` and ``latency_std_m`` (metres).
-        ``"auto"``: the sub-model is chosen without it, then refitted with it, and the
-        latency is kept when the criterion says it pays for its parameter (recorded in
-        ``metadata["model_choice"]["latency"]``). Default False: the plain TOA model.
+        ``"auto"``: every sub-model is fitted without and with it, and the criterion
+        chooses among all of them (the latency one more parameter): the sub-model is
+        chosen on the data with their delay explained, which matters most for collinear
+        receivers, where a latency left out is only absorbed by the freer 3-D model
+        (recorded in ``metadata["model_choice"]["latency"]``: the chosen sub-model's cost
+        without and with it). Default False: the plain TOA model.
 
     Returns
     -------
@@ -330,6 +334,8 @@ def calibrate(
             c.name = c.name.replace("tdoa", "tdoa-async", 1)
             c.drift = bool(drift)
         n_device_params = len(set(np.asarray(devices).tolist())) - 1
+    if auto_latency:  # each sub-model without, then with the latency
+        cands += [replace(c, latency=True) for c in cands]
     if model == "tdoa" and len(cands) > 1:  # full model first: the gate needs it
         cands = cands[-1:] + cands[:-1]
     if devices is not None and drift is None:  # each sub-model without, then with drift
@@ -356,6 +362,8 @@ def calibrate(
         A = M.T if c.swapped else M
         if c.drift is not None:
             kw["drift"] = c.drift
+        if auto_latency:
+            kw["latency"] = c.latency
         try:
             g = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, **kw)
         except (InputError, SolveError) as exc:
@@ -366,6 +374,8 @@ def calibrate(
             log.info("model %s not fitted: %s", c.name, exc)
             errors.append((c, exc))
             evidence.append({"model": c.name, "error": f"{type(exc).__name__}: {exc}"})
+            if auto_latency:
+                evidence[-1]["latency"] = c.latency
             continue
         if c.scene_dim is not None and model == "toa" and receiver_dim is None:
             off = _off_line(g)
@@ -376,7 +386,7 @@ def calibrate(
                 continue
         rows_p = c.receiver_dim if c.receiver_dim is not None else c.fit_dim
         k = free_parameters(g.receivers, g.senders, g.offsets, c.fit_dim, rows_p)
-        k += n_device_params * (2 if c.drift else 1)
+        k += n_device_params * (2 if c.drift else 1) + int(c.latency)
         fits.append((c, g, k))
     if not fits:
         if len(errors) == 1:
@@ -410,33 +420,29 @@ def calibrate(
         }
 
     scored = [score(c, g, r, k, s) for (c, g, k), r, s in zip(fits, res, sig_c)]
+    if auto_latency:
+        for (c, _, _), e in zip(fits, scored):
+            e["latency"] = c.latency
     evidence.extend(scored)
     costs = [e["cost"] for e in scored]
-    order = [c.name for c in cands]
-    evidence.sort(key=lambda e: order.index(e["model"]))
+    order = [c.name for c in cands if not c.latency]
+    evidence.sort(key=lambda e: (order.index(e["model"]), bool(e.get("latency"))))
     best = int(np.argmin(costs))  # ties: the first, i.e. the simplest
     c, g, k = fits[best]
     lat_choice: dict[str, Any] | None = None
-    if auto_latency:  # the chosen sub-model again, with the latency: kept when it pays
-        A = M.T if c.swapped else M
-        try:
-            gl = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, latency=True, **kw)
-        except (InputError, SolveError) as exc:
-            log.info("latency not fitted: %s", exc)
-            lat_choice = {"estimated": False, "error": f"{type(exc).__name__}: {exc}"}
+    if auto_latency:  # the chosen sub-model without and with the latency
+        pair = {cc.latency: (i, gg) for i, (cc, gg, _) in enumerate(fits) if cc.name == c.name}
+        lat_choice = {"estimated": c.latency}
+        if False in pair:
+            lat_choice["cost_without"] = costs[pair[False][0]]
+        if True in pair:
+            gl = pair[True][1]
+            lat_choice.update(cost_with=costs[pair[True][0]], latency_m=gl.latency_m,
+                              latency_std_m=gl.latency_std_m)  # fmt: skip
         else:
-            rl = gl.residuals.T if c.swapped else gl.residuals
-            el = score(c, gl, rl, k + 1, math.nan)
-            keep_it = el["cost"] < costs[best]
-            lat_choice = {
-                "estimated": bool(keep_it),
-                "cost_without": costs[best],
-                "cost_with": el["cost"],
-                "latency_m": gl.latency_m,
-                "latency_std_m": gl.latency_std_m,
-            }
-            if keep_it:
-                g = gl
+            err = [e for cc, e in errors if cc.name == c.name and cc.latency]
+            if err:
+                lat_choice["error"] = f"{type(err[0]).__name__}: {err[0]}"
     if covariances and g.inliers is not None:
         _try_covariances(g, model, float(g.metadata.get("sigma_m", scale)))
     if c.swapped:
