@@ -89,7 +89,7 @@ def compare_axial(estimate, ref_receivers: np.ndarray, ref_senders: np.ndarray, 
     from soundgeom.solvers import Geometry
     from soundgeom.solvers.align import compare
 
-    m, n = estimate.m, estimate.n
+    n = estimate.n
     e_ax = estimate.copy()  # the fit's own axial frame: receivers on x, senders at rho >= 0
     e_ax.receivers, e_ax.senders = axial_frame(estimate.receivers, estimate.senders)
     rr, rs = axial_frame(ref_receivers, ref_senders)

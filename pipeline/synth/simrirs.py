@@ -102,6 +102,7 @@ def simulate_rirs(
     fs: int = 48000,
     transducers: str | tx.Transducers | None = "real",
     length_s: float | None = None,
+    max_order: int | None = None,
     seed: int = 0,
 ) -> MeasuredRirs:
     """Impulse responses of a shoebox room in the format of a measured file.
@@ -123,6 +124,9 @@ def simulate_rirs(
     length_s : float, optional
         Responses cut to this length, seconds (default ``rt60`` plus the longest direct
         path).
+    max_order : int, optional
+        Image-source order (default: from ``rt60``, Sabine); a lower order keeps the
+        early reflections and shortens the simulation (tests).
     seed : int
         Seeds the ray tracer (unused by the image-source model).
 
@@ -136,7 +140,7 @@ def simulate_rirs(
     mics = np.asarray(mics, dtype=float).reshape(-1, 3)
     speakers = np.asarray(speakers, dtype=float).reshape(-1, 3)
     t = tx.named(transducers)
-    room = rooms.RoomSpec(tuple(float(v) for v in dims), rt60=float(rt60))
+    room = rooms.RoomSpec(tuple(float(v) for v in dims), rt60=float(rt60), max_order=max_order)
     centres, sdirs, mdir, lat = tx.apply(t, speakers, mics, fs)
     off = rooms.fd_offset()
     impulse = tx.filtered(t, np.array([1.0]), fs)
@@ -146,7 +150,9 @@ def simulate_rirs(
     h = np.zeros((m, n, L))
     for j in range(n):
         e = rooms.Emission(centres[j], impulse, off + lat, 1.0, sdirs[j])
-        y, _ = rooms.render(room, mics, [e], fs, length=off + L, seed=seed + j, mic_directivity=mdir)
+        y, _ = rooms.render(
+            room, mics, [e], fs, length=off + L, seed=seed + j, mic_directivity=mdir
+        )
         h[:, j] = y[:, off:]
     info = {"transducers": t.to_dict(), "rt60": rt60, "dims": list(dims), "latency_samples": lat}
     return MeasuredRirs(
