@@ -28,6 +28,7 @@ depend on it.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +73,12 @@ FAR_K = 1000.0
 #: re-weighted Gauss–Newton steps converge linearly in the receivers when weakly
 #: determined senders amplify their moves (0 keeps the re-weighted steps throughout).
 NEWTON_REL = 1e-5
+#: Floor of the Marquardt scaling, relative to the largest Gauss–Newton diagonal.
+DIAG_FLOOR = 1e-4
+#: Rounds of :func:`_plane_escape` after convergence, and the height (relative to the
+#: scene's size) below which a sender counts as lying in the receivers' subspace.
+ESCAPES = 3
+ESCAPE_REL = 1e-6
 #: Damping increases a Newton step gets before the re-weighted step is tried instead.
 NEWTON_TRIES = 2
 #: Floor of the Newton weights relative to the IRLS weight ``rho'``.
@@ -360,6 +367,95 @@ def schur_lm(
     -------
     LMResult
     """
+    res = _lm(x0, layout, I, J, z, loss=loss, f_scale=f_scale, free=free,
+              max_iter=max_iter, tol=tol)  # fmt: skip
+    for _ in range(ESCAPES):  # senders held in the receivers' subspace by symmetry
+        x1 = _plane_escape(res.x, layout, I, J, z, res.fun, loss, f_scale, free)
+        if x1 is None:
+            break
+        left = max(max_iter - res.iterations, 1)
+        r1 = _lm(x1, layout, I, J, z, loss=loss, f_scale=f_scale, free=free,
+                 max_iter=left, tol=tol)  # fmt: skip
+        if not r1.cost < res.cost:
+            break
+        res = dataclasses.replace(r1, iterations=res.iterations + r1.iterations,
+                                  nfev=res.nfev + r1.nfev + 1)  # fmt: skip
+    return res
+
+
+def _plane_escape(
+    x: np.ndarray,
+    layout: Layout,
+    I: np.ndarray,
+    J: np.ndarray,
+    z: np.ndarray,
+    e: np.ndarray,
+    loss: str,
+    f_scale: float,
+    free: np.ndarray | None,
+) -> np.ndarray | None:
+    """Move senders stuck in the receivers' subspace off it, when that lowers the cost.
+
+    With receivers in a ``d - 1``-dimensional subspace (``pr = d - 1``) a sender's height
+    above it enters the model only through its square: height 0 is a stationary point of
+    the cost in that coordinate (the gradient and the Gauss–Newton curvature vanish), which
+    no Levenberg–Marquardt step leaves, even when the cost falls along it (a saddle). The
+    linear solvers put senders exactly there when they clamp a negative squared height
+    (:func:`soundgeom.solvers.toa.lower_dim.solve_lower_dim`), and a step can land there.
+    Along ``u = h^2`` the model is ``d + u / (2 d)`` to first order, so the cost of sender
+    j's entries is quadratic in ``u`` with minimum
+    ``u* = -2 sum(w e / d) / sum(w / d^2)`` (``e`` model minus measurement, ``w`` the
+    robust weights); senders with ``u* > 0`` get height ``sqrt(u*)``.
+
+    Returns
+    -------
+    ndarray or None
+        The moved parameters, or None when no sender is stuck with ``u* > 0``.
+    """
+    pr, d = layout.pr, layout.d
+    if pr != d - 1 or layout.drift:
+        return None
+    R, S, _ = layout.unpack(x)
+    hcol = layout.nr + np.arange(layout.n) * layout.ps + (d - 1)
+    if free is not None:
+        movable = free[hcol].astype(bool)
+    else:
+        movable = np.ones(layout.n, dtype=bool)
+    scale = max(float(np.abs(R).max()), float(np.abs(S[:, :d]).max()), 1e-300)
+    stuck = movable & (np.abs(S[:, d - 1]) <= ESCAPE_REL * scale)
+    if not stuck.any():
+        return None
+    dist = np.linalg.norm(R[I] - S[J, :d], axis=1)
+    if layout.nq:  # the devices' drift factor (1 without drift)
+        dist = dist * (1.0 + layout.unpack_devices(x)[1][layout.device_array[I]])
+    w = rho1((e / f_scale) ** 2, loss)
+    ok = dist > 0
+    inv = np.where(ok, 1.0 / np.where(ok, dist, 1.0), 0.0)
+    num = np.bincount(J, w * e * inv, minlength=layout.n)
+    den = np.bincount(J, w * inv * inv, minlength=layout.n)
+    u = np.where(den > 0, -2.0 * num / np.where(den > 0, den, 1.0), 0.0)
+    move = stuck & (u > 0)
+    if not move.any():
+        return None
+    x1 = np.array(x, dtype=float)
+    x1[hcol[move]] = np.sqrt(u[move])
+    return x1
+
+
+def _lm(
+    x0: np.ndarray,
+    layout: Layout,
+    I: np.ndarray,
+    J: np.ndarray,
+    z: np.ndarray,
+    *,
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    free: np.ndarray | None = None,
+    max_iter: int = 100,
+    tol: float = 1e-10,
+) -> LMResult:
+    """The Levenberg–Marquardt iterations of :func:`schur_lm` (no plane escape)."""
     m, n, pr, ps, d = layout.m, layout.n, layout.pr, layout.ps, layout.d
     nr, nq, ng = layout.nr, layout.nq, layout.ng
     x = np.array(x0, dtype=float)
@@ -406,7 +502,10 @@ def schur_lm(
         g_g = gg.T @ we if nq else None
         # Newton steps (exact Hessian) once the re-weighted ones converge slowly; a
         # Newton step that fails falls back to the re-weighted one at the same damping
-        modes = [True, False] if (nq == 0 and NEWTON_REL and rel < NEWTON_REL) else [False]
+        # (device offsets and the TOA latency enter linearly: the curvature is the
+        # senders' alone; drifts multiply the distances and are left to Gauss-Newton)
+        newton_ok = NEWTON_REL and rel < NEWTON_REL and (nq == 0 or not layout.drift)
+        modes = [True, False] if newton_ok else [False]
         accepted = False
         lam_start = lam
         for newton in modes:
@@ -418,6 +517,10 @@ def schur_lm(
             A_k = wr[:, :, None] * gs[:, None, :]
             d_r = Pr @ (wr * gr) + fixed_r  # Marquardt scaling: Gauss-Newton diagonals
             d_s = Ps @ (ws * gs) + fixed_s
+            # floored: a coordinate the model does not see to first order (a sender's
+            # height at 0 above the receivers' subspace) would get no damping at all
+            floor = DIAG_FLOOR * max(float(d_r.max(initial=0.0)), float(d_s.max(initial=0.0)))
+            d_r, d_s = np.maximum(d_r, floor), np.maximum(d_s, floor)
             if newton:  # + rho' e times the model's curvature
                 Q = _sender_curvature(x, layout, I, J) * we[:, None, None]
                 mr_k, ms_k = fr[I], fs[J, :d]
