@@ -43,8 +43,8 @@ def _ls_from_truth(D, R, S, latency, mask):
     r = least_squares(fun, x0, method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14)
     x = r.x
     z = np.zeros(m)
-    g = Geometry(np.column_stack([x[:m], z, z]),
-                 np.column_stack([x[m : m + n], np.abs(x[m + n : m + 2 * n]), np.zeros(n)]))  # fmt: skip
+    senders = np.column_stack([x[m : m + n], np.abs(x[m + n : m + 2 * n]), np.zeros(n)])
+    g = Geometry(np.column_stack([x[:m], z, z]), senders)
     return g, float(np.sqrt(np.mean(r.fun**2))), float(x[-1])
 
 
