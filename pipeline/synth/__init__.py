@@ -30,6 +30,7 @@ __all__ = [
     "measured",
     "rooms",
     "signals",
+    "simrirs",
     "synthesize",
     "synthesize_measured",
     "transducers",
@@ -44,6 +45,6 @@ def __getattr__(name: str) -> Any:
         return getattr(importlib.import_module(".scenarios", __name__), name)
     if name in _MEASURED:
         return getattr(importlib.import_module(".measured", __name__), name)
-    if name in ("rooms", "signals", "measured", "transducers"):
+    if name in ("rooms", "signals", "measured", "transducers", "simrirs"):
         return importlib.import_module(f".{name}", __name__)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
