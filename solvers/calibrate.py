@@ -359,6 +359,13 @@ def calibrate(
                 evidence.append({"model": c.name, "skipped": "the full fit's receivers are "
                                  f"not thin (thickness >= {TDOA_THIN})"})  # fmt: skip
                 continue
+        if c.latency and any(cc.name == c.name and not cc.latency
+                             and isinstance(e, DegenerateError) for cc, e in errors):  # fmt: skip
+            # degenerate for the data without the latency: so with it (a latency would
+            # only hide the cause, e.g. collinear receivers told coplanar)
+            evidence.append({"model": c.name, "latency": True,
+                             "skipped": "degenerate without the latency"})  # fmt: skip
+            continue
         A = M.T if c.swapped else M
         if c.drift is not None:
             kw["drift"] = c.drift
