@@ -111,18 +111,15 @@ def test_synthetic_tdoa_planar_receivers():
     assert names == ["tdoa", "tdoa-receivers-planar", "tdoa-planar-scene"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="robust TDOA calibration with coplanar receivers stops short of the ML optimum "
-    "(residual 0.72 mm, was 0.91 mm before issue 15's LM; a bundle adjustment from its "
-    "result reaches 0.65 mm, the 3-D fit 0.62 mm), so the criterion cannot prefer it",
-)
 def test_synthetic_tdoa_planar_receivers_noisy():
     rng = np.random.default_rng(1)
     mics = np.column_stack([rng.uniform(-1, 1, (10, 2)), np.zeros(10)])
     t = Geometry(mics, rng.uniform(-3, 3, (25, 3)), rng.uniform(0, 2, 25), receiver_dim=2)
     calibrate(t.tdoa(), "tdoa")  # the same random draws as the exact case above
-    # with noise both fit, the 3-D one loses on its extra parameters
+    # with noise both fit, the 3-D one loses on its extra parameters (the coplanar fit
+    # reaches the ML optimum, 0.65 mm, since the Schur LM changes of issue 14 (floored
+    # Marquardt scaling, Newton tail with linear device parameters); it
+    # stopped at 0.72 mm before)
     Z = t.tdoa() + 1e-3 * rng.normal(size=(10, 25))
     g = calibrate(Z, "tdoa")
     by = {c["model"]: c for c in g.metadata["model_choice"]["candidates"]}
