@@ -24,14 +24,21 @@ HEADER = (
 )
 
 
-def best_time(fn: Callable[[], object], *, repeat: int = 5, number: int = 1) -> float:
-    """Best-of-``repeat`` wall time of ``number`` calls of ``fn``, seconds per call."""
+def best_time(
+    fn: Callable[[], object],
+    *,
+    repeat: int = 5,
+    number: int = 1,
+    clock: Callable[[], float] = time.perf_counter,
+) -> float:
+    """Best-of-``repeat`` time of ``number`` calls of ``fn``, seconds per call: wall time,
+    or this process's CPU time with ``clock=time.process_time``."""
     best = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(number):
             fn()
-        best = min(best, (time.perf_counter() - t0) / number)
+        best = min(best, (clock() - t0) / number)
     return best
 
 

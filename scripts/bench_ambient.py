@@ -344,6 +344,11 @@ def _noise_blocks(m: int, fs: float, seconds: float, block: int, seed: int = 0):
 
 
 def bench_speed(seconds: float):
+    from _bench import best_time
+
+    def _cpu(fn, repeat: int) -> float:
+        return best_time(fn, repeat=repeat, clock=time.process_time)
+
     from soundgeom import detectors as D
 
     fs, m, md = 48000.0, 8, 0.003
@@ -354,8 +359,8 @@ def bench_speed(seconds: float):
         nonlocal fr
         fr = D.tdoa_frames(x, fs, max_delay=md)
 
-    cpu = _cpu_best(run, 3)
-    cpu50 = _cpu_best(lambda: D.tdoa_frames(x, fs, max_delay=md, hop_s=0.05), 3)
+    cpu = _cpu(run, 3)
+    cpu50 = _cpu(lambda: D.tdoa_frames(x, fs, max_delay=md, hop_s=0.05), 3)
     # baseline: the plain per-frame, per-pair loop of gcc_phat (first 40 frames)
     L, H = round(fr.frame_s * fs), round(fr.hop_s * fs)
     taper = np.hanning(L + 2)[1:-1]
@@ -367,8 +372,8 @@ def bench_speed(seconds: float):
             for a, b in fr.pairs:
                 D.gcc_phat(w[a], w[b], fs, max_delay=md)
 
-    cpu_loop = _cpu_best(loop, 2) / nb * fr.n_frames
-    t_amb = _cpu_best(lambda: D.ambient_tdoa(fr), 1)
+    cpu_loop = _cpu(loop, 2) / nb * fr.n_frames
+    t_amb = _cpu(lambda: D.ambient_tdoa(fr), 1)
     return [
         [
             "`tdoa_frames` (3 peaks, band-limited)",
@@ -390,15 +395,6 @@ def bench_speed(seconds: float):
         ],
         ["`ambient_tdoa` on those frames (tracks)", f"{t_amb:.2f}", f"{seconds / t_amb:.0f}x", ""],
     ], fr
-
-
-def _cpu_best(fn, repeat: int) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.process_time()
-        fn()
-        best = min(best, time.process_time() - t0)
-    return best
 
 
 def _vm(key: str) -> float:

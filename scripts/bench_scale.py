@@ -328,12 +328,9 @@ DETECT_TARGET = 1000.0
 
 def _cpu(fn, repeat: int) -> float:
     """Best CPU time of ``fn`` over ``repeat`` calls, seconds (this process)."""
-    best = float("inf")
-    for _ in range(repeat):
-        c0 = time.process_time()
-        fn()
-        best = min(best, time.process_time() - c0)
-    return best
+    from _bench import best_time
+
+    return best_time(fn, repeat=repeat, clock=time.process_time)
 
 
 def plain_gcc_phat(x, y, fs: float, max_delay: float) -> float:
