@@ -139,6 +139,7 @@ def _swap(g: Geometry) -> Geometry:
         inliers=t(g.inliers), receiver_cov=g.sender_cov, sender_cov=g.receiver_cov,
         receiver_names=g.sender_names, sender_names=g.receiver_names, noise_m=g.noise_m,
         receiver_flags=g.sender_flags, sender_flags=g.receiver_flags, metadata=g.metadata,
+        latency_m=g.latency_m, latency_std_m=g.latency_std_m,
     )  # fmt: skip
 
 

@@ -133,3 +133,19 @@ def test_solve_command_latency(rng, tmp_path, capsys):
     assert d["residual RMS (mm)"] < 1e-6
     geo = json.loads((tmp_path / "out" / "geometry.json").read_text())
     assert geo["latency_m"] == pytest.approx(0.3, abs=1e-9)
+
+
+def test_latency_and_delays_with_more_senders_than_the_sampling_subset(monkeypatch):
+    # the robust stages sample on a subset of the senders (SUBSET_SENDERS); the latency
+    # models slice their raw matrix with it (this crashed with an IndexError)
+    from soundgeom.solvers.robust import estimator
+
+    monkeypatch.setattr(estimator, "SUBSET_SENDERS", 40)
+    rng = np.random.default_rng(0)
+    R, S = rng.uniform(0, 4, (8, 3)), rng.uniform(0, 4, (60, 3))
+    D = np.linalg.norm(R[:, None] - S[None], axis=2) + 0.3
+    D += 1e-3 * rng.normal(size=D.shape)
+    g = calibrate(D, "toa", latency=True)
+    assert abs(g.latency_m - 0.3) < 2e-3
+    g = calibrate(D, "toa", receiver_delays=True)
+    assert np.abs(g.receiver_delays_m - 0.3).max() < 5e-3

@@ -159,7 +159,8 @@ def _lift(model: NodeModel, h: Hypothesis, cols: np.ndarray) -> Hypothesis:
     if out.o is not None:
         out.o[cols] = h.o
     if h.u is not None:
-        out.u, out.e = h.u.copy(), h.e.copy()
+        out.u = h.u.copy()
+        out.e = None if h.e is None else h.e.copy()
     return out
 
 

@@ -214,8 +214,9 @@ def node_covariances(
     offset_std : ndarray, shape (n,), or None
         Offset 1-sigma (metres); None for TOA.
     device_cov : ndarray, shape (q, q), or None
-        Covariance of the free device parameters (offsets of devices 1.., then drifts);
-        None without devices or when the information is singular.
+        Covariance of the device parameters (offsets of devices 1.., then drifts; NaN rows
+        and columns for a device without a placed receiver); None without devices or when
+        the information is singular.
     """
     m, d = R.shape
     n = S.shape[0]
@@ -259,7 +260,13 @@ def node_covariances(
     sc[vs] = cov["sender_cov"]
     if os_ is not None:
         os_[vs] = cov["offset_std"]
-    return rc, sc, os_, cov.get("device_cov")
+    dc = cov.get("device_cov")
+    if dc is not None:  # a device without a placed receiver is not determined: NaN
+        fixed = ~free[layout.ng :]
+        dc = np.array(dc, dtype=float)
+        dc[fixed, :] = np.nan
+        dc[:, fixed] = np.nan
+    return rc, sc, os_, dc
 
 
 def range_undetermined(R: np.ndarray, S: np.ndarray, sender_cov: np.ndarray) -> np.ndarray:

@@ -69,23 +69,11 @@ class DelayTdoaModel(AsyncTdoaModel):
         return super().receiver_unknowns + 1
 
     def covariances(self, h: Hypothesis, inliers: np.ndarray, noise: float):
-        """Node covariances with the delays as nuisance parameters (joint information);
+        """Node covariances with the delays as nuisance parameters (the device model's);
         the delays' 1-sigma for :meth:`extra_fields` (NaN for receivers left out)."""
-        from ..robust.scoring import node_covariances
-
-        rc, sc, ostd, dc = node_covariances(
-            h.R, h.S, h.o + self.shift, inliers, noise, self.p,
-            devices=self.dev, n_devices=self.ndev, device_offsets=h.u, device_drift=h.e,
-        )  # fmt: skip
-        sd = np.full(self.m, np.nan)
-        sd[0] = 0.0  # the reference
-        vr = h.placed_receivers & inliers.any(axis=1)
-        seen = vr.copy()
-        seen[0] = False  # the free delays: the placed receivers but the reference
-        if dc is not None and dc.shape[0] == int(seen.sum()):
-            sd[seen] = np.sqrt(np.maximum(np.diag(dc), 0.0))
-        self._delay_std = sd
-        return rc, sc, ostd
+        out = super().covariances(h, inliers, noise)
+        self._delay_std = self._dev_std[0]  # device k = receiver k; 0 for the reference
+        return out
 
     def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
         """The delays (metres, receiver 0 the reference) and their 1-sigma."""

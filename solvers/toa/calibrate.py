@@ -185,7 +185,12 @@ def calibrate(
                 "receivers or senders, or give the latency"
             )
         cls = DelayToaModel if receiver_delays else LatencyToaModel
-        model: ToaModel = cls(D, K, p, latency_start(D, dim=K, receiver_dim=p))
+        # a warm start brings its latency: no 1-D search
+        if start is not None:
+            l0 = float(start.latency_m or 0.0)
+        else:
+            l0 = latency_start(D, dim=K, receiver_dim=p)
+        model: ToaModel = cls(D, K, p, l0)
     else:
         model = ToaModel(D, K, p)
     m, n = D.shape

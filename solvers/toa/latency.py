@@ -170,6 +170,12 @@ class LatencyToaModel(ToaModel):
                            f_scale=f_scale, max_iter=max_iter, latency=float(h.u[1]))  # fmt: skip
         return Hypothesis(fit.receivers, fit.senders, None, h.problem, np.array([0.0, fit.latency]))
 
+    def sender_subset(self, cols: np.ndarray) -> LatencyToaModel:
+        """The model on the senders ``cols`` (the raw matrix sliced too)."""
+        sub = super().sender_subset(cols)
+        sub.raw = self.raw[:, cols]
+        return sub
+
     def solve(self, problem, rows, cols) -> list[Hypothesis]:
         """The TOA minimal problems on ``D - l0``."""
         out = super().solve(problem, rows, cols)
