@@ -53,9 +53,9 @@ _TAYLOR_TERMS = 20
 #: Largest phasor table (entries, 16 bytes each) kept per FFT length: the detector's
 #: 5 ms windows (n = 480) use a table, long windows the roots of unity.
 _PHASOR_TABLE = 1 << 18
-_taylor_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
+@functools.lru_cache(maxsize=4)
 def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For the rfft bins k of length ``n`` (cached per n): the roots of unity
     ``exp(2j pi j / n)`` (n + 1,) -- or, for short lengths, the table (n, K) of
@@ -63,9 +63,6 @@ def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     with ``c = H.view(float) @ P`` (rows Re H_k, Im H_k interleaved), i.e.
     ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)`` (``Re(1j**q H) = Re H,
     -Im H, -Re H, Im H`` for q = 0, 1, 2, 3 mod 4)."""
-    got = _taylor_cache.get(n)
-    if got is not None:
-        return got
     K = n // 2 + 1
     k = np.arange(K, dtype=float)
     w = np.full(K, 2.0 / n)
@@ -88,10 +85,7 @@ def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if n * K <= _PHASOR_TABLE:  # short windows: every exp(1j omega_k j), j = 0..n-1
         j = np.arange(n)
         roots = roots[(j[:, None] * np.arange(K)[None, :]) % n]
-    if len(_taylor_cache) >= 16:
-        _taylor_cache.pop(next(iter(_taylor_cache)))
-    _taylor_cache[n] = got = (roots, k, P)
-    return got
+    return roots, k, P
 
 
 def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:

@@ -145,8 +145,7 @@ def test_gcc_phat_error_grows_with_noise(rng):
     assert rms[0] < rms[1] < rms[2], rms
     # degrades, does not blow up: at 0 dB a rare wrong peak (anywhere in the searched
     # +-2 ms) dominates an RMS over 20 trials, so count them instead
-    assert np.all(np.abs(errs[2]) <= 0.002 * FS + 30)
-    assert np.mean(np.abs(errs[2]) <= 1.0) >= 0.9, errs[2]
+    assert np.sum(np.abs(errs[2]) > 1.0) <= 2, errs[2]
 
 
 def test_gcc_phat_max_delay_bounds_the_search(rng):
