@@ -116,7 +116,12 @@ def _matches(t_dev: np.ndarray, pred: np.ndarray, tol: float) -> tuple[np.ndarra
 
 
 def match_clock(
-    t_dev: np.ndarray, t_ref: np.ndarray, tol: float, drift_bound: float = DRIFT_BOUND
+    t_dev: np.ndarray,
+    t_ref: np.ndarray,
+    tol: float,
+    drift_bound: float = DRIFT_BOUND,
+    *,
+    candidates: np.ndarray | None = None,
 ) -> tuple[float, float, int]:
     """Coarse clock of a device from its event times and the reference device's.
 
@@ -129,6 +134,10 @@ def match_clock(
         (the inter-microphone delay bound), seconds.
     drift_bound : float
         Largest drift considered when matching before the drift is known.
+    candidates : ndarray, optional
+        Offsets (seconds) to try; default every difference of a device time and a
+        reference time (``n_d n_0`` of them). Paired times (one lag per window of
+        continuous sound) pass their lags: linear instead of quadratic in the windows.
 
     Returns
     -------
@@ -139,7 +148,10 @@ def match_clock(
     """
     span = float(np.ptp(t_ref)) if t_ref.size else 0.0
     tol0 = tol + drift_bound * span
-    cand = (t_dev[:, None] - t_ref[None, :]).ravel()
+    if candidates is None:
+        cand = (t_dev[:, None] - t_ref[None, :]).ravel()
+    else:
+        cand = np.asarray(candidates, dtype=float).ravel()
     best = (-1, math.inf, 0.0)
     for d in np.unique(np.round(cand, 6)):
         a, b = _matches(t_dev, t_ref + d, tol0)

@@ -198,7 +198,8 @@ def sound_clock(
     t_dev, lag = t_dev[ok], lag[ok]
     t_ref = t_dev - lag
     order = np.argsort(t_ref)
-    offset, drift, _ = match_clock(t_dev, t_ref[order], tol)
+    # each window's own lag is a candidate offset (not every pair of window times)
+    offset, drift, _ = match_clock(t_dev, t_ref[order], tol, candidates=lag)
     res = lag - (offset + drift * t_ref)
     inl = np.abs(res) <= tol
     n = int(inl.sum())
