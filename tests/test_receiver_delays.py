@@ -108,3 +108,19 @@ def test_receiver_delays_arguments(rng):
         tdoa_calibrate(Z[:9, :5], receiver_delays=True)
     with pytest.raises(InputError, match="start"):
         tdoa_calibrate(Z, start=Geometry(R[:3], S))
+
+
+def test_toa_delay_std_with_an_unplaced_receiver(rng):
+    """A receiver without entries is not placed: its delay's 1-sigma is NaN, the others'
+    are finite (one latency per receiver, each determined by its own row)."""
+    from soundgeom.solvers.toa import calibrate as toa_calibrate
+
+    R, S = rng.uniform(-1, 1, (8, 3)), rng.uniform(-3, 3, (20, 3))
+    d = rng.uniform(0.005, 0.02, 8)
+    D = np.linalg.norm(R[:, None] - S[None], axis=2) + d[:, None]
+    D += 1e-3 * rng.standard_normal(D.shape)
+    D[1] = np.nan
+    g = toa_calibrate(D, receiver_delays=True)
+    sd = g.receiver_delays_std_m
+    assert np.isnan(sd[1]) and np.isfinite(np.delete(sd, 1)).all()
+    assert (np.delete(sd, 1) < 0.01).all()

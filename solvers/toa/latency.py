@@ -140,13 +140,34 @@ def latency_start(D: np.ndarray, *, dim: int = 3, receiver_dim: int | None = Non
 
 
 class LatencyToaModel(ToaModel):
-    """``D_ij = ||r_i - s_j|| + l`` with one unknown latency ``l`` (metres)."""
+    """``D_ij = ||r_i - s_j|| + l_g(i)``: unknown latencies (metres), each shared by a group
+    of receivers.
+
+    The layout is the plug-in: one latency common to every receiver (this class, a sound
+    card's output-to-input latency; ``Hypothesis.u = [0, l]``) or one per receiver
+    (:class:`DelayToaModel`, ``per_receiver = True``: ``u = [0, d_1, ..., d_m]``). Either
+    way each latency is the clock offset of a "device" holding its receivers (the
+    device-offset slot of the hypothesis, the device layout of the bundle adjustment and
+    of the joint information), started at ``l0``.
+    """
 
     name = "toa-latency"
+    #: One latency per receiver (else one shared by every receiver).
+    per_receiver = False
 
     def __init__(self, D: np.ndarray, dim: int, receiver_dim: int | None, l0: float) -> None:
         self.l0 = float(l0)
         super().__init__(D, dim, receiver_dim)
+        #: Latency of each receiver (index into ``u[1:]``), (m,) int.
+        self.group = np.arange(self.m) if self.per_receiver else np.zeros(self.m, dtype=int)
+        self.n_latencies = self.m if self.per_receiver else 1
+
+    def _u0(self) -> np.ndarray:
+        return np.r_[0.0, np.full(self.n_latencies, self.l0)]
+
+    def _lat(self, h: Hypothesis) -> np.ndarray:
+        """Latency of each receiver under ``h``, (m, 1) metres."""
+        return h.u[1:][self.group][:, None]
 
     def prepare(self, M: np.ndarray) -> np.ndarray:
         """The raw matrix is kept; the solvers see ``D - l0``."""
@@ -154,21 +175,22 @@ class LatencyToaModel(ToaModel):
         return M - self.l0
 
     def measured(self, h: Hypothesis) -> np.ndarray:
-        """``D - l`` under the hypothesis' latency."""
-        return self.raw - h.u[1]
+        """``D - l`` under the hypothesis' latencies."""
+        return self.raw - self._lat(h)
 
     def residuals(self, h: Hypothesis, M: np.ndarray | None = None) -> np.ndarray:
         """Measured minus modelled, metres (``M``: prepared, as ``self.M``)."""
         raw = self.raw if M is None else M + self.l0
-        return raw - h.u[1] - np.linalg.norm(h.R[:, None] - h.S[None], axis=2)
+        return raw - self._lat(h) - np.linalg.norm(h.R[:, None] - h.S[None], axis=2)
 
     def refine(self, h, mask, loss, f_scale, max_iter=100) -> Hypothesis:
-        """Joint robust bundle adjustment of the nodes and the latency."""
+        """Joint robust bundle adjustment of the nodes and the latencies."""
         from ..refine.schur import refine_nodes
 
+        lat = h.u[1:] if self.per_receiver else float(h.u[1])  # refine_nodes' two layouts
         fit = refine_nodes(self.raw, h.R, h.S, None, mask, receiver_dim=self.p, loss=loss,
-                           f_scale=f_scale, max_iter=max_iter, latency=float(h.u[1]))  # fmt: skip
-        return Hypothesis(fit.receivers, fit.senders, None, h.problem, np.array([0.0, fit.latency]))
+                           f_scale=f_scale, max_iter=max_iter, latency=lat)  # fmt: skip
+        return Hypothesis(fit.receivers, fit.senders, None, h.problem, np.r_[0.0, fit.latency])
 
     def sender_subset(self, cols: np.ndarray) -> LatencyToaModel:
         """The model on the senders ``cols`` (the raw matrix sliced too)."""
@@ -180,109 +202,58 @@ class LatencyToaModel(ToaModel):
         """The TOA minimal problems on ``D - l0``."""
         out = super().solve(problem, rows, cols)
         for h in out:
-            h.u = np.array([0.0, self.l0])
-        return out
-
-    def empty(self, problem: str = "") -> Hypothesis:
-        """Nothing placed; the starting latency."""
-        h = super().empty(problem)
-        h.u = np.array([0.0, self.l0])
-        return h
-
-    def free_parameters(self, h: Hypothesis) -> int:
-        """Node parameters plus the latency."""
-        return super().free_parameters(h) + 1
-
-    def covariances(self, h: Hypothesis, inliers: np.ndarray, noise: float):
-        """Node covariances with the latency as a nuisance parameter (joint information):
-        the latency is the clock offset of a second "device" holding every receiver."""
-        from ..robust.scoring import node_covariances
-
-        devs, ndev = self._devices()
-        rc, sc, _, dc = node_covariances(
-            h.R, h.S, np.zeros(self.n), inliers, noise, self.p,
-            devices=devs, n_devices=ndev, device_offsets=h.u, fixed_offsets=True,
-        )  # fmt: skip
-        self._store_std(dc, h, inliers)
-        return rc, sc, None
-
-    def _devices(self) -> tuple[np.ndarray, int]:
-        """Device of each receiver and the device count of the joint information: one
-        device (the latency) holding every receiver."""
-        return np.ones(self.m, dtype=int), 2
-
-    def _store_std(self, dc: np.ndarray | None, h: Hypothesis, inliers: np.ndarray) -> None:
-        self._lat_std = math.nan if dc is None else float(np.sqrt(max(float(dc[0, 0]), 0.0)))
-
-    def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
-        """The latency (metres) and its 1-sigma."""
-        return {"latency_m": float(h.u[1]), "latency_std_m": getattr(self, "_lat_std", math.nan)}
-
-
-class DelayToaModel(LatencyToaModel):
-    """``D_ij = ||r_i - s_j|| + d_i``: one unknown delay per receiver (metres).
-
-    A channel's own latency (or its acoustic centre) on top of the card's: the common
-    latency model with every receiver on a device of its own (``Hypothesis.u =
-    [0, d_1, ..., d_m]``), started from the common latency ``l0`` of
-    :func:`latency_start` for every receiver. Determined when the senders surround the
-    receivers (otherwise a delay trades against a move of its receiver towards them).
-    """
-
-    name = "toa-delays"
-
-    def _u0(self) -> np.ndarray:
-        return np.r_[0.0, np.full(self.m, self.l0)]
-
-    def measured(self, h: Hypothesis) -> np.ndarray:
-        """``D - d_i`` under the hypothesis' delays."""
-        return self.raw - h.u[1:, None]
-
-    def residuals(self, h: Hypothesis, M: np.ndarray | None = None) -> np.ndarray:
-        """Measured minus modelled, metres (``M``: prepared, as ``self.M``)."""
-        raw = self.raw if M is None else M + self.l0
-        return raw - h.u[1:, None] - np.linalg.norm(h.R[:, None] - h.S[None], axis=2)
-
-    def refine(self, h, mask, loss, f_scale, max_iter=100) -> Hypothesis:
-        """Joint robust bundle adjustment of the nodes and the delays."""
-        from ..refine.schur import refine_nodes
-
-        fit = refine_nodes(self.raw, h.R, h.S, None, mask, receiver_dim=self.p, loss=loss,
-                           f_scale=f_scale, max_iter=max_iter, latency=h.u[1:])  # fmt: skip
-        return Hypothesis(fit.receivers, fit.senders, None, h.problem, np.r_[0.0, fit.latency])
-
-    def solve(self, problem, rows, cols) -> list[Hypothesis]:
-        """The TOA minimal problems on ``D - l0``."""
-        out = super().solve(problem, rows, cols)
-        for h in out:
             h.u = self._u0()
         return out
 
     def empty(self, problem: str = "") -> Hypothesis:
-        """Nothing placed; the starting delays."""
+        """Nothing placed; the starting latencies."""
         h = super().empty(problem)
         h.u = self._u0()
         return h
 
     @property
     def receiver_unknowns(self) -> int:
-        """Position and delay of one receiver."""
-        return super().receiver_unknowns + 1
+        """Position of one receiver (and its own latency)."""
+        return super().receiver_unknowns + int(self.per_receiver)
 
     def free_parameters(self, h: Hypothesis) -> int:
-        """Node parameters plus one delay per receiver."""
-        return super().free_parameters(h) - 1 + self.m
+        """Node parameters plus the latencies."""
+        return super().free_parameters(h) + self.n_latencies
 
-    def _devices(self) -> tuple[np.ndarray, int]:
-        return np.arange(1, self.m + 1), self.m + 1
+    def covariances(self, h: Hypothesis, inliers: np.ndarray, noise: float):
+        """Node covariances with the latencies as nuisance parameters (joint information):
+        latency ``k`` is the clock offset of device ``k + 1`` holding its receivers."""
+        from ..robust.scoring import node_covariances
 
-    def _store_std(self, dc: np.ndarray | None, h: Hypothesis, inliers: np.ndarray) -> None:
-        self._delay_std = np.full(self.m, np.nan)
-        vr = h.placed_receivers & inliers.any(axis=1)  # the receivers of the information
-        if dc is not None and dc.shape[0] == int(vr.sum()):
-            self._delay_std[vr] = np.sqrt(np.maximum(np.diag(dc), 0.0))
+        rc, sc, _, dc = node_covariances(
+            h.R, h.S, np.zeros(self.n), inliers, noise, self.p, devices=1 + self.group,
+            n_devices=1 + self.n_latencies, device_offsets=h.u, fixed_offsets=True,
+        )  # fmt: skip
+        # 1-sigma of every latency (NaN: none of its receivers in the information)
+        self._lat_std = (
+            np.full(self.n_latencies, np.nan)
+            if dc is None
+            else np.sqrt(np.maximum(np.diag(dc), 0.0))
+        )
+        return rc, sc, None
 
     def extra_fields(self, h: Hypothesis, inliers: np.ndarray, noise: float) -> dict:
-        """The delays (metres) and their 1-sigma."""
-        sd = getattr(self, "_delay_std", np.full(self.m, np.nan))
-        return {"receiver_delays_m": h.u[1:].copy(), "receiver_delays_std_m": sd}
+        """The latencies (metres) and their 1-sigma."""
+        sd = getattr(self, "_lat_std", np.full(self.n_latencies, np.nan))
+        if self.per_receiver:
+            return {"receiver_delays_m": h.u[1:].copy(), "receiver_delays_std_m": sd}
+        return {"latency_m": float(h.u[1]), "latency_std_m": float(sd[0])}
+
+
+class DelayToaModel(LatencyToaModel):
+    """``D_ij = ||r_i - s_j|| + d_i``: one unknown delay per receiver (metres).
+
+    A channel's own latency (or its acoustic centre) on top of the card's: the latency
+    model with every receiver in a group of its own (``Hypothesis.u = [0, d_1, ..., d_m]``),
+    started from the common latency ``l0`` of :func:`latency_start` for every receiver.
+    Determined when the senders surround the receivers (otherwise a delay trades against
+    a move of its receiver towards them).
+    """
+
+    name = "toa-delays"
+    per_receiver = True
