@@ -825,12 +825,11 @@ def refine_nodes(
         :class:`LMResult` (None when no entry was fitted) and, with ``devices``,
         ``device_offsets`` / ``device_drift`` (ndev,).
     """
+    lat = None  # TOA with delays: written as the device model (see below)
     if latency is not None:
         if offsets is not None or devices is not None:
             raise InputError("latency is a parameter of the TOA model (no offsets, no devices)")
         lat = float(latency) if np.ndim(latency) == 0 else np.array(latency, float)
-        return _refine_latency(M, receivers, senders, mask, lat, receiver_dim,
-                               loss, f_scale, max_iter, tol)  # fmt: skip
     M = np.asarray(M, dtype=float)
     R = np.array(receivers, dtype=float)
     S = np.array(senders, dtype=float)
@@ -844,98 +843,75 @@ def refine_nodes(
         use &= np.asarray(mask, dtype=bool)
     rows, cols = use.any(axis=1), use.any(axis=0)
     dev = None if devices is None else np.asarray(devices, dtype=int)
+    du = de = None
     if dev is not None:
         if not tdoa:
             raise InputError("devices need the TDOA model (offsets)")
         k = int(dev.max()) + 1
         du = np.zeros(k) if device_offsets is None else np.array(device_offsets, float)
         de = np.zeros(k) if device_drift is None else np.array(device_drift, float)
-    if not use.any():
-        if dev is not None:
-            return NodeFit(R, S, o, None, du, de)
-        return NodeFit(R, S, o, None)
-    pr = receiver_dim if receiver_dim is not None and receiver_dim < d else d
+    res = None
+    if use.any():
+        pr = receiver_dim if receiver_dim is not None and receiver_dim < d else d
+        nr, ns = int(rows.sum()), int(cols.sum())
+        per = np.ndim(lat) == 1  # one delay per receiver
+        dfree = None  # free device parameters (after the senders)
+        if lat is not None:
+            # the delays are the offsets of devices (one holding every fitted receiver, or
+            # one each) without drifts, the senders' offsets held at zero: TDOA form
+            devs = tuple(range(1, nr + 1)) if per else (1,) * nr
+            layout = Layout(nr, ns, d, pr, True, devs, False, nr + 1 if per else 2)
+            off0, u0 = np.zeros(ns), (np.r_[0.0, lat[rows]] if per else np.array([0.0, lat]))
+            dfree = np.ones(layout.nq, dtype=bool)
+        elif dev is not None:
+            sub_dev = tuple(int(v) for v in dev[rows])
+            layout = Layout(nr, ns, d, pr, tdoa, sub_dev, True, k)
+            off0, u0 = o[cols], du
+            # devices without a fitted entry (and the drifts, unless asked) keep their values
+            seen = np.zeros(k, dtype=bool)
+            seen[list(set(sub_dev))] = True
+            dfree = np.r_[seen[1:], seen[1:] & bool(drift)]
+        else:
+            layout = Layout(nr, ns, d, pr, tdoa)
+            off0, u0 = (o[cols] if tdoa else None), None
+        sub = use[np.ix_(rows, cols)]
+        Jk, Ik = np.nonzero(sub.T)
+        z = M[np.ix_(rows, cols)][Ik, Jk]
+        shift = _plane_shift(R[rows], pr)  # the packed layout has their plane at x_d = 0
+        x0 = layout.pack(R[rows] - shift, S[cols] - shift, off0, u0, de)
+        free = None
+        if dfree is not None:
+            free = np.ones(layout.size, dtype=bool)
+            free[layout.ng :] = dfree
+            if lat is not None:  # the senders' offsets stay 0
+                free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], ns)
+        with single_thread():  # small dense algebra: threads only contend on a loaded machine
+            res = schur_lm(
+                x0,
+                layout,
+                Ik,
+                Jk,
+                z,
+                loss=loss,
+                f_scale=f_scale,
+                free=free,
+                max_iter=max_iter,
+                tol=tol,
+            )
+        R1, S1, o1 = layout.unpack(res.x)
+        R[rows], S[cols] = R1 + shift, S1 + shift
+        if tdoa:
+            o[cols] = o1
+        if layout.nq:
+            u1, e1 = layout.unpack_devices(res.x)
+            if lat is None:
+                du, de = u1, e1
+            elif per:
+                lat[rows] = u1[1:]
+            else:
+                lat = float(u1[1])
+    if lat is not None:
+        return NodeFit(R, S, None, res, latency=lat)
     if dev is not None:
-        sub_dev = tuple(int(v) for v in dev[rows])
-        layout = Layout(int(rows.sum()), int(cols.sum()), d, pr, tdoa, sub_dev, True, k)
-    else:
-        layout = Layout(int(rows.sum()), int(cols.sum()), d, pr, tdoa)
-    sub = use[np.ix_(rows, cols)]
-    Jk, Ik = np.nonzero(sub.T)
-    z = M[np.ix_(rows, cols)][Ik, Jk]
-    shift = _plane_shift(R[rows], pr)  # the packed layout has their plane at x_d = 0
-    free = None
-    if dev is not None:
-        x0 = layout.pack(R[rows] - shift, S[cols] - shift, o[cols], du, de)
-        # devices without a fitted entry (and the drifts, unless asked) keep their values
-        seen = np.zeros(k, dtype=bool)
-        seen[list(set(sub_dev))] = True
-        free = np.ones(layout.size, dtype=bool)
-        free[layout.ng : layout.ng + k - 1] = seen[1:]
-        free[layout.ng + k - 1 :] = seen[1:] & bool(drift)
-    else:
-        x0 = layout.pack(R[rows] - shift, S[cols] - shift, o[cols] if tdoa else None)
-    with single_thread():  # small dense algebra: threads only contend on a loaded machine
-        res = schur_lm(
-            x0,
-            layout,
-            Ik,
-            Jk,
-            z,
-            loss=loss,
-            f_scale=f_scale,
-            free=free,
-            max_iter=max_iter,
-            tol=tol,
-        )
-    R1, S1, o1 = layout.unpack(res.x)
-    R[rows], S[cols] = R1 + shift, S1 + shift
-    if tdoa:
-        o[cols] = o1
-    if dev is not None:
-        du, de = layout.unpack_devices(res.x)
         return NodeFit(R, S, o, res, du, de)
     return NodeFit(R, S, o, res)
-
-
-def _refine_latency(M, receivers, senders, mask, latency, receiver_dim, loss, f_scale,
-                    max_iter, tol) -> NodeFit:  # fmt: skip
-    """TOA with one shared delay: the device layout with every receiver on one device whose
-    offset is the delay, the senders' offsets held at zero (no second optimizer). With an
-    array of delays (one per receiver) every receiver is on a device of its own."""
-    M = np.asarray(M, dtype=float)
-    R = np.array(receivers, dtype=float)
-    S = np.array(senders, dtype=float)
-    d = R.shape[1]
-    vr, vs = np.isfinite(R).all(axis=1), np.isfinite(S).all(axis=1)
-    use = np.isfinite(M) & vr[:, None] & vs[None, :]
-    if mask is not None:
-        use &= np.asarray(mask, dtype=bool)
-    if not use.any():
-        return NodeFit(R, S, None, None, latency=latency)
-    rows, cols = use.any(axis=1), use.any(axis=0)
-    pr = receiver_dim if receiver_dim is not None and receiver_dim < d else d
-    nr = int(rows.sum())
-    per = np.ndim(latency) == 1  # one delay per receiver
-    devs = tuple(range(1, nr + 1)) if per else (1,) * nr
-    layout = Layout(nr, int(cols.sum()), d, pr, True, devs, False, nr + 1 if per else 2)
-    sub = use[np.ix_(rows, cols)]
-    Jk, Ik = np.nonzero(sub.T)
-    z = M[np.ix_(rows, cols)][Ik, Jk]
-    shift = _plane_shift(R[rows], pr)
-    ns = int(cols.sum())
-    u0 = np.r_[0.0, latency[rows]] if per else np.array([0.0, latency])
-    x0 = layout.pack(R[rows] - shift, S[cols] - shift, np.zeros(ns), u0)
-    free = np.ones(layout.size, dtype=bool)
-    free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], ns)  # offsets 0
-    with single_thread():
-        res = schur_lm(x0, layout, Ik, Jk, z, loss=loss, f_scale=f_scale, free=free,
-                       max_iter=max_iter, tol=tol)  # fmt: skip
-    R1, S1, _ = layout.unpack(res.x)
-    R[rows], S[cols] = R1 + shift, S1 + shift
-    u, _ = layout.unpack_devices(res.x)
-    if per:
-        lat = np.array(latency, float)
-        lat[rows] = u[1:]
-        return NodeFit(R, S, None, res, latency=lat)
-    return NodeFit(R, S, None, res, latency=float(u[1]))
