@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["MAX_ABS", "centre_columns", "check_dim", "check_matrix"]
+__all__ = ["MAX_ABS", "centre_columns", "check_dim", "check_entries", "check_matrix"]
 
 #: Largest accepted |entry| of a distance or TDOA matrix, metres. 1e12 m is 92 years of
 #: sound travel at 343 m/s (an hour of recording is ~1.2e6 m), so anything beyond is a
@@ -32,6 +32,53 @@ def check_dim(dim: int, name: str = "dim") -> int:
     if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim < 1:
         raise InputError(f"{name} must be an integer >= 1, got {dim!r}")
     return int(dim)
+
+
+def check_entries(
+    M: np.ndarray,
+    dim: int,
+    receiver_dim: int | None,
+    extra: int,
+    *,
+    tdoa: bool,
+    what: str,
+    nodes: str,
+    hint: str = "",
+) -> None:
+    """Refuse a fit with more unknowns than observed entries (a robust solver's boundary).
+
+    The unknowns: ``p`` coordinates per receiver (``p = receiver_dim`` or ``dim``), ``dim``
+    per sender (``dim + 1`` with TDOA offsets), ``extra`` model parameters (latencies,
+    delays, device clocks), minus the rigid gauge ``p (p + 1) / 2``.
+
+    Parameters
+    ----------
+    M : ndarray, shape (m, n)
+        The measurements, metres (NaN missing).
+    dim, receiver_dim : int, int or None
+        Dimension of the space and of the receivers (None: ``dim``).
+    extra : int
+        Model parameters beyond the nodes.
+    tdoa : bool
+        Senders carry an offset.
+    what, nodes, hint : str
+        The message: ``too few entries to estimate {what}: N observed entries for U unknowns
+        ({nodes}){hint}``.
+
+    Raises
+    ------
+    InputError
+        When the observed entries do not exceed the unknowns.
+    """
+    m, n = M.shape
+    pr = receiver_dim or dim
+    obs = int(np.isfinite(M).sum())
+    unknowns = pr * m + (dim + int(tdoa)) * n + extra - pr * (pr + 1) // 2
+    if obs <= unknowns:
+        raise InputError(
+            f"too few entries to estimate {what}: {obs} observed entries for {unknowns} "
+            f"unknowns ({nodes}){hint}"
+        )
 
 
 def check_matrix(

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import check_entries
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 from ..robust import Hypothesis, MinimalProblem, NodeModel, Options, robust_calibrate
@@ -219,13 +220,8 @@ def calibrate(
     if receiver_delays:
         from .delays import DelayTdoaModel
 
-        obs = int(np.isfinite(Z).sum())
-        unknowns = (p or K) * m + (K + 1) * n + m - 1 - (p or K) * ((p or K) + 1) // 2
-        if obs <= unknowns:
-            raise InputError(
-                f"too few entries to estimate receiver delays: {obs} observed entries for "
-                f"{unknowns} unknowns ({m} receivers with a delay each, {n} senders)"
-            )
+        check_entries(Z, K, p, m - 1, tdoa=True, what="receiver delays",
+                      nodes=f"{m} receivers with a delay each, {n} senders")  # fmt: skip
         model: TdoaModel = DelayTdoaModel(Z, K, p)
     else:
         model = TdoaModel(Z, K, p)

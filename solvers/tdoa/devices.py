@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import check_entries
 from ..errors import InputError
 from ..geometry import Geometry
 from ..refine.schur import refine_nodes
@@ -364,20 +365,16 @@ def calibrate_devices(
             raise InputError(f"receiver_dim={p} needs dim={p + 1}, got dim={K}")
     ndev = int(dev.max()) + 1
     nq = (ndev - 1) * (2 if drift else 1)
-    obs = int(np.isfinite(Z).sum())
-    unknowns = (p or K) * m + (K + 1) * n + nq - (p or K) * ((p or K) + 1) // 2
     probe = TdoaModel(np.where(np.isfinite(Z), 0.0, np.nan), K, p)
     if not any(pb.rows <= m and pb.cols <= n for pb in probe.problems()):
         raise InputError(
             f"too few microphones or sounds for calibration of asynchronous devices in "
             f"{K}-D: need at least {probe.too_few()}; got {m} x {n}"
         )
-    if obs <= unknowns:
-        raise InputError(
-            f"{obs} observed entries for {unknowns} unknowns ({m} microphones, {n} sounds, "
-            f"{ndev} devices{' with drift' if drift else ''}): more microphones per device "
-            "or more sounds are needed"
-        )
+    check_entries(Z, K, p, nq, tdoa=True, what="the device clocks",
+                  nodes=f"{m} microphones, {n} sounds, {ndev} devices"
+                  + (" with drift" if drift else ""),
+                  hint=": more microphones per device or more sounds are needed")  # fmt: skip
     # with drift, every run starts twice: from the coarse clocks' drift (the slope of the
     # inter-device arrival differences over time) and from no drift; the lower robust
     # cost wins. The slope is biased when the sources move smoothly (the delay between two

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._input import check_entries
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
 from ..robust import Hypothesis, MinimalProblem, NodeModel, Options, robust_calibrate
@@ -173,17 +174,11 @@ def calibrate(
     if latency or receiver_delays:
         from .latency import DelayToaModel, LatencyToaModel, latency_start
 
-        obs = int(np.isfinite(D).sum())
         m, n = D.shape
-        extra = m if receiver_delays else 1
-        unknowns = (p or K) * m + K * n + extra - (p or K) * ((p or K) + 1) // 2
         what = "receiver delays" if receiver_delays else "a latency"
-        if obs <= unknowns:
-            raise InputError(
-                f"too few entries to estimate {what}: {obs} observed entries for "
-                f"{unknowns} unknowns ({m} receivers, {n} senders and {what}); add "
-                "receivers or senders, or give the latency"
-            )
+        check_entries(D, K, p, m if receiver_delays else 1, tdoa=False, what=what,
+                      nodes=f"{m} receivers, {n} senders and {what}",
+                      hint="; add receivers or senders, or give the latency")  # fmt: skip
         cls = DelayToaModel if receiver_delays else LatencyToaModel
         # a warm start brings its latency: no 1-D search
         if start is not None:
