@@ -485,60 +485,27 @@ def calibrate(
     evidence.sort(key=lambda e: (order.index(e["model"]), bool(e.get("latency"))))
     best = int(np.argmin(costs))  # ties: the first, i.e. the simplest
     c, g, k = fits[best]
-    # the chosen sub-model again with each extra parameter set asked for "auto": kept when
-    # the criterion says it pays (cost with the extra parameters below the cost without)
-    extensions = []
-    if auto_delays:
-        extensions.append(("receiver_delays", "receiver_delays", n_delays))
+    # the chosen sub-model again with receiver delays ("auto"), started from its fit (they
+    # are small: no new sampling); kept when they are determined and the criterion says
+    # they pay (cost with the delays below the cost without)
     choices: dict[str, dict[str, Any]] = {}
-    cost_now = costs[best]
-    k0 = k - int(c.latency)  # the chosen sub-model's parameters (the delays include a latency)
-    kw_ext = {key: v for key, v in kw.items() if key != "latency"}
-    for key, arg, extra in extensions:
-        A = M.T if c.swapped else M
-        if key == "receiver_delays" and c.swapped:
-            choices[key] = {"estimated": False, "error": "the fit's rows are the senders"}
-            continue
+    if auto_delays and c.swapped:
+        choices["receiver_delays"] = {"estimated": False, "error": "the fit's rows are the senders"}
+    elif auto_delays:
+        k_d = k - int(c.latency) + n_delays  # the delays replace a kept latency
+        kw_d = {key: v for key, v in kw.items() if key != "latency"}
         try:
-            # receiver delays start from the chosen fit (they are small; no new sampling)
-            warm = {"start": g} if key == "receiver_delays" else {}
-            ge = solver(A, dim=c.fit_dim, receiver_dim=c.receiver_dim, **{arg: True}, **warm,
-                        **kw_ext)  # fmt: skip
+            ge = solver(M, dim=c.fit_dim, receiver_dim=c.receiver_dim, receiver_delays=True,
+                        start=g, **kw_d)  # fmt: skip
         except (InputError, SolveError) as exc:
-            log.info("%s not fitted: %s", key, exc)
-            choices[key] = {"estimated": False, "error": f"{type(exc).__name__}: {exc}"}
-            continue
-        re_ = ge.residuals.T if c.swapped else ge.residuals
-        el = score(c, ge, re_, k0 + extra, math.nan)  # delays replace a kept latency
-        keep_it = el["cost"] < cost_now
-        choices[key] = {"cost_without": cost_now, "cost_with": el["cost"]}
-        if key == "receiver_delays":  # only delays the data determine are candidates
-            infl = _delay_inflation(ge, model)
-            choices[key]["inflation"] = infl
-            choices[key]["determined"] = infl <= DELAY_INFLATION
-            R = ge.receivers[np.isfinite(ge.receivers).all(axis=1)]
-            spread = float(np.sqrt(np.mean(np.sum((R - R.mean(axis=0)) ** 2, axis=1))))
-            big = float(np.nanmax(np.abs(ge.receiver_delays_m)))
-            if not infl <= DELAY_INFLATION:
-                keep_it = False
-                choices[key]["reason"] = (
-                    f"delays undetermined: a delay's 1-sigma is {infl:.3g} times that of a "
-                    f"row mean (> {DELAY_INFLATION:g}; senders on one side of a receiver "
-                    "trade its delay against a move towards them)"
-                )
-            elif not big <= DELAY_MAX_FRACTION * spread:
-                keep_it = False
-                choices[key]["reason"] = (
-                    f"delays of up to {big:.3g} m against a receiver spread of {spread:.3g} m "
-                    f"(> {DELAY_MAX_FRACTION:g}): model error, not channel delays"
-                )
-        choices[key]["estimated"] = bool(keep_it)
-        choices[key].update(
-            receiver_delays_m=ge.receiver_delays_m.tolist(),
-            receiver_delays_std_m=ge.receiver_delays_std_m.tolist(),
-        )
-        if keep_it:
-            g, k, cost_now = ge, k0 + extra, el["cost"]
+            log.info("receiver_delays not fitted: %s", exc)
+            choices["receiver_delays"] = {"estimated": False,
+                                          "error": f"{type(exc).__name__}: {exc}"}  # fmt: skip
+        else:
+            cost_with = score(c, ge, ge.residuals, k_d, math.nan)["cost"]
+            choices["receiver_delays"] = ch = _delay_choice(ge, model, costs[best], cost_with)
+            if ch["estimated"]:
+                g, k = ge, k_d
     lat_choice: dict[str, Any] | None = None
     if auto_latency:  # the chosen sub-model without and with the latency
         pair = {cc.latency: (i, gg) for i, (cc, gg, _) in enumerate(fits) if cc.name == c.name}
@@ -581,6 +548,38 @@ def calibrate(
     }
     g.metadata["model_choice"].update(choices)
     return g
+
+
+def _delay_choice(ge: Geometry, model: str, cost_without: float, cost_with: float) -> dict:
+    """The evidence of a refit with receiver delays (``metadata["model_choice"]
+    ["receiver_delays"]``): kept (``estimated``) when the criterion says they pay and every
+    delay is determined (:data:`DELAY_INFLATION`) and small (:data:`DELAY_MAX_FRACTION`)."""
+    keep_it = cost_with < cost_without
+    infl = _delay_inflation(ge, model)
+    ch: dict[str, Any] = {"cost_without": cost_without, "cost_with": cost_with}
+    ch.update(inflation=infl, determined=infl <= DELAY_INFLATION)
+    R = ge.receivers[np.isfinite(ge.receivers).all(axis=1)]
+    spread = float(np.sqrt(np.mean(np.sum((R - R.mean(axis=0)) ** 2, axis=1))))
+    big = float(np.nanmax(np.abs(ge.receiver_delays_m)))
+    if not infl <= DELAY_INFLATION:
+        keep_it = False
+        ch["reason"] = (
+            f"delays undetermined: a delay's 1-sigma is {infl:.3g} times that of a "
+            f"row mean (> {DELAY_INFLATION:g}; senders on one side of a receiver "
+            "trade its delay against a move towards them)"
+        )
+    elif not big <= DELAY_MAX_FRACTION * spread:
+        keep_it = False
+        ch["reason"] = (
+            f"delays of up to {big:.3g} m against a receiver spread of {spread:.3g} m "
+            f"(> {DELAY_MAX_FRACTION:g}): model error, not channel delays"
+        )
+    ch["estimated"] = bool(keep_it)
+    ch.update(
+        receiver_delays_m=ge.receiver_delays_m.tolist(),
+        receiver_delays_std_m=ge.receiver_delays_std_m.tolist(),
+    )
+    return ch
 
 
 def _delay_inflation(g: Geometry, model: str) -> float:
