@@ -150,6 +150,25 @@ class Layout:
             return R, S[:, : self.d].copy(), S[:, self.d].copy()
         return R, S.copy(), None
 
+    def free_mask(self, *, hold_offsets: bool = False, drift: bool = True) -> np.ndarray:
+        """Which parameters of ``x`` are free, (size,) bool.
+
+        Devices without a receiver in the layout are held (the data do not see them);
+        their drifts too, and every drift unless ``drift``. ``hold_offsets``: the senders'
+        offsets are held (a TOA model written in TDOA form, its delays as device offsets).
+        """
+        free = np.ones(self.size, dtype=bool)
+        if hold_offsets:
+            free[self.nr : self.ng] = np.tile(np.r_[np.ones(self.d, bool), False], self.n)
+        if self.nq:
+            k = self.ndev
+            seen = np.zeros(k, dtype=bool)
+            seen[np.asarray(self.devices, dtype=int)] = True
+            free[self.ng : self.ng + k - 1] = seen[1:]
+            if self.drift:
+                free[self.ng + k - 1 :] = seen[1:] & bool(drift)
+        return free
+
     def receiver_index(self, i: np.ndarray | int) -> np.ndarray:
         """Parameter indices of receiver(s) ``i``, shape (..., pr)."""
         return np.asarray(i)[..., None] * self.pr + np.arange(self.pr)

@@ -855,22 +855,16 @@ def refine_nodes(
         pr = receiver_dim if receiver_dim is not None and receiver_dim < d else d
         nr, ns = int(rows.sum()), int(cols.sum())
         per = np.ndim(lat) == 1  # one delay per receiver
-        dfree = None  # free device parameters (after the senders)
         if lat is not None:
             # the delays are the offsets of devices (one holding every fitted receiver, or
             # one each) without drifts, the senders' offsets held at zero: TDOA form
             devs = tuple(range(1, nr + 1)) if per else (1,) * nr
             layout = Layout(nr, ns, d, pr, True, devs, False, nr + 1 if per else 2)
             off0, u0 = np.zeros(ns), (np.r_[0.0, lat[rows]] if per else np.array([0.0, lat]))
-            dfree = np.ones(layout.nq, dtype=bool)
         elif dev is not None:
             sub_dev = tuple(int(v) for v in dev[rows])
             layout = Layout(nr, ns, d, pr, tdoa, sub_dev, True, k)
             off0, u0 = o[cols], du
-            # devices without a fitted entry (and the drifts, unless asked) keep their values
-            seen = np.zeros(k, dtype=bool)
-            seen[list(set(sub_dev))] = True
-            dfree = np.r_[seen[1:], seen[1:] & bool(drift)]
         else:
             layout = Layout(nr, ns, d, pr, tdoa)
             off0, u0 = (o[cols] if tdoa else None), None
@@ -880,11 +874,10 @@ def refine_nodes(
         shift = _plane_shift(R[rows], pr)  # the packed layout has their plane at x_d = 0
         x0 = layout.pack(R[rows] - shift, S[cols] - shift, off0, u0, de)
         free = None
-        if dfree is not None:
-            free = np.ones(layout.size, dtype=bool)
-            free[layout.ng :] = dfree
-            if lat is not None:  # the senders' offsets stay 0
-                free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], ns)
+        if lat is not None:  # the senders' offsets stay 0
+            free = layout.free_mask(hold_offsets=True)
+        elif dev is not None:  # devices without a fitted entry (and drifts unless asked) held
+            free = layout.free_mask(drift=bool(drift))
         with single_thread():  # small dense algebra: threads only contend on a loaded machine
             res = schur_lm(
                 x0,

@@ -239,16 +239,7 @@ def node_covariances(
     Jk, Ik = np.nonzero(sub.T)
     ov = o[vs] if o is not None else None
     x = layout.pack(R[vr] - shift, S[vs] - shift, ov, device_offsets, device_drift)
-    free = np.ones(layout.size, dtype=bool)
-    if fixed_offsets:
-        free[layout.nr : layout.ng] = np.tile(np.r_[np.ones(d, bool), False], layout.n)
-    if sub_dev is not None:
-        k = layout.ndev
-        seen = np.zeros(k, dtype=bool)
-        seen[list(set(sub_dev))] = True
-        free[layout.ng : layout.ng + k - 1] = seen[1:]
-        if drift:
-            free[layout.ng + k - 1 :] = seen[1:]
+    free = layout.free_mask(hold_offsets=fixed_offsets)
     with single_thread(), np.errstate(all="ignore"):
         try:
             cov = covariance(
