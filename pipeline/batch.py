@@ -53,6 +53,15 @@ INDEX_COLUMNS = (
 )  # fmt: skip
 #: The file in each output folder that records its row (written after every other output).
 MARKER = "batch.json"
+#: What a task imports (:func:`pipeline.process.process` with its figures): the local
+#: workers import these before their first task (:func:`pipeline.engine.cluster`). Not
+#: ``pipeline.cli`` (small): ``python -m soundgeom.pipeline.cli`` runs it in each worker.
+WARM = (
+    "soundgeom.pipeline.batch", "soundgeom.pipeline.process",
+    "soundgeom.solvers.toa", "soundgeom.solvers.tdoa", "soundgeom.solvers.refine",
+    "soundgeom.pipeline.report", "soundgeom.pipeline.plots_refine",
+    "soundgeom.pipeline.view3d", "matplotlib.figure", "matplotlib.backends.backend_agg",
+)  # fmt: skip
 
 
 # ------------------------------------------------------------------------ discovery
@@ -305,7 +314,7 @@ def process_many(
         )
         if client is None:
             n = workers if workers is not None else default_workers(len(todo))
-            with cluster(workers=n) as c:
+            with cluster(workers=n, warm=WARM) as c:
                 done = map_tasks(process_one, *args, client=c, desc="batch", errors="return")
         else:
             done = map_tasks(process_one, *args, client=client, desc="batch", errors="return")

@@ -29,7 +29,7 @@ from soundgeom.errors import InputError, MissingDependencyError
 
 from .progress import progress
 
-__all__ = ["cluster", "default_workers", "map_seeds", "map_tasks"]
+__all__ = ["WORKER_ENV", "cluster", "default_workers", "map_seeds", "map_tasks"]
 
 R = TypeVar("R")
 
@@ -44,18 +44,34 @@ def _distributed():
     return distributed
 
 
+#: Environment of every worker process: one BLAS / OpenMP thread (the workers are the
+#: parallelism) and matplotlib's non-interactive backend.
+WORKER_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "MPLBACKEND": "Agg",
+}
+
+
 @contextlib.contextmanager
-def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterator[Any]:
+def cluster(
+    workers: int | None = None, scheduler: str | None = None, *, warm: Sequence[str] = ()
+) -> Iterator[Any]:
     """A Dask client for the duration of the block, or None to run serially.
 
     Parameters
     ----------
     workers : int, optional
         Start a ``LocalCluster`` of this many worker processes, one thread each (BLAS
-        limited to one thread per worker), closed at the end of the block.
+        limited to one thread per worker, :data:`WORKER_ENV`), closed at the end of the
+        block.
     scheduler : str, optional
         Address of a running scheduler (``tcp://host:8786``); its workers must be able to
         import ``soundgeom``. Not together with ``workers``.
+    warm : sequence of str
+        Modules the local workers import before their first task (the modules of the
+        tasks' functions): see Notes.
 
     Yields
     ------
@@ -66,6 +82,17 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
     ------
     InputError
         ``workers`` < 1, or both arguments given.
+
+    Notes
+    -----
+    Where the platform has one (Linux, macOS), the local workers are forked from
+    multiprocessing's fork server, started first: it imports ``distributed`` and ``warm``
+    once, while this process imports ``distributed`` and starts the scheduler, and the
+    workers start with them already imported (instead of each spawned interpreter
+    importing them again); a forked worker also exits without the interpreter's
+    finalization, so closing does not wait for it. The fork server stays (idle) until
+    this process exits and serves every later cluster of this process; ``warm`` counts
+    when it starts.
     """
     if workers is not None and scheduler is not None:
         raise InputError("give either a number of workers or a scheduler address, not both")
@@ -76,6 +103,7 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
     if workers is None and scheduler is None:
         yield None
         return
+    method = _fork_server(warm) if scheduler is None else None
     distributed = _distributed()
     with _own_logs():
         if scheduler is not None:
@@ -87,18 +115,38 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
             with client:
                 yield client
             return
-        one = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        with (
-            distributed.LocalCluster(
+        import dask
+
+        with dask.config.set({"distributed.worker.multiprocessing-method": method}):
+            lc = distributed.LocalCluster(
                 n_workers=int(workers),
                 threads_per_worker=1,
                 processes=True,
-                dashboard_address=":0",  # any free port: several clusters on one machine
-                env=one,
-            ) as lc,
-            distributed.Client(lc) as client,
-        ):
+                dashboard_address=None,  # no web dashboard (bokeh): not used, slower start
+                env=WORKER_ENV,
+            )
+        with lc, distributed.Client(lc) as client:
             yield client
+
+
+def _fork_server(warm: Sequence[str]) -> str:
+    """Start multiprocessing's fork server with ``warm`` imported; the start method to use.
+
+    Returns immediately: the server imports its modules in its own process (while the
+    caller goes on); the first worker forked from it waits for them. ``"spawn"`` where
+    there is no fork server (Windows).
+    """
+    import multiprocessing
+    from multiprocessing import forkserver
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return "spawn"
+    # the first module sets WORKER_ENV before anything imports NumPy; "__main__" (the
+    # caller's script, as spawn would import it in every worker) once, then the rest
+    preload = ["soundgeom.pipeline._forkserver", "__main__", "distributed", *warm]
+    multiprocessing.get_context("forkserver").set_forkserver_preload(preload)
+    forkserver.ensure_running()
+    return "forkserver"
 
 
 @contextlib.contextmanager

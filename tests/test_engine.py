@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 from soundgeom.errors import InputError
+from soundgeom.pipeline import engine
+from soundgeom.pipeline.batch import WARM
 from soundgeom.pipeline.engine import cluster, map_seeds, map_tasks
 
 
@@ -21,6 +25,37 @@ def _fails_on_three(x):
 
 def _draw(n, seq):
     return np.random.default_rng(seq).normal(size=n)
+
+
+def _worker_state():
+    import os
+    import sys
+
+    from threadpoolctl import threadpool_info
+
+    blas = {d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"}
+    return os.getpid(), [m in sys.modules for m in WARM], blas, os.environ["MPLBACKEND"]
+
+
+def test_local_cluster_workers_start_warm_on_one_blas_thread():
+    """The LocalCluster's worker processes come from the fork server: the ``warm`` modules
+    are imported before their first task, with one BLAS thread (set before NumPy loads)."""
+    pytest.importorskip("threadpoolctl")
+    if engine._fork_server(WARM) != "forkserver":
+        pytest.skip("no fork server on this platform")
+    with cluster(workers=2, warm=WARM) as c:
+        states = list(c.run(_worker_state).values())  # on every worker, before any task
+    pids = {pid for pid, *_ in states}
+    assert len(pids) == 2 and os.getpid() not in pids  # two processes, not this one
+    for _, warm, blas, backend in states:
+        assert all(warm) and blas == {1} and backend == "Agg"
+
+
+def test_no_fork_server_falls_back_to_spawn(monkeypatch):
+    import multiprocessing
+
+    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
+    assert engine._fork_server(WARM) == "spawn"
 
 
 def test_map_tasks_in_order_serially_and_on_a_cluster(dask_client):

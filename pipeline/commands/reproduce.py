@@ -53,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
             )
         exp.run(args.out, quick=args.quick, seed=args.seed)
         return 0
-    with cluster(workers=args.workers, scheduler=args.scheduler) as client:
+    warm = (exp.run.__module__,)  # the trials' module: the workers import it first
+    with cluster(workers=args.workers, scheduler=args.scheduler, warm=warm) as client:
         exp.run(args.out, quick=args.quick, seed=args.seed, client=client)
     return 0
