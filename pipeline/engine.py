@@ -4,8 +4,9 @@ One mechanism for everything that fans out — ``soundgeom batch`` (one task per
 folder) and the Monte-Carlo reproductions (one task per trial or per cell of trials):
 
 - :func:`cluster` opens a :class:`distributed.Client` on a new ``LocalCluster`` (``workers``
-  processes, one thread each) or on a running scheduler (``scheduler="tcp://host:8786"``),
-  or yields None (serial) when given neither;
+  processes, one thread each, forked from a fork server that has imported the tasks'
+  modules) or on a running scheduler (``scheduler="tcp://host:8786"``), or yields None
+  (serial) when given neither;
 - :func:`map_tasks` maps a function over arguments on that client, or serially when the
   client is None, with a progress bar over completed tasks; results come back in input
   order;
@@ -117,15 +118,18 @@ def cluster(
             return
         import dask
 
-        with dask.config.set({"distributed.worker.multiprocessing-method": method}):
-            lc = distributed.LocalCluster(
+        # (for the whole block: a worker that dies is restarted the same way)
+        with (
+            dask.config.set({"distributed.worker.multiprocessing-method": method}),
+            distributed.LocalCluster(
                 n_workers=int(workers),
                 threads_per_worker=1,
                 processes=True,
                 dashboard_address=None,  # no web dashboard (bokeh): not used, slower start
                 env=WORKER_ENV,
-            )
-        with lc, distributed.Client(lc) as client:
+            ) as lc,
+            distributed.Client(lc) as client,
+        ):
             yield client
 
 

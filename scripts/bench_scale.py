@@ -17,8 +17,9 @@ growth exponent is ``log(t(n_max) / t(n_min)) / log(n_max / n_min)`` per microph
 count.
 
 **Batch.** ``pipeline.batch.process_many`` on copies of ``fixtures/demo`` at 1 and 2
-workers (a ``LocalCluster``) against the serial in-process loop of ``process_one``:
-folders per minute.
+workers (a ``LocalCluster``) against a serial loop of ``process`` over the same folders,
+each row a fresh process, alternated 3 times (best of): folders per minute, and the
+cluster's start / tasks / close split.
 
 **Front end.** ``detect_events`` on 60 s of 8-channel 48 kHz claps (CPU time, one
 thread; arrivals within 0.25 samples) against ``librosa.onset.onset_detect`` per channel;
@@ -276,48 +277,99 @@ def _demo_copies(root: Path, k: int) -> list[Path]:
     return out
 
 
-def batch_table(copies: int, workers: tuple[int, ...]) -> str:
-    """Folders per minute: serial ``process_one`` loop vs ``process_many`` on N workers."""
+def _batch_child(kind: str, root: str, out: str) -> dict:
+    """One row of the batch table, in this (fresh) process: ``kind`` "serial" or a count.
+
+    "serial": :func:`pipeline.process.process` on every folder of ``root`` in turn;
+    otherwise ``process_many(folders, out, workers=int(kind), force=True)`` with the
+    start / tasks / close split of its cluster (a timing wrapper of
+    :func:`pipeline.engine.cluster`, the one it opens).
+    """
+    import contextlib
+
+    from soundgeom.pipeline import batch, progress
+
+    progress.QUIET = True
+    folders = sorted(Path(root).iterdir())
+    if kind == "serial":
+        from soundgeom.pipeline.process import process
+
+        t0 = time.perf_counter()
+        for i, f in enumerate(folders):
+            process(f, Path(out) / f"r{i}")
+        return {"ok": len(folders), "tasks": time.perf_counter() - t0}
+    split: dict = {}
+    opened = batch.cluster
+
+    @contextlib.contextmanager
+    def timed(*args, **kw):
+        t0 = time.perf_counter()
+        with opened(*args, **kw) as client:
+            split["start"] = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            yield client
+            t2 = time.perf_counter()
+            split["tasks"] = t2 - t1
+        split["close"] = time.perf_counter() - t2
+
+    batch.cluster = timed
+    rows = batch.process_many(folders, out, workers=int(kind), force=True)
+    return {"ok": sum(r["status"] == "ok" for r in rows), **split}
+
+
+def batch_table(copies: int, workers: tuple[int, ...], repeat: int = 3) -> str:
+    """Folders per minute: a serial loop of ``process`` vs ``process_many`` on N workers.
+
+    Every row is a fresh process (interpreter, imports, cluster: what a command costs),
+    the rows alternate ``repeat`` times and each shows its fastest run; ``wall`` is the
+    whole child process, start / tasks / close split the time inside ``process_many``.
+    """
     from _bench import table
 
-    from soundgeom.pipeline import progress
-    from soundgeom.pipeline.batch import process_many
-    from soundgeom.pipeline.process import process
-
-    rows = []
+    kinds = ["serial", *map(str, workers)]
+    best: dict[str, dict] = {}
+    load = [os.getloadavg()[0]]
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
-        folders = _demo_copies(Path(tmp) / "in", copies)
-        t0 = time.perf_counter()
-        progress.QUIET = True
-        for i, f in enumerate(folders):
-            process(f, Path(tmp) / "serial" / f"r{i}")
-        serial = time.perf_counter() - t0
+        _demo_copies(Path(tmp) / "in", copies)
+        for _ in range(repeat):
+            for kind in kinds:
+                out = Path(tmp) / f"out-{kind}"
+                cmd = [sys.executable, str(Path(__file__).resolve()), "--batch-child", kind]
+                t0 = time.perf_counter()
+                res = subprocess.run(
+                    [*cmd, str(Path(tmp) / "in"), str(out)],
+                    capture_output=True, text=True, check=True,
+                )  # fmt: skip
+                r = json.loads(res.stdout.strip().splitlines()[-1])
+                r["wall"] = time.perf_counter() - t0
+                print("batch", kind, r, file=sys.stderr, flush=True)
+                if kind not in best or r["wall"] < best[kind]["wall"]:
+                    best[kind] = r
+                shutil.rmtree(out, ignore_errors=True)
+    load.append(os.getloadavg()[0])
+    serial = best["serial"]["wall"]
+    rows = []
+    for kind in kinds:
+        r = best[kind]
+        split = [f"{r[k]:.1f}" if k in r else "–" for k in ("start", "tasks", "close")]
         rows.append(
             [
-                "serial loop (baseline)",
-                "–",
-                copies,
-                f"{serial:.1f}",
-                f"{60 * copies / serial:.1f}",
-                "1.0x",
+                "serial loop of `process` (baseline)" if kind == "serial" else "process_many",
+                "–" if kind == "serial" else kind,
+                f"{r['ok']}/{copies}",
+                f"{r['wall']:.1f}",
+                *split,
+                f"{60 * copies / r['wall']:.1f}",
+                f"{serial / r['wall']:.2f}x",
             ]
         )
-        for w in workers:
-            t0 = time.perf_counter()
-            got = process_many(folders, Path(tmp) / f"w{w}", workers=w, force=True)
-            dt = time.perf_counter() - t0
-            ok = sum(r["status"] == "ok" for r in got)
-            rows.append(
-                [
-                    "process_many",
-                    w,
-                    f"{ok}/{copies}",
-                    f"{dt:.1f}",
-                    f"{60 * copies / dt:.1f}",
-                    f"{serial / dt:.1f}x",
-                ]
-            )
-    return table(["batch", "workers", "folders ok", "wall (s)", "folders / min", "vs serial"], rows)
+    head = ["batch", "workers", "folders ok", "wall (s)", "start (s)", "tasks (s)", "close (s)"]
+    return table([*head, "folders / min", "vs serial"], rows) + (
+        f"\n\nEach row a fresh process (wall: the whole process, imports included), best of "
+        f"{repeat} alternating runs; start / tasks / close: the LocalCluster's start, the "
+        "tasks, its close, inside `process_many`. Figures on (the defaults). Load average "
+        f"(1 min) {load[0]:.1f} before, {load[1]:.1f} after."
+    )
 
 
 # -- front end (detection and GCC-PHAT), long recordings ------------------------------
@@ -546,7 +598,11 @@ def main(argv: list[str] | None = None) -> int:
         "and a 600 s 16-microphone recording; none with --quick); `--long` alone: none",
     )
     ap.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--batch-child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.batch_child:
+        print(json.dumps(_batch_child(*args.batch_child)))
+        return 0
     if args.one:
         kind, m, n = args.one
         print(json.dumps(_one(kind, int(m), int(n))))
@@ -576,7 +632,7 @@ def main(argv: list[str] | None = None) -> int:
         copies = 1 if args.quick else args.copies
         workers = (1,) if args.quick else (1, 2)
         front += "## Scale: batch throughput on copies of fixtures/demo\n\n"
-        front += batch_table(copies, workers) + "\n\n"
+        front += batch_table(copies, workers, 1 if args.quick else 3) + "\n\n"
     if not args.no_frontend:
         front += "## Scale: front end (detection, GCC-PHAT)\n\n"
         front += frontend_table(10.0 if args.quick else 60.0, 10 if args.quick else 40)
