@@ -55,6 +55,20 @@ WORKER_ENV = {
 }
 
 
+#: Dask settings of the local cluster: its event loops' periodic checks (loop latency
+#: every 20 ms, system metrics every 0.5 s, memory every 0.1 s by default: for the
+#: dashboard, spilling and memory limits) once a second. They run in this process
+#: (scheduler, nannies) and in each worker beside its task; measured on 2 loaded cores
+#: during a task of 4 s CPU: this process 0.8-1.1 s CPU with the defaults, 0.15-0.3 s
+#: so; the worker's other threads 14-19 % of the task's CPU, 9-16 % so.
+LOCAL_CONFIG = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.nanny.memory.monitor-interval": "1s",
+}
+
+
 @contextlib.contextmanager
 def cluster(
     workers: int | None = None, scheduler: str | None = None, *, warm: Sequence[str] = ()
@@ -120,7 +134,7 @@ def cluster(
 
         # (for the whole block: a worker that dies is restarted the same way)
         with (
-            dask.config.set({"distributed.worker.multiprocessing-method": method}),
+            dask.config.set({**LOCAL_CONFIG, "distributed.worker.multiprocessing-method": method}),
             distributed.LocalCluster(
                 n_workers=int(workers),
                 threads_per_worker=1,
