@@ -139,7 +139,7 @@ def cluster(
                 n_workers=int(workers),
                 threads_per_worker=1,
                 processes=True,
-                dashboard_address=None,  # no web dashboard (bokeh): not used, slower start
+                dashboard_address=None,  # no web dashboard (needs bokeh; nothing reads it)
                 env=WORKER_ENV,
             ) as lc,
             distributed.Client(lc) as client,
