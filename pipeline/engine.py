@@ -4,8 +4,9 @@ One mechanism for everything that fans out — ``soundgeom batch`` (one task per
 folder) and the Monte-Carlo reproductions (one task per trial or per cell of trials):
 
 - :func:`cluster` opens a :class:`distributed.Client` on a new ``LocalCluster`` (``workers``
-  processes, one thread each) or on a running scheduler (``scheduler="tcp://host:8786"``),
-  or yields None (serial) when given neither;
+  processes, one thread each, forked from a fork server that has imported the tasks'
+  modules) or on a running scheduler (``scheduler="tcp://host:8786"``), or yields None
+  (serial) when given neither;
 - :func:`map_tasks` maps a function over arguments on that client, or serially when the
   client is None, with a progress bar over completed tasks; results come back in input
   order;
@@ -29,7 +30,7 @@ from soundgeom.errors import InputError, MissingDependencyError
 
 from .progress import progress
 
-__all__ = ["cluster", "default_workers", "map_seeds", "map_tasks"]
+__all__ = ["WORKER_ENV", "cluster", "default_workers", "map_seeds", "map_tasks"]
 
 R = TypeVar("R")
 
@@ -44,18 +45,48 @@ def _distributed():
     return distributed
 
 
+#: Environment of every worker process: one BLAS / OpenMP thread (the workers are the
+#: parallelism) and matplotlib's non-interactive backend.
+WORKER_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "MPLBACKEND": "Agg",
+}
+
+
+#: Dask settings of the local cluster: its event loops' periodic checks (loop latency
+#: every 20 ms, system metrics every 0.5 s, memory every 0.1 s by default: for the
+#: dashboard, spilling and memory limits) once a second. They run in this process
+#: (scheduler, nannies) and in each worker beside its task; measured on 2 loaded cores
+#: during a task of 4 s CPU: this process 0.8-1.1 s CPU with the defaults, 0.15-0.3 s
+#: so; the worker's other threads 14-19 % of the task's CPU, 9-16 % so.
+LOCAL_CONFIG = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.nanny.memory.monitor-interval": "1s",
+}
+
+
 @contextlib.contextmanager
-def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterator[Any]:
+def cluster(
+    workers: int | None = None, scheduler: str | None = None, *, warm: Sequence[str] = ()
+) -> Iterator[Any]:
     """A Dask client for the duration of the block, or None to run serially.
 
     Parameters
     ----------
     workers : int, optional
         Start a ``LocalCluster`` of this many worker processes, one thread each (BLAS
-        limited to one thread per worker), closed at the end of the block.
+        limited to one thread per worker, :data:`WORKER_ENV`), closed at the end of the
+        block.
     scheduler : str, optional
         Address of a running scheduler (``tcp://host:8786``); its workers must be able to
         import ``soundgeom``. Not together with ``workers``.
+    warm : sequence of str
+        Modules the local workers import before their first task (the modules of the
+        tasks' functions): see Notes.
 
     Yields
     ------
@@ -66,6 +97,17 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
     ------
     InputError
         ``workers`` < 1, or both arguments given.
+
+    Notes
+    -----
+    Where the platform has one (Linux, macOS), the local workers are forked from
+    multiprocessing's fork server, started first: it imports ``distributed`` and ``warm``
+    once, while this process imports ``distributed`` and starts the scheduler, and the
+    workers start with them already imported (instead of each spawned interpreter
+    importing them again); a forked worker also exits without the interpreter's
+    finalization, so closing does not wait for it. The fork server stays (idle) until
+    this process exits and serves every later cluster of this process; ``warm`` counts
+    when it starts.
     """
     if workers is not None and scheduler is not None:
         raise InputError("give either a number of workers or a scheduler address, not both")
@@ -76,6 +118,7 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
     if workers is None and scheduler is None:
         yield None
         return
+    method = _fork_server(warm) if scheduler is None else None
     distributed = _distributed()
     with _own_logs():
         if scheduler is not None:
@@ -87,18 +130,41 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
             with client:
                 yield client
             return
-        one = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        import dask
+
+        # (for the whole block: a worker that dies is restarted the same way)
         with (
+            dask.config.set({**LOCAL_CONFIG, "distributed.worker.multiprocessing-method": method}),
             distributed.LocalCluster(
                 n_workers=int(workers),
                 threads_per_worker=1,
                 processes=True,
-                dashboard_address=":0",  # any free port: several clusters on one machine
-                env=one,
+                dashboard_address=None,  # no web dashboard (needs bokeh; nothing reads it)
+                env=WORKER_ENV,
             ) as lc,
             distributed.Client(lc) as client,
         ):
             yield client
+
+
+def _fork_server(warm: Sequence[str]) -> str:
+    """Start multiprocessing's fork server with ``warm`` imported; the start method to use.
+
+    Returns immediately: the server imports its modules in its own process (while the
+    caller goes on); the first worker forked from it waits for them. ``"spawn"`` where
+    there is no fork server (Windows).
+    """
+    import multiprocessing
+    from multiprocessing import forkserver
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return "spawn"
+    # the first module sets WORKER_ENV before anything imports NumPy; "__main__" (the
+    # caller's script, as spawn would import it in every worker) once, then the rest
+    preload = ["soundgeom.pipeline._forkserver", "__main__", "distributed", *warm]
+    multiprocessing.get_context("forkserver").set_forkserver_preload(preload)
+    forkserver.ensure_running()
+    return "forkserver"
 
 
 @contextlib.contextmanager
