@@ -17,9 +17,9 @@ import contextlib
 import errno
 import json
 import os
+import secrets
 import shutil
 import signal
-import tempfile
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -67,7 +67,7 @@ _UMASK_LOCK = threading.Lock()
 
 
 def _chmod_default(path: Path, mode: int = 0o666) -> None:
-    """Give a file made by ``mkstemp`` (mode 0600) the permissions the umask allows."""
+    """Give a file made with mode 0600 the permissions the umask allows."""
     os.chmod(path, mode & ~_umask())
 
 
@@ -75,15 +75,20 @@ def write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` atomically (a reader sees the old or the new file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    # The name is chosen first and the file created inside the ``try``: an interrupt that
+    # lands just after the file appears still removes it (``mkstemp`` before the ``try``
+    # would leave it behind).
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(8)}"
     try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600)
         with os.fdopen(fd, "w", newline="") as fh:
             fh.write(text)
-        _chmod_default(Path(tmp))
+        _chmod_default(tmp)
         os.replace(tmp, path)
     except BaseException as exc:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        if not (isinstance(exc, FileExistsError) and exc.filename == str(tmp)):
+            with contextlib.suppress(FileNotFoundError):  # not when the name was taken
+                os.unlink(tmp)
         if isinstance(exc, OSError) and exc.filename is None:
             exc.filename = str(path)  # a full disk fails in write(): name the file
         raise
@@ -184,13 +189,18 @@ def staged_dir(out: Path, *, owned: tuple[str, ...] = ()) -> Iterator[Path]:
     if out.exists() and not out.is_dir():
         raise OutputError(f"output folder {out} exists and is not a folder")
     created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
+    # Every folder is made inside the ``try`` that removes it, its name chosen first: an
+    # interrupt that lands just after a folder appears still removes it again.
     try:
+        out.mkdir(parents=True, exist_ok=True)
         with _lock(out), _terminate_as_interrupt():
             previous = written_files(out)
             _refuse_foreign(out, owned, previous)  # before any work
-            tmp = Path(tempfile.mkdtemp(dir=out, prefix=_STAGE_PREFIX))
+            tmp = out / f"{_STAGE_PREFIX}{secrets.token_hex(8)}"
             try:
+                # under the lock no other run stages here: a folder of this name can only
+                # be one left by a killed run, and removing it in ``finally`` is right
+                tmp.mkdir(mode=0o700)
                 yield tmp
                 new = _files(tmp)
                 _refuse_foreign(out, new, previous)

@@ -142,10 +142,14 @@ def test_read_only_current_folder_says_use_out(tmp_path, distances, capsys, monk
     write_matrix(tmp_path / "D.csv", D)
     monkeypatch.chdir(tmp_path)
 
-    def denied(*a, dir=None, **k):  # what mkdtemp raises in a folder one cannot write
-        raise PermissionError(errno.EACCES, "Permission denied", f"{dir}/.soundgeom-stage-x1")
+    real = atomic.Path.mkdir
 
-    monkeypatch.setattr(atomic.tempfile, "mkdtemp", denied)
+    def denied(self, *a, **k):  # what making the staging folder raises where one cannot write
+        if self.name.startswith(atomic._STAGE_PREFIX):
+            raise PermissionError(errno.EACCES, "Permission denied", str(self))
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(atomic.Path, "mkdir", denied)
     rc, _, err = run(["solve", "toa", "D.csv", "-q"], capsys)
     line = error_line(err)
     assert rc == 2 and "no permission to write soundgeom-out" in line and "--out" in line

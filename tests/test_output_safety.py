@@ -66,20 +66,14 @@ def test_manifest_lists_the_run_and_only_its_files_are_replaced(tmp_path):
     assert atomic.written_files(out) == {"c.txt"}
 
 
-def test_staging_happens_inside_the_output_folder(tmp_path, monkeypatch):
+def test_staging_happens_inside_the_output_folder(tmp_path):
     """A rename never crosses file systems: works at the root of a mount point."""
-    seen = []
-    real = atomic.tempfile.mkdtemp
-
-    def spy(*a, **k):
-        seen.append(Path(k["dir"]))
-        return real(*a, **k)
-
-    monkeypatch.setattr(atomic.tempfile, "mkdtemp", spy)
     out = tmp_path / "mnt"
     with atomic.staged_dir(out) as st:
         (st / "x").write_text("x")
-    assert seen == [out]
+        seen = st.parent
+        assert st.stat().st_mode & 0o777 == 0o700  # private while it is being written
+    assert seen == out
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mnt"]  # nothing beside it
 
 
@@ -192,3 +186,44 @@ def test_synth_force_never_deletes_a_recording_it_did_not_write(tmp_path, rng):
     write_folder(ours, np.zeros((3, 100)), 8000, per_channel=True, audio_format="wav")
     write_folder(ours, np.zeros((2, 100)), 8000, force=True, audio_format="wav")
     assert sorted(p.name for p in ours.iterdir() if not p.name.startswith(".")) == ["audio.wav"]
+
+
+def _interrupt_after(monkeypatch, name: str, hit) -> None:
+    """Make ``os.<name>`` raise KeyboardInterrupt right after it succeeds on a path ``hit``.
+
+    A signal is raised at the first bytecode after the system call returns: this is the
+    narrowest window between a file or folder appearing and the code that cleans it up.
+    """
+    real = getattr(os, name)
+
+    def spy(path, *a, **k):
+        res = real(path, *a, **k)
+        if hit(Path(path)):
+            if name == "open":
+                os.close(res)
+            raise KeyboardInterrupt
+        return res
+
+    monkeypatch.setattr(os, name, spy)
+
+
+@pytest.mark.parametrize("which", ["staging", "output"])
+def test_an_interrupt_just_after_a_folder_is_made_leaves_nothing(tmp_path, monkeypatch, which):
+    out = tmp_path / "o"
+    if which == "staging":
+        out.mkdir()
+        _interrupt_after(monkeypatch, "mkdir", lambda p: p.name.startswith(".soundgeom-stage-"))
+    else:
+        _interrupt_after(monkeypatch, "mkdir", lambda p: p == out)
+    with pytest.raises(KeyboardInterrupt), atomic.staged_dir(out):
+        pass
+    monkeypatch.undo()
+    assert list(tmp_path.rglob("*")) == ([out] if which == "staging" else [])
+
+
+def test_an_interrupt_just_after_a_temporary_file_is_made_leaves_nothing(tmp_path, monkeypatch):
+    _interrupt_after(monkeypatch, "open", lambda p: p.name.startswith(".a.csv."))
+    with pytest.raises(KeyboardInterrupt):
+        atomic.write_text(tmp_path / "a.csv", "1\n")
+    monkeypatch.undo()
+    assert list(tmp_path.iterdir()) == []
