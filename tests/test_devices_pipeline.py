@@ -316,6 +316,9 @@ def test_reference_matching_skips_undetermined_sources():
         (["claps", "--devices", "1"], "devices must be >= 2"),
         (["table", "--devices", "3"], "one sound card"),
         (["claps", "--device-fs", "44100"], "--device-fs goes with --devices"),
+        (["claps", "--drift-ppm", "20"], "--drift-ppm goes with --devices"),
+        (["talker", "--device-offset-s", "1"], "--device-offset-s goes with --devices"),
+        (["music", "--drift-ppm", "50"], "--drift-ppm goes with --devices"),  # even a default
         (["claps", "--devices", "3", "--device-fs", "48k"], "--device-fs must be integers"),
         (["claps", "--devices", "3", "--device-fs", "48000,44100"], "2 sample rates for 3"),
         (["claps", "--devices", "3", "--drift-ppm", "-5"], "drift_ppm must be >= 0"),

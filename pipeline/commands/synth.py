@@ -107,14 +107,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--device-offset-s",
         type=float,
-        default=2.0,
+        default=None,
         metavar="S",
         help="with --devices: start offsets up to S seconds (default 2)",
     )
     p.add_argument(
         "--drift-ppm",
         type=float,
-        default=50.0,
+        default=None,
         metavar="P",
         help="with --devices: clock drift up to +-P ppm (default 50)",
     )
@@ -171,9 +171,11 @@ def run(args: argparse.Namespace) -> int:
     ):
         raise InputError("--mics, --sounds/--claps and --duration are for claps and chirps")
     device_fs = None
-    if args.devices is None:
-        if args.device_fs is not None:
-            raise InputError("--device-fs goes with --devices")
+    if args.devices is None:  # options of the recorders: an error, not ignored, without them
+        for opt in ("device_offset_s", "drift_ppm", "device_fs"):
+            if getattr(args, opt) is not None:
+                flag = "--" + opt.replace("_", "-")
+                raise InputError(f"{flag} goes with --devices K (record on K recorders)")
     elif args.device_fs is not None:
         try:
             device_fs = [int(v) for v in args.device_fs.split(",")]
@@ -225,9 +227,15 @@ def run(args: argparse.Namespace) -> int:
             if args.devices is None
             else dict(
                 devices=args.devices,
-                device_offset_s=args.device_offset_s,
-                drift_ppm=args.drift_ppm,
                 device_fs=device_fs,
+                **{  # unset: make_scenario's defaults
+                    k: v
+                    for k, v in (
+                        ("device_offset_s", args.device_offset_s),
+                        ("drift_ppm", args.drift_ppm),
+                    )
+                    if v is not None
+                },
             )
         ),
         segment=args.segment,
