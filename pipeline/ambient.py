@@ -108,6 +108,7 @@ def detect_ambient(
     stream: bool = False,
     onsets: int | None = None,
     audio: Iterable[np.ndarray] | None = None,
+    fs: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Delays of the recording's continuous sound: (m, frames) seconds, confidence, settings.
 
@@ -126,8 +127,12 @@ def detect_ambient(
         How many onset events the onset detector found (recorded when the ambient path
         was chosen automatically).
     audio : iterable of ndarray (len(mics), samples), optional
-        The microphones' audio in blocks at ``rec.fs`` instead of the recording's (the
+        The microphones' audio in blocks at ``fs`` instead of the recording's (the
         devices on a common clock, :mod:`pipeline.devices_ambient`).
+    fs : float, optional
+        Sample rate of ``audio``, Hz (default ``rec.fs``): on devices the rate of the
+        channels used (the first device used), which is not ``rec.fs`` when the first
+        device's channels are left out and the devices' rates differ.
 
     Returns
     -------
@@ -137,14 +142,17 @@ def detect_ambient(
     settings : dict
         ``method``, ``frames`` (selected), ``frames_solved``, ``frames_total``, ``tracks``
         (tracked stretches of sound), ``frame_times_s`` (selected frames' centres),
-        ``frame_s``, ``hop_s``, ``max_delay_s``, ``reason``; and ``_ambient`` (the full
+        ``frame_s``, ``hop_s``, ``max_delay_s``, ``reason``, ``fs`` (the rate the frames
+        were read at, Hz: their delays in samples are ``fs`` times the seconds); and
+        ``_ambient`` (the full
         :class:`detectors.AmbientTDOA`, for the figures; not written to JSON).
     """
     md = DEFAULT_MAX_DELAY if max_delay is None else float(max_delay)
     if audio is None:
         audio = rec.blocks(mics, block) if stream else rec.audio[mics]
+    rate = float(rec.fs if fs is None else fs)
     res = detectors.ambient_tdoa(
-        audio, rec.fs, max_delay=md, frame_s=FRAME_S, hop_s=HOP_S, n_frames=AMBIENT_FRAMES,
+        audio, rate, max_delay=md, frame_s=FRAME_S, hop_s=HOP_S, n_frames=AMBIENT_FRAMES,
         min_channels=min(len(mics), MIN_CHANNELS), track=TRACK, tol=TOL, min_peak=MIN_PEAK,
     )  # fmt: skip
     reason = (
@@ -156,6 +164,7 @@ def detect_ambient(
         "method": "ambient: windowed GCC-PHAT + delay tracks + triplet consistency",
         "reason": reason,
         "max_delay_s": md,
+        "fs": rate,
         "frame_s": FRAME_S,
         "hop_s": HOP_S,
         "frames": res.n,

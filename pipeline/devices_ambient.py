@@ -295,7 +295,8 @@ def detect_devices_ambient(
             "(the aperture) or check that the devices record the same sound"
         )
     blocks = common_blocks(rec, mics, audio, lengths, shifts)
-    Z, conf, settings = ambient.detect_ambient(rec, mics, delay, onsets=onsets, audio=blocks)
+    Z, conf, settings = ambient.detect_ambient(rec, mics, delay, onsets=onsets, audio=blocks,
+                                               fs=fs0)  # fmt: skip
     res = settings["_ambient"]
     arrivals = res.times[None, :] + Z
     for (_, rows), s in zip(groups, shifts, strict=True):

@@ -1391,4 +1391,5 @@ def _ambient_figures(res: Result, rec: Recording, tmp: Path) -> None:
     ambient.plot_path(g, res.ambient.times, tmp / "path.png", reference_path=ref_path,
                       reference_receivers=res.reference_receivers,
                       title=f"{rec.path.name}: source path ({g.n} frames)")  # fmt: skip
-    ambient.plot_tracks(res.ambient, rec.fs, tmp / "tracks.png", channel_names=g.receiver_names)
+    fs = res.detector.get("fs", rec.fs)  # the frames' rate (on devices: the first one used)
+    ambient.plot_tracks(res.ambient, fs, tmp / "tracks.png", channel_names=g.receiver_names)

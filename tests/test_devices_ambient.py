@@ -168,6 +168,51 @@ def test_detect_frames_on_device_clocks(meeting):
     assert np.median(np.abs(err)) < 1e-4 and np.mean(np.abs(err) < 3e-4) > 0.9, err
 
 
+@pytest.fixture(scope="module")
+def meeting_rates(tmp_path_factory):
+    """A meeting on 3 devices at 16, 12 and 16 kHz (6 s, 9 microphones)."""
+    pytest.importorskip("pyroomacoustics")
+    out = tmp_path_factory.mktemp("meeting_rates") / "rec"
+    argv = ["synth", "talker", "--out", str(out), "--devices", "3", "--mics", "9",
+            "--duration", "6", "--fs", "16000", "--device-fs", "16000,12000,16000",
+            "--rt60", "0.2", "--snr", "30", "--device-offset-s", "1", "--drift-ppm", "20",
+            "--seed", "3"]  # fmt: skip
+    assert main(argv) == 0
+    return out
+
+
+def test_frames_without_the_first_device_at_another_rate(meeting_rates):
+    """Device 0's channels left out, the devices used at 12 and 16 kHz: the frames are
+    read at the rate of the channels used (dev2's 12 kHz, the common clock), not at the
+    recording's (dev1's 16 kHz): their delays and times are the true ones."""
+    rec = read_folder(meeting_rates)
+    assert [d.fs for d in rec.devices] == [16000, 12000, 16000] and rec.fs == 16000
+    t = rec.truth
+    c = t["speed_of_sound"]
+    mics = [ch for ch in rec.mic_channels if rec.device_of(ch) != 0]
+    arr, _, s = devices_ambient.detect_devices_ambient(rec, mics, None)
+    assert s["frames"] == arr.shape[1] >= 20 and s["fs"] == 12000
+    assert [d["name"] for d in s["devices"]] == ["dev2", "dev3"]
+    devs = np.array([rec.device_of(ch) for ch in mics])
+    eps = np.array([t["devices"][d]["drift"] for d in devs])[:, None]
+    off = np.array([t["devices"][d]["offset_s"] for d in devs])[:, None]
+    # frame times are on dev2's clock: true time (on dev1's, the truth's reference)
+    times = (s["_ambient"].times - off[0]) / (1 + eps[0])
+    R = np.array([m["position"] for m in t["microphones"]])[mics]
+    P, T = np.array(t["path"]["positions"]), np.array(t["path"]["times_s"])
+    k = np.argmin(np.abs(T[None] - times[:, None]), axis=1)
+    emit = times - np.linalg.norm(P[k] - R[0], axis=1) / c
+    k = np.argmin(np.abs(T[None] - emit[:, None]), axis=1)
+    dist = np.linalg.norm(R[:, None] - P[k][None], axis=2) / c
+    want = (1 + eps) * (emit[None] + dist) + off
+    got = arr - arr[0]
+    err = (got - (want - want[0]))[np.isfinite(got)]
+    # measured 9 us median (at 12 kHz read as 16 kHz: 72 us, the delays 3/4 of the truth)
+    assert np.median(np.abs(err)) < 3e-5 and np.mean(np.abs(err) < 1e-4) > 0.9, err
+    span = rec.devices[1].duration  # the frames lie over the whole recording (not 3/4 of it)
+    assert 0.8 * span < s["_ambient"].times.max() < span
+
+
 def test_sources_choice_on_devices(meeting, monkeypatch):
     """``sources = "auto"``: the sound when the onsets cannot tie the clocks; the onsets'
     error when neither can (the onset path's message names the reference device)."""
