@@ -464,15 +464,7 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
                                  f"got {src!r}")  # fmt: skip
         s.sources = src
     if n_channels is not None:
-        for k, ch in enumerate(s.microphones or []):
-            if ch >= n_channels:
-                raise RecordingError(
-                    f"{p}microphones[{k}] = {ch} but the recording has {n_channels} channels"
-                )
-        if s.loopback is not None and s.loopback >= n_channels:
-            raise RecordingError(
-                f"{p}loopback = {s.loopback} but the recording has {n_channels} channels"
-            )
+        _check_channels(s, n_channels)
     if "speakers" in data:
         spk = data["speakers"]
         if not isinstance(spk, list) or not all(isinstance(x, dict) for x in spk):
@@ -520,6 +512,20 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
             f"{p}sources = {s.sources!r} is for recordings without [[speakers]] (TDOA)"
         )
     return s
+
+
+def _check_channels(s: Session, n_channels: int) -> None:
+    """The session's channel indices against the recording's ``n_channels``."""
+    p = "session.toml: "
+    for k, ch in enumerate(s.microphones or []):
+        if ch >= n_channels:
+            raise RecordingError(
+                f"{p}microphones[{k}] = {ch} but the recording has {n_channels} channels"
+            )
+    if s.loopback is not None and s.loopback >= n_channels:
+        raise RecordingError(
+            f"{p}loopback = {s.loopback} but the recording has {n_channels} channels"
+        )
 
 
 def _parse_devices(devs: Any, p: str) -> list[DeviceSpec]:
@@ -889,7 +895,8 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
         raise RecordingError(f"no audio ({', '.join('*' + x for x in AUDIO_SUFFIXES)}) in {folder}")
     st = folder / "session.toml"
     devices: list[DeviceAudio] = []
-    specs = _session_devices(st)
+    text, table, session = _session_devices(st)
+    specs = session.devices if session is not None else []
     if specs:
         files, devices = _device_layout(folder, files, specs)
         fs, frames = devices[0].fs, max(d.frames for d in devices)
@@ -929,9 +936,13 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
     if frames == 0:
         raise RecordingError(f"the audio in {folder} is empty (0 samples)")
 
-    session = Session()
-    if st.exists():
-        session = parse_session(_read_text(st), n_channels=n_ch)
+    if text is None:
+        session = Session()
+    else:
+        if session is None:  # no [[devices]]: validated after the audio, as it always was
+            session = parse_session(text if table is None else table, n_channels=n_ch)
+        else:  # parsed once, with the devices: only the channel indices are left to check
+            _check_channels(session, n_ch)
         if load_signals:
             for j, spk in enumerate(session.speakers):
                 spk.audio = _speaker_signal(folder, j, spk, fs)
@@ -954,17 +965,19 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
                      devices=devices)  # fmt: skip
 
 
-def _session_devices(st: Path) -> list[DeviceSpec]:
-    """The ``[[devices]]`` of ``session.toml`` (validated), [] when it has none; a session
-    without them is validated later, after the audio, as it always was."""
+def _session_devices(st: Path) -> tuple[str | None, dict[str, Any] | None, Session | None]:
+    """``session.toml`` read and parsed once: its text (None: no file), its TOML table
+    (None: invalid TOML, reported by the full parse) and, when it has ``[[devices]]`` (needed
+    to find the audio), the validated :class:`Session` (channel indices not yet checked);
+    a session without them is validated later, after the audio, as it always was."""
     if not st.exists():
-        return []
+        return None, None, None
     text = _read_text(st)
     try:
-        has = "devices" in tomllib.loads(text)
+        table = tomllib.loads(text)
     except tomllib.TOMLDecodeError:
-        return []  # reported by the full parse
-    return parse_session(text).devices if has else []
+        return text, None, None
+    return text, table, parse_session(table) if "devices" in table else None
 
 
 def _device_layout(

@@ -111,6 +111,33 @@ def test_read_folder_devices(tmp_path):
     assert np.allclose(x[3], own)  # each device on its own clock (sample indices)
 
 
+def test_read_folder_parses_session_toml_once(tmp_path, monkeypatch):
+    """With [[devices]] the session is read, parsed and validated once (it was twice)."""
+    from soundgeom.pipeline import recording
+
+    calls = {"loads": 0, "parse": 0}
+    loads, parse = recording.tomllib.loads, recording.parse_session
+
+    def count_loads(*a, **k):
+        calls["loads"] += 1
+        return loads(*a, **k)
+
+    def count_parse(*a, **k):
+        calls["parse"] += 1
+        return parse(*a, **k)
+
+    folder = _folder(tmp_path, toml='microphones = [0, 1, 2]\n' + DEVICES_TOML)
+    monkeypatch.setattr(recording.tomllib, "loads", count_loads)
+    monkeypatch.setattr(recording, "parse_session", count_parse)
+    rec = read_folder(folder)
+    assert [d.name for d in rec.devices] == ["phone1", "rec2"] and rec.mic_channels == [0, 1, 2]
+    assert calls == {"loads": 1, "parse": 1}
+    # the channel indices are still checked against the devices' channels
+    (folder / "session.toml").write_text("microphones = [0, 4]\n" + DEVICES_TOML)
+    with pytest.raises(RecordingError, match=r"microphones\[1\] = 4 but the recording has 4"):
+        read_folder(folder)
+
+
 @pytest.mark.parametrize(
     "change, match",
     [
