@@ -36,7 +36,7 @@ from soundgeom.solvers.align import compare, robust_procrustes
 
 from . import ambient
 from .atomic import staged_dir, write_text
-from .lowdim import axial_frame, compare_axial, scene_dim
+from .lowdim import compare_axial, scene_dim
 from .progress import Steps
 from .recording import (
     Recording,
@@ -1130,8 +1130,6 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     g.sender_names = det.sender_names
     amb = det.settings.pop("_ambient", None)
     ref_r, ref_s = _reference_arrays(rec, g, mode)
-    if ref_r is not None and p == 1 and scene_dim(g) == 3:  # known up to a rotation
-        ref_r, ref_s = axial_frame(ref_r, ref_s)
     cmp_ = None
     for w in undetermined_warnings(g):
         _note(notes, w)
@@ -1142,8 +1140,8 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         )
         log.warning("warning: %s", notes[-1])
         ref_r = ref_s = None
-    if ref_r is not None and p == 1 and scene_dim(g) == 3:  # the axis stays in place
-        cmp_ = compare_axial(g, ref_r, ref_s, robust=True)
+    if ref_r is not None and p == 1 and scene_dim(g) == 3:  # known up to a rotation:
+        cmp_ = compare_axial(g, ref_r, ref_s, robust=True)  # the axis stays (axial frame)
         ref_r, ref_s = cmp_.reference.receivers, cmp_.reference.senders
     elif ref_r is not None:
         cmp_ = compare(g, Geometry(ref_r, ref_s), reflection=True, robust=True)

@@ -126,7 +126,7 @@ def test_read_folder_parses_session_toml_once(tmp_path, monkeypatch):
         calls["parse"] += 1
         return parse(*a, **k)
 
-    folder = _folder(tmp_path, toml='microphones = [0, 1, 2]\n' + DEVICES_TOML)
+    folder = _folder(tmp_path, toml="microphones = [0, 1, 2]\n" + DEVICES_TOML)
     monkeypatch.setattr(recording.tomllib, "loads", count_loads)
     monkeypatch.setattr(recording, "parse_session", count_parse)
     rec = read_folder(folder)

@@ -174,6 +174,27 @@ def test_collinear_microphones_are_recognized_by_process(monkeypatch):
     np.testing.assert_allclose(d(res.geometry.receivers), d(truth.receivers), atol=1e-6)
 
 
+def test_collinear_reference_is_converted_to_the_axial_frame_once(monkeypatch):
+    """The reference goes into the axial frame once (in ``compare_axial``), with the fit."""
+    import soundgeom.pipeline.process as proc
+    from soundgeom.pipeline import lowdim
+
+    _collinear_detection(monkeypatch)
+    proc.detect().recording.session.receiver_dim = None
+    calls = []
+    real = lowdim.axial_frame
+
+    def spy(R, S):
+        calls.append(np.array(R, float))
+        return real(R, S)
+
+    monkeypatch.setattr(lowdim, "axial_frame", spy)
+    monkeypatch.setattr(proc, "axial_frame", spy, raising=False)
+    res = process(plots=False)
+    assert res.geometry.model == "toa-receivers-collinear"
+    assert len(calls) == 2  # the estimate's and the reference's: each once
+
+
 def test_too_few_microphones(tmp_path, capsys):
     rec = copy_demo(tmp_path)
     s = (rec / "session.toml").read_text()
