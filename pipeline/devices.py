@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -48,9 +48,13 @@ from .recording import Recording, _read_audio, resample
 __all__ = [
     "DRIFT_BOUND",
     "MIN_MATCHED",
+    "Clock",
+    "ClockSource",
+    "OnsetSource",
     "clock_shifts",
     "common_blocks",
     "detect_devices",
+    "detect_on_devices",
     "device_audio",
     "device_rows",
     "match_clock",
@@ -278,10 +282,176 @@ def common_blocks(
         yield out
 
 
+class Clock(NamedTuple):
+    """A device's coarse clock ``t_device ≈ offset + (1 + drift) t_reference`` (seconds,
+    dimensionless), with what the clock source reports about it: ``counts`` (before the
+    clock in the device's settings, e.g. ``sounds``, ``matched``) and ``extra`` (after)."""
+
+    offset: float
+    drift: float
+    counts: dict[str, Any]
+    extra: dict[str, Any]
+
+
+class ClockSource(Protocol):
+    """What ties the devices' clocks together and what is detected on the common clock:
+    the plug-in of :func:`detect_on_devices` (onsets: :class:`OnsetSource`; continuous
+    sound: :class:`pipeline.devices_ambient.SoundSource`)."""
+
+    def feature(self, x: np.ndarray, fs: int) -> Any:
+        """What the clock matching needs of a device's channels ``x`` (len, samples) at its
+        own rate ``fs`` (read once, by :func:`device_audio`)."""
+        ...
+
+    def reference(self, feature: Any, ref: Any) -> Clock:
+        """The reference device's (its clock is (0, 0)); raises when it cannot serve."""
+        ...
+
+    def clock(self, feature: Any, ref_feature: Any, dev: Any, ref: Any) -> Clock:
+        """Device ``dev``'s clock against the reference ``ref``; raises
+        :class:`InputError` naming the device when the two cannot be matched."""
+        ...
+
+    def detect(
+        self,
+        rec: Recording,
+        mics: list[int],
+        blocks: Iterator[np.ndarray],
+        fs: int,
+        residual: float,
+        devices: list[dict[str, Any]],
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        """Arrival times (len(mics), n) on the common clock (seconds at ``fs``, the
+        reference device's rate), confidence and settings, from the microphones' ``blocks``
+        on the common clock; ``residual`` is the clock difference the drift leaves (s) and
+        ``devices`` the devices' settings so far."""
+        ...
+
+
+def detect_on_devices(
+    rec: Recording,
+    mics: list[int],
+    source: ClockSource,
+    *,
+    read: tuple[list[Any], list[np.ndarray | None], list[int]] | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """The one mechanism of the multi-device detectors: coarse clocks, the common clock,
+    detection on it (``source``), the times put back on each device's own clock.
+
+    1. Each device read once (:func:`device_audio`): ``source.feature`` of it on its own
+       clock (its audio kept resampled when its rate is not the reference's).
+    2. Each device's coarse clock against the reference device (the first with
+       microphones): ``source.reference`` / ``source.clock``.
+    3. Whole-sample shifts onto a common clock (:func:`clock_shifts`) and the microphones
+       on it, block by block (:func:`common_blocks`): ``source.detect``.
+    4. The arrival times put back on each device's clock (the shift added back exactly).
+
+    Parameters
+    ----------
+    rec : Recording
+        With :attr:`Recording.devices`.
+    mics : list of int
+        Microphone channels (recording order).
+    source : ClockSource
+        The event source: onsets (:class:`OnsetSource`) or continuous sound.
+    read : tuple, optional
+        What :func:`device_audio` returned with ``source.feature`` (the devices read
+        already, e.g. for two sources at once).
+
+    Returns
+    -------
+    arrivals : ndarray, shape (len(mics), n)
+        Seconds, each row on its own device's clock (NaN missing).
+    confidence : ndarray, shape (len(mics), n)
+    settings : dict
+        ``source.detect``'s settings and, under ``"devices"``, each device's ``name``,
+        ``fs``, the source's counts, ``coarse_offset_s``, ``coarse_drift_ppm``, the source's
+        extra entries and ``shift_samples``.
+    """
+    groups = device_rows(rec, mics)
+    feats, audio, lengths = read if read is not None else device_audio(rec, mics, source.feature)
+    ref = rec.devices[groups[0][0]]
+    clocks, info = [], []
+    for (k, _), f in zip(groups, feats, strict=True):
+        dev = rec.devices[k]
+        c = source.reference(f, ref) if k == groups[0][0] else source.clock(f, feats[0], dev, ref)
+        clocks.append((c.offset, c.drift))
+        info.append({"name": dev.name, "fs": dev.fs, **c.counts, "coarse_offset_s": c.offset,
+                     "coarse_drift_ppm": 1e6 * c.drift, **c.extra})  # fmt: skip
+    del feats
+    shifts, residual = clock_shifts(rec, mics, clocks)
+    for d, s in zip(info, shifts, strict=True):
+        d["shift_samples"] = s
+    fs0 = ref.fs
+    blocks = common_blocks(rec, mics, audio, lengths, shifts)
+    arrivals, conf, settings = source.detect(rec, mics, blocks, fs0, residual, info)
+    for (_, rows), s in zip(groups, shifts, strict=True):
+        arrivals[rows] += s / fs0
+    settings["devices"] = info
+    return arrivals, conf, settings
+
+
+class OnsetSource:
+    """Onsets as the clock source of :func:`detect_on_devices` (claps, chirps).
+
+    Each device's own events (:func:`_event_times`) tie its clock to the reference's
+    (:func:`match_clock`); on the common clock the events are detected over all channels
+    (:func:`soundgeom.detectors.detect_events_stream`), the association window widened by
+    the clocks' remaining error.
+
+    Parameters
+    ----------
+    max_delay : float, optional
+        Largest inter-microphone delay, seconds (default the detector's).
+    """
+
+    def __init__(self, max_delay: float | None) -> None:
+        self.max_delay = max_delay
+        self.md = float(detectors.stream.DEFAULT_MAX_DELAY if max_delay is None else max_delay)
+
+    def feature(self, x: np.ndarray, fs: int) -> np.ndarray:
+        return _event_times(x, fs, self.md)
+
+    def reference(self, t: np.ndarray, ref: Any) -> Clock:
+        if t.size < MIN_MATCHED:
+            raise InputError(
+                f"device {ref.name} (the time reference) has {t.size} sounds detected: "
+                f"at least {MIN_MATCHED} are needed to tie the other devices' clocks to it"
+            )
+        return Clock(0.0, 0.0, {"sounds": int(t.size), "matched": int(t.size)}, {})
+
+    def clock(self, t: np.ndarray, t_ref: np.ndarray, dev: Any, ref: Any) -> Clock:
+        off, eps, n = match_clock(t, t_ref, self.md)
+        if n < MIN_MATCHED:
+            raise InputError(
+                f"device {dev.name}: only {n} of its {t.size} sounds match the reference "
+                f"device {ref.name}'s {t_ref.size} (at least {MIN_MATCHED} needed): do "
+                "the devices record the same sounds, at irregular intervals?"
+            )
+        return Clock(off, eps, {"sounds": int(t.size), "matched": n}, {})
+
+    def detect(self, rec, mics, blocks, fs, residual, devices):
+        delay = self.md + residual + SLACK_S
+        ev = detectors.detect_events_stream(blocks, fs, channels=len(mics), max_delay=delay)
+        settings = {
+            "method": "per-device onsets + clock matching + onsets/association/GCC-PHAT",
+            "max_delay_s": self.max_delay,
+            "association_window_s": delay,
+            "rejected_candidates": int(ev.rejected),
+        }
+        return ev.times.copy(), ev.confidence, settings
+
+
 def detect_devices(
-    rec: Recording, mics: list[int], max_delay: float | None
+    rec: Recording,
+    mics: list[int],
+    max_delay: float | None,
+    *,
+    read: tuple[list[Any], list[np.ndarray | None], list[int]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Events of a recording on several devices: arrival times on each device's clock.
+
+    :func:`detect_on_devices` with :class:`OnsetSource`.
 
     Parameters
     ----------
@@ -291,6 +461,8 @@ def detect_devices(
         Microphone channels (recording order).
     max_delay : float, optional
         Largest inter-microphone delay, seconds (default the detector's).
+    read : tuple, optional
+        The devices read already (:func:`device_audio` with ``OnsetSource.feature``).
 
     Returns
     -------
@@ -306,49 +478,7 @@ def detect_devices(
         A device whose sounds cannot be matched to the reference device's (fewer than
         :data:`MIN_MATCHED` in common), or a reference device without sounds.
     """
-    md = float(detectors.stream.DEFAULT_MAX_DELAY if max_delay is None else max_delay)
-    groups = device_rows(rec, mics)
-    times, audio, lengths = device_audio(rec, mics, lambda x, fs: _event_times(x, fs, md))
-    ref = rec.devices[groups[0][0]]
-    if times[0].size < MIN_MATCHED:
-        raise InputError(
-            f"device {ref.name} (the time reference) has {times[0].size} sounds detected: "
-            f"at least {MIN_MATCHED} are needed to tie the other devices' clocks to it"
-        )
-    clocks, info = [], []
-    for (k, _), t in zip(groups, times, strict=True):
-        dev = rec.devices[k]
-        if k == groups[0][0]:
-            off, eps, n = 0.0, 0.0, int(t.size)
-        else:
-            off, eps, n = match_clock(t, times[0], md)
-            if n < MIN_MATCHED:
-                raise InputError(
-                    f"device {dev.name}: only {n} of its {t.size} sounds match the reference "
-                    f"device {ref.name}'s {times[0].size} (at least {MIN_MATCHED} needed): do "
-                    "the devices record the same sounds, at irregular intervals?"
-                )
-        clocks.append((off, eps))
-        info.append({"name": dev.name, "fs": dev.fs, "sounds": int(t.size), "matched": n,
-                     "coarse_offset_s": off, "coarse_drift_ppm": 1e6 * eps})  # fmt: skip
-    shifts, residual = clock_shifts(rec, mics, clocks)
-    for d, s in zip(info, shifts, strict=True):
-        d["shift_samples"] = s
-    fs0 = ref.fs
-    blocks = common_blocks(rec, mics, audio, lengths, shifts)
-    delay = md + residual + SLACK_S
-    ev = detectors.detect_events_stream(blocks, fs0, channels=len(mics), max_delay=delay)
-    arrivals = ev.times.copy()
-    for (_, rows), s in zip(groups, shifts, strict=True):
-        arrivals[rows] += s / fs0
-    settings = {
-        "method": "per-device onsets + clock matching + onsets/association/GCC-PHAT",
-        "max_delay_s": max_delay,
-        "association_window_s": delay,
-        "rejected_candidates": int(ev.rejected),
-        "devices": info,
-    }
-    return arrivals, ev.confidence, settings
+    return detect_on_devices(rec, mics, OnsetSource(max_delay), read=read)
 
 
 def solve(

@@ -45,9 +45,8 @@ from . import ambient
 from .devices import (
     MIN_MATCHED,
     SLACK_S,
-    clock_shifts,
-    common_blocks,
-    device_audio,
+    Clock,
+    detect_on_devices,
     device_rows,
     match_clock,
 )
@@ -61,6 +60,7 @@ __all__ = [
     "HOP_S",
     "MAX_OFFSET_S",
     "WINDOW_S",
+    "SoundSource",
     "detect_devices_ambient",
     "lag_track",
     "sound_clock",
@@ -208,14 +208,91 @@ def sound_clock(
     return offset, drift, n, int(ok.sum()), spread
 
 
+class SoundSource:
+    """Continuous sound as the clock source of :func:`pipeline.devices.detect_on_devices`.
+
+    Each device's first microphone at :data:`ANALYSIS_FS` ties its clock to the reference
+    device's (:func:`sound_clock`); on the common clock the frames are detected by
+    :func:`pipeline.ambient.detect_ambient`, the delay searched widened by the windows'
+    lag spread (steps 1-4 of the module's description).
+
+    Parameters
+    ----------
+    max_delay : float, optional
+        Largest inter-microphone delay, seconds (default
+        :data:`pipeline.ambient.DEFAULT_MAX_DELAY`).
+    onsets : int, optional
+        How many onset events were found (when the ambient path was chosen automatically).
+    """
+
+    def __init__(self, max_delay: float | None, onsets: int | None = None) -> None:
+        self.max_delay, self.onsets = max_delay, onsets
+        self.md = float(ambient.DEFAULT_MAX_DELAY if max_delay is None else max_delay)
+
+    def feature(self, x: np.ndarray, fs: int) -> np.ndarray:
+        return resample(x[0], fs, ANALYSIS_FS)
+
+    def reference(self, y: np.ndarray, ref: Any) -> Clock:
+        return Clock(0.0, 0.0, {"windows": 0, "matched": 0}, {"lag_spread_s": 0.0})
+
+    def clock(self, y: np.ndarray, y_ref: np.ndarray, dev: Any, ref: Any) -> Clock:
+        off, eps, n, w, b = sound_clock(y, y_ref, ANALYSIS_FS, self.md)
+        if n < MIN_MATCHED:
+            raise InputError(
+                f"device {dev.name}: only {n} of its {w} windows of sound line up with "
+                f"the reference device {ref.name}'s (at least {MIN_MATCHED} needed): do "
+                f"the devices record the same sound, started within {MAX_OFFSET_S:g} s "
+                "of each other?"
+            )
+        return Clock(off, eps, {"windows": w, "matched": n}, {"lag_spread_s": b})
+
+    def detect(self, rec, mics, blocks, fs, residual, devices):
+        # a frame's delay of microphone i (device d, first microphone a) against the
+        # reference microphone 0 is (clock_d - shift_d) + tau_a0 + tau_ia: the first two
+        # are what the windows' lags measure about the shift (within the spread, plus what
+        # the source moves within a window), the last is within md
+        md = self.md
+        spread = max(d["lag_spread_s"] for d in devices)
+        delay = md + spread + LAG_MARGIN_S + SLACK_S
+        if math.ceil(delay * fs) + 1 >= round(ambient.FRAME_S * fs):
+            raise InputError(
+                f"the delay to search in a frame ({1e3 * delay:.1f} ms: the inter-microphone "
+                f"bound {1e3 * md:.1f} ms plus the clock lags' spread {1e3 * spread:.1f} ms) "
+                f"is not shorter than the {1e3 * ambient.FRAME_S:.0f} ms frame: give "
+                "reference.csv (the aperture) or check that the devices record the same sound"
+            )
+        Z, conf, settings = ambient.detect_ambient(
+            rec, mics, delay, onsets=self.onsets, audio=blocks, fs=fs
+        )
+        arrivals = settings["_ambient"].times[None, :] + Z
+        settings.update(
+            {
+                "method": "ambient on devices: clock matching on the sound + windowed "
+                "GCC-PHAT on the common clock + triplet consistency",
+                "max_delay_s": self.max_delay,
+                "frame_max_delay_s": delay,
+                "clock_matching": {
+                    "analysis_fs": ANALYSIS_FS,
+                    "window_s": WINDOW_S,
+                    "hop_s": HOP_S,
+                    "max_offset_s": MAX_OFFSET_S,
+                },
+            }
+        )
+        return arrivals, conf, settings
+
+
 def detect_devices_ambient(
     rec: Recording,
     mics: list[int],
     max_delay: float | None,
     *,
     onsets: int | None = None,
+    read: tuple[list[Any], list[np.ndarray | None], list[int]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Frames of continuous sound on several devices: arrival times on each device's clock.
+
+    :func:`pipeline.devices.detect_on_devices` with :class:`SoundSource`.
 
     Parameters
     ----------
@@ -229,6 +306,9 @@ def detect_devices_ambient(
         :data:`pipeline.ambient.DEFAULT_MAX_DELAY`).
     onsets : int, optional
         How many onset events were found (when the ambient path was chosen automatically).
+    read : tuple, optional
+        The devices read already (:func:`pipeline.devices.device_audio` with
+        ``SoundSource.feature``).
 
     Returns
     -------
@@ -248,75 +328,10 @@ def detect_devices_ambient(
         A device whose sound cannot be matched to the reference device's (fewer than
         :data:`pipeline.devices.MIN_MATCHED` windows explained by one clock).
     """
-    md = float(ambient.DEFAULT_MAX_DELAY if max_delay is None else max_delay)
-    groups = device_rows(rec, mics)
-    ref = rec.devices[groups[0][0]]
+    ref = rec.devices[device_rows(rec, mics)[0][0]]
     if mics[0] not in ref.channels:
         raise InputError("the first microphone must be on the reference (first) device")
-
-    def first_channel(x: np.ndarray, fs: int) -> np.ndarray:
-        return resample(x[0], fs, ANALYSIS_FS)
-
-    coarse, audio, lengths = device_audio(rec, mics, first_channel)
-    clocks, info, spread = [], [], 0.0
-    for (k, _), y in zip(groups, coarse, strict=True):
-        dev = rec.devices[k]
-        if k == groups[0][0]:
-            off, eps, n, w, b = 0.0, 0.0, 0, 0, 0.0
-        else:
-            off, eps, n, w, b = sound_clock(y, coarse[0], ANALYSIS_FS, md)
-            if n < MIN_MATCHED:
-                raise InputError(
-                    f"device {dev.name}: only {n} of its {w} windows of sound line up with "
-                    f"the reference device {ref.name}'s (at least {MIN_MATCHED} needed): do "
-                    f"the devices record the same sound, started within {MAX_OFFSET_S:g} s "
-                    "of each other?"
-                )
-        clocks.append((off, eps))
-        spread = max(spread, b)
-        info.append({"name": dev.name, "fs": dev.fs, "windows": w, "matched": n,
-                     "coarse_offset_s": off, "coarse_drift_ppm": 1e6 * eps,
-                     "lag_spread_s": b})  # fmt: skip
-    del coarse
-    shifts, _ = clock_shifts(rec, mics, clocks)
-    for d, s in zip(info, shifts, strict=True):
-        d["shift_samples"] = s
-    # a frame's delay of microphone i (device d, first microphone a) against the
-    # reference microphone 0 is (clock_d - shift_d) + tau_a0 + tau_ia: the first two are
-    # what the windows' lags measure about the shift (within the spread, plus what the
-    # source moves within a window), the last is within md
-    delay = md + spread + LAG_MARGIN_S + SLACK_S
-    fs0 = ref.fs
-    if math.ceil(delay * fs0) + 1 >= round(ambient.FRAME_S * fs0):
-        raise InputError(
-            f"the delay to search in a frame ({1e3 * delay:.1f} ms: the inter-microphone "
-            f"bound {1e3 * md:.1f} ms plus the clock lags' spread {1e3 * spread:.1f} ms) is "
-            f"not shorter than the {1e3 * ambient.FRAME_S:.0f} ms frame: give reference.csv "
-            "(the aperture) or check that the devices record the same sound"
-        )
-    blocks = common_blocks(rec, mics, audio, lengths, shifts)
-    Z, conf, settings = ambient.detect_ambient(rec, mics, delay, onsets=onsets, audio=blocks,
-                                               fs=fs0)  # fmt: skip
-    res = settings["_ambient"]
-    arrivals = res.times[None, :] + Z
-    for (_, rows), s in zip(groups, shifts, strict=True):
-        arrivals[rows] += s / fs0
-    settings.update(
-        {
-            "method": "ambient on devices: clock matching on the sound + windowed GCC-PHAT "
-            "on the common clock + triplet consistency",
-            "max_delay_s": max_delay,
-            "frame_max_delay_s": delay,
-            "clock_matching": {
-                "analysis_fs": ANALYSIS_FS,
-                "window_s": WINDOW_S,
-                "hop_s": HOP_S,
-                "max_offset_s": MAX_OFFSET_S,
-            },
-            "devices": info,
-        }
-    )
-    return arrivals, conf, settings
+    return detect_on_devices(rec, mics, SoundSource(max_delay, onsets), read=read)
 
 
 def detect_devices_sources(

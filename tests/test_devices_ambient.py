@@ -221,7 +221,7 @@ def test_sources_choice_on_devices(meeting, monkeypatch):
     rec = read_folder(meeting)
     mics = rec.mic_channels
 
-    def no_onsets(*args):
+    def no_onsets(*args, **kwargs):
         raise InputError("device dev1 (the time reference) has 2 sounds detected")
 
     monkeypatch.setattr(devices, "detect_devices", no_onsets)
