@@ -46,7 +46,9 @@ from .devices import (
     MIN_MATCHED,
     SLACK_S,
     Clock,
+    OnsetSource,
     detect_on_devices,
+    device_audio,
     device_rows,
     match_clock,
 )
@@ -347,16 +349,25 @@ def detect_devices_sources(
         return detect_devices_ambient(rec, mics, max_delay)
     if how == "onsets":
         return detect_devices(rec, mics, max_delay)
+    # the devices are read once, for both sources (the sound's is a channel at 8 kHz each)
+    on, snd = OnsetSource(max_delay), SoundSource(max_delay)
+    both, audio, lengths = device_audio(rec, mics, lambda x, fs: (on.feature(x, fs),
+                                                                  snd.feature(x, fs)))  # fmt: skip
+    onsets_read = ([f[0] for f in both], audio, lengths)
+    sound_read = ([f[1] for f in both], audio, lengths)
+    del both
     try:
-        arrivals, conf, settings = detect_devices(rec, mics, max_delay)
+        arrivals, conf, settings = detect_devices(rec, mics, max_delay, read=onsets_read)
     except InputError as exc:  # the onsets cannot tie the clocks: the sound may
         try:
-            arrivals, conf, settings = detect_devices_ambient(rec, mics, max_delay, onsets=0)
+            arrivals, conf, settings = detect_devices_ambient(
+                rec, mics, max_delay, onsets=0, read=sound_read
+            )
         except InputError:
             raise exc from None
         settings["reason"] = f"the onsets cannot tie the devices' clocks ({exc}): continuous sound"
         return arrivals, conf, settings
     if ambient.too_few_onsets(arrivals):
         n = int(arrivals.shape[1])
-        return detect_devices_ambient(rec, mics, max_delay, onsets=n)
+        return detect_devices_ambient(rec, mics, max_delay, onsets=n, read=sound_read)
     return arrivals, conf, settings

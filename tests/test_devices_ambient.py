@@ -240,6 +240,30 @@ def test_sources_choice_on_devices(meeting, monkeypatch):
         devices_ambient.detect_devices_sources(rec, mics, None)
 
 
+def test_sources_auto_reads_the_devices_once(meeting, monkeypatch):
+    """``sources = "auto"`` falling back to the sound reads each device once (it read
+    them again for the sound); the frames are those of ``sources = "ambient"``."""
+    from soundgeom.pipeline import devices
+
+    rec = read_folder(meeting)
+    mics = rec.mic_channels
+    want, _, ws = devices_ambient.detect_devices_ambient(rec, mics, None)
+    reads = []
+    real = devices._device_audio
+
+    def spy(rec, k, chans):
+        reads.append(k)
+        return real(rec, k, chans)
+
+    monkeypatch.setattr(devices, "_device_audio", spy)
+    monkeypatch.setattr(ambient, "too_few_onsets", lambda arrivals: True)
+    arr, _, s = devices_ambient.detect_devices_sources(rec, mics, None)
+    assert ambient.is_ambient(s) and "onset events" in s["reason"]
+    assert sorted(reads) == [0, 1]  # each device once
+    np.testing.assert_array_equal(arr, want)
+    assert s["devices"] == ws["devices"]
+
+
 def test_frame_too_short_for_the_delays(meeting, monkeypatch):
     monkeypatch.setattr(ambient, "FRAME_S", 0.008)
     with pytest.raises(InputError, match="not shorter than the 8 ms frame"):
