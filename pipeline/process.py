@@ -129,6 +129,10 @@ class Summary:
     latency_s, latency_std_s : float or None
         TOA: the estimated (or given) delay common to every speaker between the sound
         card's output and input, seconds, and its 1-sigma (None when given or not used).
+    receiver_delays_s, receiver_delays_std_s : tuple of float or None
+        The constant delay per microphone (a channel's latency; TDOA: against the first
+        microphone) and its 1-sigma, seconds, when kept (``--receiver-delays``,
+        ``receiver_delays`` in ``session.toml``; absent from :meth:`to_dict` otherwise).
     devices : tuple of dict
         Recorders with their own clocks (``[[devices]]``): per device ``name``,
         ``offset_s`` and ``offset_std_s`` (its clock's start against the first device's,
@@ -163,6 +167,9 @@ class Summary:
     scene_dim: int = 3
     latency_s: float | None = None
     latency_std_s: float | None = None
+    receiver_delays_s: tuple[float, ...] | None = None
+    receiver_delays_std_s: tuple[float, ...] | None = None
+    microphone_names: tuple[str, ...] = ()
     devices: tuple[dict[str, Any], ...] = ()
     frames: int | None = None
     tracks: int | None = None
@@ -212,6 +219,12 @@ class Summary:
         if self.latency_s is not None:
             sd = "" if self.latency_std_s is None else f" +- {1000 * self.latency_std_s:.4f}"
             out.append(("latency (ms)", f"{1000 * self.latency_s:.4f}{sd}"))
+        if self.receiver_delays_s is not None:
+            names = self.microphone_names or [f"mic{i + 1}" for i in
+                                              range(len(self.receiver_delays_s))]  # fmt: skip
+            each = (f"{n} {1000 * v:+.3f}" for n, v in zip(names, self.receiver_delays_s,
+                                                          strict=True))  # fmt: skip
+            out.append(("receiver delays (ms)", ", ".join(each)))
         for k, d in enumerate(self.devices):
             if k == 0:
                 out.append((f"device {d['name']}", "time reference (offset 0, drift 0)"))
@@ -235,6 +248,10 @@ class Summary:
         d = dataclasses.asdict(self)
         if not self.devices:
             del d["devices"]
+        if self.receiver_delays_s is None:
+            for k in ("receiver_delays_s", "receiver_delays_std_s"):
+                del d[k]
+        del d["microphone_names"]  # the names of the rows above (positions.csv names them)
         for k in ("frames", "tracks"):
             if d[k] is None:
                 del d[k]
@@ -504,11 +521,13 @@ def _solve(
     seed: int = 0,
     dim: int = 3,
     latency: bool | str = False,
+    receiver_delays: bool | str = "auto",
 ) -> Geometry:
     """Geometry of the matrix: :func:`soundgeom.solvers.calibrate` chooses the sub-model."""
     from soundgeom.solvers import calibrate
 
-    g = calibrate(M, mode, dim=dim, receiver_dim=hint, seed=seed, latency=latency)
+    g = calibrate(M, mode, dim=dim, receiver_dim=hint, seed=seed, latency=latency,
+                  receiver_delays=receiver_delays)  # fmt: skip
     if dim == 2:  # the session's 2-D scene
         g.metadata["scene_dim"] = 2
     choice = g.metadata["model_choice"]
@@ -977,6 +996,7 @@ def process(
     plots: bool = True,
     command: str | None = None,
     seed: int = 0,
+    receiver_delays: bool | str | None = None,
 ) -> Result:
     """Geometry of a recording folder, end to end.
 
@@ -1007,6 +1027,10 @@ def process(
     seed : int
         Randomness of the robust estimator (RANSAC sampling of
         :func:`soundgeom.solvers.calibrate`).
+    receiver_delays : bool or "auto", optional
+        A constant delay per microphone (``calibrate(receiver_delays=...)``): "auto" kept
+        when the criterion says they pay and the data determine them, True always, False
+        never. Default: ``receiver_delays`` of ``session.toml``, else "auto".
 
     Returns
     -------
@@ -1041,23 +1065,26 @@ def process(
     try:
         res = _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
                        command or _python_call(folder, out, receiver_dim, speed_of_sound,
-                                               max_delay, plots, seed), seed=seed)  # fmt: skip
+                                               max_delay, plots, seed, receiver_delays),
+                       seed=seed, receiver_delays=receiver_delays)  # fmt: skip
         return res
     finally:
         steps.close()
 
 
-def _python_call(folder, out, receiver_dim, speed_of_sound, max_delay, plots, seed=0) -> str:
+def _python_call(folder, out, receiver_dim, speed_of_sound, max_delay, plots, seed=0,
+                 receiver_delays=None) -> str:  # fmt: skip
     """The Python call that :func:`process` was given, as text (report provenance)."""
     kw = {"receiver_dim": receiver_dim, "speed_of_sound": speed_of_sound,
-          "max_delay": max_delay, "plots": plots, "seed": seed or None}  # fmt: skip
+          "max_delay": max_delay, "plots": plots, "seed": seed or None,
+          "receiver_delays": receiver_delays}  # fmt: skip
     args = [repr(str(folder)), repr(None if out is None else str(out))]
     args += [f"{k}={v!r}" for k, v in kw.items() if v is not None and not (k == "plots" and v)]
     return f"soundgeom.pipeline.process.process({', '.join(args)})"
 
 
 def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots, command,
-             seed=0) -> Result:  # fmt: skip
+             seed=0, receiver_delays=None) -> Result:  # fmt: skip
     det = detect(folder, speed_of_sound=speed_of_sound, max_delay=max_delay)
     steps.done("read + detect")
     rec, mics, mode, c = det.recording, det.mics, det.mode, det.c
@@ -1084,6 +1111,11 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
     estimate_latency: bool | str = True if lat == "estimate" else "auto" if lat == "auto" else False
     if mode == "toa" and not estimate_latency and lat:  # a known latency: removed
         M = M - c * float(lat)
+    # per-microphone delays: the argument (--receiver-delays), else session.toml, else auto
+    delays = receiver_delays if receiver_delays is not None else sess.receiver_delays
+    delays = "auto" if delays is None else delays
+    if delays not in (True, False, "auto"):
+        raise InputError(f"receiver_delays must be True, False or 'auto', got {delays!r}")
     chain: list[str] = []
     notes = list(det.settings.get("warnings", []))
     what = "speakers" if mode == "toa" else "events"
@@ -1094,9 +1126,13 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         if rec.devices:
             from . import devices
 
+            if delays is True:
+                raise InputError(
+                    "receiver delays and [[devices]] are exclusive (device clocks are delays)"
+                )
             g = devices.solve(M, rec, mics, hint, chain, seed, dim)
         else:
-            g = _solve(M, mode, hint, chain, seed, dim, estimate_latency)
+            g = _solve(M, mode, hint, chain, seed, dim, estimate_latency, delays)
         if mode == "toa":  # per speaker, on the matrix with the common latency removed
             common = g.latency_m or 0.0
             M, more = _check_speakers(det, M - common, g, hint, notes, seed)
@@ -1104,7 +1140,7 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
             if more.any():
                 shifts = shifts + more
                 chain.clear()
-                g = _solve(M, mode, hint, chain, seed, dim, estimate_latency)
+                g = _solve(M, mode, hint, chain, seed, dim, estimate_latency, delays)
         p = g.receiver_dim
     except (InputError, SolveError) as exc:
         if _implausible_speed(c):  # the solver's own advice would mislead
@@ -1173,6 +1209,19 @@ def _process(folder, out, steps, receiver_dim, speed_of_sound, max_delay, plots,
         chain.append(f"output latency: fitted{what}, not kept (the criterion prefers none)")
     elif tried:
         chain.append("output latency: estimated (kept by the information criterion)")
+    rd = g.metadata.get("model_choice", {}).get("receiver_delays")
+    if g.receiver_delays_m is not None:
+        how = "kept by the information criterion" if rd else "asked for"
+        chain.append(f"receiver delays: estimated ({how})")
+        summary = dataclasses.replace(
+            summary,
+            receiver_delays_s=tuple(float(v) / c for v in g.receiver_delays_m),
+            receiver_delays_std_s=tuple(float(v) / c for v in g.receiver_delays_std_m),
+            microphone_names=tuple(g.receiver_names or ()),
+        )
+    elif rd:
+        why = rd.get("reason") or rd.get("error") or "the criterion prefers none"
+        chain.append(f"receiver delays: fitted, not kept ({why})")
     if rec.devices:
         from .devices import summary_devices
 

@@ -23,6 +23,7 @@ name comparing numerically (``ch2`` before ``ch10``). Hidden files (``.name``) a
     receiver_dim = 2                # hint: microphones lie in a plane (1 = on a line)
     dim = 2                         # every node in one plane (a 2-D scene); default 3
     latency_s = "estimate"          # TOA: output-to-input delay, seconds, or "estimate"
+    receiver_delays = false         # a constant delay per microphone: true, false or "auto"
     sources = "ambient"             # TDOA: "onsets", "ambient" (continuous sound) or "auto"
     [[speakers]]                    # present -> TOA mode (emission times known)
     name = "spk1"
@@ -109,7 +110,7 @@ KINDS = ("mic", "speaker", "clap")
 POSITION_EXTRAS = ("offset", "emission_s", "sx", "sy", "sz")
 SESSION_KEYS = (
     "speed_of_sound", "temperature_c", "humidity_pct", "microphones", "loopback", "receiver_dim",
-    "dim", "latency_s",
+    "dim", "latency_s", "receiver_delays",
     "sources",
 )  # fmt: skip
 #: Values of ``sources`` in ``session.toml``: onsets (claps and other sound events),
@@ -286,6 +287,7 @@ class Session:
     receiver_dim: int | None = None
     dim: int | None = None
     latency_s: float | str | None = None
+    receiver_delays: bool | str | None = None
     sources: str | None = None
     speakers: list[Speaker] = field(default_factory=list)
     devices: list[DeviceSpec] = field(default_factory=list)
@@ -457,6 +459,11 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
             if abs(lat) > 10:
                 raise RecordingError(f"{p}latency_s must be seconds within +-10, got {lat:g}")
         s.latency_s = lat
+    if "receiver_delays" in data:  # solvers.calibrate(receiver_delays=...)
+        rd = data["receiver_delays"]
+        if rd not in (True, False, "auto") or not isinstance(rd, (bool, str)):
+            raise RecordingError(f"{p}receiver_delays must be true, false or 'auto', got {rd!r}")
+        s.receiver_delays = rd
     if "sources" in data:
         src = data["sources"]
         if src not in SOURCES:

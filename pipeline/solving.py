@@ -62,7 +62,7 @@ class SolveResult:
 
     def _residual_mm(self) -> tuple[np.ndarray, np.ndarray]:
         g, M = self.geometry, self.matrix
-        res = M - (g.distances() if self.model == "toa" else g.tdoa()) - (g.latency_m or 0.0)
+        res = M - _model_matrix(g, self.model)
         ok = np.isfinite(res)
         inl = ok if g.inliers is None else ok & g.inliers
         return 1000 * res, inl
@@ -88,6 +88,11 @@ class SolveResult:
         if g.latency_m is not None:
             d["latency (m)"] = float(g.latency_m)
             d["latency 1-sigma (m)"] = g.latency_std_m
+        if g.receiver_delays_m is not None:  # kept (forced or by the criterion)
+            names = g.receiver_names or [f"mic{i + 1}" for i in range(g.m)]
+            d["receiver delays (m)"] = dict(zip(names, map(float, g.receiver_delays_m),
+                                                strict=True))  # fmt: skip
+            d["receiver delays 1-sigma (m)"] = [float(v) for v in g.receiver_delays_std_m]
         if self.emission_s is not None:
             names = g.sender_names or [f"event{j + 1}" for j in range(g.n)]
             d["emission_s"] = dict(zip(names, self.emission_s.tolist(), strict=True))
@@ -98,7 +103,7 @@ class SolveResult:
     def summary(self) -> str:
         """The lines ``soundgeom solve`` prints."""
         g, M = self.geometry, self.matrix
-        res = M - (g.distances() if self.model == "toa" else g.tdoa()) - (g.latency_m or 0.0)
+        res = M - _model_matrix(g, self.model)
         ok = np.isfinite(res)
         inl = ok if g.inliers is None else ok & g.inliers
         rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("nan")
@@ -119,6 +124,11 @@ class SolveResult:
                 f"inliers       {int(inl.sum())} of {int(np.isfinite(M).sum())} entries",
                 f"residual RMS  {1000 * rms:.3f} mm (inliers)",
             ]
+        if g.receiver_delays_m is not None:
+            names = g.receiver_names or [f"mic{i + 1}" for i in range(g.m)]
+            each = ", ".join(f"{n} {1000 * v:+.3f}" for n, v in zip(names, g.receiver_delays_m,
+                                                                    strict=True))  # fmt: skip
+            lines.append(f"receiver delays (mm)  {each}")
         if self.out is not None:
             o = self.out
             lines.append(f"written       {o / 'positions.csv'}, {o / 'geometry.json'}")
@@ -137,6 +147,7 @@ def solve(
     out: str | Path | None = None,
     seed: int = 0,
     latency: bool = False,
+    receiver_delays: bool | str = "auto",
 ) -> SolveResult:
     """Solve a TOA or TDOA matrix for receiver and sender positions (``soundgeom solve``).
 
@@ -164,6 +175,10 @@ def solve(
         Randomness of the robust estimator.
     latency : bool
         TOA: estimate one delay common to every entry (metres; ``geometry.latency_m``).
+    receiver_delays : bool or "auto"
+        A constant delay per receiver (metres; ``geometry.receiver_delays_m``), as
+        :func:`soundgeom.solvers.calibrate` takes it: "auto" (default) kept when the
+        criterion says they pay and the data determine them, True always, False never.
 
     Returns
     -------
@@ -196,7 +211,7 @@ def solve(
     if not (math.isfinite(c) and c > 0):
         raise InputError(f"speed of sound must be a positive number of m/s, got {c}")
     g = calibrate(M, model, dim=dim, receiver_dim=receiver_dim, sigma=sigma, seed=seed,
-                  latency=latency)  # fmt: skip
+                  latency=latency, receiver_delays=receiver_delays)  # fmt: skip
     notes: list[str] = []
     if model == "toa" and g.receiver_dim == 2 and dim == 3 and np.isfinite(M).all():
         hint = diagnose_lower_dim(M, 2)  # e.g. a near-degenerate receiver plane
@@ -245,6 +260,15 @@ def solve(
             write_text(tmp / "geometry.json", geometry_json(g, **extra))
         res.out = out
     return res
+
+
+def _model_matrix(g: Geometry, model: str) -> np.ndarray:
+    """The fitted model of the matrix, metres: distances or TDOA, plus the latency and the
+    receiver delays when kept."""
+    Mhat = (g.distances() if model == "toa" else g.tdoa()) + (g.latency_m or 0.0)
+    if g.receiver_delays_m is not None:
+        Mhat = Mhat + np.asarray(g.receiver_delays_m, float)[:, None]
+    return Mhat
 
 
 def undetermined_nodes(g: Geometry) -> tuple[str, ...]:

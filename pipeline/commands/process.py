@@ -7,7 +7,7 @@ import shlex
 from pathlib import Path
 
 from . import add_receiver_dim_option, add_seed_option, out_path
-from .solve import add_json_option
+from .solve import add_json_option, add_receiver_delays_option, receiver_delays_arg
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="largest inter-microphone delay for event association (seconds)",
     )
+    add_receiver_delays_option(p, "receiver_delays of session.toml, else auto")
     add_seed_option(p)
     p.add_argument("--no-plots", action="store_true", help="skip figures and report.html")
     add_json_option(p)
@@ -43,7 +44,8 @@ def _command_line(args: argparse.Namespace) -> str:
         parts.append(str(args.folder))
     parts += ["--out", str(args.out)]
     for opt, v in (("--receiver-dim", args.receiver_dim), ("--speed-of-sound", args.speed_of_sound),
-                   ("--max-delay", args.max_delay)):  # fmt: skip
+                   ("--max-delay", args.max_delay),
+                   ("--receiver-delays", args.receiver_delays)):  # fmt: skip
         if v is not None:
             parts += [opt, str(v)]
     if args.seed:
@@ -66,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         command=_command_line(args),
         seed=args.seed,
+        receiver_delays=receiver_delays_arg(args.receiver_delays, default=None),
     )
     if args.json:
         from ..process import summary_json

@@ -25,6 +25,29 @@ def add_json_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+#: ``--receiver-delays`` values and what :func:`soundgeom.solvers.calibrate` takes.
+RECEIVER_DELAYS = {"auto": "auto", "on": True, "off": False}
+
+
+def add_receiver_delays_option(p: argparse.ArgumentParser, default: str = "auto") -> None:
+    """``--receiver-delays auto|on|off``: a constant delay per receiver (``process``, ``solve``)."""
+    p.add_argument(
+        "--receiver-delays",
+        choices=tuple(RECEIVER_DELAYS),
+        default=None,
+        help="a constant delay per receiver (a channel's latency), metres: auto = fitted and "
+        "kept when the information criterion says they pay and the data determine them, "
+        f"on = always, off = never (default {default})",
+    )
+
+
+def receiver_delays_arg(
+    value: str | None, default: bool | str | None = "auto"
+) -> bool | str | None:
+    """The ``--receiver-delays`` value as ``calibrate`` takes it (``default``: not given)."""
+    return default if value is None else RECEIVER_DELAYS[value]
+
+
 def print_summary(summary: dict, as_json: bool, text: list[str] | None = None) -> None:
     """The summary on stdout: JSON (``--json``), else the ``text`` lines."""
     if as_json:
@@ -58,6 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="estimate one delay common to every entry (a sound card's latency), metres",
     )
+    add_receiver_delays_option(toa)
     add_seed_option(toa)
     toa.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     add_json_option(toa)
@@ -86,6 +110,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     tdoa.add_argument(
         "--transpose", action="store_true", help="the CSV has one row per sender instead"
     )
+    add_receiver_delays_option(tdoa)
     add_seed_option(tdoa)
     tdoa.add_argument("--out", type=out_path, default=Path("soundgeom-out"), help="output folder")
     add_json_option(tdoa)
@@ -95,7 +120,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_toa(args: argparse.Namespace) -> int:
     res = solve(args.matrix, "toa", receiver_dim=args.receiver_dim, transpose=args.transpose,
-                out=args.out, seed=args.seed, latency=args.latency)  # fmt: skip
+                out=args.out, seed=args.seed, latency=args.latency,
+                receiver_delays=receiver_delays_arg(args.receiver_delays))  # fmt: skip
     print_summary(res.summary_dict(), args.json, res.summary().splitlines())
     return 0
 
@@ -111,6 +137,7 @@ def run_tdoa(args: argparse.Namespace) -> int:
         speed_of_sound=args.speed_of_sound,
         out=args.out,
         seed=args.seed,
+        receiver_delays=receiver_delays_arg(args.receiver_delays),
     )
     print_summary(res.summary_dict(), args.json, res.summary().splitlines())
     return 0
