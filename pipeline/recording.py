@@ -23,6 +23,7 @@ name comparing numerically (``ch2`` before ``ch10``). Hidden files (``.name``) a
     receiver_dim = 2                # hint: microphones lie in a plane (1 = on a line)
     dim = 2                         # every node in one plane (a 2-D scene); default 3
     latency_s = "estimate"          # TOA: output-to-input delay, seconds, or "estimate"
+    receiver_delays = false         # a constant delay per microphone: true, false or "auto"
     sources = "ambient"             # TDOA: "onsets", "ambient" (continuous sound) or "auto"
     [[speakers]]                    # present -> TOA mode (emission times known)
     name = "spk1"
@@ -109,7 +110,7 @@ KINDS = ("mic", "speaker", "clap")
 POSITION_EXTRAS = ("offset", "emission_s", "sx", "sy", "sz")
 SESSION_KEYS = (
     "speed_of_sound", "temperature_c", "humidity_pct", "microphones", "loopback", "receiver_dim",
-    "dim", "latency_s",
+    "dim", "latency_s", "receiver_delays",
     "sources",
 )  # fmt: skip
 #: Values of ``sources`` in ``session.toml``: onsets (claps and other sound events),
@@ -286,6 +287,7 @@ class Session:
     receiver_dim: int | None = None
     dim: int | None = None
     latency_s: float | str | None = None
+    receiver_delays: bool | str | None = None
     sources: str | None = None
     speakers: list[Speaker] = field(default_factory=list)
     devices: list[DeviceSpec] = field(default_factory=list)
@@ -457,6 +459,11 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
             if abs(lat) > 10:
                 raise RecordingError(f"{p}latency_s must be seconds within +-10, got {lat:g}")
         s.latency_s = lat
+    if "receiver_delays" in data:  # solvers.calibrate(receiver_delays=...)
+        rd = data["receiver_delays"]
+        if rd not in (True, False, "auto") or not isinstance(rd, (bool, str)):
+            raise RecordingError(f"{p}receiver_delays must be true, false or 'auto', got {rd!r}")
+        s.receiver_delays = rd
     if "sources" in data:
         src = data["sources"]
         if src not in SOURCES:
@@ -464,15 +471,7 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
                                  f"got {src!r}")  # fmt: skip
         s.sources = src
     if n_channels is not None:
-        for k, ch in enumerate(s.microphones or []):
-            if ch >= n_channels:
-                raise RecordingError(
-                    f"{p}microphones[{k}] = {ch} but the recording has {n_channels} channels"
-                )
-        if s.loopback is not None and s.loopback >= n_channels:
-            raise RecordingError(
-                f"{p}loopback = {s.loopback} but the recording has {n_channels} channels"
-            )
+        _check_channels(s, n_channels)
     if "speakers" in data:
         spk = data["speakers"]
         if not isinstance(spk, list) or not all(isinstance(x, dict) for x in spk):
@@ -520,6 +519,20 @@ def parse_session(data: dict[str, Any] | str, *, n_channels: int | None = None) 
             f"{p}sources = {s.sources!r} is for recordings without [[speakers]] (TDOA)"
         )
     return s
+
+
+def _check_channels(s: Session, n_channels: int) -> None:
+    """The session's channel indices against the recording's ``n_channels``."""
+    p = "session.toml: "
+    for k, ch in enumerate(s.microphones or []):
+        if ch >= n_channels:
+            raise RecordingError(
+                f"{p}microphones[{k}] = {ch} but the recording has {n_channels} channels"
+            )
+    if s.loopback is not None and s.loopback >= n_channels:
+        raise RecordingError(
+            f"{p}loopback = {s.loopback} but the recording has {n_channels} channels"
+        )
 
 
 def _parse_devices(devs: Any, p: str) -> list[DeviceSpec]:
@@ -889,7 +902,8 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
         raise RecordingError(f"no audio ({', '.join('*' + x for x in AUDIO_SUFFIXES)}) in {folder}")
     st = folder / "session.toml"
     devices: list[DeviceAudio] = []
-    specs = _session_devices(st)
+    text, table, session = _session_devices(st)
+    specs = session.devices if session is not None else []
     if specs:
         files, devices = _device_layout(folder, files, specs)
         fs, frames = devices[0].fs, max(d.frames for d in devices)
@@ -929,9 +943,13 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
     if frames == 0:
         raise RecordingError(f"the audio in {folder} is empty (0 samples)")
 
-    session = Session()
-    if st.exists():
-        session = parse_session(_read_text(st), n_channels=n_ch)
+    if text is None:
+        session = Session()
+    else:
+        if session is None:  # no [[devices]]: validated after the audio, as it always was
+            session = parse_session(text if table is None else table, n_channels=n_ch)
+        else:  # parsed once, with the devices: only the channel indices are left to check
+            _check_channels(session, n_ch)
         if load_signals:
             for j, spk in enumerate(session.speakers):
                 spk.audio = _speaker_signal(folder, j, spk, fs)
@@ -954,17 +972,19 @@ def read_folder(path: str | Path, *, load_signals: bool = True) -> Recording:
                      devices=devices)  # fmt: skip
 
 
-def _session_devices(st: Path) -> list[DeviceSpec]:
-    """The ``[[devices]]`` of ``session.toml`` (validated), [] when it has none; a session
-    without them is validated later, after the audio, as it always was."""
+def _session_devices(st: Path) -> tuple[str | None, dict[str, Any] | None, Session | None]:
+    """``session.toml`` read and parsed once: its text (None: no file), its TOML table
+    (None: invalid TOML, reported by the full parse) and, when it has ``[[devices]]`` (needed
+    to find the audio), the validated :class:`Session` (channel indices not yet checked);
+    a session without them is validated later, after the audio, as it always was."""
     if not st.exists():
-        return []
+        return None, None, None
     text = _read_text(st)
     try:
-        has = "devices" in tomllib.loads(text)
+        table = tomllib.loads(text)
     except tomllib.TOMLDecodeError:
-        return []  # reported by the full parse
-    return parse_session(text).devices if has else []
+        return text, None, None
+    return text, table, parse_session(table) if "devices" in table else None
 
 
 def _device_layout(
