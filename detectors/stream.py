@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import statistics
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,7 +48,13 @@ from .gcc import (
 )
 from .onset import FrontEnd, OnsetParams, refine_onset
 
-__all__ = ["Events", "StreamingDetector", "detect_events", "detect_events_stream"]
+__all__ = [
+    "Events",
+    "StreamingDetector",
+    "detect_events",
+    "detect_events_read",
+    "detect_events_stream",
+]
 
 DEFAULT_MAX_DELAY = 0.01
 _CHUNK = 1 << 17
@@ -279,6 +285,9 @@ class StreamingDetector:
         # complete events wait up to this many samples to be GCC-refined in one batch with
         # later ones (0: each block's events at once; then the samples stay buffered)
         self.batch_samples = 0
+        # feed_from(): the buffer is a view of this storage, up to column _store_end
+        self._store: np.ndarray | None = None
+        self._store_end = 0
 
     # -- public -------------------------------------------------------------------------
     @property
@@ -300,6 +309,39 @@ class StreamingDetector:
         # one pass: append (and convert to float64) into a fresh contiguous buffer
         self.buf = np.concatenate((self.buf, block), axis=1, dtype=np.float64)
         return self._ingest(prev)
+
+    def feed_from(self, read: Callable[[np.ndarray], int], n: int) -> tuple[Events, int]:
+        """:meth:`feed` of up to ``n`` samples that ``read(out)`` writes into ``out``
+        (channels, n), float64, returning how many it wrote (0: the end of the audio).
+
+        ``out`` is a view of the detector's own storage, right after the samples it still
+        holds, so the samples are decoded in place: no block is allocated or copied (a
+        :meth:`Recording.reader <soundgeom.pipeline.recording.Recording.reader>` writes
+        there directly). Returns the events completed so far and the number of samples read.
+        """
+        if self.finished:
+            raise DetectorError("feed_from() after finish()")
+        held = self.buf.shape[1]
+        store, end = self._store, self._store_end
+        if store is not None and held and self.buf.base is not store:  # fed otherwise
+            store = None
+        if store is None or end + n > store.shape[1]:  # move what is held to the front
+            if store is None or held + n > store.shape[1]:
+                store = np.empty((self.m, 2 * (held + n)))
+            store[:, :held] = self.buf
+            self._store, end = store, held
+            self.buf = store[:, :held]
+        k = int(read(store[:, end : end + n]))
+        if k:
+            prev = self.buf
+            self.buf = store[:, end - held : end + k]
+            self._store_end = end + k
+            try:
+                return self._ingest(prev), k
+            except DetectorError:
+                self._store_end = end
+                raise
+        return Events.concatenate(self.m, []), 0
 
     def _feed_view(self, audio: np.ndarray, end: int) -> Events:
         """:meth:`feed` of ``audio[:, samples_seen:end]`` for a whole float64 array in memory.
@@ -872,4 +914,50 @@ def detect_events_stream(
             parts.append(ev)
     if det is None:
         raise DetectorError("audio is empty (no blocks)")
+    return _finish(det, parts)
+
+
+def detect_events_read(
+    read: Callable[[np.ndarray], int],
+    fs: float,
+    channels: int,
+    *,
+    block: int = 1 << 16,
+    max_delay: float | None = None,
+    **kwargs,
+) -> Events:
+    """:func:`detect_events_stream` on audio that ``read(out)`` decodes block by block into
+    the detector's buffer (:meth:`StreamingDetector.feed_from`; e.g. the ``read`` of
+    :meth:`Recording.reader <soundgeom.pipeline.recording.Recording.reader>`): the same
+    events, without allocating and copying every block.
+
+    Parameters
+    ----------
+    read : callable(out) -> int
+        Writes the next samples into ``out`` (channels, k) float64 and returns how many
+        (0 at the end).
+    fs : float
+        Sample rate in Hz.
+    channels : int
+        Number of channels.
+    block : int
+        Samples per ``read`` call.
+    max_delay, **kwargs
+        As for :func:`detect_events`.
+
+    Returns
+    -------
+    Events
+    """
+    fs = check_fs(fs)
+    det = StreamingDetector(fs, channels, max_delay=max_delay, **kwargs)
+    parts: list[Events] = []
+    while True:
+        ev, k = det.feed_from(read, int(block))
+        if ev.n:
+            parts.append(ev)
+        if not k:
+            break
+    if det.samples_seen == 0:
+        raise DetectorError("audio is empty (no samples were read)")
     return _finish(det, parts)

@@ -423,9 +423,12 @@ def _detect_tdoa(
     rec: Recording, mics: list[int], max_delay: float | None
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     if _streamed(rec, len(mics)):  # block by block: memory bounded by the block size
-        ev = detectors.detect_events_stream(
-            rec.blocks(mics, STREAM_BLOCK), rec.fs, channels=len(mics), max_delay=max_delay
-        )
+        from soundgeom.detectors.stream import detect_events_read
+
+        with rec.reader(mics) as read:  # decoded straight into the detector's buffer
+            ev = detect_events_read(
+                read, rec.fs, len(mics), block=STREAM_BLOCK, max_delay=max_delay
+            )
     else:
         ev = detectors.detect_events(_channels(rec, mics), rec.fs, max_delay=max_delay)
     settings = {

@@ -43,6 +43,8 @@ import io
 import json
 import math
 import re
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -766,13 +768,40 @@ class Recording:
     def blocks(self, channels: list[int] | None = None, blocksize: int = 1 << 16):
         """Iterate over the audio in consecutive blocks (len(channels), <= blocksize).
 
-        The files stay open and are decoded in order (no seek per block, which costs as
-        much as the decoding for FLAC); the samples are those of :meth:`read`.
+        The files stay open and are decoded in order (:meth:`reader`); the samples are
+        those of :meth:`read`.
         """
         chans = list(range(self.n_channels)) if channels is None else list(channels)
-        if self._audio is not None or not self.files or self.devices:  # devices: own clocks
+        with self.reader(chans) as read:
             for b0 in range(0, self.frames, blocksize):
-                yield self.read(b0, b0 + blocksize, chans)
+                out = np.empty((len(chans), min(blocksize, self.frames - b0)))
+                read(out)
+                yield out
+
+    @contextmanager
+    def reader(self, channels: list[int] | None = None) -> Iterator[Callable[[np.ndarray], int]]:
+        """The audio of ``channels`` (default all) decoded in order into arrays the caller
+        gives: yields ``read(out)``, which writes the next ``k`` samples into ``out``
+        (len(channels), k) float64 -- the samples of :meth:`read` -- and returns how many
+        it wrote (fewer at the end of the recording, 0 after it).
+
+        The files stay open while the context lasts and are decoded in order (no seek per
+        block, which costs as much as the decoding for FLAC), straight into ``out``: a
+        streaming consumer that owns its buffer (:meth:`StreamingDetector.feed_from
+        <soundgeom.detectors.StreamingDetector.feed_from>`) copies no samples.
+        """
+        chans = list(range(self.n_channels)) if channels is None else list(channels)
+        pos = 0
+        if self._audio is not None or not self.files or self.devices:  # devices: own clocks
+
+            def read(out: np.ndarray) -> int:
+                nonlocal pos
+                k = max(min(out.shape[1], self.frames - pos), 0)
+                out[:, :k] = self.read(pos, pos + k, chans)
+                pos += k
+                return k
+
+            yield read
             return
         one = len(self.files) == 1
         paths = self.files[:1] if one else [self.files[c] for c in chans]
@@ -782,18 +811,25 @@ class Recording:
                 handles = [sf.SoundFile(str(f)) for f in paths]
             except (sf.LibsndfileError, RuntimeError, OSError) as exc:
                 raise RecordingError(f"cannot read audio file: {exc}") from None
-            for b0 in range(0, self.frames, blocksize):
-                k = min(blocksize, self.frames - b0)
+
+            def read(out: np.ndarray) -> int:
+                nonlocal pos
+                k = max(min(out.shape[1], self.frames - pos), 0)
+                if not k:
+                    return 0
                 try:
                     if one:
-                        out = handles[0].read(k, dtype="float64", always_2d=True).T[chans]
+                        out[:, :k] = handles[0].read(k, dtype="float64", always_2d=True).T[chans]
                     else:
-                        out = np.zeros((len(chans), k))
                         for i, fh in enumerate(handles):
-                            fh.read(k, dtype="float64", out=out[i])
+                            got = len(fh.read(k, dtype="float64", out=out[i, :k]))
+                            out[i, got:k] = 0.0
                 except (sf.LibsndfileError, RuntimeError) as exc:
-                    raise RecordingError(f"cannot read audio at frame {b0}: {exc}") from None
-                yield out
+                    raise RecordingError(f"cannot read audio at frame {pos}: {exc}") from None
+                pos += k
+                return k
+
+            yield read
         finally:
             for fh in handles:
                 fh.close()

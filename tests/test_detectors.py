@@ -392,6 +392,38 @@ def test_streaming_from_soundfile_blocks(rng, tmp_path):
     assert ref.times.shape == truth.shape
 
 
+class _ArrayReader:
+    """``read(out)`` over an array, recording how often and into which storages."""
+
+    def __init__(self, x):
+        self.x, self.pos, self.calls, self.storages = x, 0, 0, set()
+
+    def __call__(self, out):
+        k = min(out.shape[1], self.x.shape[1] - self.pos)
+        out[:, :k] = self.x[:, self.pos : self.pos + k]
+        self.pos += k
+        self.calls += 1
+        self.storages.add(out.base.ctypes.data)
+        return k
+
+
+def test_detect_events_read_decodes_in_place_with_the_same_numbers(rng):
+    """``read(out)`` writes into the detector's own storage (no block copied): any block
+    size -- storage moved, grown, a last short read -- gives the events of the batch run."""
+    from soundgeom.detectors.stream import detect_events_read
+
+    x, truth, md = clap_scene(rng, m=4, n_claps=5, snr_db=30, spacing_s=0.3)
+    ref = D.detect_events(x, FS, max_delay=md)
+    assert ref.times.shape == truth.shape
+    for bs in (777, 4096, x.shape[1] + 5):
+        read = _ArrayReader(x)
+        _same(detect_events_read(read, FS, 4, block=bs, max_delay=md), ref)
+        assert read.calls == -(-x.shape[1] // bs) + 1
+        assert len(read.storages) <= 3  # grown with the samples held, not one per block
+    with pytest.raises(D.DetectorError, match="empty"):
+        detect_events_read(lambda out: 0, FS, 4)
+
+
 def test_streaming_memory_is_bounded_by_block_size(rng):
     m, bs = 4, 8192
     det = D.StreamingDetector(FS, m, max_delay=0.005)

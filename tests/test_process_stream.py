@@ -45,4 +45,9 @@ def test_recording_reads_pieces_lazily(tmp_path, rng, per_channel):
     blocks = list(r.blocks([1], 1024))
     assert [b.shape[1] for b in blocks] == [1024] * 4 + [904]
     assert np.array_equal(np.concatenate(blocks, axis=1), whole[[1]])
+    with r.reader([2, 0]) as read:  # decoded into the caller's arrays, in order
+        out = np.full((2, 3000), np.nan)
+        assert read(out) == 3000 and np.array_equal(out, whole[[2, 0], :3000])
+        assert read(out) == 2000 and np.array_equal(out[:, :2000], whole[[2, 0], 3000:])
+        assert read(out) == 0
     assert not r.loaded  # pieces never load the whole file
