@@ -690,52 +690,29 @@ class StreamingDetector:
             return None
         return lo + refine_onset(self._get(c, lo, hi), "edge")
 
-    def _solve_batched(self, problems: list[tuple[np.ndarray, np.ndarray, int]]) -> list[tuple]:
-        """:meth:`_solve` of each (channels, onsets, L), those with the same number of
-        channels and window batched (:meth:`_solve_many`, at most :data:`_BATCH` events and
-        about :data:`_BATCH_PAIRS` pairs at once)."""
-        out: list = [None] * len(problems)
-        groups: dict[tuple[int, int], list[int]] = {}
-        for i, (chs, _, L) in enumerate(problems):
-            groups.setdefault((len(chs), L), []).append(i)
-        for (k, L), idx in groups.items():
-            size = max(1, min(_BATCH, _BATCH_PAIRS * 2 // max(k * (k - 1), 2)))
-            for j in range(0, len(idx), size):
-                sub = idx[j : j + size]
-                chs = np.array([problems[i][0] for i in sub])
-                ons = np.array([problems[i][1] for i in sub])
-                for i, res in zip(sub, self._solve_many(chs, ons, L), strict=True):
-                    out[i] = res
-        return out
-
     def _refine_many(self, events: list[_Event]) -> list[Events | None]:
-        """GCC-refine each event (None: rejected), the GCC-PHAT solves of events with the same
-        number of channels batched (:meth:`_solve_batched`): the first solve of every event, then
-        the second solve of the events whose missing channels were looked for again."""
-        if not events:
-            return []
+        """:meth:`_refine` of each event, the first GCC-PHAT solve of events with the same
+        number of channels batched (:meth:`_solve_many`, at most :data:`_BATCH` at once)."""
         first: list = [None] * len(events)
         if _BATCH > 1 and len(events) > 1:
-            probs = []
-            for e in events:
-                chs = np.array(sorted(e.onsets))
-                probs.append((chs, np.array([e.onsets[c][0] for c in chs]), self.L))
-            first = self._solve_batched(probs)
-        staged = [self._refine_first(e, f) for e, f in zip(events, first, strict=True)]
-        again = [i for i, st in enumerate(staged) if st is not None and st[-1] is not None]
-        second = self._solve_batched([(*staged[i][-1], staged[i][-2]) for i in again])
-        redo: dict[int, tuple] = dict(zip(again, second, strict=True))
-        return [
-            None if st is None else self._refine_final(st, redo.get(i))
-            for i, st in enumerate(staged)
-        ]
+            groups: dict[int, list[int]] = {}
+            for i, e in enumerate(events):
+                groups.setdefault(len(e.onsets), []).append(i)
+            for k, idx in groups.items():
+                size = max(1, min(_BATCH, _BATCH_PAIRS * 2 // max(k * (k - 1), 2)))
+                for j in range(0, len(idx), size):
+                    sub = idx[j : j + size]
+                    chs = np.array([sorted(events[i].onsets) for i in sub])
+                    ons = np.array(
+                        [[events[i].onsets[c][0] for c in row] for i, row in zip(sub, chs)]
+                    )
+                    for i, res in zip(sub, self._solve_many(chs, ons, self.L), strict=True):
+                        first[i] = res
+        return [self._refine(e, f) for e, f in zip(events, first, strict=True)]
 
-    def _refine_first(self, e: _Event, first: tuple | None) -> tuple | None:
-        """First part of refining one event (``first``: its :meth:`_solve` at the default
-        window, when the caller has it): the event solved on its onset channels; None when
-        rejected. The last item: (channels, onsets) to solve once more (the missing channels
-        looked for again where the consistent ones say the direct sound must be), or None."""
-        m = self.m
+    def _refine(self, e: _Event, first: tuple | None = None) -> Events | None:
+        """GCC-refine one event (``first``: its :meth:`_solve` at the default window)."""
+        m, fs = self.m, self.fs
         self.n_candidates += 1
         cid = self.n_candidates - 1
         chs = np.array(sorted(e.onsets))
@@ -747,7 +724,6 @@ class StreamingDetector:
         if ok.sum() < self.min_channels:
             self.rejected += 1
             return None
-        again = None
         if self.recover and ok.sum() < m:
             # channels with no onset or a rejected one: look again where the consistent
             # channels say the direct sound must be, then solve once more with all
@@ -761,19 +737,9 @@ class StreamingDetector:
                     if o is not None:
                         new[c] = o
             chs2 = np.flatnonzero(np.isfinite(new))
-            again = (chs2, new[chs2])
-        return cid, raw, chs, onsets, (t, keep, peak, pol), L, again
-
-    def _refine_final(self, st: tuple, second: tuple | None) -> Events:
-        """Last part of refining one event: ``second`` the solve of ``st``'s channels to solve
-        again (kept when more channels are consistent), then times and confidences."""
-        m, fs = self.m, self.fs
-        cid, raw, chs, onsets, (t, keep, peak, pol), _, again = st
-        ok = np.isfinite(t)
-        if second is not None:
-            t2, keep2, peak2, pol2 = second
+            t2, keep2, peak2, pol2 = self._solve(chs2, new[chs2], L)
             if np.isfinite(t2).sum() > ok.sum():
-                chs, onsets, t, keep, peak, pol = *again, t2, keep2, peak2, pol2
+                chs, onsets, t, keep, peak, pol = chs2, new[chs2], t2, keep2, peak2, pol2
                 ok = np.isfinite(t)
         offset = statistics.median((onsets[ok] - t[ok]).tolist())
         times = np.full((m, 1), np.nan)
