@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from typing import NamedTuple
 
 import numpy as np
@@ -457,6 +458,85 @@ def _pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
     return ia, ib
 
 
+#: Scratch arrays of the batched GCC-PHAT, kept per thread between calls: the same few
+#: MB every event batch would otherwise be fresh memory, page-faulted in each time (on a
+#: virtual machine that costs as much as the arithmetic).
+_SCRATCH = threading.local()
+#: Largest scratch array kept (bytes); larger ones are allocated per call.
+_SCRATCH_MAX = 1 << 23
+
+
+def _scratch(name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    """An uninitialised array of ``shape``, reused between calls of this thread (the
+    caller must not return it or keep it past the call)."""
+    size = math.prod(shape)
+    dt = np.dtype(dtype)
+    if size * dt.itemsize > _SCRATCH_MAX:
+        return np.empty(shape, dt)
+    buf = getattr(_SCRATCH, name, None)
+    if buf is None or buf.dtype != dt or buf.size < size:
+        buf = np.empty(size, dt)
+        setattr(_SCRATCH, name, buf)
+    return buf[:size].reshape(shape)
+
+
+def _cross_spectra(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``conj(X_a) X_b`` and ``|X_a| |X_b|`` for the channel pairs a < b of the spectra
+    ``X`` (E, m, K), in the order of :func:`_pairs`: (E, p, K) each, C-contiguous scratch
+    arrays (:func:`_scratch`).
+
+    One broadcast product per channel a (all b > a at once) writes each pair's row in
+    place: no gathered copies of the spectra, and rows that reshape to (E * p, K) without
+    a copy (a gather along the channel axis returns the pair axis outermost in memory).
+    The magnitudes are those of the m spectra, not of the m (m - 1) / 2 products.
+    """
+    E, m, K = X.shape
+    p = m * (m - 1) // 2
+    A = np.abs(X, out=_scratch("abs", X.shape, X.real.dtype))
+    G = _scratch("cross", (E, p, K), X.dtype)
+    mag = _scratch("mag", (E, p, K), A.dtype)
+    s = 0
+    for a in range(m - 1):
+        k = m - 1 - a
+        np.multiply(np.conj(X[:, a : a + 1]), X[:, a + 1 :], out=G[:, s : s + k])
+        np.multiply(A[:, a : a + 1], A[:, a + 1 :], out=mag[:, s : s + k])
+        s += k
+    return G, mag
+
+
+def _lag_search(
+    r: np.ndarray, lo: np.ndarray, hi: np.ndarray, L: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integer lag of the largest correlation of each row of ``r`` (..., n) within its
+    bounds ``lo``/``hi`` (...) (and ``+-(L - 1)``, the lags the windows overlap at).
+
+    Returns (k0, pos, neg): the first maximising lag in lag order, the largest value and
+    minus the smallest value in the searched lags.
+    """
+    n = r.shape[-1]
+    a = min(max(int(lo.min()), -(L - 1)), L - 1)
+    b = max(min(int(hi.max()), L - 1), a)
+    # lags a..-1 sit at the end of r, 0..b at its start: copied side by side into a
+    # contiguous scratch array (argmax would copy a strided view into fresh memory)
+    rl = _scratch("lags", (*r.shape[:-1], b - a + 1), r.dtype)
+    if a < 0:
+        rl[..., : min(b + 1, 0) - a] = r[..., n + a : n + min(b + 1, 0)]
+    if b >= 0:
+        rl[..., max(a, 0) - a :] = r[..., max(a, 0) : b + 1]
+    out = None
+    if not ((lo <= a).all() and (hi >= b).all()):  # some rows search fewer lags
+        lags = np.arange(a, b + 1)
+        out = _scratch("outside", rl.shape, np.bool_)
+        np.less(lags, lo[..., None], out=out)
+        out |= lags > hi[..., None]
+        np.copyto(rl, -np.inf, where=out)
+    j = np.argmax(rl, axis=-1)
+    pos = np.take_along_axis(rl, j[..., None], axis=-1)[..., 0]
+    if out is not None:
+        np.copyto(rl, np.inf, where=out)
+    return j + a, pos, -rl.min(axis=-1)
+
+
 def _pairwise_windows(
     win: np.ndarray,
     lag_lo: np.ndarray,
@@ -479,44 +559,23 @@ def _pairwise_windows(
         win, lag_lo, lag_hi = win[None], lag_lo[None], lag_hi[None]
     E, m, L = win.shape
     n = nfft or _fast_len(2 * L)
-    X = sfft.rfft(win, n, axis=-1)
     ia, ib = _pairs(m)
-    # |conj(X_a) X_b| = |X_a| |X_b|: magnitudes of m spectra instead of m (m - 1) / 2
-    A = np.abs(X)
-    G = np.conj(X)[:, ia]
-    G *= X[:, ib]
-    mag = A[:, ia]
-    mag *= A[:, ib]
+    K = n // 2 + 1
+    X = np.fft.rfft(win, n, axis=-1, out=_scratch("spectra", (E, m, K), np.complex128))
+    G, mag = _cross_spectra(X)
     G = _phat(G, mag, overwrite=True)
-    r = sfft.irfft(G, n, axis=-1)
+    r = np.fft.irfft(G, n, axis=-1, out=_scratch("corr", (*G.shape[:-1], n), np.float64))
     lo, hi = lag_lo[:, ia, ib], lag_hi[:, ia, ib]  # (E, p)
-    # only the lags some pair searches (within the +-(L - 1) that overlap)
-    a = min(max(int(lo.min()), -(L - 1)), L - 1)
-    lags = np.arange(a, max(min(int(hi.max()), L - 1), a) + 1)
-    rl = r[..., lags % n] if lags[0] < 0 else r[..., lags[0] : lags[-1] + 1]
-    if (lo <= lags[0]).all() and (hi >= lags[-1]).all():  # every pair searches every lag
-        inside = np.ones(lags.size, dtype=bool)
-        rin = rl
-        pos, neg = rl.max(axis=-1), -rl.min(axis=-1)
-    else:
-        inside = (lags >= lo[..., None]) & (lags <= hi[..., None])  # (E, p, lags)
-        rin = np.where(inside, rl, -np.inf)
-        pos = rin.max(axis=-1)
-        neg = -np.where(inside, rl, np.inf).min(axis=-1)
+    k0, pos, neg = _lag_search(r, lo, hi, L)
     pol = np.ones((E, m))
     for e in np.flatnonzero((neg > pos).any(axis=1)):  # some pair's strongest peak is negative
         vote = np.where(neg[e] > pos[e], -1.0, 1.0)
         pol[e] = channel_polarity(m, ia, ib, vote, np.maximum(pos[e], neg[e]))
         sign = pol[e, ia] * pol[e, ib]
         if (sign < 0).any():
-            if rin is rl:
-                rin = rl.copy()
-            rin[e] = np.where(
-                inside if inside.ndim == 1 else inside[e], rl[e] * sign[:, None], -np.inf
-            )
             G[e] *= sign[:, None]
-            r[e] *= sign[:, None]  # (after rin: rl may be a view of r)
-    k0 = lags[np.argmax(rin, axis=-1)]
+            r[e] *= sign[:, None]
+            k0[e] = _lag_search(r[e], lo[e], hi[e], L)[0]
     p = ia.size
     lag, val = refine_peak(G.reshape(E * p, -1), r.reshape(E * p, n), k0.reshape(-1), n, interp)
     lag, val = lag.reshape(E, p), val.reshape(E, p)
