@@ -115,11 +115,13 @@ def edge_pick(seg: np.ndarray, frac: float = 0.2, k_sigma: float = 6.0) -> float
     """
     N = seg.size
     a = np.abs(seg)
-    q = a[: max(4, N // 4)]
-    sigma = 1.2533 * float(np.add.reduce(q)) / q.size  # from mean |x| of Gaussian noise
-    thr = max(k_sigma * sigma, frac * float(a.max()))
-    above = a >= thr
-    i = int(np.argmax(above))
+    nq = min(N, max(4, N // 4))
+    # the ufuncs' reductions directly: the ndarray methods' Python wrappers cost as much
+    # as the work on these few hundred samples (this runs once per onset)
+    sigma = 1.2533 * float(np.add.reduce(a[:nq])) / nq  # from mean |x| of Gaussian noise
+    thr = max(k_sigma * sigma, frac * float(np.maximum.reduce(a)))
+    above = np.greater_equal(a, thr)
+    i = int(above.argmax())
     if i == 0 or not above[i]:
         return aic_pick(seg)
     return i - 1 + float((thr - a[i - 1]) / (a[i] - a[i - 1]))
@@ -279,24 +281,40 @@ class FrontEnd:
         if self.p.method == "energy":
             if power is None:
                 power = self.frame_power(buf, buf_start)
-            E = 10.0 * np.log10(power + _TINY)
-            ok, strength = self._energy(E, k0)
+            ok, strength = self._energy(power, k0)
             first = k0
         else:
             ok, strength, first = self._flux(buf[:, a : a + (nf - 1) * h + self.n_fft], k0)
         self.next_frame += nf
         return self._refractory(ok, strength, first)
 
-    def _energy(self, E: np.ndarray, k0: int) -> tuple[np.ndarray, np.ndarray]:
-        nf = E.shape[1]
+    def _energy(self, power: np.ndarray, k0: int) -> tuple[np.ndarray, np.ndarray]:
+        """Energy decisions of the frames ``k0 ..`` from their sums of squares (m, nf).
+
+        One buffer holds the previous ``P`` frames' levels and the new ones (the running
+        maximum runs over it), one the running minimum of the floor: no concatenated
+        copies.
+        """
+        m, nf = power.shape
+        P, rate = self.P, self.rate
+        full = np.empty((m, P + nf))
+        full[:, :P] = self.hist
+        E = full[:, P:]
+        np.add(power, _TINY, out=E)
+        np.log10(E, out=E)
+        E *= 10.0
         j = np.arange(k0, k0 + nf)
-        cm = np.minimum.accumulate(np.concatenate((self.cmin[:, None], E - self.rate * j), 1), 1)
-        floor_prev = cm[:, :-1] + self.rate * (j - 1)  # floor from frames < k
-        self.cmin = cm[:, -1]
-        full = np.concatenate((self.hist, E), axis=1)
-        prevmax = running_max(full, self.P)[:, :nf]
-        self.hist = full[:, -self.P :]
-        ok = (E >= floor_prev + self.p.snr_db) & (E >= prevmax + self.p.rise_db)
+        cm = np.empty((m, nf + 1))
+        cm[:, 0] = self.cmin
+        np.subtract(E, rate * j, out=cm[:, 1:])
+        np.minimum.accumulate(cm, axis=1, out=cm)
+        floor_prev = cm[:, :-1]
+        floor_prev += rate * (j - 1)  # floor from frames < k
+        self.cmin = cm[:, -1].copy()
+        prevmax = running_max(full, P)[:, :nf]
+        self.hist = full[:, -P:].copy()
+        ok = E >= floor_prev + self.p.snr_db
+        ok &= E >= prevmax + self.p.rise_db
         return ok, E - floor_prev
 
     def _flux(self, samples: np.ndarray, k0: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -334,11 +352,17 @@ class FrontEnd:
         self, ok: np.ndarray, strength: np.ndarray, k0: int
     ) -> list[tuple[int, int, float]]:
         out = []
-        for i, c in zip(*np.nonzero(ok), strict=True):
-            k = k0 + int(c)
-            if k - self.last[i] >= self.dead:
-                self.last[i] = k
-                out.append((int(i), k, float(strength[i, c])))
+        # a few triggering frames among thousands: the flat indices are ~5x faster to find
+        rows, cols = np.divmod(np.flatnonzero(ok), ok.shape[1])
+        if not rows.size:
+            return out
+        last, dead = self.last.tolist(), self.dead
+        for i, c in zip(rows.tolist(), cols.tolist(), strict=True):
+            k = k0 + c
+            if k - last[i] >= dead:
+                last[i] = k
+                out.append((i, k, float(strength[i, c])))
+        self.last[:] = last
         out.sort(key=lambda t: (t[1], t[0]))
         return out
 
