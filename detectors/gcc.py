@@ -56,6 +56,17 @@ _TAYLOR_TERMS = 20
 _PHASOR_TABLE = 1 << 18
 
 
+def _spectrum_weights(n: int) -> np.ndarray:
+    """Weights (n // 2 + 1,) of the one-sided spectrum of a real length-``n`` signal:
+    ``x(t) = sum_k w_k Re(X_k exp(2j pi k t / n))`` with ``w_k = 2 / n``, and ``1 / n`` at
+    DC and (even n) at the Nyquist bin."""
+    w = np.full(n // 2 + 1, 2.0 / n)
+    w[0] = 1.0 / n
+    if n % 2 == 0:
+        w[-1] = 1.0 / n
+    return w
+
+
 @functools.lru_cache(maxsize=4)
 def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For the rfft bins k of length ``n`` (cached per n): the roots of unity
@@ -66,10 +77,7 @@ def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     -Im H, -Re H, Im H`` for q = 0, 1, 2, 3 mod 4)."""
     K = n // 2 + 1
     k = np.arange(K, dtype=float)
-    w = np.full(K, 2.0 / n)
-    w[0] = 1.0 / n
-    if n % 2 == 0:
-        w[-1] = 1.0 / n
+    w = _spectrum_weights(n)
     om = 2.0 * np.pi * k / n
     P = np.empty((K, _TAYLOR_TERMS))
     P[:, 0] = w
@@ -124,10 +132,7 @@ def _taylor_table(n: int, W: int) -> np.ndarray:
     """
     K = n // 2 + 1
     om = 2.0 * np.pi * np.arange(K) / n
-    w = np.full(K, 2.0 / n)
-    w[0] = 1.0 / n
-    if n % 2 == 0:
-        w[-1] = 1.0 / n
+    w = _spectrum_weights(n)
     off = np.arange(-W, W + 1)
     E = np.exp(-1j * np.outer(off, om))  # e^{-i om l}
     T = np.empty((_TAYLOR + 1, off.size))
@@ -687,94 +692,102 @@ def solve_pairwise(
     """Per-channel times from pairwise delays by weighted least squares with outlier removal.
 
     Solves ``t[b] - t[a] ~ tau[a, b]`` over the kept pairs (gauge: mean of the solved
-    channels is 0), drops pairs whose residual exceeds ``tol`` and repeats. Channels outside
-    the largest connected group of kept pairs, or with fewer than ``min_pairs`` kept pairs,
-    are NaN.
+    channels is 0), drops the pair with the largest residual while it exceeds ``tol`` and
+    repeats. Channels outside the largest connected group of kept pairs, or with fewer
+    than ``min_pairs`` kept pairs, are NaN.
+
+    Parameters
+    ----------
+    tau : ndarray, shape (m, m) or (E, m, m)
+        Antisymmetric pairwise delays (any unit; ``tol`` in the same), or a stack of E
+        such problems, solved together (each iteration one batched linear solve over the
+        problems still dropping pairs; the same numbers as one by one up to rounding).
+    weight : ndarray, shape like ``tau``
+        Pair weights (symmetric, >= 0; floored at 1e-6 on kept pairs).
+    keep : ndarray of bool, shape like ``tau``
+        Symmetric mask of the pairs to use.
+    tol : float
+    min_pairs : int
 
     Returns
     -------
-    t : ndarray, shape (m,)
-    keep : ndarray of bool, shape (m, m)
+    t : ndarray, shape (m,) or (E, m)
+    keep : ndarray of bool, shape like ``tau``
+        The pairs kept.
     """
-    m = tau.shape[0]
-    keep = keep.copy()
-    upper = np.triu(np.ones((m, m), dtype=bool), 1)
-    for _ in range(m + 2):
-        deg = keep.sum(axis=1)
-        alive = deg >= min_pairs
-        keep &= alive[:, None] & alive[None, :]
-        comp = _largest_component(keep)
-        if comp.sum() < 2:
-            return np.full(m, np.nan), np.zeros_like(keep)
-        pairs = keep & comp[:, None] & comp[None, :] & upper
-        if not pairs.any():
-            return np.full(m, np.nan), np.zeros_like(keep)
-        # weighted least squares t_b - t_a ~ tau_ab with sum(t) = 0: the normal equations
-        # (graph Laplacian + 1 1^T) t = g on the component
-        w = np.where(pairs, np.maximum(weight, 1e-6), 0.0)
-        wt = w * tau
-        g = wt.sum(axis=0) - wt.sum(axis=1)
-        w = w + w.T
-        lap = np.diag(w.sum(axis=1)) - w + 1.0
-        idx = np.flatnonzero(comp)
-        t = np.full(m, np.nan)
-        t[idx] = np.linalg.solve(lap[np.ix_(idx, idx)], g[idx])
-        with np.errstate(invalid="ignore"):
-            res = np.where(pairs, np.abs(t[None, :] - t[:, None] - tau), -1.0)
-        worst = int(np.argmax(res))
-        if res.flat[worst] <= tol:
-            keep &= comp[:, None] & comp[None, :]
-            deg = keep.sum(axis=1)
-            t[deg < min_pairs] = np.nan
-            return t, keep
-        a, b = divmod(worst, m)
-        keep[a, b] = keep[b, a] = False
-    return np.full(m, np.nan), np.zeros_like(keep)
-
-
-def _solve_pairwise_many(
-    tau: np.ndarray, weight: np.ndarray, keep: np.ndarray, tol: float, *, min_pairs: int = 1
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`solve_pairwise` of a stack of E problems, ``tau``, ``weight``, ``keep``
-    (E, m, m): returns ``t`` (E, m) and ``keep`` (E, m, m).
-
-    The common case -- the kept pairs connect every channel they touch and no residual
-    exceeds ``tol`` at the first solve -- is solved for all problems at once (one batched
-    linear solve, channels outside the component given an identity row); the others run
-    :func:`solve_pairwise` one by one. Same results up to rounding.
-    """
+    tau = np.asarray(tau)
+    if tau.ndim == 2:
+        t, kept = solve_pairwise(
+            tau[None], np.asarray(weight)[None], np.asarray(keep)[None], tol, min_pairs=min_pairs
+        )
+        return t[0], kept[0]
     E, m, _ = tau.shape
-    keep_in, keep = keep, keep.copy()
-    deg = keep.sum(axis=2)
-    alive = deg >= min_pairs
-    keep &= alive[:, :, None] & alive[:, None, :]
-    deg = keep.sum(axis=2) - keep.diagonal(axis1=1, axis2=2)
-    comp = deg > 0
-    k = comp.sum(axis=1)
-    dmin = np.where(comp, deg, m).min(axis=1)
-    # every linked node reaches at least half of the others: one component
-    fast = (k >= 2) & (2 * dmin >= k - 1)
+    weight = np.asarray(weight)
+    keep = np.array(keep, dtype=bool)
+    t_out = np.full((E, m), np.nan)
     upper = np.triu(np.ones((m, m), dtype=bool), 1)
-    cc = comp[:, :, None] & comp[:, None, :]
-    pairs = keep & cc & upper
-    w = np.where(pairs, np.maximum(weight, 1e-6), 0.0)
-    wt = w * tau
-    g = wt.sum(axis=1) - wt.sum(axis=2)
-    w = w + np.swapaxes(w, 1, 2)
-    eye = np.eye(m, dtype=bool)
-    lap = np.where(cc, -w + 1.0, 0.0)
-    lap[:, eye] = np.where(comp, w.sum(axis=2) - w[:, eye] + 1.0, 1.0)
-    g = np.where(comp, g, 0.0)
-    t = np.linalg.solve(lap, g[:, :, None])[:, :, 0]
-    t[~comp] = np.nan
-    with np.errstate(invalid="ignore"):
-        res = np.where(pairs, np.abs(t[:, None, :] - t[:, :, None] - tau), -1.0)
-    fast &= res.reshape(E, -1).max(axis=1) <= tol
-    keep &= cc
-    t[keep.sum(axis=2) < min_pairs] = np.nan
-    for e in np.flatnonzero(~fast):
-        t[e], keep[e] = solve_pairwise(tau[e], weight[e], keep_in[e], tol, min_pairs=min_pairs)
-    return t, keep
+    diag = np.arange(m)
+    act = np.arange(E)  # the problems still being solved
+    for _ in range(m + 2):
+        if not act.size:
+            break
+        K = keep[act]
+        alive = K.sum(axis=2) >= min_pairs
+        K &= alive[:, :, None] & alive[:, None, :]
+        comp = _largest_components(K)
+        cc = comp[:, :, None] & comp[:, None, :]
+        pairs = K & cc & upper
+        fail = (comp.sum(axis=1) < 2) | ~pairs.any(axis=(1, 2))
+        # weighted least squares t_b - t_a ~ tau_ab with sum(t) = 0: the normal equations
+        # (graph Laplacian + 1 1^T) t = g on the component, identity rows outside it
+        w = np.where(pairs, np.maximum(weight[act], 1e-6), 0.0)
+        wt = w * tau[act]
+        g = np.where(comp, wt.sum(axis=1) - wt.sum(axis=2), 0.0)
+        w += np.swapaxes(w, 1, 2)
+        lap = np.where(cc, 1.0 - w, 0.0)
+        lap[:, diag, diag] = np.where(comp, w.sum(axis=2) + 1.0, 1.0)
+        lap[fail] = np.eye(m)  # (nothing to solve: NaN below)
+        t = np.linalg.solve(lap, g[:, :, None])[:, :, 0]
+        t[~comp] = np.nan
+        with np.errstate(invalid="ignore"):
+            res = np.where(pairs, np.abs(t[:, None, :] - t[:, :, None] - tau[act]), -1.0)
+        res = res.reshape(act.size, -1)
+        worst = np.argmax(res, axis=1)
+        done = ~fail & (res[np.arange(act.size), worst] <= tol)
+        if done.any():
+            Kd = K[done] & cc[done]
+            td = t[done]
+            td[Kd.sum(axis=2) < min_pairs] = np.nan
+            keep[act[done]] = Kd
+            t_out[act[done]] = td
+        keep[act[fail]] = False
+        more = ~fail & ~done  # drop the worst pair and solve again
+        K = K[more]
+        a, b = np.divmod(worst[more], m)
+        r = np.arange(K.shape[0])
+        K[r, a, b] = K[r, b, a] = False
+        act = act[more]
+        keep[act] = K
+    keep[act] = False  # (not settled within m + 2 solves)
+    return t_out, keep
+
+
+#: Former name of the batched call of :func:`solve_pairwise` (one implementation).
+_solve_pairwise_many = solve_pairwise
+
+
+def _largest_components(adj: np.ndarray) -> np.ndarray:
+    """:func:`_largest_component` of each of the adjacency matrices ``adj`` (E, m, m)."""
+    m = adj.shape[1]
+    deg = adj.sum(axis=2) - adj.diagonal(axis1=1, axis2=2)
+    linked = deg > 0
+    k = linked.sum(axis=1)
+    dmin = np.where(linked, deg, m).min(axis=1)
+    comp = linked.copy()
+    # every linked node reaches at least half of the others: one component (common case)
+    for e in np.flatnonzero((k > 0) & (2 * dmin < k - 1)):
+        comp[e] = _largest_component(adj[e])
+    return comp
 
 
 def _largest_component(adj: np.ndarray) -> np.ndarray:

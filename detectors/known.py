@@ -87,12 +87,28 @@ def _envelope(G: np.ndarray, n: int) -> np.ndarray:
     return np.abs(sfft.ifft(A))
 
 
-def _wiener(seg: np.ndarray, lag_lo: int, P: np.ndarray) -> float:
+class _Template(NamedTuple):
+    """The emitted signal's spectrum and what every deconvolution uses of it (computed
+    once per call of :func:`detect_known`, not per emission and channel)."""
+
+    conj: np.ndarray  # conj(S), (n // 2 + 1,)
+    power: np.ndarray  # |S|^2
+    power_max: float
+    energy: float  # sum of s^2, from the one-sided spectrum (Parseval)
+
+    @classmethod
+    def of(cls, S: np.ndarray) -> _Template:
+        P = np.abs(S) ** 2
+        return cls(np.conj(S), P, float(P.max()), float(np.sum(P)) / (P.size - 1))
+
+
+def _wiener(seg: np.ndarray, lag_lo: int, energy: float) -> float:
     """Wiener regularization ``noise / response`` power per bin for a white sensor noise.
 
     The noise variance is that of the ``lag_lo`` samples before the emission; the
     response's power spectrum is taken flat, its level what the segment's energy leaves
-    after the noise (Parseval: ``sum |X|^2 / n = sum x^2``). 0 without a noise estimate.
+    after the noise (Parseval: ``sum |X|^2 / n = sum x^2``); ``energy`` is the template's
+    ``sum s^2``. 0 without a noise estimate.
     """
     if lag_lo < 32:
         return 0.0
@@ -101,8 +117,7 @@ def _wiener(seg: np.ndarray, lag_lo: int, P: np.ndarray) -> float:
         return 0.0
     noise = seg.size * var
     signal = float(np.sum(seg**2)) - noise
-    s2 = float(np.sum(P)) / (P.size - 1)  # sum s^2 from the one-sided spectrum
-    return noise * s2 / max(signal, 1e-3 * noise)
+    return noise * energy / max(signal, 1e-3 * noise)
 
 
 def _local_max(x: np.ndarray) -> np.ndarray:
@@ -111,7 +126,7 @@ def _local_max(x: np.ndarray) -> np.ndarray:
 
 def _arrival(
     seg: np.ndarray,
-    S: np.ndarray,
+    S: _Template,
     n: int,
     lag_lo: int,
     lag_hi: int,
@@ -122,14 +137,13 @@ def _arrival(
     floor_db: float = FLOOR_DB,
     lobe_ratio: float = LOBE_RATIO,
 ) -> tuple[float, float, float]:
-    """First arrival (samples from seg[0]) of the template in ``seg``.
+    """First arrival (samples from seg[0]) of the template ``S`` in ``seg``.
 
     Lags ``0 .. lag_lo - 1`` come before the emission (sensor noise only): their envelope
     gives the noise floor.
     """
     X = sfft.rfft(seg, n)
-    P = np.abs(S) ** 2
-    G = np.conj(S) * X / (P + max(reg * P.max(), _wiener(seg, lag_lo, P)))
+    G = S.conj * X / (S.power + max(reg * S.power_max, _wiener(seg, lag_lo, S.energy)))
     h = sfft.irfft(G, n)
     envelope = _envelope(G, n)
     lags = np.arange(lag_lo, lag_hi + 1)
@@ -265,7 +279,7 @@ def detect_known(
     span = int(np.ceil(max_tof * fs)) + guard
     pre = round(PRE_S * fs)
     n = sfft.next_fast_len(pre + s.size + span + 2 * guard + s.size, real=True)
-    S = sfft.rfft(s, n)
+    S = _Template.of(sfft.rfft(s, n))
     tof = np.full((m, st.size), np.nan)
     pk = np.zeros((m, st.size))
     snr = np.zeros((m, st.size))

@@ -10,7 +10,6 @@ import soundgeom.detectors as D
 import soundgeom.detectors.stream as S
 from soundgeom.detectors.gcc import (
     _pairwise_windows,
-    _solve_pairwise_many,
     solve_pairwise,
     triplet_consistency,
 )
@@ -67,22 +66,34 @@ def _pair_problems(rng, m=6):
     keep[5] = False
     weight = np.where(keep, rng.uniform(0.3, 1.0, keep.shape), 0.0)
     weight = (weight + np.swapaxes(weight, 1, 2)) / 2
-    return tau, weight, keep
+    return tau, weight, keep, t
 
 
 def test_solve_pairwise_of_a_stack_equals_one_by_one(rng):
-    tau, weight, keep = _pair_problems(rng)
+    tau, weight, keep, truth = _pair_problems(rng)
     for mp in (1, 2):
-        t, kept = _solve_pairwise_many(tau, weight, keep, 0.5, min_pairs=mp)
+        t, kept = solve_pairwise(tau, weight, keep, 0.5, min_pairs=mp)
         for e in range(tau.shape[0]):
             t1, k1 = solve_pairwise(tau[e], weight[e], keep[e], 0.5, min_pairs=mp)
             np.testing.assert_allclose(t[e], t1, rtol=0, atol=1e-9)
             np.testing.assert_array_equal(kept[e], k1)
+        # clean and outlier problems: the times (mean 0) within the 0.01 noise
+        for e in (0, 1):
+            np.testing.assert_allclose(t[e], truth[e] - truth[e].mean(), atol=0.03)
+        # a channel without pairs is NaN, the others solved relative to their mean
+        assert np.isnan(t[2, 4]) and np.isfinite(np.delete(t[2], 4)).all()
+        sol = np.delete(truth[2], 4)
+        np.testing.assert_allclose(np.delete(t[2], 4), sol - sol.mean(), atol=0.03)
+        # two components of 3: one of them is solved, the other NaN
+        assert np.isfinite(t[4]).sum() == 3
+        # a channel held by a single pair is solved only with min_pairs=1
+        assert np.isnan(t[3, 5]) == (mp == 2)
     assert np.isnan(t[5]).all() and not kept[1, 0, 3]  # nothing kept; the outlier dropped
+    assert not kept[5].any() and kept[1].sum() == keep[1].sum() - 2
 
 
 def test_triplet_consistency_of_a_stack_equals_one_by_one(rng):
-    tau, _, keep = _pair_problems(rng)
+    tau, _, keep, _ = _pair_problems(rng)
     got = triplet_consistency(tau, keep, 0.5)
     for e in range(tau.shape[0]):
         np.testing.assert_array_equal(got[e], triplet_consistency(tau[e], keep[e], 0.5))
