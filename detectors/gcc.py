@@ -106,7 +106,9 @@ def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
     """
     roots, k, P = _taylor_basis(n)
     if roots.ndim == 2:  # the phasor table of a short window: one row per lag
-        H = G * roots[k0 % n]
+        # gathered into reused memory and weighted in place (one pass, no fresh arrays)
+        H = np.take(roots, k0 % n, axis=0, out=_scratch("phasors", (k0.size, n // 2 + 1), complex))
+        H *= G
     else:
         # (k * k0) mod n in floating point (exact integers; integer % is slow): a quotient
         # rounded down at an exact multiple gives n, which the table maps to 1 as well

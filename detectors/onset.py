@@ -281,19 +281,24 @@ class FrontEnd:
         if self.p.method == "energy":
             if power is None:
                 power = self.frame_power(buf, buf_start)
-            ok, strength = self._energy(power, k0)
+            rows, cols, strength = self._energy(power, k0)
             first = k0
         else:
-            ok, strength, first = self._flux(buf[:, a : a + (nf - 1) * h + self.n_fft], k0)
+            ok, st, first = self._flux(buf[:, a : a + (nf - 1) * h + self.n_fft], k0)
+            rows, cols = np.nonzero(ok)
+            strength = st[rows, cols]
         self.next_frame += nf
-        return self._refractory(ok, strength, first)
+        return self._refractory(rows, cols, strength, first)
 
-    def _energy(self, power: np.ndarray, k0: int) -> tuple[np.ndarray, np.ndarray]:
-        """Energy decisions of the frames ``k0 ..`` from their sums of squares (m, nf).
+    def _energy(self, power: np.ndarray, k0: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Energy triggers among the frames ``k0 ..`` from their sums of squares (m, nf):
+        (channels, frame offsets, strengths) of the frames that pass both thresholds.
 
-        One buffer holds the previous ``P`` frames' levels and the new ones (the running
-        maximum runs over it), one the running minimum of the floor: no concatenated
-        copies.
+        The rise over the preceding ``pre_s`` is tested on every frame first (one buffer
+        holds the previous ``P`` frames' levels and the new ones, the running maximum runs
+        over it); the tracked floor is needed only at the few frames that rise, and is
+        the minimum of ``E_j - rate j`` before them: minima of the segments between them
+        (one ``reduceat``) instead of a running minimum over every frame.
         """
         m, nf = power.shape
         P, rate = self.P, self.rate
@@ -303,19 +308,33 @@ class FrontEnd:
         np.add(power, _TINY, out=E)
         np.log10(E, out=E)
         E *= 10.0
-        j = np.arange(k0, k0 + nf)
-        cm = np.empty((m, nf + 1))
-        cm[:, 0] = self.cmin
-        np.subtract(E, rate * j, out=cm[:, 1:])
-        np.minimum.accumulate(cm, axis=1, out=cm)
-        floor_prev = cm[:, :-1]
-        floor_prev += rate * (j - 1)  # floor from frames < k
-        self.cmin = cm[:, -1].copy()
         prevmax = running_max(full, P)[:, :nf]
         self.hist = full[:, -P:].copy()
-        ok = E >= floor_prev + self.p.snr_db
-        ok &= E >= prevmax + self.p.rise_db
-        return ok, E - floor_prev
+        F = E - rate * np.arange(k0, k0 + nf)  # floor candidates E_j - rate j
+        flat = np.flatnonzero(E >= prevmax + self.p.rise_db)
+        rows, cols = np.divmod(flat, nf)
+        cmin = self.cmin
+        self.cmin = np.minimum(cmin, F.min(axis=1))
+        if not flat.size:
+            return rows, cols, np.zeros(0)
+        # segment of each rising frame: from the previous one on its channel (or the
+        # channel's first frame) to just before it; interleaved with the gaps between
+        starts = rows * nf
+        same = np.zeros(flat.size, dtype=bool)
+        same[1:] = rows[1:] == rows[:-1]
+        starts[same] = flat[:-1][same[1:]]
+        idx = np.empty(2 * flat.size, dtype=np.intp)
+        idx[0::2], idx[1::2] = starts, flat
+        seg = np.minimum.reduceat(F.reshape(-1), idx)[0::2]
+        seg[starts == flat] = np.inf  # an empty segment (reduceat gives its first element)
+        before = np.empty(flat.size)
+        for i in np.unique(rows):  # running minimum over the channel's segments
+            r = rows == i
+            before[r] = np.minimum(np.minimum.accumulate(seg[r]), cmin[i])
+        floor_prev = before + rate * (k0 + cols - 1)  # floor from frames < k
+        e = E[rows, cols]
+        ok = e >= floor_prev + self.p.snr_db
+        return rows[ok], cols[ok], (e - floor_prev)[ok]
 
     def _flux(self, samples: np.ndarray, k0: int) -> tuple[np.ndarray, np.ndarray, int]:
         import librosa
@@ -349,19 +368,19 @@ class FrontEnd:
         return ok, cur - med, k0 - 1
 
     def _refractory(
-        self, ok: np.ndarray, strength: np.ndarray, k0: int
+        self, rows: np.ndarray, cols: np.ndarray, strength: np.ndarray, k0: int
     ) -> list[tuple[int, int, float]]:
-        out = []
-        # a few triggering frames among thousands: the flat indices are ~5x faster to find
-        rows, cols = np.divmod(np.flatnonzero(ok), ok.shape[1])
+        """The triggers (channel ``rows``, frame ``k0 + cols``, in channel-major order)
+        that are not within ``dead_s`` of the channel's previous one, sorted by frame."""
+        out: list[tuple[int, int, float]] = []
         if not rows.size:
             return out
         last, dead = self.last.tolist(), self.dead
-        for i, c in zip(rows.tolist(), cols.tolist(), strict=True):
+        for i, c, s in zip(rows.tolist(), cols.tolist(), strength.tolist(), strict=True):
             k = k0 + c
             if k - last[i] >= dead:
                 last[i] = k
-                out.append((i, k, float(strength[i, c])))
+                out.append((i, k, s))
         self.last[:] = last
         out.sort(key=lambda t: (t[1], t[0]))
         return out

@@ -241,6 +241,38 @@ def test_onsets_one_per_clap_in_reverberation_and_noise(rng, method, snr_db):
     assert np.max(np.abs(on * FS - np.round(t0 * FS))) <= tol
 
 
+def test_energy_triggers_follow_their_definition(rng):
+    """The energy front end's frame decisions, fed in uneven blocks, against the plain
+    definition: a frame triggers when its level exceeds the tracked floor (running
+    minimum of ``E_j - rate j`` over the frames before it, plus ``rate (k - 1)``) by
+    ``snr_db`` and the maximum of the ``P`` frames before it by ``rise_db``."""
+    from soundgeom.detectors.onset import FrontEnd
+
+    m, hop = 3, 96
+    level = rng.normal(0.0, 4.0, (m, 3000))  # dB, noisy: many frames rise, some trigger
+    level[:, 500::400] += 30.0
+    x = np.repeat(np.sqrt(10 ** (level / 10) / hop), hop, axis=1)
+    params = D.OnsetParams(dead_s=1e-4)  # no refractory time: every trigger is reported
+    fe = FrontEnd(params, FS, m)
+    got = []
+    for hi in (900, 901, 2500, 3000):  # bursts at 900 and 2500 open a block
+        got += fe.process(x[:, : hi * hop], 0)
+    E = 10 * np.log10(np.einsum("ijk,ijk->ij", *2 * (x.reshape(m, -1, hop),)) + 1e-20)
+    k = np.arange(E.shape[1])
+    cm = np.minimum.accumulate(E - fe.rate * k, axis=1)
+    floor = np.full(E.shape, np.inf)
+    floor[:, 1:] = cm[:, :-1] + fe.rate * (k[1:] - 1)
+    pad = np.full((m, fe.P), np.inf)
+    prev = np.lib.stride_tricks.sliding_window_view(np.hstack((pad, E)), fe.P, axis=1)
+    prevmax = prev[:, : E.shape[1]].max(axis=2)
+    ok = (E >= floor + params.snr_db) & (E >= prevmax + params.rise_db)
+    want = sorted((int(c), int(f)) for c, f in zip(*np.nonzero(ok), strict=True))
+    assert len(want) > 10
+    assert sorted((c, f) for c, f, _ in got) == want
+    strength = {(c, f): s for c, f, s in got}
+    np.testing.assert_allclose([strength[w] for w in want], [E[w] - floor[w] for w in want])
+
+
 def test_onsets_constant_noise_floor_only_gives_nothing(rng):
     x = 0.01 * rng.standard_normal((2, 2 * FS))
     assert all(o.size == 0 for o in D.detect_onsets(x, FS))
