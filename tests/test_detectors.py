@@ -251,11 +251,12 @@ def test_energy_triggers_follow_their_definition(rng):
     m, hop = 3, 96
     level = rng.normal(0.0, 4.0, (m, 3000))  # dB, noisy: many frames rise, some trigger
     level[:, 500::400] += 30.0
+    level[:, 1400:] += 10.0  # the noise steps up: the floor before 1700 is older than 1600
     x = np.repeat(np.sqrt(10 ** (level / 10) / hop), hop, axis=1)
     params = D.OnsetParams(dead_s=1e-4)  # no refractory time: every trigger is reported
     fe = FrontEnd(params, FS, m)
     got = []
-    for hi in (900, 901, 2500, 3000):  # bursts at 900 and 2500 open a block
+    for hi in (900, 901, 1600, 2500, 3000):  # bursts at 900 and 2500 open a block
         got += fe.process(x[:, : hi * hop], 0)
     E = 10 * np.log10(np.einsum("ijk,ijk->ij", *2 * (x.reshape(m, -1, hop),)) + 1e-20)
     k = np.arange(E.shape[1])
