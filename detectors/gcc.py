@@ -107,7 +107,8 @@ def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
     roots, k, P = _taylor_basis(n)
     if roots.ndim == 2:  # the phasor table of a short window: one row per lag
         # gathered into reused memory and weighted in place (one pass, no fresh arrays)
-        H = np.take(roots, k0 % n, axis=0, out=_scratch("phasors", (k0.size, n // 2 + 1), complex))
+        H = _scratch("phasors", (k0.size, n // 2 + 1), complex)
+        np.take(roots, k0 % n, axis=0, out=H, mode="clip")  # (in range: "raise" buffers)
         H *= G
     else:
         # (k * k0) mod n in floating point (exact integers; integer % is slow): a quotient
