@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from typing import NamedTuple
 
 import numpy as np
@@ -55,6 +56,17 @@ _TAYLOR_TERMS = 20
 _PHASOR_TABLE = 1 << 18
 
 
+def _spectrum_weights(n: int) -> np.ndarray:
+    """Weights (n // 2 + 1,) of the one-sided spectrum of a real length-``n`` signal:
+    ``x(t) = sum_k w_k Re(X_k exp(2j pi k t / n))`` with ``w_k = 2 / n``, and ``1 / n`` at
+    DC and (even n) at the Nyquist bin."""
+    w = np.full(n // 2 + 1, 2.0 / n)
+    w[0] = 1.0 / n
+    if n % 2 == 0:
+        w[-1] = 1.0 / n
+    return w
+
+
 @functools.lru_cache(maxsize=4)
 def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For the rfft bins k of length ``n`` (cached per n): the roots of unity
@@ -65,10 +77,7 @@ def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     -Im H, -Re H, Im H`` for q = 0, 1, 2, 3 mod 4)."""
     K = n // 2 + 1
     k = np.arange(K, dtype=float)
-    w = np.full(K, 2.0 / n)
-    w[0] = 1.0 / n
-    if n % 2 == 0:
-        w[-1] = 1.0 / n
+    w = _spectrum_weights(n)
     om = 2.0 * np.pi * k / n
     P = np.empty((K, _TAYLOR_TERMS))
     P[:, 0] = w
@@ -97,7 +106,10 @@ def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
     """
     roots, k, P = _taylor_basis(n)
     if roots.ndim == 2:  # the phasor table of a short window: one row per lag
-        H = G * roots[k0 % n]
+        # gathered into reused memory and weighted in place (one pass, no fresh arrays)
+        H = _scratch("phasors", (k0.size, n // 2 + 1), complex)
+        np.take(roots, k0 % n, axis=0, out=H, mode="clip")  # (in range: "raise" buffers)
+        H *= G
     else:
         # (k * k0) mod n in floating point (exact integers; integer % is slow): a quotient
         # rounded down at an exact multiple gives n, which the table maps to 1 as well
@@ -123,10 +135,7 @@ def _taylor_table(n: int, W: int) -> np.ndarray:
     """
     K = n // 2 + 1
     om = 2.0 * np.pi * np.arange(K) / n
-    w = np.full(K, 2.0 / n)
-    w[0] = 1.0 / n
-    if n % 2 == 0:
-        w[-1] = 1.0 / n
+    w = _spectrum_weights(n)
     off = np.arange(-W, W + 1)
     E = np.exp(-1j * np.outer(off, om))  # e^{-i om l}
     T = np.empty((_TAYLOR + 1, off.size))
@@ -457,6 +466,104 @@ def _pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
     return ia, ib
 
 
+#: Scratch arrays of the batched GCC-PHAT, kept per thread between calls: the same few
+#: MB every event batch would otherwise be fresh memory, page-faulted in each time (on a
+#: virtual machine that costs as much as the arithmetic).
+_SCRATCH = threading.local()
+#: Largest scratch array kept (bytes); larger ones are allocated per call.
+_SCRATCH_MAX = 1 << 23
+
+
+def _scratch(name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    """An uninitialised array of ``shape``, reused between calls of this thread (the
+    caller must not return it or keep it past the call)."""
+    size = math.prod(shape)
+    dt = np.dtype(dtype)
+    if size * dt.itemsize > _SCRATCH_MAX:
+        return np.empty(shape, dt)
+    buf = getattr(_SCRATCH, name, None)
+    if buf is None or buf.dtype != dt or buf.size < size:
+        buf = np.empty(size, dt)
+        setattr(_SCRATCH, name, buf)
+    return buf[:size].reshape(shape)
+
+
+def _phat_pairs(X: np.ndarray) -> np.ndarray:
+    """PHAT-weighted cross spectra (:func:`_phat`) ``conj(X_a) X_b`` of the channel pairs
+    a < b of the spectra ``X`` (E, m, K), in the order of :func:`_pairs`: (E, p, K), a
+    C-contiguous scratch array (:func:`_scratch`).
+
+    One broadcast product per channel a (all b > a at once) writes its pairs' rows in
+    place and weights them while they are in cache: no gathered copies of the spectra,
+    and rows that reshape to (E * p, K) without a copy (a gather along the channel axis
+    returns the pair axis outermost in memory). The magnitudes ``|X_a| |X_b|`` come from
+    the m spectra, not from the m (m - 1) / 2 products.
+    """
+    E, m, K = X.shape
+    A = np.abs(X, out=_scratch("abs", X.shape, X.real.dtype))
+    G = _scratch("cross", (E, m * (m - 1) // 2, K), X.dtype)
+    s = 0
+    for a in range(m - 1):
+        k = m - 1 - a
+        Ga = G[:, s : s + k]
+        np.multiply(np.conj(X[:, a : a + 1]), X[:, a + 1 :], out=Ga)
+        mag = np.multiply(A[:, a : a + 1], A[:, a + 1 :], out=_scratch("mag", Ga.shape, A.dtype))
+        _phat(Ga, mag, overwrite=True)
+        s += k
+    return G
+
+
+def _lag_search(
+    r: np.ndarray, lo: np.ndarray, hi: np.ndarray, L: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integer lag of the largest correlation of each row of ``r`` (E, p, n) within its
+    bounds ``lo``/``hi`` (E, p) (and ``+-(L - 1)``, the lags the windows overlap at).
+
+    Returns (k0, pos, neg), each (E, p): the first maximising lag in lag order, the
+    largest value and minus the smallest value in the searched lags -- except that
+    ``neg`` may be that over all lags ``a..b`` where it is ``<= pos`` (then so is the
+    bounded one): ``neg > pos`` and ``max(pos, neg)``, all the polarity vote uses, are
+    exact.
+    """
+    n = r.shape[-1]
+    a = min(max(int(lo.min()), -(L - 1)), L - 1)
+    b = max(min(int(hi.max()), L - 1), a)
+    # lags a..-1 sit at the end of r, 0..b at its start: copied side by side into a
+    # contiguous scratch array (argmax would copy a strided view into fresh memory)
+    rl = _scratch("lags", (*r.shape[:-1], b - a + 1), r.dtype)
+    if a < 0:
+        rl[..., : min(b + 1, 0) - a] = r[..., n + a : n + min(b + 1, 0)]
+    if b >= 0:
+        rl[..., max(a, 0) - a :] = r[..., max(a, 0) : b + 1]
+    # over all lags a..b first: where the maximum falls within the row's bounds it is the
+    # maximum within them, and an unbounded ``neg`` not above ``pos`` is not either
+    j = np.argmax(rl, axis=-1)
+    k0 = j + a
+    pos = np.take_along_axis(rl, j[..., None], axis=-1)[..., 0]
+    neg = -rl.min(axis=-1)
+    narrow = (lo > a) | (hi < b)
+    redo = ((k0 < lo) | (k0 > hi) | (narrow & (neg > pos))).any(axis=-1)
+    if redo.any():  # bounded search, on the events that need it
+        e = np.flatnonzero(redo)
+        lags = np.arange(a, b + 1)
+        sub = rl[e]
+        out = (lags < lo[e, :, None]) | (lags > hi[e, :, None])
+        np.copyto(sub, -np.inf, where=out)
+        j = np.argmax(sub, axis=-1)
+        k0[e] = j + a
+        pos[e] = np.take_along_axis(sub, j[..., None], axis=-1)[..., 0]
+        np.copyto(sub, np.inf, where=out)
+        neg[e] = -sub.min(axis=-1)
+    return k0, pos, neg
+
+
+#: Precision of the batched pairwise spectra and correlations (:func:`_pairwise_windows`):
+#: single precision halves their memory traffic and FFT time; the delays it gives differ
+#: from double precision by < 1e-7 samples on 5 ms clap windows (rounding of spectra
+#: whose noise is ~1e-3 of the signal at 30 dB SNR), the peaks by < 1e-7.
+PAIR_DTYPE = np.float32
+
+
 def _pairwise_windows(
     win: np.ndarray,
     lag_lo: np.ndarray,
@@ -473,50 +580,33 @@ def _pairwise_windows(
     Several windows at once: ``win`` (E, m, L) and bounds (E, m, m) give ``lag``, ``peak``
     (E, p) and ``polarity`` (E, m), the same numbers as E separate calls (one FFT, one
     peak search and one sub-sample refinement over all E * p pairs).
+
+    The spectra and correlations are single precision (:data:`PAIR_DTYPE`); the sub-sample
+    refinement runs in double precision on them.
     """
     one = win.ndim == 2
     if one:
         win, lag_lo, lag_hi = win[None], lag_lo[None], lag_hi[None]
     E, m, L = win.shape
     n = nfft or _fast_len(2 * L)
-    X = sfft.rfft(win, n, axis=-1)
     ia, ib = _pairs(m)
-    # |conj(X_a) X_b| = |X_a| |X_b|: magnitudes of m spectra instead of m (m - 1) / 2
-    A = np.abs(X)
-    G = np.conj(X)[:, ia]
-    G *= X[:, ib]
-    mag = A[:, ia]
-    mag *= A[:, ib]
-    G = _phat(G, mag, overwrite=True)
-    r = sfft.irfft(G, n, axis=-1)
+    # zero-padded in a scratch array: rfft's own padding costs more than the transform
+    x = _scratch("windows", (E, m, n), PAIR_DTYPE)
+    x[..., :L] = win
+    x[..., L:] = 0.0
+    G = _phat_pairs(sfft.rfft(x, axis=-1))
+    r = np.fft.irfft(G, n, axis=-1, out=_scratch("corr", (*G.shape[:-1], n), PAIR_DTYPE))
     lo, hi = lag_lo[:, ia, ib], lag_hi[:, ia, ib]  # (E, p)
-    # only the lags some pair searches (within the +-(L - 1) that overlap)
-    a = min(max(int(lo.min()), -(L - 1)), L - 1)
-    lags = np.arange(a, max(min(int(hi.max()), L - 1), a) + 1)
-    rl = r[..., lags % n] if lags[0] < 0 else r[..., lags[0] : lags[-1] + 1]
-    if (lo <= lags[0]).all() and (hi >= lags[-1]).all():  # every pair searches every lag
-        inside = np.ones(lags.size, dtype=bool)
-        rin = rl
-        pos, neg = rl.max(axis=-1), -rl.min(axis=-1)
-    else:
-        inside = (lags >= lo[..., None]) & (lags <= hi[..., None])  # (E, p, lags)
-        rin = np.where(inside, rl, -np.inf)
-        pos = rin.max(axis=-1)
-        neg = -np.where(inside, rl, np.inf).min(axis=-1)
+    k0, pos, neg = _lag_search(r, lo, hi, L)
     pol = np.ones((E, m))
     for e in np.flatnonzero((neg > pos).any(axis=1)):  # some pair's strongest peak is negative
         vote = np.where(neg[e] > pos[e], -1.0, 1.0)
         pol[e] = channel_polarity(m, ia, ib, vote, np.maximum(pos[e], neg[e]))
         sign = pol[e, ia] * pol[e, ib]
         if (sign < 0).any():
-            if rin is rl:
-                rin = rl.copy()
-            rin[e] = np.where(
-                inside if inside.ndim == 1 else inside[e], rl[e] * sign[:, None], -np.inf
-            )
             G[e] *= sign[:, None]
-            r[e] *= sign[:, None]  # (after rin: rl may be a view of r)
-    k0 = lags[np.argmax(rin, axis=-1)]
+            r[e] *= sign[:, None]
+            k0[e] = _lag_search(r[e : e + 1], lo[e : e + 1], hi[e : e + 1], L)[0][0]
     p = ia.size
     lag, val = refine_peak(G.reshape(E * p, -1), r.reshape(E * p, n), k0.reshape(-1), n, interp)
     lag, val = lag.reshape(E, p), val.reshape(E, p)
@@ -605,94 +695,102 @@ def solve_pairwise(
     """Per-channel times from pairwise delays by weighted least squares with outlier removal.
 
     Solves ``t[b] - t[a] ~ tau[a, b]`` over the kept pairs (gauge: mean of the solved
-    channels is 0), drops pairs whose residual exceeds ``tol`` and repeats. Channels outside
-    the largest connected group of kept pairs, or with fewer than ``min_pairs`` kept pairs,
-    are NaN.
+    channels is 0), drops the pair with the largest residual while it exceeds ``tol`` and
+    repeats. Channels outside the largest connected group of kept pairs, or with fewer
+    than ``min_pairs`` kept pairs, are NaN.
+
+    Parameters
+    ----------
+    tau : ndarray, shape (m, m) or (E, m, m)
+        Antisymmetric pairwise delays (any unit; ``tol`` in the same), or a stack of E
+        such problems, solved together (each iteration one batched linear solve over the
+        problems still dropping pairs; the same numbers as one by one up to rounding).
+    weight : ndarray, shape like ``tau``
+        Pair weights (symmetric, >= 0; floored at 1e-6 on kept pairs).
+    keep : ndarray of bool, shape like ``tau``
+        Symmetric mask of the pairs to use.
+    tol : float
+    min_pairs : int
 
     Returns
     -------
-    t : ndarray, shape (m,)
-    keep : ndarray of bool, shape (m, m)
+    t : ndarray, shape (m,) or (E, m)
+    keep : ndarray of bool, shape like ``tau``
+        The pairs kept.
     """
-    m = tau.shape[0]
-    keep = keep.copy()
-    upper = np.triu(np.ones((m, m), dtype=bool), 1)
-    for _ in range(m + 2):
-        deg = keep.sum(axis=1)
-        alive = deg >= min_pairs
-        keep &= alive[:, None] & alive[None, :]
-        comp = _largest_component(keep)
-        if comp.sum() < 2:
-            return np.full(m, np.nan), np.zeros_like(keep)
-        pairs = keep & comp[:, None] & comp[None, :] & upper
-        if not pairs.any():
-            return np.full(m, np.nan), np.zeros_like(keep)
-        # weighted least squares t_b - t_a ~ tau_ab with sum(t) = 0: the normal equations
-        # (graph Laplacian + 1 1^T) t = g on the component
-        w = np.where(pairs, np.maximum(weight, 1e-6), 0.0)
-        wt = w * tau
-        g = wt.sum(axis=0) - wt.sum(axis=1)
-        w = w + w.T
-        lap = np.diag(w.sum(axis=1)) - w + 1.0
-        idx = np.flatnonzero(comp)
-        t = np.full(m, np.nan)
-        t[idx] = np.linalg.solve(lap[np.ix_(idx, idx)], g[idx])
-        with np.errstate(invalid="ignore"):
-            res = np.where(pairs, np.abs(t[None, :] - t[:, None] - tau), -1.0)
-        worst = int(np.argmax(res))
-        if res.flat[worst] <= tol:
-            keep &= comp[:, None] & comp[None, :]
-            deg = keep.sum(axis=1)
-            t[deg < min_pairs] = np.nan
-            return t, keep
-        a, b = divmod(worst, m)
-        keep[a, b] = keep[b, a] = False
-    return np.full(m, np.nan), np.zeros_like(keep)
-
-
-def _solve_pairwise_many(
-    tau: np.ndarray, weight: np.ndarray, keep: np.ndarray, tol: float, *, min_pairs: int = 1
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`solve_pairwise` of a stack of E problems, ``tau``, ``weight``, ``keep``
-    (E, m, m): returns ``t`` (E, m) and ``keep`` (E, m, m).
-
-    The common case -- the kept pairs connect every channel they touch and no residual
-    exceeds ``tol`` at the first solve -- is solved for all problems at once (one batched
-    linear solve, channels outside the component given an identity row); the others run
-    :func:`solve_pairwise` one by one. Same results up to rounding.
-    """
+    tau = np.asarray(tau)
+    if tau.ndim == 2:
+        t, kept = solve_pairwise(
+            tau[None], np.asarray(weight)[None], np.asarray(keep)[None], tol, min_pairs=min_pairs
+        )
+        return t[0], kept[0]
     E, m, _ = tau.shape
-    keep_in, keep = keep, keep.copy()
-    deg = keep.sum(axis=2)
-    alive = deg >= min_pairs
-    keep &= alive[:, :, None] & alive[:, None, :]
-    deg = keep.sum(axis=2) - keep.diagonal(axis1=1, axis2=2)
-    comp = deg > 0
-    k = comp.sum(axis=1)
-    dmin = np.where(comp, deg, m).min(axis=1)
-    # every linked node reaches at least half of the others: one component
-    fast = (k >= 2) & (2 * dmin >= k - 1)
+    weight = np.asarray(weight)
+    keep = np.array(keep, dtype=bool)
+    t_out = np.full((E, m), np.nan)
     upper = np.triu(np.ones((m, m), dtype=bool), 1)
-    cc = comp[:, :, None] & comp[:, None, :]
-    pairs = keep & cc & upper
-    w = np.where(pairs, np.maximum(weight, 1e-6), 0.0)
-    wt = w * tau
-    g = wt.sum(axis=1) - wt.sum(axis=2)
-    w = w + np.swapaxes(w, 1, 2)
-    eye = np.eye(m, dtype=bool)
-    lap = np.where(cc, -w + 1.0, 0.0)
-    lap[:, eye] = np.where(comp, w.sum(axis=2) - w[:, eye] + 1.0, 1.0)
-    g = np.where(comp, g, 0.0)
-    t = np.linalg.solve(lap, g[:, :, None])[:, :, 0]
-    t[~comp] = np.nan
-    with np.errstate(invalid="ignore"):
-        res = np.where(pairs, np.abs(t[:, None, :] - t[:, :, None] - tau), -1.0)
-    fast &= res.reshape(E, -1).max(axis=1) <= tol
-    keep &= cc
-    t[keep.sum(axis=2) < min_pairs] = np.nan
-    for e in np.flatnonzero(~fast):
-        t[e], keep[e] = solve_pairwise(tau[e], weight[e], keep_in[e], tol, min_pairs=min_pairs)
-    return t, keep
+    diag = np.arange(m)
+    act = np.arange(E)  # the problems still being solved
+    for _ in range(m + 2):
+        if not act.size:
+            break
+        K = keep[act]
+        alive = K.sum(axis=2) >= min_pairs
+        K &= alive[:, :, None] & alive[:, None, :]
+        comp = _largest_components(K)
+        cc = comp[:, :, None] & comp[:, None, :]
+        pairs = K & cc & upper
+        fail = (comp.sum(axis=1) < 2) | ~pairs.any(axis=(1, 2))
+        # weighted least squares t_b - t_a ~ tau_ab with sum(t) = 0: the normal equations
+        # (graph Laplacian + 1 1^T) t = g on the component, identity rows outside it
+        w = np.where(pairs, np.maximum(weight[act], 1e-6), 0.0)
+        wt = w * tau[act]
+        g = np.where(comp, wt.sum(axis=1) - wt.sum(axis=2), 0.0)
+        w += np.swapaxes(w, 1, 2)
+        lap = np.where(cc, 1.0 - w, 0.0)
+        lap[:, diag, diag] = np.where(comp, w.sum(axis=2) + 1.0, 1.0)
+        lap[fail] = np.eye(m)  # (nothing to solve: NaN below)
+        t = np.linalg.solve(lap, g[:, :, None])[:, :, 0]
+        t[~comp] = np.nan
+        with np.errstate(invalid="ignore"):
+            res = np.where(pairs, np.abs(t[:, None, :] - t[:, :, None] - tau[act]), -1.0)
+        res = res.reshape(act.size, -1)
+        worst = np.argmax(res, axis=1)
+        done = ~fail & (res[np.arange(act.size), worst] <= tol)
+        if done.any():
+            Kd = K[done] & cc[done]
+            td = t[done]
+            td[Kd.sum(axis=2) < min_pairs] = np.nan
+            keep[act[done]] = Kd
+            t_out[act[done]] = td
+        keep[act[fail]] = False
+        more = ~fail & ~done  # drop the worst pair and solve again
+        K = K[more]
+        a, b = np.divmod(worst[more], m)
+        r = np.arange(K.shape[0])
+        K[r, a, b] = K[r, b, a] = False
+        act = act[more]
+        keep[act] = K
+    keep[act] = False  # (not settled within m + 2 solves)
+    return t_out, keep
+
+
+#: Former name of the batched call of :func:`solve_pairwise` (one implementation).
+_solve_pairwise_many = solve_pairwise
+
+
+def _largest_components(adj: np.ndarray) -> np.ndarray:
+    """:func:`_largest_component` of each of the adjacency matrices ``adj`` (E, m, m)."""
+    m = adj.shape[1]
+    deg = adj.sum(axis=2) - adj.diagonal(axis1=1, axis2=2)
+    linked = deg > 0
+    k = linked.sum(axis=1)
+    dmin = np.where(linked, deg, m).min(axis=1)
+    comp = linked.copy()
+    # every linked node reaches at least half of the others: one component (common case)
+    for e in np.flatnonzero((k > 0) & (2 * dmin < k - 1)):
+        comp[e] = _largest_component(adj[e])
+    return comp
 
 
 def _largest_component(adj: np.ndarray) -> np.ndarray:
