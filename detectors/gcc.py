@@ -775,10 +775,6 @@ def solve_pairwise(
     return t_out, keep
 
 
-#: Former name of the batched call of :func:`solve_pairwise` (one implementation).
-_solve_pairwise_many = solve_pairwise
-
-
 def _largest_components(adj: np.ndarray) -> np.ndarray:
     """:func:`_largest_component` of each of the adjacency matrices ``adj`` (E, m, m)."""
     m = adj.shape[1]

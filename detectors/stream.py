@@ -42,7 +42,6 @@ from .gcc import (
     INTERP,
     _pairs,
     _pairwise_windows,
-    _solve_pairwise_many,
     solve_pairwise,
     triplet_consistency,
 )
@@ -658,7 +657,7 @@ class StreamingDetector:
         keep = triplet_consistency(tau, valid, self.tol)
         # a channel held by a single pair cannot be cross-checked: needs two (m >= 3)
         mp = 2 if k >= 3 else 1
-        t, keep = _solve_pairwise_many(tau, np.where(keep, peak, 0.0), keep, self.tol, min_pairs=mp)
+        t, keep = solve_pairwise(tau, np.where(keep, peak, 0.0), keep, self.tol, min_pairs=mp)
         if self.rel_peak > 0:
             # A window without the direct sound (onset captured by a precursor) gives
             # weak but mutually consistent peaks -- triplets cannot see a per-channel
