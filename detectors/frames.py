@@ -101,8 +101,7 @@ def _blocks_of(audio: np.ndarray | Iterable[np.ndarray]) -> tuple[int | None, It
             raise DetectorError(
                 f"audio must have shape (channels, samples), got shape {audio.shape}"
             )
-        step = 1 << 16
-        return audio.shape[0], (audio[:, i : i + step] for i in range(0, audio.shape[1], step))
+        return audio.shape[0], iter((audio,))  # one block: framed in place, no copy
     if isinstance(audio, (list, tuple)) and audio and np.ndim(audio[0]) == 1:
         return _blocks_of(np.asarray(audio))
     try:
@@ -152,14 +151,20 @@ class _Framer:
             self.buf = np.zeros((self.m, 0), dtype=np.float32)
             self.nonzero = np.zeros(self.m, dtype=bool)
         check_finite(b, "audio", f" (block starting at sample {self.seen})" if self.seen else "")
-        if not self.nonzero.all():  # once every channel had sound, no more passes
-            self.nonzero |= np.any(b != 0, axis=1)
+        step = 1 << 16  # (a slice at a time: no temporary the size of a long array)
+        for i in range(0, b.shape[1], step):
+            if self.nonzero.all():  # once every channel had sound, no more passes
+                break
+            self.nonzero |= np.any(b[:, i : i + step] != 0, axis=1)
         self.seen += b.shape[1]
         return b
 
     def feed(self, b: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
         b = self._check(b)
-        self.buf = np.concatenate((self.buf, b), axis=1, dtype=np.float32)
+        if self.buf.shape[1]:
+            self.buf = np.concatenate((self.buf, b), axis=1, dtype=np.float32)
+        else:  # nothing left over: frame the block itself (tapering casts to float32)
+            self.buf = b
         yield from self._emit(final=False)
 
     def finish(self) -> Iterator[tuple[int, np.ndarray]]:
@@ -181,7 +186,7 @@ class _Framer:
             if self.win is None:
                 self.win = np.zeros((self.m, self.B, self.n), dtype=np.float32)
             win = self.win[:, :b]
-            np.multiply(view, self.taper, out=win[:, :, :L])
+            np.multiply(view, self.taper, out=win[:, :, :L], dtype=np.float32)
             f0 = self.next_frame
             self.next_frame += b
             cut = self.next_frame * H - self.buf_start

@@ -46,56 +46,80 @@ def _check_interp(interp: str) -> str:
     return interp
 
 
-#: Terms of the Taylor expansion of the correlation around its integer peak: the
-#: remainder is below ``(pi d)**Q / Q!`` of the spectrum's magnitude at an offset of
-#: ``d`` samples (4e-9 at one sample, 3e-15 at half a sample).
-_TAYLOR_TERMS = 20
+#: Terms of the polynomial that stands for the correlation within one sample of an integer
+#: peak, ``r(k0 + x) = sum_q c_q x**q`` for ``|x| <= 1`` (degree ``_PEAK_TERMS - 1``,
+#: interpolating every frequency's kernel at the Chebyshev points of [-1, 1]): off by at most
+#: ``2 (pi / 2)**Q / Q!`` of the spectrum's magnitude (7e-11 for Q = 16), where a Taylor
+#: series needs 23 terms for the same.
+_PEAK_TERMS = 16
 #: Largest phasor table (entries, 16 bytes each) kept per FFT length: the detector's
 #: 5 ms windows (n = 480) use a table, long windows the roots of unity.
 _PHASOR_TABLE = 1 << 18
 
 
+@functools.lru_cache(maxsize=1)
+def _chebyshev_to_monomial(Q: int) -> np.ndarray:
+    """(Q, Q) map from the values at the Chebyshev points ``cos(pi (i + 1/2) / Q)`` of
+    [-1, 1] to the monomial coefficients of the interpolating polynomial of degree
+    ``Q - 1`` (through Chebyshev coefficients: well conditioned, unlike a Vandermonde
+    solve)."""
+    C = np.polynomial.chebyshev
+    nodes = np.cos(np.pi * (np.arange(Q) + 0.5) / Q)
+    to_cheb = C.chebvander(nodes, Q - 1) * (2.0 / Q)  # (i, j): values -> Chebyshev coefficients
+    to_cheb[:, 0] *= 0.5
+    to_mono = np.zeros((Q, Q))  # row j: T_j in monomials
+    for j in range(Q):
+        to_mono[j, : j + 1] = C.cheb2poly(np.eye(Q)[j])[: j + 1]
+    return to_cheb @ to_mono
+
+
 @functools.lru_cache(maxsize=4)
-def _taylor_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For the rfft bins k of length ``n`` (cached per n): the roots of unity
-    ``exp(2j pi j / n)`` (n + 1,) -- or, for short lengths, the table (n, K) of
-    ``exp(2j pi j k / n)`` --, the bins as floats (K,), and the real matrix P (2 K, Q)
-    with ``c = H.view(float) @ P`` (rows Re H_k, Im H_k interleaved), i.e.
-    ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)`` (``Re(1j**q H) = Re H,
-    -Im H, -Re H, Im H`` for q = 0, 1, 2, 3 mod 4)."""
+def _kernel_polynomials(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The one expansion of the correlation near a peak, per rfft bin of length ``n``
+    (cached): ``om`` (K,) the bin frequencies ``2 pi k / n`` and ``C``, ``S`` (K, Q) the
+    monomial coefficients in ``x`` (``|x| <= 1``) of ``w_k cos(om_k x)`` and
+    ``w_k sin(om_k x)``, ``w_k`` the one-sided irfft weights, so that
+    ``irfft(G, n)(k0 + x) = sum_k Re(H_k) C_k(x) - Im(H_k) S_k(x)`` with
+    ``H_k = G_k exp(1j om_k k0)``."""
     K = n // 2 + 1
-    k = np.arange(K, dtype=float)
+    om = 2.0 * np.pi * np.arange(K) / n
     w = np.full(K, 2.0 / n)
     w[0] = 1.0 / n
     if n % 2 == 0:
         w[-1] = 1.0 / n
-    om = 2.0 * np.pi * k / n
-    P = np.empty((K, _TAYLOR_TERMS))
-    P[:, 0] = w
-    for q in range(1, _TAYLOR_TERMS):
-        P[:, q] = P[:, q - 1] * om / q
-    P *= np.array([1.0, -1.0, -1.0, 1.0])[np.arange(_TAYLOR_TERMS) % 4]
-    # even q take Re H, odd q take Im H: rows (Re H_k, Im H_k) interleaved as in memory,
-    # so that ``c = H.view(float) @ P`` (one contiguous product)
-    P2 = np.zeros((2 * K, _TAYLOR_TERMS))
-    P2[0::2, 0::2] = P[:, 0::2]
-    P2[1::2, 1::2] = P[:, 1::2]
-    P = P2
+    Q = _PEAK_TERMS
+    M = _chebyshev_to_monomial(Q)
+    arg = np.outer(om, np.cos(np.pi * (np.arange(Q) + 0.5) / Q))  # (K, Q) at the nodes
+    C = (w[:, None] * np.cos(arg)) @ M
+    S = (w[:, None] * np.sin(arg)) @ M
+    for a in (om, C, S):
+        a.setflags(write=False)
+    return om, C, S
+
+
+@functools.lru_cache(maxsize=4)
+def _spectral_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For the rfft bins k of length ``n`` (cached per n): the roots of unity
+    ``exp(2j pi j / n)`` (n + 1,) -- or, for short lengths, the table (n, K) of
+    ``exp(2j pi j k / n)`` --, the bins as floats (K,), and the real matrix P (2 K, Q)
+    with ``c = H.view(float) @ P`` (rows Re H_k, Im H_k interleaved as in memory: one
+    contiguous product), from :func:`_kernel_polynomials`."""
+    _, C, S = _kernel_polynomials(n)
+    K = C.shape[0]
+    P = np.empty((2 * K, C.shape[1]))
+    P[0::2], P[1::2] = C, -S
     roots = np.exp(2j * np.pi * np.arange(n + 1) / n)  # roots[n] = roots[0]
     if n * K <= _PHASOR_TABLE:  # short windows: every exp(1j omega_k j), j = 0..n-1
         j = np.arange(n)
         roots = roots[(j[:, None] * np.arange(K)[None, :]) % n]
-    return roots, k, P
+    return roots, np.arange(K, dtype=float), P
 
 
-def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
-    """Coefficients ``c`` (p, Q) of ``r(k0 + d) = sum_q c_q d**q`` (``r = irfft(G, n)``).
-
-    ``r(k0 + d) = sum_k w_k Re(H_k exp(1j omega_k d))`` with ``H_k = G_k exp(1j omega_k k0)``
-    (a root of unity for integer ``k0``: a table look-up); expanding the exponential,
-    ``c_q = sum_k w_k omega_k**q / q! Re(1j**q H_k)``: one matrix product for all pairs.
-    """
-    roots, k, P = _taylor_basis(n)
+def _spectral_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
+    """Coefficients ``c`` (p, Q) of ``r(k0 + x) = sum_q c_q x**q`` (``r = irfft(G, n)``,
+    ``|x| <= 1``) from the spectra (p, K): ``H_k = G_k exp(1j om_k k0)`` (a root of unity
+    for integer ``k0``: a table look-up), then one matrix product for all peaks."""
+    roots, k, P = _spectral_basis(n)
     if roots.ndim == 2:  # the phasor table of a short window: one row per lag
         H = G * roots[k0 % n]
     else:
@@ -104,39 +128,19 @@ def _taylor_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
         a = np.multiply.outer((k0 % n).astype(float), k)
         a -= n * np.floor(a * (1.0 / n))
         H = G * roots[a.astype(np.intp)]
-    return np.ascontiguousarray(H).view(np.float64) @ P
-
-
-#: Order of the Taylor expansion of the interpolation kernel in the local refinement:
-#: the terms fall as ``(pi |delta|)^p / p!``: under 1e-9 from p = 21 for ``|delta| <= 1``
-#: (Newton keeps the offset within one sample of the integer peak).
-_TAYLOR = 22
+    return np.ascontiguousarray(H, dtype=np.complex128).view(np.float64) @ P
 
 
 @functools.lru_cache(maxsize=32)
-def _taylor_table(n: int, W: int) -> np.ndarray:
-    """``T[p, j] = D^(p)(-j') / p!`` for ``j' = j - W`` in ``-W..W``, p = 0.._TAYLOR.
-
-    ``D(x) = sum_k w_k cos(om_k x)`` is the interpolation kernel of length-``n``
-    correlations (``r(tau) = sum_l r[l] D(tau - l)``), so
-    ``r(k0 + delta) = sum_p delta^p sum_j r[k0 + j'] T[p, j]``.
-    """
-    K = n // 2 + 1
-    om = 2.0 * np.pi * np.arange(K) / n
-    w = np.full(K, 2.0 / n)
-    w[0] = 1.0 / n
-    if n % 2 == 0:
-        w[-1] = 1.0 / n
-    off = np.arange(-W, W + 1)
-    E = np.exp(-1j * np.outer(off, om))  # e^{-i om l}
-    T = np.empty((_TAYLOR + 1, off.size))
-    wp = w.copy()
-    fact = 1.0
-    for p in range(_TAYLOR + 1):
-        # d^p/dx^p cos(om x) at x = -l: Re(i^p om^p e^{-i om l})
-        T[p] = ((1j**p) * (E @ wp)).real / fact
-        wp = wp * om
-        fact *= p + 1
+def _local_table(n: int, W: int) -> np.ndarray:
+    """``T`` (2 W + 1, Q) with ``r(k0 + x) = sum_q x**q sum_j r[k0 + j - W] T[j, q]``
+    for ``|x| <= 1``: the correlation is ``r(tau) = sum_l r[l] D(tau - l)`` with the
+    interpolation kernel ``D(y) = sum_k w_k cos(om_k y)`` of length-``n`` correlations,
+    and ``D(x - l) = sum_k w_k (cos(om_k x) cos(om_k l) + sin(om_k x) sin(om_k l))``
+    (:func:`_kernel_polynomials`). Float32, as the correlations it multiplies."""
+    om, C, S = _kernel_polynomials(n)
+    arg = np.outer(np.arange(-W, W + 1), om)
+    T = (np.cos(arg) @ C + np.sin(arg) @ S).astype(np.float32)
     T.setflags(write=False)
     return T
 
@@ -144,19 +148,25 @@ def _taylor_table(n: int, W: int) -> np.ndarray:
 def _local_coefficients(
     r: np.ndarray, rows: np.ndarray, k0: np.ndarray, n: int, W: int
 ) -> np.ndarray:
-    """Coefficients (p, _TAYLOR + 1) of ``r(k0 + x) = sum_q c_q x**q`` from the ``2 W + 1``
-    correlation lags around each ``k0`` (:func:`_taylor_table`; ``refine_peak(support=W)``).
-    The sum over all lags is the spectral expansion of :func:`_taylor_coefficients`;
+    """Coefficients (p, Q) of ``r(k0 + x) = sum_q c_q x**q`` from the ``2 W + 1``
+    correlation lags around each ``k0`` (:func:`_local_table`; ``refine_peak(support=W)``).
+    The sum over all lags is the spectral expansion of :func:`_spectral_coefficients`;
     truncated it costs O(W) per peak instead of O(n)."""
     lo, hi = int(k0.min()) - W, int(k0.max()) + W
-    if hi - lo + 1 < n:  # the lags around all peaks, then a window per peak (no wrap-around)
+    if lo >= 0 and hi < r.shape[1]:  # no wrap-around: windows of the rows as they are
+        win = np.lib.stride_tricks.sliding_window_view(r, 2 * W + 1, axis=1)
+        near = win[rows, k0 - W]
+    elif hi - lo + 1 < n:  # the lags around all peaks, then a window per peak
         span = r[:, np.arange(lo, hi + 1) % n]
         win = np.lib.stride_tricks.sliding_window_view(span, 2 * W + 1, axis=1)
-        near = win[rows, k0 - W - lo].astype(np.float64)  # (p, 2W + 1)
+        near = win[rows, k0 - W - lo]
     else:
         off = np.arange(-W, W + 1)
-        near = r[rows[:, None], (k0[:, None] + off) % n].astype(np.float64)
-    return near @ _taylor_table(n, W).T
+        near = r[rows[:, None], (k0[:, None] + off) % n]
+    T = _local_table(n, W)
+    return (near @ T if near.dtype == np.float32 else near @ T.astype(near.dtype)).astype(
+        np.float64
+    )
 
 
 def refine_peak(
@@ -186,15 +196,16 @@ def refine_peak(
         Band-limited refinement only: evaluate ``r(tau)`` from the ``2 * support + 1``
         correlation samples nearest the peak, ``r(tau) = sum_l r[l] D(tau - l)`` with the
         interpolation kernel ``D`` of the trigonometric polynomial (the periodic sinc),
-        Taylor-expanded in the sub-sample offset (:func:`_taylor_table`). The sum over all
+        as a polynomial in the sub-sample offset (:func:`_local_table`). The sum over all
         ``n`` lags is the same function as the spectral evaluation; truncated, it costs
-        O(support) per peak instead of O(n) per peak and Newton step and differs from the
-        exact maximum by the far lags' share (< 5e-3 samples for ``support = 32`` on noisy
-        spectra, see ``tests/test_ambient.py``). ``G`` is not used (may be None).
+        O(support) per peak instead of O(n) and differs from the exact maximum by the far
+        lags' share (< 5e-3 samples for ``support = 32`` on noisy spectra, see
+        ``tests/test_ambient.py``). ``G`` is not used (may be None). ``r`` may then hold
+        only the lags around the peaks (any width; ``k0`` indexes its columns and the
+        windows must not wrap around).
     rows : ndarray of int, shape (p,), optional
         Row of ``r`` (and ``G``) that each peak is in (several peaks per correlation);
         default peak ``i`` in row ``i``.
-
 
     Returns
     -------
@@ -205,10 +216,11 @@ def refine_peak(
 
     Notes
     -----
-    ``"bandlimited"`` maximises the exact trigonometric polynomial ``r(tau)`` within one
-    sample of ``k0``: its Taylor series around ``k0`` (:func:`_taylor_coefficients`, one
-    pass over the spectrum) is exact to rounding there, and Newton's method from the
-    parabolic estimate runs on that polynomial, without touching the spectrum again.
+    ``"bandlimited"`` maximises the trigonometric polynomial ``r(tau)`` within one sample
+    of ``k0``: there it is a polynomial of degree :data:`_PEAK_TERMS` - 1 in the offset
+    (:func:`_kernel_polynomials`; from one pass over the spectrum or over the nearby lags),
+    exact to ~1e-10 of the spectrum's magnitude, and Newton's method from the parabolic
+    estimate runs on that polynomial without touching the spectrum again.
     """
     k0 = np.asarray(k0, dtype=np.int64)
     local = support is not None and 2 * support + 1 < n
@@ -219,42 +231,76 @@ def refine_peak(
         r = r[rows]
         rows = None
     if k0.size == 1 and interp == "bandlimited" and not local and rows is None:
-        return _refine_one(G, r, int(k0[0]), n)
+        # one peak (gcc_phat): the parabola in Python floats, numpy's cost per call on
+        # one-element arrays being several times the arithmetic (Newton: the same)
+        j, r1 = int(k0[0]), r.reshape(-1)
+        rm, r0, rp = float(r1[(j - 1) % n]), float(r1[j % n]), float(r1[(j + 1) % n])
+        den = rm - 2.0 * r0 + rp
+        d = min(max(0.5 * (rm - rp) / den, -0.5), 0.5) if den < 0 else 0.0
+        x, val = _newton_peak(_spectral_coefficients(G, k0, n), np.array([d]))
+        return j + x, val
     rows = np.arange(k0.size) if rows is None else np.asarray(rows)
-    r0 = r[rows, k0 % n]
     if interp == "none":
-        return k0.astype(float), r0
-    rm, rp = r[rows, (k0 - 1) % n], r[rows, (k0 + 1) % n]
+        return k0.astype(float), r[rows, k0 % n]
+    # the peak and its neighbours, one gather (few calls: one peak is gcc_phat's case)
+    rm, r0, rp = r[rows[:, None], (k0[:, None] + _NEIGHBOURS) % n].T
     den = rm - 2.0 * r0 + rp
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d = np.where(den < 0, 0.5 * (rm - rp) / den, 0.0)
+    concave = den < 0
+    d = np.where(concave, 0.5 * (rm - rp) / np.where(concave, den, -1.0), 0.0)
     d = np.clip(d, -0.5, 0.5)
-    lag = k0 + d
-    val = r0 - 0.25 * (rm - rp) * d
     if interp == "parabolic":
-        return lag, val
-    # r(k0 + x) = sum_q c_q x**q: exact from the spectrum, or from the lags near the peak
+        return k0 + d, r0 - 0.25 * (rm - rp) * d
+    # r(k0 + x) = sum_q c_q x**q for |x| <= 1: from the spectrum or from the nearby lags
     c = (
         _local_coefficients(r, rows, k0, n, int(support))
         if local
-        else _taylor_coefficients(G, k0, n)
+        else _spectral_coefficients(G, k0, n)
     )
-    Q = c.shape[1]
+    x, val = _newton_peak(c, d.astype(np.float64))
+    return k0 + x, val
+
+
+#: Newton's method on the peak polynomial: at most this many steps of at most half a
+#: sample, until a step is under :data:`_NEWTON_TOL` samples (the error is then about
+#: ``step**2 / 20``: 1e-11; quadratic convergence from the parabolic estimate takes ~3).
+_NEWTON_STEPS = 6
+_NEWTON_TOL = 1e-5
+_NEIGHBOURS = np.array([-1, 0, 1])
+
+
+def _newton_peak(c: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum of each polynomial ``sum_q c[i, q] x**q`` (c (p, Q)) near ``x = 0`` by
+    Newton's method on its derivative from ``d`` (p,), where the polynomial is concave
+    (else a half-sample step uphill): ``(x, value)``; ``x = d`` where the iteration left
+    ``|x| <= 1``. One peak runs the same steps on Python floats (numpy's cost per call on
+    one-element arrays is several times the arithmetic)."""
+    p, Q = c.shape
+    if p == 1:
+        cf = c[0].tolist()
+        c1 = [q * cf[q] for q in range(1, Q)]  # r'(k0 + x) = sum_q c1[q] x**q
+        c2 = [q * c1[q] for q in range(1, Q - 1)]  # r''
+        x0 = x = float(d[0])
+        for _ in range(_NEWTON_STEPS):
+            step = min(max(-_horner(c1, x) / min(_horner(c2, x), -1e-300), -0.5), 0.5)
+            x += step
+            if abs(step) < _NEWTON_TOL:
+                break
+        x = x0 if abs(x) > 1.0 else x
+        return np.array([x]), np.array([_horner(cf, x)])
     q = np.arange(Q, dtype=float)[:, None]
     ct = np.ascontiguousarray(c.T)  # (Q, p): one row per power, vectorised over peaks
-    c1 = ct[1:] * q[1:]  # r'(k0 + x) = sum_q c1[q] x**q
-    c2 = c1[1:] * q[1:-1]  # r''
+    c1 = ct[1:] * q[1:]
+    c2 = c1[1:] * q[1:-1]
     x = d.copy()
-    V = np.empty((Q, x.size))
+    V = np.empty((Q, p))
     act, xa, c1a, c2a, Va = None, x, c1, c2, V  # the peaks still moving (all at first)
-    for _ in range(6):  # quadratic convergence from the parabolic estimate: ~3 steps
+    for _ in range(_NEWTON_STEPS):
         _powers(xa, Va)
         f1 = np.einsum("ji,ji->i", c1a, Va[: Q - 1])
         f2 = np.einsum("ji,ji->i", c2a, Va[: Q - 2])
-        # Newton where r is concave, else a half-sample step uphill
         step = np.clip(-f1 / np.minimum(f2, -1e-300), -0.5, 0.5)
         xa += step
-        moving = np.abs(step) >= 1e-5  # else the error is ~|step|**2 / 20: 1e-11
+        moving = np.abs(step) >= _NEWTON_TOL
         if not moving.any():
             break
         if moving.mean() < 0.5:  # iterate on the peaks still moving only
@@ -264,9 +310,16 @@ def refine_peak(
             xa, c1a, c2a, Va = x[act], c1[:, act], c2[:, act], V[:, act]
     if act is not None:
         x[act] = xa
-    # Stay within one sample of the integer peak (otherwise keep the parabolic estimate).
     x = np.where(np.abs(x) > 1.0, d, x)
-    return k0 + x, np.einsum("ji,ji->i", ct, _powers(x, V))
+    return x, np.einsum("ji,ji->i", ct, _powers(x, V))
+
+
+def _horner(c: list, x: float) -> float:
+    """``sum_q c[q] x**q`` of Python floats."""
+    v = 0.0
+    for a in reversed(c):
+        v = v * x + a
+    return v
 
 
 def _powers(x: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -282,35 +335,6 @@ def _powers(x: np.ndarray, out: np.ndarray) -> np.ndarray:
         np.multiply(out[:h], out[k - 1] * x, out=out[k : k + h])
         k += h
     return out
-
-
-def _refine_one(G: np.ndarray, r: np.ndarray, k0: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`refine_peak` (``"bandlimited"``) of a single peak, in Python floats: the
-    same steps without the per-call cost of numpy on one-element arrays."""
-    r = r.reshape(-1)
-    r0, rm, rp = float(r[k0 % n]), float(r[(k0 - 1) % n]), float(r[(k0 + 1) % n])
-    den = rm - 2.0 * r0 + rp
-    d = min(max(0.5 * (rm - rp) / den, -0.5), 0.5) if den < 0 else 0.0
-    c = _taylor_coefficients(G.reshape(1, -1), np.array([k0]), n)[0].tolist()
-    c1 = [q * c[q] for q in range(1, len(c))]  # r'(k0 + x) = sum_q c1[q] x**q
-    c2 = [q * c1[q] for q in range(1, len(c1))]  # r''
-    x = d
-    for _ in range(6):
-        f1 = f2 = 0.0
-        for a in reversed(c1):  # Horner
-            f1 = f1 * x + a
-        for a in reversed(c2):
-            f2 = f2 * x + a
-        step = min(max(-f1 / min(f2, -1e-300), -0.5), 0.5)
-        x += step
-        if abs(step) < 1e-5:
-            break
-    if abs(x) > 1.0:
-        x = d
-    val = 0.0
-    for a in reversed(c):
-        val = val * x + a
-    return np.array([k0 + x]), np.array([val])
 
 
 def _check_1d(v: object, name: str) -> np.ndarray:
