@@ -34,8 +34,9 @@ __all__ = ["TDOAFrames", "tdoa_frames"]
 
 #: Frames processed together: their spectra are made at once, then the pairs are
 #: correlated :data:`CHUNK_ROWS` rows at a time and the peaks of the whole block are
-#: searched and refined together (8 and 16 were the fastest of 4-32).
-BLOCK_FRAMES = 8
+#: searched and refined together (16 was the fastest of 8-64 with the float32
+#: refinement; 32 and more lose the cache).
+BLOCK_FRAMES = 16
 
 
 #: Correlation rows (pairs x frames) whose spectra are weighted and transformed together
@@ -372,6 +373,7 @@ def tdoa_frames(
             chunks.extend(_chunks(pairs, size))
         X = sfft.rfft(win, axis=-1)  # (m, b, n//2+1) complex64
         A = np.abs(X)
+        Xc = np.conj(X)
         P = pairs.shape[0]
         # the correlation at lags -E..E of every pair and frame (all lags if not compact)
         R = np.empty((P, b, width), dtype=np.float32)
@@ -380,7 +382,7 @@ def tdoa_frames(
             G = np.empty((p1 - p0, b, X.shape[-1]), dtype=X.dtype) if compact else Gs
             mag = np.empty(G.shape, dtype=A.dtype)
             for a, lo, hi, second in runs:  # pairs sharing the first channel: broadcasting
-                np.multiply(X[second], np.conj(X[a]), out=G[lo:hi])
+                np.multiply(X[second], Xc[a], out=G[lo:hi])
                 np.multiply(A[second], A[a], out=mag[lo:hi])
             G = _phat(G, mag, overwrite=True)
             r = sfft.irfft(G, axis=-1)  # (pairs, b, n)

@@ -132,15 +132,15 @@ def _spectral_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=32)
-def _local_table(n: int, W: int) -> np.ndarray:
+def _local_table(n: int, W: int, dtype: type = np.float64) -> np.ndarray:
     """``T`` (2 W + 1, Q) with ``r(k0 + x) = sum_q x**q sum_j r[k0 + j - W] T[j, q]``
     for ``|x| <= 1``: the correlation is ``r(tau) = sum_l r[l] D(tau - l)`` with the
     interpolation kernel ``D(y) = sum_k w_k cos(om_k y)`` of length-``n`` correlations,
     and ``D(x - l) = sum_k w_k (cos(om_k x) cos(om_k l) + sin(om_k x) sin(om_k l))``
-    (:func:`_kernel_polynomials`). Float32, as the correlations it multiplies."""
+    (:func:`_kernel_polynomials`), in the ``dtype`` of the correlations it multiplies."""
     om, C, S = _kernel_polynomials(n)
     arg = np.outer(np.arange(-W, W + 1), om)
-    T = (np.cos(arg) @ C + np.sin(arg) @ S).astype(np.float32)
+    T = (np.cos(arg) @ C + np.sin(arg) @ S).astype(dtype)
     T.setflags(write=False)
     return T
 
@@ -163,10 +163,9 @@ def _local_coefficients(
     else:
         off = np.arange(-W, W + 1)
         near = r[rows[:, None], (k0[:, None] + off) % n]
-    T = _local_table(n, W)
-    return (near @ T if near.dtype == np.float32 else near @ T.astype(near.dtype)).astype(
-        np.float64
-    )
+    # float32 correlations give float32 coefficients (their own precision, ~1e-7)
+    dtype = np.float32 if near.dtype == np.float32 else np.float64
+    return near.astype(dtype, copy=False) @ _local_table(n, W, dtype)
 
 
 def refine_peak(
@@ -256,7 +255,7 @@ def refine_peak(
         if local
         else _spectral_coefficients(G, k0, n)
     )
-    x, val = _newton_peak(c, d.astype(np.float64))
+    x, val = _newton_peak(c, d.astype(c.dtype))
     return k0 + x, val
 
 
@@ -287,18 +286,19 @@ def _newton_peak(c: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                 break
         x = x0 if abs(x) > 1.0 else x
         return np.array([x]), np.array([_horner(cf, x)])
-    q = np.arange(Q, dtype=float)[:, None]
+    q = np.arange(Q, dtype=c.dtype)[:, None]
     ct = np.ascontiguousarray(c.T)  # (Q, p): one row per power, vectorised over peaks
     c1 = ct[1:] * q[1:]
     c2 = c1[1:] * q[1:-1]
-    x = d.copy()
-    V = np.empty((Q, p))
+    x = d.astype(c.dtype)
+    V = np.empty((Q, p), dtype=c.dtype)
+    concave = -np.finfo(c.dtype).tiny
     act, xa, c1a, c2a, Va = None, x, c1, c2, V  # the peaks still moving (all at first)
     for _ in range(_NEWTON_STEPS):
         _powers(xa, Va)
         f1 = np.einsum("ji,ji->i", c1a, Va[: Q - 1])
         f2 = np.einsum("ji,ji->i", c2a, Va[: Q - 2])
-        step = np.clip(-f1 / np.minimum(f2, -1e-300), -0.5, 0.5)
+        step = np.clip(-f1 / np.minimum(f2, concave), -0.5, 0.5)
         xa += step
         moving = np.abs(step) >= _NEWTON_TOL
         if not moving.any():
