@@ -237,16 +237,28 @@ def _local_peaks(rl: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
     first; ``ok`` False where there are fewer than K maxima.
     """
     mid = rl[..., 1:-1]
-    is_max = (mid > rl[..., :-2]) & (mid >= rl[..., 2:])
-    v = np.where(is_max, mid, -np.inf)
+    is_max = mid > rl[..., :-2]
+    is_max &= mid >= rl[..., 2:]
+    # the maxima's heights, 0 elsewhere (a product: several times faster than np.where
+    # into -inf); exact wherever the K strongest maxima are positive, the usual case
+    idx, ok = _top(np.multiply(mid, is_max, dtype=mid.dtype), K, 0.0)
+    low = np.flatnonzero(~ok[:, -1])
+    if low.size:  # fewer than K positive maxima: the negative ones count too
+        idx[low], ok[low] = _top(np.where(is_max[low], mid[low], -np.inf), K, -np.inf)
+    return idx, ok
+
+
+def _top(v: np.ndarray, K: int, empty: float) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the K largest entries of each row of ``v`` (overwritten) above
+    ``empty``, largest first, and whether each exists."""
     rows = np.arange(v.shape[0])
     idx = np.empty((v.shape[0], K), dtype=np.int64)
     ok = np.empty((v.shape[0], K), dtype=bool)
     for k in range(K):  # K is small: repeated argmax beats a partition
         i = np.argmax(v, axis=-1)
         idx[:, k] = i
-        ok[:, k] = np.isfinite(v[rows, i])
-        v[rows, i] = -np.inf
+        ok[:, k] = v[rows, i] > empty
+        v[rows, i] = empty
     return idx, ok
 
 

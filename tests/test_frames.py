@@ -62,3 +62,24 @@ def test_tdoa_frames_reference_pairs_are_the_all_pairs_numbers(rng):
     np.testing.assert_allclose(ref.delays[:, 0], -full.delays[:, 0], atol=1e-9)
     np.testing.assert_allclose(ref.delays[:, 1:], full.delays[:, 3:5], atol=1e-9)
     np.testing.assert_allclose(ref.confidences[:, 1:], full.confidences[:, 3:5], atol=1e-6)
+
+
+def test_local_peaks_match_a_plain_search_with_negative_and_missing_maxima(rng):
+    """The K strongest local maxima, strongest first, as a per-row loop finds them: rows
+    whose maxima are all negative, with fewer than K maxima, with ties and plateaus."""
+    K, w = 3, 41
+    rl = rng.normal(size=(60, w)).astype(np.float32)
+    rl[:10] -= 10.0  # every maximum negative
+    rl[10:15] = np.linspace(-1, 1, w)  # no interior maximum
+    rl[15:20] = -np.abs(np.linspace(-1, 1, w))  # one maximum, 0 at the centre
+    rl[20:25, 5:9] = 2.0  # a plateau: its first point counts
+    rl[25:30, ::4] = 1.5  # ties: the first ones count
+    rl[30:35] = np.where(np.arange(w) % 3 == 1, 0.5, -1.0)  # many equal positive maxima
+    rl[35:40] = np.abs(rl[35:40])  # all positive
+    idx, ok = frames._local_peaks(rl, K)
+    for i, row in enumerate(rl.astype(float)):
+        mid = row[1:-1]
+        cand = [j for j in range(w - 2) if mid[j] > row[j] and mid[j] >= row[j + 2]]
+        best = sorted(cand, key=lambda j: (-mid[j], j))[:K]  # strongest, then first
+        assert ok[i].sum() == len(best)
+        assert idx[i, : len(best)].tolist() == best
