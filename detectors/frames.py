@@ -10,11 +10,11 @@ the same interpolation as :func:`gcc_phat`).
 Everything is vectorised over the frames of a block and over the pairs: the cross spectra
 are weighted and transformed a few pairs at a time (they stay in the core's cache), and
 only the correlation lags that the peak search and the local refinement read (the
-``±max_delay`` range plus :data:`SUPPORT` lags) are kept. The audio is read
-block by block (an array is sliced, an iterator of blocks is buffered), so memory is
-bounded by ``block_frames`` frames plus one input block, not by the recording length; the
-results themselves take ``2 * 8 * frames * pairs * peaks`` bytes (10 minutes at a 40 ms
-hop, 28 pairs, 3 peaks: 20 MB).
+``±max_delay`` range plus :data:`SUPPORT` lags) are kept. The audio is read block by
+block (an array is framed in place, without a copy; an iterator of blocks is buffered),
+so memory is bounded by ``block_frames`` frames plus one input block, not by the
+recording length; the results themselves take ``2 * 8 * frames * pairs * peaks`` bytes
+(10 minutes at a 40 ms hop, 28 pairs, 3 peaks: 20 MB).
 """
 
 from __future__ import annotations
