@@ -49,7 +49,7 @@ def _check_interp(interp: str) -> str:
 #: Terms of the polynomial that stands for the correlation within one sample of an integer
 #: peak, ``r(k0 + x) = sum_q c_q x**q`` for ``|x| <= 1`` (degree ``_PEAK_TERMS - 1``,
 #: interpolating every frequency's kernel at the Chebyshev points of [-1, 1]): off by at most
-#: ``2 (pi / 2)**Q / Q!`` of the spectrum's magnitude (7e-11 for Q = 16), where a Taylor
+#: ``2 (pi / 2)**Q / Q!`` of the spectrum's magnitude (1.3e-10 for Q = 16), where a Taylor
 #: series needs 23 terms for the same.
 _PEAK_TERMS = 16
 #: Largest phasor table (entries, 16 bytes each) kept per FFT length: the detector's
