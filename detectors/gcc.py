@@ -50,7 +50,7 @@ def _check_interp(interp: str) -> str:
 #: peak, ``r(k0 + x) = sum_q c_q x**q`` for ``|x| <= 1`` (degree ``_PEAK_TERMS - 1``,
 #: interpolating every frequency's kernel at the Chebyshev points of [-1, 1]): off by at most
 #: ``2 (pi / 2)**Q / Q!`` of the spectrum's magnitude (1.3e-10 for Q = 16), where a Taylor
-#: series needs 23 terms for the same.
+#: series needs 22 terms for the same at one sample.
 _PEAK_TERMS = 16
 #: Largest phasor table (entries, 16 bytes each) kept per FFT length: the detector's
 #: 5 ms windows (n = 480) use a table, long windows the roots of unity.
