@@ -10,11 +10,11 @@ the same interpolation as :func:`gcc_phat`).
 Everything is vectorised over the frames of a block and over the pairs: the cross spectra
 are weighted and transformed a few pairs at a time (they stay in the core's cache), and
 only the correlation lags that the peak search and the local refinement read (the
-``±max_delay`` range plus :data:`SUPPORT` lags) are kept. The audio is read
-block by block (an array is sliced, an iterator of blocks is buffered), so memory is
-bounded by ``block_frames`` frames plus one input block, not by the recording length; the
-results themselves take ``2 * 8 * frames * pairs * peaks`` bytes (10 minutes at a 40 ms
-hop, 28 pairs, 3 peaks: 20 MB).
+``±max_delay`` range plus :data:`SUPPORT` lags) are kept. The audio is read block by
+block (an array is framed in place, without a copy; an iterator of blocks is buffered),
+so memory is bounded by ``block_frames`` frames plus one input block, not by the
+recording length; the results themselves take ``2 * 8 * frames * pairs * peaks`` bytes
+(10 minutes at a 40 ms hop, 28 pairs, 3 peaks: 20 MB).
 """
 
 from __future__ import annotations
@@ -34,8 +34,9 @@ __all__ = ["TDOAFrames", "tdoa_frames"]
 
 #: Frames processed together: their spectra are made at once, then the pairs are
 #: correlated :data:`CHUNK_ROWS` rows at a time and the peaks of the whole block are
-#: searched and refined together (8 and 16 were the fastest of 4-32).
-BLOCK_FRAMES = 8
+#: searched and refined together (16 was the fastest of 8-64 with the float32
+#: refinement; 32 and more lose the cache).
+BLOCK_FRAMES = 16
 
 
 #: Correlation rows (pairs x frames) whose spectra are weighted and transformed together
@@ -101,8 +102,7 @@ def _blocks_of(audio: np.ndarray | Iterable[np.ndarray]) -> tuple[int | None, It
             raise DetectorError(
                 f"audio must have shape (channels, samples), got shape {audio.shape}"
             )
-        step = 1 << 16
-        return audio.shape[0], (audio[:, i : i + step] for i in range(0, audio.shape[1], step))
+        return audio.shape[0], iter((audio,))  # one block: framed in place, no copy
     if isinstance(audio, (list, tuple)) and audio and np.ndim(audio[0]) == 1:
         return _blocks_of(np.asarray(audio))
     try:
@@ -152,14 +152,20 @@ class _Framer:
             self.buf = np.zeros((self.m, 0), dtype=np.float32)
             self.nonzero = np.zeros(self.m, dtype=bool)
         check_finite(b, "audio", f" (block starting at sample {self.seen})" if self.seen else "")
-        if not self.nonzero.all():  # once every channel had sound, no more passes
-            self.nonzero |= np.any(b != 0, axis=1)
+        step = 1 << 16  # (a slice at a time: no temporary the size of a long array)
+        for i in range(0, b.shape[1], step):
+            if self.nonzero.all():  # once every channel had sound, no more passes
+                break
+            self.nonzero |= np.any(b[:, i : i + step] != 0, axis=1)
         self.seen += b.shape[1]
         return b
 
     def feed(self, b: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
         b = self._check(b)
-        self.buf = np.concatenate((self.buf, b), axis=1, dtype=np.float32)
+        if self.buf.shape[1]:
+            self.buf = np.concatenate((self.buf, b), axis=1, dtype=np.float32)
+        else:  # nothing left over: frame the block itself (tapering casts to float32)
+            self.buf = b
         yield from self._emit(final=False)
 
     def finish(self) -> Iterator[tuple[int, np.ndarray]]:
@@ -181,7 +187,7 @@ class _Framer:
             if self.win is None:
                 self.win = np.zeros((self.m, self.B, self.n), dtype=np.float32)
             win = self.win[:, :b]
-            np.multiply(view, self.taper, out=win[:, :, :L])
+            np.multiply(view, self.taper, out=win[:, :, :L], dtype=np.float32)
             f0 = self.next_frame
             self.next_frame += b
             cut = self.next_frame * H - self.buf_start
@@ -231,16 +237,28 @@ def _local_peaks(rl: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
     first; ``ok`` False where there are fewer than K maxima.
     """
     mid = rl[..., 1:-1]
-    is_max = (mid > rl[..., :-2]) & (mid >= rl[..., 2:])
-    v = np.where(is_max, mid, -np.inf)
+    is_max = mid > rl[..., :-2]
+    is_max &= mid >= rl[..., 2:]
+    # the maxima's heights, 0 elsewhere (a product: several times faster than np.where
+    # into -inf); exact wherever the K strongest maxima are positive, the usual case
+    idx, ok = _top(np.multiply(mid, is_max, dtype=mid.dtype), K, 0.0)
+    low = np.flatnonzero(~ok[:, -1])
+    if low.size:  # fewer than K positive maxima: the negative ones count too
+        idx[low], ok[low] = _top(np.where(is_max[low], mid[low], -np.inf), K, -np.inf)
+    return idx, ok
+
+
+def _top(v: np.ndarray, K: int, empty: float) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the K largest entries of each row of ``v`` (overwritten) above
+    ``empty``, largest first, and whether each exists."""
     rows = np.arange(v.shape[0])
     idx = np.empty((v.shape[0], K), dtype=np.int64)
     ok = np.empty((v.shape[0], K), dtype=bool)
     for k in range(K):  # K is small: repeated argmax beats a partition
         i = np.argmax(v, axis=-1)
         idx[:, k] = i
-        ok[:, k] = np.isfinite(v[rows, i])
-        v[rows, i] = -np.inf
+        ok[:, k] = v[rows, i] > empty
+        v[rows, i] = empty
     return idx, ok
 
 
@@ -367,6 +385,7 @@ def tdoa_frames(
             chunks.extend(_chunks(pairs, size))
         X = sfft.rfft(win, axis=-1)  # (m, b, n//2+1) complex64
         A = np.abs(X)
+        Xc = np.conj(X)
         P = pairs.shape[0]
         # the correlation at lags -E..E of every pair and frame (all lags if not compact)
         R = np.empty((P, b, width), dtype=np.float32)
@@ -375,7 +394,7 @@ def tdoa_frames(
             G = np.empty((p1 - p0, b, X.shape[-1]), dtype=X.dtype) if compact else Gs
             mag = np.empty(G.shape, dtype=A.dtype)
             for a, lo, hi, second in runs:  # pairs sharing the first channel: broadcasting
-                np.multiply(X[second], np.conj(X[a]), out=G[lo:hi])
+                np.multiply(X[second], Xc[a], out=G[lo:hi])
                 np.multiply(A[second], A[a], out=mag[lo:hi])
             G = _phat(G, mag, overwrite=True)
             r = sfft.irfft(G, axis=-1)  # (pairs, b, n)
