@@ -124,6 +124,8 @@ class _Framer:
         self.buf = np.zeros((0, 0), dtype=np.float32)
         self.next_frame = 0  # index of the first frame not yet emitted
         self.buf_start = 0  # global sample index of buf[:, 0]
+        self.skip = 0  # samples of the coming blocks before the next frame (hop > frame)
+        self.borrowed = False  # buf is (a view of) the caller's block
         self.nonzero: np.ndarray | None = None
         self.seen = 0
         self.taper = np.hanning(L + 2)[1:-1].astype(np.float32)
@@ -162,11 +164,18 @@ class _Framer:
 
     def feed(self, b: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
         b = self._check(b)
+        if self.skip:  # the next frame starts beyond the samples seen so far
+            drop = min(self.skip, b.shape[1])
+            b = b[:, drop:]
+            self.buf_start += drop
+            self.skip -= drop
         if self.buf.shape[1]:
             self.buf = np.concatenate((self.buf, b), axis=1, dtype=np.float32)
         else:  # nothing left over: frame the block itself (tapering casts to float32)
-            self.buf = b
+            self.buf, self.borrowed = b, True
         yield from self._emit(final=False)
+        if self.borrowed:  # keep no view of the caller's block: it may reuse its memory
+            self.buf, self.borrowed = self.buf.copy(), False
 
     def finish(self) -> Iterator[tuple[int, np.ndarray]]:
         yield from self._emit(final=True)
@@ -192,8 +201,10 @@ class _Framer:
             self.next_frame += b
             cut = self.next_frame * H - self.buf_start
             if cut > 0:
-                self.buf = self.buf[:, cut:]
-                self.buf_start += cut
+                keep = min(cut, self.buf.shape[1])
+                self.buf = self.buf[:, keep:]
+                self.buf_start += keep
+                self.skip = cut - keep
             yield f0, win
 
 

@@ -83,3 +83,32 @@ def test_local_peaks_match_a_plain_search_with_negative_and_missing_maxima(rng):
         best = sorted(cand, key=lambda j: (-mid[j], j))[:K]  # strongest, then first
         assert ok[i].sum() == len(best)
         assert idx[i, : len(best)].tolist() == best
+
+
+@pytest.mark.parametrize(("frame_s", "hop_s"), [(0.01, 0.006), (0.006, 0.01)])
+def test_blocks_from_one_reused_buffer_give_the_array_numbers(rng, frame_s, hop_s):
+    """A reader that decodes every block into the same memory (``read(out)``), blocks of
+    uneven lengths, and a hop longer than the frame (samples between frames) must give
+    the frames of the whole array."""
+    fs = 16000
+    x = _delayed(rng, 3, 6000, np.array([0.0, 2.5, -4.25]))
+    x += 0.05 * rng.normal(size=x.shape)
+    kw = dict(frame_s=frame_s, hop_s=hop_s, max_delay=0.001, peaks=1, block_frames=4)
+    whole = D.tdoa_frames(x, fs, **kw)
+
+    def reused():
+        buf = np.empty((3, 700))
+        i = 0
+        for n in [130, 700, 77, 500, 333, 700, 41] * 20:
+            if i >= x.shape[1]:
+                return
+            n = min(n, x.shape[1] - i)
+            buf[:, :n] = x[:, i : i + n]
+            i += n
+            yield buf[:, :n]
+            buf[:] = np.nan  # the reader's next decode overwrites the memory
+
+    blocks = D.tdoa_frames(reused(), fs, **kw)
+    assert blocks.n_frames == whole.n_frames > 10
+    np.testing.assert_allclose(blocks.times, whole.times)
+    np.testing.assert_allclose(blocks.delays, whole.delays, atol=1e-9, equal_nan=True)
