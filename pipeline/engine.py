@@ -118,8 +118,8 @@ def cluster(
     if workers is None and scheduler is None:
         yield None
         return
+    distributed = _distributed()  # (first: no fork server left behind without Dask)
     method = _fork_server(warm) if scheduler is None else None
-    distributed = _distributed()
     with _own_logs():
         if scheduler is not None:
             try:
@@ -159,9 +159,10 @@ def _fork_server(warm: Sequence[str]) -> str:
 
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return "spawn"
-    # the first module sets WORKER_ENV before anything imports NumPy; "__main__" (the
-    # caller's script, as spawn would import it in every worker) once, then the rest
-    preload = ["soundgeom.pipeline._forkserver", "__main__", "distributed", *warm]
+    # the first module sets WORKER_ENV before anything imports NumPy. Not "__main__":
+    # depending on the Python version the server ignores it or imports it first (a
+    # user's script loading NumPy before WORKER_ENV is set, its top level run there)
+    preload = ["soundgeom.pipeline._forkserver", "distributed", *warm]
     multiprocessing.get_context("forkserver").set_forkserver_preload(preload)
     forkserver.ensure_running()
     return "forkserver"

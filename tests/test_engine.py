@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 
@@ -27,28 +25,55 @@ def _draw(n, seq):
     return np.random.default_rng(seq).normal(size=n)
 
 
-def _worker_state():
-    import os
-    import sys
+_WORKER_STATE = """
+import json, os, sys
+
+from soundgeom.pipeline import engine
+from soundgeom.pipeline.batch import WARM
+from soundgeom.pipeline.engine import cluster
+
+
+def state():
+    import os, sys
 
     from threadpoolctl import threadpool_info
 
-    blas = {d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"}
-    return os.getpid(), [m in sys.modules for m in WARM], blas, os.environ["MPLBACKEND"]
+    blas = sorted({d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"})
+    return os.getpid(), all(m in sys.modules for m in WARM), blas, os.environ["MPLBACKEND"]
 
 
-def test_local_cluster_workers_start_warm_on_one_blas_thread():
-    """The LocalCluster's worker processes come from the fork server: the ``warm`` modules
-    are imported before their first task, with one BLAS thread (set before NumPy loads)."""
-    pytest.importorskip("threadpoolctl")
+if __name__ == "__main__":
     if engine._fork_server(WARM) != "forkserver":
+        print(json.dumps(None))
+    else:
+        with cluster(workers=2, warm=WARM) as c:
+            states = list(c.run(state).values())  # on every worker, before any task
+        print(json.dumps({"me": os.getpid(), "states": states}))
+"""
+
+
+def test_local_cluster_workers_start_warm_on_one_blas_thread(tmp_path):
+    """The LocalCluster's worker processes come from the fork server: the ``warm`` modules
+    are imported before their first task, with one BLAS thread (set before NumPy loads).
+    In a fresh process: a fork server keeps the modules of the first cluster that started
+    it, so another test's cluster in this process would decide them."""
+    import json
+    import subprocess
+    import sys
+
+    pytest.importorskip("threadpoolctl")
+    script = tmp_path / "warm.py"
+    script.write_text(_WORKER_STATE)
+    run = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=300, check=True
+    )
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    if got is None:
         pytest.skip("no fork server on this platform")
-    with cluster(workers=2, warm=WARM) as c:
-        states = list(c.run(_worker_state).values())  # on every worker, before any task
-    pids = {pid for pid, *_ in states}
-    assert len(pids) == 2 and os.getpid() not in pids  # two processes, not this one
-    for _, warm, blas, backend in states:
-        assert all(warm) and blas == {1} and backend == "Agg"
+    pids = {pid for pid, *_ in got["states"]}
+    assert len(pids) == 2 and got["me"] not in pids  # two processes, not the caller
+    for _, warm, blas, backend in got["states"]:
+        assert warm and blas == [1] and backend == "Agg"
 
 
 def test_no_fork_server_falls_back_to_spawn(monkeypatch):
