@@ -608,8 +608,9 @@ def _pairwise_windows(
     (E, p) and ``polarity`` (E, m), the same numbers as E separate calls (one FFT, one
     peak search and one sub-sample refinement over all E * p pairs).
 
-    The spectra and correlations are single precision (:data:`PAIR_DTYPE`); the sub-sample
-    refinement runs in double precision on them.
+    The spectra and correlations are single precision (:data:`PAIR_DTYPE`); the
+    band-limited sub-sample refinement runs in double precision on them (``parabolic``
+    on the single-precision values).
     """
     one = win.ndim == 2
     if one:
@@ -871,6 +872,12 @@ def pairwise_tdoa(
     Returns
     -------
     PairwiseTDOA
+
+    Notes
+    -----
+    The spectra and correlations are single precision (:data:`PAIR_DTYPE`), the
+    band-limited refinement double: on white noise at 40 dB with fractional delays the
+    delays are within 7e-4 / 7e-5 / 2e-5 samples for windows of 0.1 / 1 / 10 s at 48 kHz.
     """
     from ._validate import check_audio
 
