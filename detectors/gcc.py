@@ -310,7 +310,8 @@ def _newton_peak(c: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         _powers(xa, Va)
         f1 = np.einsum("ji,ji->i", c1a, Va[: Q - 1])
         f2 = np.einsum("ji,ji->i", c2a, Va[: Q - 2])
-        step = np.clip(-f1 / np.minimum(f2, concave), -0.5, 0.5)
+        with np.errstate(over="ignore"):  # (a flat float32 peak: inf, clipped)
+            step = np.clip(-f1 / np.minimum(f2, concave), -0.5, 0.5)
         xa += step
         moving = np.abs(step) >= _NEWTON_TOL
         if not moving.any():
