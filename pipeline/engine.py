@@ -14,6 +14,10 @@ folder) and the Monte-Carlo reproductions (one task per trial or per cell of tri
   ``numpy.random.SeedSequence(seed)``, so a run gives the same numbers serially and on
   any number of workers, and a reduced run repeats the first tasks of the full one.
 
+Every task runs on one BLAS thread, serially as on a worker (:func:`soundgeom._threads.
+single_thread`): a multi-threaded BLAS sums in another order, so without this a trial's
+last bits would depend on where it ran.
+
 Functions sent to a cluster must be importable module-level functions (worker processes
 import ``soundgeom`` themselves).
 """
@@ -26,6 +30,7 @@ import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, TypeVar
 
+from soundgeom._threads import single_thread
 from soundgeom.errors import InputError, MissingDependencyError
 
 from .progress import progress
@@ -207,22 +212,44 @@ def map_tasks(
     -------
     list
         The results, in the order of the arguments.
+
+    Notes
+    -----
+    The tasks run on one BLAS thread, serially as on the workers, so a task gives the
+    same bits wherever it runs (:mod:`soundgeom._threads`).
     """
     if errors not in ("raise", "return"):
         raise InputError(f"errors must be 'raise' or 'return', got {errors!r}")
     calls = list(zip(*iterables))
+    # One BLAS thread from here, the caller's thread, not only inside the tasks: once a
+    # process's main thread has set OpenBLAS's thread count, the count set from another
+    # thread is ignored (seen with OpenBLAS 0.3.30 / 0.3.31), so an in-process cluster's
+    # worker threads cannot lower it themselves.
+    with single_thread():
+        if client is None:
+            return _serial(fn, calls, desc, errors)
+        return _distributed_map(fn, calls, client, desc, errors)
+
+
+def _serial(fn: Callable[..., R], calls: list[tuple], desc: str, errors: str) -> list[Any]:
     out: list[Any] = [None] * len(calls)
-    if client is None:
-        for k in progress(range(len(calls)), desc=desc, total=len(calls)):
-            try:
-                out[k] = fn(*calls[k])
-            except Exception as exc:
-                if errors == "raise":
-                    raise
-                out[k] = exc
-        return out
+    for k in progress(range(len(calls)), desc=desc, total=len(calls)):
+        try:
+            out[k] = fn(*calls[k])
+        except Exception as exc:
+            if errors == "raise":
+                raise
+            out[k] = exc
+    return out
+
+
+def _distributed_map(
+    fn: Callable[..., R], calls: list[tuple], client: Any, desc: str, errors: str
+) -> list[Any]:
+    out: list[Any] = [None] * len(calls)
     distributed = _distributed()
-    futures = client.map(fn, *[list(c) for c in zip(*calls)], pure=False) if calls else []
+    columns = [[fn] * len(calls), *[list(c) for c in zip(*calls)]]
+    futures = client.map(_one_thread, *columns, pure=False) if calls else []
     index = {f.key: k for k, f in enumerate(futures)}
     try:
         done = distributed.as_completed(futures)
@@ -238,6 +265,17 @@ def map_tasks(
     finally:
         client.cancel([f for f in futures if not f.done()])
     return out
+
+
+def _one_thread(fn: Callable[..., R], *args: Any) -> R:
+    """``fn(*args)`` on one BLAS thread: a task on a worker.
+
+    The workers of :func:`cluster` start with one thread; this holds a worker someone
+    else started to one as well (where its BLAS lets a worker thread set it, see
+    :func:`map_tasks`).
+    """
+    with single_thread():
+        return fn(*args)
 
 
 def map_seeds(

@@ -123,3 +123,55 @@ def test_cluster_arguments():
         pass
     with pytest.raises(InputError, match="errors"):
         map_tasks(_affine, [1], [1], errors="ignore")
+
+
+def _blas_threads(_=None):
+    from threadpoolctl import threadpool_info
+
+    return sorted({d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"})
+
+
+@pytest.fixture
+def two_blas_threads():
+    """BLAS on two threads around the test (skipped where it cannot have two)."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    with threadpoolctl.threadpool_limits(limits=2, user_api="blas"):
+        if _blas_threads() != [2]:
+            pytest.skip("this BLAS does not run on two threads here")
+        yield
+
+
+def test_single_thread_holds_while_any_thread_is_inside(two_blas_threads):
+    """The caller enters, thread A enters, the caller leaves: A is still on one thread (a
+    plain ``threadpool_limits`` block would have restored the caller's two threads under
+    it). Nested blocks change nothing."""
+    import threading
+
+    from soundgeom._threads import single_thread
+
+    inside, left = threading.Event(), threading.Event()
+    seen = {}
+
+    def a():
+        with single_thread():
+            inside.set()
+            left.wait(10)
+            seen["a"] = _blas_threads()
+
+    t = threading.Thread(target=a)
+    with single_thread():
+        with single_thread():
+            assert _blas_threads() == [1]
+        assert _blas_threads() == [1]
+        t.start()
+        assert inside.wait(10)
+    left.set()
+    t.join(10)
+    assert seen["a"] == [1]
+
+
+def test_tasks_run_on_one_blas_thread_serially_and_on_a_cluster(two_blas_threads, dask_client):
+    """Same thread count (and so the same summation order) wherever a task runs."""
+    assert map_tasks(_blas_threads, range(3)) == [[1]] * 3
+    assert map_tasks(_blas_threads, range(3), client=dask_client) == [[1]] * 3
+    assert _blas_threads() == [2]

@@ -30,10 +30,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 
+from ..._threads import single_thread
 from .._input import check_matrix
 from ..errors import DegenerateError, InputError
 from ..geometry import Geometry
-from ._threads import single_thread
 from .crlb import covariance
 from .gauge import Layout, gauge_basis
 from .model import evaluate, evaluate_devices, jacobian, sparsity

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
+from ..._threads import single_thread
 from ..errors import InputError
 from ..geometry import Geometry
-from ._threads import single_thread
 from .gauge import Layout, gauge_basis, rigid_nullspace
 from .model import evaluate, evaluate_devices, jacobian
 

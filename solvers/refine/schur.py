@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..._threads import single_thread
 from ..errors import InputError
-from ._threads import single_thread
 from .gauge import Layout
 from .model import evaluate, evaluate_devices
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..._threads import single_thread
 from ..align import procrustes
 from ..errors import InputError
 from ..geometry import Geometry
-from ._threads import single_thread
 from .gauge import Layout
 
 __all__ = ["ellipsoids", "nees", "position_indices"]

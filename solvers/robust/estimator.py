@@ -21,11 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..._threads import single_thread
 from .._noise import robust_sigma
 from ..errors import DegenerateError, InputError, SolveError
 from ..geometry import Geometry
 from ..ransac import ransac
-from ..refine._threads import single_thread
 from . import scoring
 from .model import Hypothesis, MinimalProblem, NodeModel
 from .sampler import BlockSampler

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..refine._threads import single_thread
+from ..._threads import single_thread
 from ..refine.crlb import covariance
 from ..refine.gauge import Layout
 
