@@ -1,7 +1,8 @@
 """Benchmark ``soundgeom process`` on a long recording: memory and time, streamed vs whole.
 
-Usage: ``python scripts/bench_long.py [--quick] [--minutes M]``, or
-``python scripts/bench_long.py --sized [--seconds 60 600]`` for the second table.
+Usage: ``python scripts/bench_long.py [--quick] [--minutes M]``. The sized 16-microphone
+recordings of issue 15 (10 minutes, 600 claps) are ``python scripts/bench_scale.py
+--no-batch --no-solvers``'s long-recording table, which runs this script's child.
 
 **Takes (default).** Renders the ``claps``
 scenario (8 microphones, 48 kHz) for a few takes with the same microphones, writes them
@@ -15,13 +16,6 @@ recording, and processes it twice, each in a fresh Python process:
 Prints peak resident memory (``VmHWM`` of the child, Linux), wall time and the microphone RMSE
 against the rendered truth (rigid alignment), and writes the ``pipeline-long`` section of
 ``docs/benchmarks.md``. Target: memory bounded independently of the length.
-
-**Sized (``--sized``).** ``soundgeom synth claps --mics 16 --claps S --duration S`` (one
-clap a second, 48 kHz, streamed to 16 FLAC files) and ``soundgeom process`` on it with
-its default (automatic) streaming, each in a fresh process: wall and CPU time, peak RSS,
-real-time factor and microphone RMSE, written to the ``pipeline-long-16`` section. Targets
-(issue 15): processing a 10-minute recording in <= 500 MB at >= 50x real time with a
-microphone RMSE <= 1 cm.
 """
 
 from __future__ import annotations
@@ -87,57 +81,6 @@ def _child(code: str, *args: str) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def sized(seconds: list[float], n_mics: int = 16) -> None:
-    """The ``pipeline-long-16`` table: synthesis and processing of sized clap recordings."""
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for s in seconds:
-            folder = Path(tmp) / f"claps-{s:g}"
-            syn = _child(SYNTH, str(folder), str(s), str(n_mics))
-            truth = json.loads((folder / "truth.json").read_text())
-            mics = truth["geometry"]["receivers"]
-            r = _child(CHILD, str(folder), "auto", str(Path(tmp) / "out"), json.dumps(mics))
-            shutil.rmtree(folder)
-            for stage, x in (("synth", syn), ("process", r)):
-                result = x.get("error", "")[:90] or (
-                    f"{x['mic_rmse_cm']:.3f}" if "mic_rmse_cm" in x else ""
-                )
-                rows.append(
-                    [
-                        stage,
-                        f"{s:g}",
-                        f"{n_mics} x {round(s)}",
-                        f"{x['maxrss_mb']:,.0f}",
-                        f"{x['time_s']:.1f}",
-                        f"{x['cpu_s']:.1f}",
-                        f"{s / x['cpu_s']:.0f}x",
-                        result,
-                    ]
-                )
-            print(rows[-2], rows[-1], flush=True)
-    headers = [
-        "stage",
-        "audio (s)",
-        "mics x claps",
-        "peak RSS (MB)",
-        "wall (s)",
-        "CPU (s)",
-        "real-time factor (CPU)",
-        "mic RMSE (cm) / error",
-    ]
-    body = (
-        "## Long 16-microphone clap recordings (`scripts/bench_long.py --sized`)\n\n"
-        f"{machine()}; BLAS threads = 1; `synth claps --mics {n_mics} --claps S --duration S`"
-        "\n(48 kHz, RT60 0.3 s, streamed to one FLAC file per channel), then `process` with its\n"
-        "defaults (no plots), each in a fresh process. Real-time factor = audio / CPU time\n"
-        "(wall times on this shared machine are noisy). Targets (issue 15) for processing\n"
-        "10 minutes: <= 500 MB, >= 50x real time, microphone RMSE <= 1 cm.\n\n"
-        + table(headers, rows)
-    )
-    print(body)
-    write_section("pipeline-long-16", body)
-
-
 def build(tmp: Path, minutes: float, takes: int) -> tuple[Path, np.ndarray, float]:
     """The long recording folder, the true microphone positions (m, 3) and its length (s)."""
     from soundgeom.pipeline.synth import make_takes
@@ -170,12 +113,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="2 minutes, 2 takes")
     ap.add_argument("--minutes", type=float, default=None, help="length (default 10)")
-    ap.add_argument("--sized", action="store_true", help="16-mic claps: synth and process")
-    ap.add_argument("--seconds", type=float, nargs="+", default=[60.0, 600.0])
     args = ap.parse_args()
-    if args.sized:
-        sized(args.seconds)
-        return
     minutes = args.minutes or (2.0 if args.quick else 10.0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -517,12 +517,31 @@ def frontend_table(seconds: float, gcc_trials: int) -> str:
     )
 
 
+def _as_wav(src: Path, dst: Path) -> Path:
+    """A copy of recording folder ``src`` with its FLAC files as WAV of the same bit depth."""
+    import shutil
+
+    import soundfile as sf
+
+    dst.mkdir()
+    for f in sorted(src.iterdir()):
+        if f.suffix == ".flac":
+            info = sf.info(str(f))
+            x, fs = sf.read(str(f), dtype="int32", always_2d=True)
+            sf.write(str(dst / (f.stem + ".wav")), x, fs, subtype=info.subtype)
+        elif f.is_file():
+            shutil.copy(f, dst / f.name)
+    return dst
+
+
 def long_table(folders: list[str], synth: list[tuple[int, float]]) -> str:
     """``soundgeom process`` on long clap recordings: time, peak memory, accuracy.
 
     ``folders``: existing ``synth claps`` folders; ``synth``: (mics, seconds) to render
-    first (one clap a second). Each in a fresh process (``scripts/bench_long.py``'s child);
-    baseline in the same run: the first recording read whole into memory.
+    first (one clap a second, FLAC). Each in a fresh process (``scripts/bench_long.py``'s
+    child); baseline in the same run: the first recording read whole into memory. The
+    longest recording is also processed as WAV of the same bit depth (what multichannel
+    recorders write), which shows what FLAC decoding costs.
     """
     import soundfile as sf
     from _bench import table
@@ -536,34 +555,47 @@ def long_table(folders: list[str], synth: list[tuple[int, float]]) -> str:
             r = _child(SYNTH, str(f), str(sec), str(m))
             print("synth", m, sec, r, file=sys.stderr, flush=True)
             paths.append(f)
-        for i, f in enumerate(paths):
-            truth = json.loads((f / "truth.json").read_text())["geometry"]["receivers"]
+
+        def audio(f: Path) -> tuple[list[Path], float]:
             files = sorted(f.glob("*.flac")) or sorted(f.glob("*.wav"))
             info = sf.info(str(files[0]))
-            sec = info.frames / info.samplerate
-            modes = [("whole", "whole file in memory (baseline)")] if i == 0 else []
-            modes.append(("auto", "default (streamed beyond STREAM_SAMPLES)"))
-            for mode, label in modes:
-                out = Path(tmp) / f"out-{i}-{mode}"
-                r = _child(CHILD, str(f), mode, str(out), json.dumps(truth))
-                print("process", f, mode, r, file=sys.stderr, flush=True)
-                ok = "mic_rmse_cm" in r
-                rows.append(
-                    [
-                        label,
-                        f"{len(truth)} x {sec:.0f} s",
-                        r.get("events", "–"),
-                        f"{r['maxrss_mb']:,.0f}",
-                        f"{r['time_s']:.1f}",
-                        f"{r['cpu_s']:.1f}",
-                        f"{sec / r['cpu_s']:.0f}x",
-                        f"{r['mic_rmse_cm']:.3f}" if ok else r.get("error", "")[:80],
-                    ]
-                )
+            return files, info.frames / info.samplerate
+
+        runs = []  # (folder, mode, label)
+        for i, f in enumerate(paths):
+            if i == 0:
+                runs.append((f, "whole", "whole file in memory (baseline)"))
+            runs.append((f, "auto", "default (streamed beyond STREAM_SAMPLES)"))
+        longest = max(paths, key=lambda f: audio(f)[1]) if paths else None
+        if longest is not None and audio(longest)[0][0].suffix == ".flac":
+            wav = _as_wav(longest, Path(tmp) / f"{longest.name}-wav")
+            runs.append((wav, "auto", "default, the same recording as WAV"))
+        for k, (f, mode, label) in enumerate(runs):
+            truth = json.loads((f / "truth.json").read_text())["geometry"]["receivers"]
+            files, sec = audio(f)
+            info = sf.info(str(files[0]))
+            out = Path(tmp) / f"out-{k}-{mode}"
+            r = _child(CHILD, str(f), mode, str(out), json.dumps(truth))
+            print("process", f, mode, r, file=sys.stderr, flush=True)
+            ok = "mic_rmse_cm" in r
+            rows.append(
+                [
+                    label,
+                    f"{len(truth)} x {sec:.0f} s",
+                    f"{len(files)} x {info.format} {info.subtype}",
+                    r.get("events", "–"),
+                    f"{r['maxrss_mb']:,.0f}",
+                    f"{r['time_s']:.1f}",
+                    f"{r['cpu_s']:.1f}",
+                    f"{sec / r['cpu_s']:.0f}x",
+                    f"{r['mic_rmse_cm']:.3f}" if ok else r.get("error", "")[:80],
+                ]
+            )
     return table(
         [
             "soundgeom process (no plots in the default rows)",
             "mics x audio",
+            "files",
             "events",
             "peak RSS (MB)",
             "wall (s)",
