@@ -72,6 +72,7 @@ def ransac(
     seed: int | np.random.Generator | None = 0,
     keep: int = 1,
     local: Callable[[M], M] | None = None,
+    inlier_ratio: Callable[[M, np.ndarray], float] | None = None,
 ) -> RansacResult[M]:
     """Random sample consensus over a minimal solver.
 
@@ -98,6 +99,13 @@ def ransac(
     local : callable(model) -> model, optional
         Local optimization (LO-RANSAC): applied to every model that beats the best so far;
         the optimized model replaces it when it scores better.
+    inlier_ratio : callable(model, inlier mask) -> float, optional
+        The inlier fraction of the data the stopping rule assumes, from the best model so
+        far (default: the mean of its inlier mask). The rule needs the fraction of inliers
+        among the data (a lower bound of it): a problem whose models may leave part of the
+        data unexplained (not yet evaluated, rather than found wrong) supplies the fraction
+        its best model classifies as inliers once completed. It changes only the number of
+        samples, never which model wins.
 
     Returns
     -------
@@ -152,7 +160,10 @@ def ransac(
                 del top[keep:]
             if best is None or cost < best[0]:
                 best = (cost, mdl, inl)
-                ratio = float(np.mean(inl)) if np.size(inl) else 0.0
+                if inlier_ratio is not None:
+                    ratio = float(inlier_ratio(mdl, inl))
+                else:
+                    ratio = float(np.mean(inl)) if np.size(inl) else 0.0
                 need = iterations_needed(ratio, sample_size, confidence)
     if best is None:
         raise DegenerateError(

@@ -239,3 +239,21 @@ def test_pyramic_microphones_and_speakers():
     assert _rms_rigid(cal, g.receivers) <= 2.5e-3
     for j in range(g.n):
         assert np.isfinite(g.sender_cov[j]).all() or "range undetermined" in g.sender_flags[j]
+
+
+def test_fine_threshold_pass_stops_on_the_completed_inlier_ratio():
+    """Issue 15: at the second pass's fine threshold (10 noise scales, 0.5 mm) hypotheses
+    from noisy minimal samples leave senders unplaced; counted as outliers they made the
+    adaptive rule draw all 200 samples on a 16 x 100 matrix with no outlier (the 16 x 600
+    recording's calibrate in small). Completed, the best one explains every entry."""
+    rng = np.random.default_rng(1)
+    R = rng.uniform([2.5, 2, 0.8], [4.5, 4, 1.8], (16, 3))
+    S = rng.uniform([0.5, 0.5, 0.5], [6.5, 5.5, 2.0], (100, 3))
+    o = rng.uniform(0, 10, 100)
+    truth = Geometry(R, S, o)
+    e = tdoa_calibrate(truth.tdoa() + 5e-5 * rng.normal(size=(16, 100)))
+    md = e.metadata
+    assert md["ransac_passes"] == 2 and md["ransac_threshold_m"] < 1e-3
+    assert md["ransac_iterations"] < 100  # was 210 (10 + the 200 of the second pass)
+    assert e.inliers.all()
+    assert compare(e, truth).receiver_rmse < 1e-4

@@ -76,3 +76,29 @@ def test_degenerate_samples_and_bad_arguments(rng):
     assert iterations_needed(0.5, 2, 0.99) == pytest.approx(np.log(0.01) / np.log(0.75))
     assert iterations_needed(0.0, 3, 0.99) == float("inf")
     assert iterations_needed(1.0, 3, 0.99) == 1.0
+
+
+def test_inlier_ratio_hook_sets_the_samples_not_the_winner(rng):
+    """A model that leaves data unexplained (partial) reports its completed ratio: fewer
+    samples, the same best model as a run that draws the same samples."""
+    x, y, _ = _line_problem(rng, frac=0.05)
+    kw = dict(sample_size=2, max_iter=500, min_iter=5, seed=3)
+    draw = lambda g: g.choice(len(x), 2, replace=False)  # noqa: E731
+
+    def partial(ab):  # a model that only scores the data with x > -0.5
+        r = np.abs(y - np.polyval(ab, x))
+        inl = (r < 0.01) & (x > -0.5)
+        return float(np.sum(np.where(inl, r**2, 1e-4))), inl
+
+    seen = []
+
+    def completed(ab, inl):
+        seen.append(inl.mean())
+        return float(np.mean(np.abs(y - np.polyval(ab, x)) < 0.01))
+
+    plain = ransac(draw, _fit(x, y), partial, **kw)
+    hooked = ransac(draw, _fit(x, y), partial, inlier_ratio=completed, **kw)
+    assert hooked.iterations < plain.iterations
+    assert seen and max(seen) < 0.8  # the mask alone: ~0.75 of the data explained
+    again = ransac(draw, _fit(x, y), partial, **{**kw, "max_iter": hooked.iterations})
+    assert np.array_equal(hooked.model, again.model) and hooked.cost == again.cost

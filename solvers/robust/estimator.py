@@ -150,6 +150,35 @@ def _replace_weak(model: NodeModel, h: Hypothesis, thr: float, rng, accept: floa
     return h, changed, drop
 
 
+def _completed_ratio(
+    model: NodeModel, h: Hypothesis, inl: np.ndarray, thr: float, seed: int
+) -> float:
+    """Inlier fraction of a hypothesis once the nodes it left unplaced are placed.
+
+    The adaptive stopping rule of RANSAC needs the fraction of inliers in the data (a
+    lower bound of it, from the best model so far). A hypothesis extended at a tight
+    threshold from a noisy minimal sample leaves nodes unplaced: their entries are then not
+    evaluated, not found to be outliers, and counting them as outliers made the rule ask
+    for hundreds of samples where the data have 99 % inliers (issue 15, 16 x 600 at a
+    0.5 mm threshold: 200 samples, ~40 senders left out by the best hypothesis). The unplaced
+    senders and receivers are placed from the placed nodes (for this count only: the
+    hypothesis scored, refined and kept is unchanged), so the ratio is never below the
+    hypothesis' own and the rule never asks for more samples than it did.
+    """
+    ps, pr = h.placed_senders, h.placed_receivers
+    if ps.all() and pr.all():
+        return float(np.mean(inl))
+    g = np.random.default_rng(seed)  # not the sampling stream
+    if not ps.all():
+        h, _, _ = model.place_senders(h, ~ps, thr, g)
+    if not pr.all():
+        h, _, _ = model.place_receivers(h, ~h.placed_receivers, thr, g)
+        if not h.placed_senders.all():
+            h, _, _ = model.place_senders(h, ~h.placed_senders, thr, g)
+    _, inl2 = scoring.msac(model.residuals(h), model.obs, thr)
+    return float(np.mean(inl | inl2))
+
+
 def _lift(model: NodeModel, h: Hypothesis, cols: np.ndarray) -> Hypothesis:
     """A hypothesis of a sender subset (:meth:`NodeModel.sender_subset`) on all senders:
     the subset's senders where they were, the others not placed."""
@@ -281,6 +310,7 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
                 seed=rng,
                 keep=opt.keep,
                 local=local,
+                inlier_ratio=lambda h, inl: _completed_ratio(model, h, inl, thr, probe_seed),
             )
         except DegenerateError as exc:
             cause = f"; the last block failed with: {model.last_error}" if model.last_error else ""
