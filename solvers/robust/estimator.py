@@ -293,6 +293,9 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         res = np.abs(model.residuals(h))
         return model.refine(h, obs & (res <= 3 * thr), "soft_l1", thr / 3, LO_ITER)
 
+    def ratio(h: Hypothesis, inl: np.ndarray) -> float:
+        return _completed_ratio(model, h, inl, thr, probe_seed)
+
     thr0 = thr
     pool: list[Hypothesis] = []  # the best hypotheses of every pass compete at the end
     iterations = solved_samples = passes = 0
@@ -310,7 +313,7 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
                 seed=rng,
                 keep=opt.keep,
                 local=local,
-                inlier_ratio=lambda h, inl: _completed_ratio(model, h, inl, thr, probe_seed),
+                inlier_ratio=ratio,
             )
         except DegenerateError as exc:
             cause = f"; the last block failed with: {model.last_error}" if model.last_error else ""
