@@ -241,19 +241,41 @@ def test_pyramic_microphones_and_speakers():
         assert np.isfinite(g.sender_cov[j]).all() or "range undetermined" in g.sender_flags[j]
 
 
-def test_fine_threshold_pass_stops_on_the_completed_inlier_ratio():
-    """Issue 15: at the second pass's fine threshold (10 noise scales, 0.5 mm) hypotheses
-    from noisy minimal samples leave senders unplaced; counted as outliers they made the
-    adaptive rule draw all 200 samples on a 16 x 100 matrix with no outlier (the 16 x 600
-    recording's calibrate in small). Completed, the best one explains every entry."""
-    rng = np.random.default_rng(1)
+def _fine_room(seed: int = 1, n: int = 100, sigma: float = 5e-5):
+    """Issue 15's 16 x 600 recording in small: 16 microphones in the middle of a room, claps
+    around them, 0.05 mm noise (the second RANSAC pass runs at 0.5 mm)."""
+    rng = np.random.default_rng(seed)
     R = rng.uniform([2.5, 2, 0.8], [4.5, 4, 1.8], (16, 3))
-    S = rng.uniform([0.5, 0.5, 0.5], [6.5, 5.5, 2.0], (100, 3))
-    o = rng.uniform(0, 10, 100)
-    truth = Geometry(R, S, o)
-    e = tdoa_calibrate(truth.tdoa() + 5e-5 * rng.normal(size=(16, 100)))
+    S = rng.uniform([0.5, 0.5, 0.5], [6.5, 5.5, 2.0], (n, 3))
+    truth = Geometry(R, S, rng.uniform(0, 10, n))
+    return truth, truth.tdoa() + sigma * rng.normal(size=(16, n))
+
+
+def test_fine_threshold_pass_stops_on_the_completed_inlier_ratio():
+    """At the second pass's fine threshold (10 noise scales) hypotheses from noisy minimal
+    samples leave senders unplaced; counted as outliers they made the adaptive rule draw
+    all 200 samples on a matrix with no outlier."""
+    truth, Z = _fine_room()
+    e = tdoa_calibrate(Z)
     md = e.metadata
     assert md["ransac_passes"] == 2 and md["ransac_threshold_m"] < 1e-3
     assert md["ransac_iterations"] < 100  # was 210 (10 + the 200 of the second pass)
     assert e.inliers.all()
     assert compare(e, truth).receiver_rmse < 1e-4
+
+
+def test_candidates_with_one_fit_are_polished_once(monkeypatch):
+    """The passes' best hypotheses and runners-up converge to one minimum: one polish, the
+    geometry of polishing every candidate."""
+    from soundgeom.solvers.robust import estimator
+
+    _, Z = _fine_room()
+    e = tdoa_calibrate(Z)
+    assert e.metadata["polish_candidates"] == 6
+    assert e.metadata["polishes"] < 3
+    monkeypatch.setattr(estimator, "SAME_FIT", -1.0)  # every candidate polished
+    a = tdoa_calibrate(Z)
+    assert a.metadata["polishes"] == 6
+    assert np.abs(a.receivers - e.receivers).max() < 1e-9
+    assert np.abs(a.residuals - e.residuals).max() < 1e-9
+    assert np.array_equal(a.inliers, e.inliers)

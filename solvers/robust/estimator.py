@@ -6,7 +6,8 @@
    (:func:`solvers.ransac.ransac`, local optimisation by a short soft-L1 bundle adjustment).
 2. **Polish** of the best ``keep`` hypotheses: every node placed again robustly, a soft-L1
    bundle adjustment, nodes that too few entries explain placed again, a Huber bundle
-   adjustment; the lowest robust cost wins.
+   adjustment; the lowest robust cost wins. Candidates whose soft-L1 fits coincide (one
+   minimum reached from several starts) are polished once.
 3. **Decisions**: the noise scale over *every* usable entry (entries of unplaced nodes count
    as unexplained, so it cannot collapse onto a consistent subset; at most a third of the
    RANSAC threshold, so model error does not pass for noise), the two-level inlier
@@ -71,6 +72,11 @@ GROSS_K = 25.0
 #: made the calibration grow faster than the number of senders (issue 15: 8 x 10,000 took
 #: 289 s). The real sets have at most 180 senders and are unaffected.
 SUBSET_SENDERS = 500
+#: Two soft-L1 fits of candidates whose residuals agree to this many noise scales on every
+#: entry are one fit (the polish's LM stops at a relative cost decrease of 1e-10: fits of
+#: one minimum from different starts agree to ~1e-6 noise scales on the 16 x 600
+#: recording, a fit that differs by one re-placed sender by ~1e-2).
+SAME_FIT = 1e-3
 
 
 @dataclass
@@ -193,10 +199,15 @@ def _lift(model: NodeModel, h: Hypothesis, cols: np.ndarray) -> Hypothesis:
     return out
 
 
+def _soft_fit(model: NodeModel, h: Hypothesis, thr: float) -> Hypothesis:
+    """First step of the polish: soft-L1 bundle adjustment of every usable entry."""
+    return model.refine(h, model.obs, "soft_l1", thr / 3)
+
+
 def _polish(model: NodeModel, h: Hypothesis, thr: float, opt: Options, rng):
-    """Robust bundle adjustment of one hypothesis: (cost, hypothesis, noise, thr_in, c)."""
+    """Robust bundle adjustment of a soft-L1 fit (:func:`_soft_fit`): re-placement of weak
+    nodes and the Huber fit. Returns (cost, hypothesis, noise, thr_in, c)."""
     obs = model.obs
-    h = model.refine(h, obs, "soft_l1", thr / 3)
     res = model.residuals(h)
     if opt.sigma:
         noise = raw = float(opt.sigma)
@@ -220,6 +231,37 @@ def _polish(model: NodeModel, h: Hypothesis, thr: float, opt: Options, rng):
         h = model.refine(h, obs & ~drop, FINAL_LOSS, c)
     a = np.abs(model.residuals(h))
     return _huber_cost(a, obs, c), h, noise, thr_in, c
+
+
+def _same_fit(a: np.ndarray, b: np.ndarray, scale: float) -> bool:
+    """Two fits with the same residuals (to ``SAME_FIT`` noise scales) on the same entries:
+    the same geometry up to the gauge (residuals do not see it)."""
+    fa = np.isfinite(a)
+    if not np.array_equal(fa, np.isfinite(b)):
+        return False
+    return bool(np.all(np.abs(a[fa] - b[fa]) <= SAME_FIT * scale))
+
+
+def _polish_pool(model: NodeModel, pool: list[Hypothesis], thr: float, opt: Options, rng):
+    """Polish the candidates; the lowest robust cost wins: ``(best, polishes)``.
+
+    Every candidate is placed again (:meth:`NodeModel.reextend`) and fitted by soft-L1
+    (:func:`_soft_fit`); the rest of the polish is a function of that fit alone, so a
+    candidate whose fit is one already polished (:func:`_same_fit`: RANSAC's runners-up and
+    the passes' best hypotheses mostly converge to one minimum) is not polished again.
+    """
+    best, fits, polishes = None, [], 0
+    for h in pool:
+        h = _soft_fit(model, model.reextend(h, thr, rng), thr)
+        res = model.residuals(h)
+        if any(_same_fit(res, r, s) for r, s in fits):
+            continue
+        fits.append((res, _noise(model, res, thr)))
+        cand = _polish(model, h, thr, opt, rng)
+        polishes += 1
+        if best is None or cand[0] < best[0]:
+            best = cand
+    return best, polishes
 
 
 def robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
@@ -340,14 +382,11 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
         cache.clear()
     thr_ransac, thr = thr, thr0  # the selection used the data's threshold; the polish as before
     t_ransac = time.perf_counter() - t0
-    best = None
-    for h in pool:
-        cand = _polish(model, model.reextend(h, thr, rng), thr, opt, rng)
-        if best is None or cand[0] < best[0]:
-            best = cand
+    best, polishes = _polish_pool(model, pool, thr, opt, rng)
     if cols is not None:  # the best candidate's receivers place every sender
         model, h = full, _lift(full, best[1], cols)
-        best = _polish(model, model.reextend(h, thr, rng), thr, opt, rng)
+        best, _ = _polish_pool(model, [h], thr, opt, rng)
+        polishes += 1
     obs = model.obs
     _, h, noise, thr_in, huber_c = best
     # final fit without the gross entries: a single gross entry then moves nothing
@@ -414,6 +453,8 @@ def _robust_calibrate(model: NodeModel, opt: Options, solver: str) -> Geometry:
             "ransac_iterations": iterations,
             "ransac_solved": solved_samples,
             "ransac_passes": passes,
+            "polish_candidates": len(pool),
+            "polishes": polishes,
             "ransac_senders": model.n if cols is None else len(cols),
             "ransac_threshold_m": thr_ransac,
             "inlier_threshold_m": scoring.INLIER_K * noise if fixed is None else fixed,
