@@ -48,9 +48,8 @@ def _gn(
             J = np.concatenate([J, np.ones_like(dist)[..., None]], axis=2)
         r = np.where(w, r, 0.0)
         Jw = J * w[..., None]
-        N = np.einsum("tkq,tkp->tqp", Jw, Jw) + eye * (
-            1 + np.einsum("tqq->t", np.einsum("tkq,tkp->tqp", Jw, Jw))[:, None, None]
-        )
+        JtJ = np.einsum("tkq,tkp->tqp", Jw, Jw)
+        N = JtJ + eye * (1 + np.einsum("tqq->t", JtJ)[:, None, None])
         g = np.einsum("tkq,tk->tq", Jw, r)
         ok = np.isfinite(N).all(axis=(1, 2)) & np.isfinite(g).all(axis=1)
         step = np.zeros_like(g)
