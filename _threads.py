@@ -19,11 +19,15 @@ Monte-Carlo on an in-process cluster with two worker threads gave last-bit diffe
 restores the count: while any block runs, every block runs on one thread.
 ``threadpoolctl`` (a dependency) does the setting; without it this is a no-op.
 
-Set it from the process's main thread: once the main thread has set OpenBLAS's count,
-a count set from another thread is ignored (seen with OpenBLAS 0.3.30 and 0.3.31, the
-ones NumPy and SciPy bundle), so a block entered first in a worker thread may leave BLAS
-as it was. :func:`pipeline.engine.map_tasks` therefore holds the limit in the caller's
-thread while an in-process cluster's threads run its tasks.
+``threadpoolctl`` lets one thread at a time set OpenBLAS's process-wide count (its
+"controlling thread", the first to set it; the others are silently ignored) until that
+thread's ``threadpool_limits`` context ends. A block here may end in another thread than
+the one it began in, so it releases that control itself, under its lock, around each
+change: any thread's first block limits, any thread's last one restores.
+
+The limit applies to the BLAS libraries loaded when the first block begins, so NumPy's
+and SciPy's (two separate OpenBLAS builds; SciPy's loads with ``scipy.linalg``) are
+loaded first.
 """
 
 from __future__ import annotations
@@ -40,12 +44,33 @@ _depth = 0
 _limits: Any = None
 
 
+def _release() -> None:
+    """Let any thread set OpenBLAS's count next (threadpoolctl >= 3.6; before, any could)."""
+    from threadpoolctl import OpenBLASController
+
+    clear = getattr(OpenBLASController, "clear_controlling_thread", None)
+    if clear is not None:
+        clear(force=True)
+
+
 def _limit_blas() -> Any:
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # pragma: no cover - a dependency
         return None
-    return threadpool_limits(limits=1, user_api="blas")
+    import numpy  # noqa: F401  - both BLAS libraries loaded, so both are limited
+    import scipy.linalg  # noqa: F401
+
+    _release()
+    limits = threadpool_limits(limits=1, user_api="blas")
+    _release()
+    return limits
+
+
+def _restore(limits: Any) -> None:
+    _release()
+    limits.restore_original_limits()
+    _release()
 
 
 @contextlib.contextmanager
@@ -68,5 +93,5 @@ def single_thread() -> Iterator[None]:
             _depth -= 1
             if _depth == 0:
                 if _limits is not None:
-                    _limits.restore_original_limits()
+                    _restore(_limits)
                 _limits = None

@@ -221,10 +221,9 @@ def map_tasks(
     if errors not in ("raise", "return"):
         raise InputError(f"errors must be 'raise' or 'return', got {errors!r}")
     calls = list(zip(*iterables))
-    # One BLAS thread from here, the caller's thread, not only inside the tasks: once a
-    # process's main thread has set OpenBLAS's thread count, the count set from another
-    # thread is ignored (seen with OpenBLAS 0.3.30 / 0.3.31), so an in-process cluster's
-    # worker threads cannot lower it themselves.
+    # One BLAS thread from here, in the caller's thread as well as inside each task: an
+    # in-process cluster's worker threads then share one limit that lasts until the map
+    # has ended, whichever of its tasks ends last.
     with single_thread():
         if client is None:
             return _serial(fn, calls, desc, errors)
@@ -271,8 +270,7 @@ def _one_thread(fn: Callable[..., R], *args: Any) -> R:
     """``fn(*args)`` on one BLAS thread: a task on a worker.
 
     The workers of :func:`cluster` start with one thread; this holds a worker someone
-    else started to one as well (where its BLAS lets a worker thread set it, see
-    :func:`map_tasks`).
+    else started to one as well.
     """
     with single_thread():
         return fn(*args)

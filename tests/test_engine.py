@@ -170,8 +170,80 @@ def test_single_thread_holds_while_any_thread_is_inside(two_blas_threads):
     assert seen["a"] == [1]
 
 
+def test_single_thread_in_another_thread_after_the_main_thread(two_blas_threads):
+    """threadpoolctl lets only its "controlling thread" set OpenBLAS's count: a block that
+    began in the main thread must not keep another thread's later block from limiting."""
+    import threading
+
+    from soundgeom._threads import single_thread
+
+    with single_thread():
+        pass
+    seen = {}
+
+    def a():
+        with single_thread():
+            seen["a"] = _blas_threads()
+
+    t = threading.Thread(target=a)
+    t.start()
+    t.join(10)
+    assert seen["a"] == [1]
+    assert _blas_threads() == [2]
+
+
 def test_tasks_run_on_one_blas_thread_serially_and_on_a_cluster(two_blas_threads, dask_client):
-    """Same thread count (and so the same summation order) wherever a task runs."""
+    """Same thread count (and so the same summation order) wherever a task runs, and the
+    caller's count back afterwards, also when a task fails while another still runs."""
     assert map_tasks(_blas_threads, range(3)) == [[1]] * 3
     assert map_tasks(_blas_threads, range(3), client=dask_client) == [[1]] * 3
+    assert engine._one_thread(_blas_threads, 0) == [1]  # what a worker runs
     assert _blas_threads() == [2]
+    with pytest.raises(ValueError, match="bad item 3"):
+        map_tasks(_fails_on_three_slowly, [3, 1], client=dask_client)
+    import time
+
+    time.sleep(1.0)  # the slow task ends on its worker thread after the map has raised
+    assert _blas_threads() == [2]
+
+
+def _fails_on_three_slowly(x):
+    import time
+
+    if x != 3:
+        time.sleep(0.5)
+    return _fails_on_three(x)
+
+
+_FRESH = """
+import json
+from soundgeom.pipeline.engine import map_tasks
+
+
+def task(_):
+    import scipy.linalg  # SciPy's own OpenBLAS, loaded inside the task
+    from threadpoolctl import threadpool_info
+
+    return sorted({d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"})
+
+
+print(json.dumps(map_tasks(task, [0])))
+"""
+
+
+def test_blas_loaded_inside_a_task_is_limited_too(tmp_path):
+    """A fresh process that imports only the engine: NumPy's and SciPy's BLAS (two
+    libraries; SciPy's loads lazily) are both on one thread inside the task."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("threadpoolctl")
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    run = subprocess.run(
+        [sys.executable, "-c", _FRESH], capture_output=True, text=True, timeout=120,
+        env=env, check=True,
+    )  # fmt: skip
+    assert json.loads(run.stdout.strip().splitlines()[-1]) == [[1]]
