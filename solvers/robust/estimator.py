@@ -246,9 +246,12 @@ def _polish_pool(model: NodeModel, pool: list[Hypothesis], thr: float, opt: Opti
     """Polish the candidates; the lowest robust cost wins: ``(best, polishes)``.
 
     Every candidate is placed again (:meth:`NodeModel.reextend`) and fitted by soft-L1
-    (:func:`_soft_fit`); the rest of the polish is a function of that fit alone, so a
-    candidate whose fit is one already polished (:func:`_same_fit`: RANSAC's runners-up and
-    the passes' best hypotheses mostly converge to one minimum) is not polished again.
+    (:func:`_soft_fit`); the rest of the polish is a function of that fit (and of the
+    generator's state, which the weak-node replacement draws from), so a candidate whose
+    fit is one already polished (:func:`_same_fit`: RANSAC's runners-up and the passes'
+    best hypotheses mostly converge to one minimum) is not polished again. Skipping one
+    shifts the draws of the candidates after it; the winner was the same in every case
+    measured (TOA and TDOA with missing entries and outliers, ``keep=1``).
     """
     best, fits, polishes = None, [], 0
     for h in pool:
