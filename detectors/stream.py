@@ -64,6 +64,11 @@ _BATCH = 32
 _BATCH_PAIRS = 1024
 
 
+def _batch_size(k: int) -> int:
+    """Events of k channels that :meth:`StreamingDetector._refine_many` solves at once."""
+    return max(1, min(_BATCH, _BATCH_PAIRS * 2 // max(k * (k - 1), 2)))
+
+
 @dataclass(frozen=True)
 class Events:
     """Detected sound events; unpacks as ``times, confidence = events``.
@@ -144,6 +149,9 @@ class _Event:
     lo: int = 0
     hi: int = 0
     starts: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    #: a deferred event's own copy of samples [lo, hi) of every channel (zero outside the
+    #: buffer): all its refinement reads (None: it reads the detector's buffer)
+    samples: np.ndarray | None = None
 
 
 class StreamingDetector:
@@ -284,6 +292,11 @@ class StreamingDetector:
         # complete events wait up to this many samples to be GCC-refined in one batch with
         # later ones (0: each block's events at once; then the samples stay buffered)
         self.batch_samples = 0
+        # ... or complete events are copied out of the buffer (samples [lo, hi), so the
+        # buffer moves on) and refined once this many wait (0: not deferred; memory: this
+        # many times m * (Lmax + 2 * (D + pad)) samples); finish() refines the rest
+        self.defer = 0
+        self.deferred: list[_Event] = []
         # feed_from(): the buffer is a view of this storage, up to column _store_end
         self._store: np.ndarray | None = None
         self._store_end = 0
@@ -522,15 +535,26 @@ class StreamingDetector:
         self._tapers[L] = w
         return w
 
-    def _get(self, ch: int | np.ndarray, lo: int, hi: int) -> np.ndarray:
-        """Samples [lo, hi) of channel(s) ``ch``, zero outside what is buffered."""
+    def _get(
+        self, ch: int | np.ndarray | slice, lo: int, hi: int, e: _Event | None = None
+    ) -> np.ndarray:
+        """Samples [lo, hi) of channel(s) ``ch`` (a slice: all), zero outside what is
+        buffered -- or, for an event ``e`` with its own copy, outside that copy."""
+        buf, start = self._source(e)
         n = hi - lo
-        chs = np.atleast_1d(ch)
-        out = np.zeros((chs.size, n))
-        a, b = max(lo, self.buf_start), min(hi, self.samples_seen)
+        chs = ch if isinstance(ch, slice) else np.atleast_1d(ch)
+        out = np.zeros((buf[chs, :0].shape[0], n))
+        a, b = max(lo, start), min(hi, start + buf.shape[1])
         if b > a:
-            out[:, a - lo : b - lo] = self.buf[chs, a - self.buf_start : b - self.buf_start]
-        return out if np.ndim(ch) else out[0]
+            out[:, a - lo : b - lo] = buf[chs, a - start : b - start]
+        return out if isinstance(ch, slice) or np.ndim(ch) else out[0]
+
+    def _source(self, e: _Event | None) -> tuple[np.ndarray, int]:
+        """The samples event ``e`` reads (its own copy, else the buffer) and the index of
+        their first sample."""
+        if e is not None and e.samples is not None:
+            return e.samples, e.lo
+        return self.buf, self.buf_start
 
     def _advance(self, final: bool) -> Events:
         end = self.samples_seen
@@ -569,6 +593,13 @@ class StreamingDetector:
             done = []
         else:
             self.ready = waiting
+        if self.defer > 0:  # copied out of the buffer, refined once enough wait
+            for e in done:
+                e.samples = self._get(slice(None), e.lo, e.hi)
+            self.deferred += done
+            done = []
+            if final or len(self.deferred) >= self.defer:
+                done, self.deferred = self.deferred, []
         out = self._refine_many(done)
         # 4. drop samples nobody needs any more
         # (an event needs pre + pad samples before its earliest onset)
@@ -589,55 +620,68 @@ class StreamingDetector:
         ev = Events.concatenate(self.m, parts)
         return ev
 
-    def _solve_adaptive(self, chs: np.ndarray, onsets: np.ndarray, first=None):
+    def _solve_adaptive(self, chs: np.ndarray, onsets: np.ndarray, first=None, e=None):
         """:meth:`_solve` with the window grown for band-limited events.
 
         ``first``: the result of ``_solve(chs, onsets, self.L)`` when the caller has it.
         Returns (t, keep, peak, polarity, L) with L the window length used (samples).
         """
         L = self.L
-        best = (*(self._solve(chs, onsets, L) if first is None else first), L)
+        best = (*(self._solve(chs, onsets, L, e) if first is None else first), L)
         med = _median_pair_peak(best[2])
         if med >= self.min_peak:
             return best
         while 2 * L <= self.Lmax:
             L *= 2
-            cand = (*self._solve(chs, onsets, L), L)
+            cand = (*self._solve(chs, onsets, L, e), L)
             m2 = _median_pair_peak(cand[2])
             if m2 > med:
                 best, med = cand, m2
         return best
 
-    def _solve(self, chs: np.ndarray, onsets: np.ndarray, L: int):
-        """GCC-PHAT over all pairs of onset-aligned windows, triplet check, least squares.
+    def _solve(self, chs: np.ndarray, onsets: np.ndarray, L: int, e: _Event | None = None):
+        """GCC-PHAT over all pairs of onset-aligned windows, triplet check, least squares
+        (on the samples of event ``e``, :meth:`_source`).
 
         Returns (t, keep, peak, polarity): per-channel times in samples (mean 0, NaN if
         rejected), kept pairs, PHAT peaks and each channel's polarity (+1 / -1).
         """
-        return self._solve_many(chs[None], onsets[None], L)[0]
+        return self._solve_many(chs[None], onsets[None], L, None if e is None else [e])[0]
 
-    def _solve_many(self, chs: np.ndarray, onsets: np.ndarray, L: int) -> list[tuple]:
+    def _windows(self, chs: np.ndarray, starts: np.ndarray, L: int, events) -> np.ndarray:
+        """Samples ``[starts, starts + L)`` of channels ``chs`` (E, k) of each event's
+        :meth:`_source` (``events``: E events, or None for the buffer): (E, k, L)."""
+        E, k = chs.shape
+        srcs = [self._source(None)] if events is None else [self._source(e) for e in events]
+        if len(srcs) == 1 or all(b is srcs[0][0] for b, _ in srcs):
+            buf, b0 = srcs[0]
+            inb = (starts.min(axis=1) >= b0) & (starts.max(axis=1) + L <= b0 + buf.shape[1])
+            if inb.all():
+                return buf[chs[:, :, None], (starts - b0)[:, :, None] + np.arange(L)]
+        win = np.empty((E, k, L))
+        for j in range(E):
+            buf, b0 = srcs[0 if len(srcs) == 1 else j]
+            if starts[j].min() >= b0 and starts[j].max() + L <= b0 + buf.shape[1]:
+                win[j] = buf[chs[j, :, None], (starts[j] - b0)[:, None] + np.arange(L)]
+            else:
+                e = None if events is None else events[j]
+                win[j] = [self._get(int(c), int(s), int(s) + L, e)
+                          for c, s in zip(chs[j], starts[j], strict=True)]  # fmt: skip
+        return win
+
+    def _solve_many(
+        self, chs: np.ndarray, onsets: np.ndarray, L: int, events: list[_Event] | None = None
+    ) -> list[tuple]:
         """:meth:`_solve` of E events with the same number of channels k at once.
 
-        ``chs`` (E, k) channels and ``onsets`` (E, k) their onsets (samples). The FFTs,
+        ``chs`` (E, k) channels and ``onsets`` (E, k) their onsets (samples), ``events``
+        the E events whose samples they are (default: those of the buffer). The FFTs,
         peak searches, refinements, triplet checks and least-squares solves run over all
         events together; returns the E results of :meth:`_solve`.
         """
         E, k = chs.shape
         starts = np.floor(onsets).astype(np.int64) - self.pre
-        inb = (starts.min(axis=1) >= self.buf_start) & (starts.max(axis=1) + L <= self.samples_seen)
-        if inb.all():
-            idx = (starts - self.buf_start)[:, :, None] + np.arange(L)
-            win = self.buf[chs[:, :, None], idx]
-        else:
-            win = np.empty((E, k, L))
-            for j in range(E):
-                if inb[j]:
-                    win[j] = self.buf[chs[j, :, None], (starts[j] - self.buf_start)[:, None]
-                                      + np.arange(L)]  # fmt: skip
-                else:
-                    win[j] = [self._get(int(c), int(s), int(s) + L)
-                              for c, s in zip(chs[j], starts[j], strict=True)]  # fmt: skip
+        win = self._windows(chs, starts, L, events)
         win *= self._taper(L)
         ds = starts[:, None, :] - starts[:, :, None]  # start offset of b relative to a
         Dm = math.ceil(self.D) + 2
@@ -676,7 +720,7 @@ class StreamingDetector:
                 )
         return [(t[j], keep[j], peak[j], pol[j]) for j in range(E)]
 
-    def _recover(self, c: int, t_good: np.ndarray) -> float | None:
+    def _recover(self, c: int, t_good: np.ndarray, e: _Event | None = None) -> float | None:
         """Onset of channel ``c`` searched where the consistent channels allow it.
 
         Every arrival lies within ``D`` of every other, so channel ``c``'s direct sound is
@@ -687,7 +731,7 @@ class StreamingDetector:
         hi = math.ceil(np.min(t_good) + self.D) + self.pre
         if hi - lo < 16:
             return None
-        return lo + refine_onset(self._get(c, lo, hi), "edge")
+        return lo + refine_onset(self._get(c, lo, hi, e), "edge")
 
     def _refine_many(self, events: list[_Event]) -> list[Events | None]:
         """:meth:`_refine` of each event, the first GCC-PHAT solve of events with the same
@@ -698,14 +742,15 @@ class StreamingDetector:
             for i, e in enumerate(events):
                 groups.setdefault(len(e.onsets), []).append(i)
             for k, idx in groups.items():
-                size = max(1, min(_BATCH, _BATCH_PAIRS * 2 // max(k * (k - 1), 2)))
+                size = _batch_size(k)
                 for j in range(0, len(idx), size):
                     sub = idx[j : j + size]
                     chs = np.array([sorted(events[i].onsets) for i in sub])
                     ons = np.array(
                         [[events[i].onsets[c][0] for c in row] for i, row in zip(sub, chs)]
                     )
-                    for i, res in zip(sub, self._solve_many(chs, ons, self.L), strict=True):
+                    evs = [events[i] for i in sub]
+                    for i, res in zip(sub, self._solve_many(chs, ons, self.L, evs), strict=True):
                         first[i] = res
         return [self._refine(e, f) for e, f in zip(events, first, strict=True)]
 
@@ -718,7 +763,7 @@ class StreamingDetector:
         onsets = np.array([e.onsets[c][0] for c in chs])
         raw = np.full(m, np.nan)
         raw[chs] = onsets
-        t, keep, peak, pol, L = self._solve_adaptive(chs, onsets, first)
+        t, keep, peak, pol, L = self._solve_adaptive(chs, onsets, first, e)
         ok = np.isfinite(t)
         if ok.sum() < self.min_channels:
             self.rejected += 1
@@ -732,11 +777,11 @@ class StreamingDetector:
             new[chs[~ok]] = np.nan
             for c in range(m):
                 if np.isnan(new[c]):
-                    o = self._recover(c, t_good)
+                    o = self._recover(c, t_good, e)
                     if o is not None:
                         new[c] = o
             chs2 = np.flatnonzero(np.isfinite(new))
-            t2, keep2, peak2, pol2 = self._solve(chs2, new[chs2], L)
+            t2, keep2, peak2, pol2 = self._solve(chs2, new[chs2], L, e)
             if np.isfinite(t2).sum() > ok.sum():
                 chs, onsets, t, keep, peak, pol = chs2, new[chs2], t2, keep2, peak2, pol2
                 ok = np.isfinite(t)
@@ -874,6 +919,7 @@ def detect_events_stream(
                     )
                 channels = b.shape[0]
             det = StreamingDetector(fs, channels, max_delay=max_delay, **kwargs)
+            det.defer = _batch_size(det.m)  # events of several blocks refined as one batch
         ev = det.feed(b)
         if ev.n:
             parts.append(ev)
@@ -916,6 +962,7 @@ def detect_events_read(
     """
     fs = check_fs(fs)
     det = StreamingDetector(fs, channels, max_delay=max_delay, **kwargs)
+    det.defer = _batch_size(det.m)  # events of several blocks GCC-refined as one batch
     parts: list[Events] = []
     while True:
         ev, k = det.feed_from(read, int(block))
