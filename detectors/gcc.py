@@ -85,7 +85,12 @@ def _chebyshev_to_monomial(Q: int) -> np.ndarray:
     return to_cheb @ to_mono
 
 
-@functools.lru_cache(maxsize=4)
+#: FFT lengths whose tables stay cached: the detector's growing windows (5 ms doubled up
+#: to 80 ms) use five; with fewer, every growth evicts them all.
+_CACHED_LENGTHS = 8
+
+
+@functools.lru_cache(maxsize=_CACHED_LENGTHS)
 def _kernel_polynomials(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The one expansion of the correlation near a peak, per rfft bin of length ``n``
     (cached): ``om`` (K,) the bin frequencies ``2 pi k / n`` and ``C``, ``S`` (K, Q) the
@@ -106,13 +111,14 @@ def _kernel_polynomials(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return om, C, S
 
 
-@functools.lru_cache(maxsize=4)
-def _spectral_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@functools.lru_cache(maxsize=_CACHED_LENGTHS)
+def _spectral_basis(n: int) -> tuple[np.ndarray, int, np.ndarray]:
     """For the rfft bins k of length ``n`` (cached per n): the roots of unity
     ``exp(2j pi j / n)`` (n + 1,) -- or, for short lengths, the table (n, K) of
-    ``exp(2j pi j k / n)`` --, the bins as floats (K,), and the real matrix P (2 K, Q)
-    with ``c = H.view(float) @ P`` (rows Re H_k, Im H_k interleaved as in memory: one
-    contiguous product), from :func:`_kernel_polynomials`."""
+    ``exp(2j pi j k / n)`` --, the split ``B`` of the bins ``k = B a + b`` (``b < B``)
+    by which :func:`_spectral_coefficients` builds the phasors from the roots, and the
+    real matrix P (2 K, Q) with ``c = H.view(float) @ P`` (rows Re H_k, Im H_k
+    interleaved as in memory: one contiguous product), from :func:`_kernel_polynomials`."""
     _, C, S = _kernel_polynomials(n)
     K = C.shape[0]
     P = np.empty((2 * K, C.shape[1]))
@@ -121,27 +127,32 @@ def _spectral_basis(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if n * K <= _PHASOR_TABLE:  # short windows: every exp(1j omega_k j), j = 0..n-1
         j = np.arange(n)
         roots = roots[(j[:, None] * np.arange(K)[None, :]) % n]
-    return roots, np.arange(K, dtype=float), P
+    return roots, max(1, math.isqrt(K)), P
 
 
 def _spectral_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
     """Coefficients ``c`` (p, Q) of ``r(k0 + x) = sum_q c_q x**q`` (``r = irfft(G, n)``,
     ``|x| <= 1``) from the spectra (p, K): ``H_k = G_k exp(1j om_k k0)`` (a root of unity
     for integer ``k0``: a table look-up), then one matrix product for all peaks."""
-    roots, k, P = _spectral_basis(n)
+    roots, B, P = _spectral_basis(n)
+    K = n // 2 + 1
     if roots.ndim == 2:  # the phasor table of a short window: one row per lag
         # gathered into reused memory and weighted in place (one pass, no fresh arrays)
-        H = _scratch("phasors", (k0.size, n // 2 + 1), complex)
+        H = _scratch("phasors", (k0.size, K), complex)
         np.take(roots, k0 % n, axis=0, out=H, mode="clip")  # (in range: "raise" buffers)
         H *= G
     else:
-        # (k * k0) mod n in floating point (exact integers; integer % is slow): a quotient
-        # rounded down at an exact multiple gives n, which the table maps to 1 as well
-        a = np.multiply.outer((k0 % n).astype(float), k)
-        a -= n * np.floor(a * (1.0 / n))
-        H = G * roots[a.astype(np.intp)]
-    return np.ascontiguousarray(H, dtype=np.complex128).view(np.float64) @ P
-
+        # exp(1j om_{Ba+b} k0) = exp(1j om_{Ba} k0) exp(1j om_b k0): two small look-ups of
+        # the roots per peak, one product per bin (within 2 ulp of the root itself)
+        j = k0 % n
+        A = -(-K // B)
+        hi = roots[np.multiply.outer(j, np.arange(0, A * B, B)) % n]  # (p, A)
+        lo = roots[np.multiply.outer(j, np.arange(B)) % n]  # (p, B)
+        Z = _scratch("phasors", (k0.size, A, B), complex)
+        np.multiply(hi[:, :, None], lo[:, None, :], out=Z)
+        H = Z.reshape(k0.size, A * B)[:, :K]
+        H *= G
+    return H.view(np.float64) @ P
 
 @functools.lru_cache(maxsize=32)
 def _local_table(n: int, W: int, dtype: type = np.float64) -> np.ndarray:

@@ -539,8 +539,11 @@ class StreamingDetector:
         self, ch: int | np.ndarray | slice, lo: int, hi: int, e: _Event | None = None
     ) -> np.ndarray:
         """Samples [lo, hi) of channel(s) ``ch`` (a slice: all), zero outside what is
-        buffered -- or, for an event ``e`` with its own copy, outside that copy."""
+        buffered -- or, for an event ``e`` with its own copy, outside that copy. A copy,
+        except a view of the buffer for one channel ``ch`` (not to be written to)."""
         buf, start = self._source(e)
+        if isinstance(ch, (int, np.integer)) and lo >= start and hi <= start + buf.shape[1]:
+            return buf[ch, lo - start : hi - start]  # a view (the callers only read it)
         n = hi - lo
         chs = ch if isinstance(ch, slice) else np.atleast_1d(ch)
         out = np.zeros((buf[chs, :0].shape[0], n))
