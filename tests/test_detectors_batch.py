@@ -119,3 +119,40 @@ def test_detect_events_batched_equals_event_by_event(rng, monkeypatch):
     np.testing.assert_allclose(batched.confidence, single.confidence, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(batched.inverted, single.inverted)
     assert batched.inverted[4].all()
+
+
+def _fed(det: S.StreamingDetector, x: np.ndarray, bs: int) -> list[D.Events]:
+    """Events returned by each feed of ``bs`` samples, then by finish()."""
+    out = [det.feed(x[:, i : i + bs]) for i in range(0, x.shape[1], bs)]
+    return [*out, det.finish()]
+
+
+def test_deferred_refinement_equals_immediate_across_blocks_and_at_the_end(rng):
+    """Events copied out of the buffer and refined three at a time (``defer``) give the
+    events refined as each completes: blocks shorter than an event's span (windows across
+    block boundaries), an inverted and a recovered channel, and the last event refined by
+    finish(). The buffer moves on meanwhile (no longer held than without deferring)."""
+    x, truth, md = clap_scene(rng, m=6, n_claps=7, snr_db=40, spacing_s=0.3)
+    x[4] *= -1.0  # inverted microphone
+    lo = int((truth[1, 2] - 0.005) * FS)  # channel 1 misses event 2
+    x[1, lo : lo + int(0.05 * FS)] = 1e-4 * rng.standard_normal(int(0.05 * FS))
+    # a weak copy 40 ms early captures channel 3's onset detector in event 4: recovered
+    x[3] += delayed(0.1 * clap(np.random.default_rng(9)), (truth[3, 4] - 0.04) * FS, x.shape[1])
+    bs = 1000
+    now = S.StreamingDetector(FS, 6, max_delay=md)
+    later = S.StreamingDetector(FS, 6, max_delay=md)
+    later.defer = 3
+    a, b = _fed(now, x, bs), _fed(later, x, bs)
+    assert [e.n for e in b if e.n] == [3, 3, 1]  # in threes, the last one at the end
+    assert b[-1].n == 1 and not later.deferred
+    assert later.peak_buffer == now.peak_buffer
+    ea, eb = D.Events.concatenate(6, a), D.Events.concatenate(6, b)
+    assert ea.n == eb.n == truth.shape[1]
+    np.testing.assert_array_equal(ea.ids, eb.ids)
+    np.testing.assert_array_equal(np.isnan(ea.times), np.isnan(eb.times))
+    np.testing.assert_allclose(eb.times * FS, ea.times * FS, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(eb.confidence, ea.confidence, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(eb.onsets, ea.onsets)
+    np.testing.assert_array_equal(eb.inverted, ea.inverted)
+    assert ea.inverted[4].all() and np.isnan(ea.times[1, 2])
+    assert np.isfinite(ea.times[3, 4]) and np.isnan(ea.onsets[3, 4])  # recovered
