@@ -154,6 +154,7 @@ def _spectral_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
         H *= G
     return H.view(np.float64) @ P
 
+
 @functools.lru_cache(maxsize=32)
 def _local_table(n: int, W: int, dtype: type = np.float64) -> np.ndarray:
     """``T`` (2 W + 1, Q) with ``r(k0 + x) = sum_q x**q sum_j r[k0 + j - W] T[j, q]``
