@@ -261,7 +261,7 @@ class FrontEnd:
         h, nf = self.hop, self.new_frames(buf, buf_start)
         a = self.next_frame * h - buf_start
         seg = buf[:, a : a + nf * h].reshape(self.m, nf, h)
-        return np.vecdot(seg, seg)  # (a third of einsum's time: a BLAS dot per frame)
+        return np.einsum("ijk,ijk->ij", seg, seg)
 
     def process(
         self, buf: np.ndarray, buf_start: int, power: np.ndarray | None = None
