@@ -130,29 +130,42 @@ def _spectral_basis(n: int) -> tuple[np.ndarray, int, np.ndarray]:
     return roots, max(1, math.isqrt(K)), P
 
 
+#: Bytes of phasors :func:`_spectral_coefficients` builds at once: a few hundred peaks'
+#: worth of a short window (several peaks of a long one) stay in cache between building
+#: them, weighting them by the spectra and the matrix product.
+_PHASOR_CHUNK = 1 << 19
+
+
 def _spectral_coefficients(G: np.ndarray, k0: np.ndarray, n: int) -> np.ndarray:
     """Coefficients ``c`` (p, Q) of ``r(k0 + x) = sum_q c_q x**q`` (``r = irfft(G, n)``,
     ``|x| <= 1``) from the spectra (p, K): ``H_k = G_k exp(1j om_k k0)`` (a root of unity
-    for integer ``k0``: a table look-up), then one matrix product for all peaks."""
+    for integer ``k0``: a table look-up), then a matrix product, :data:`_PHASOR_CHUNK`
+    bytes of peaks at a time."""
     roots, B, P = _spectral_basis(n)
     K = n // 2 + 1
-    if roots.ndim == 2:  # the phasor table of a short window: one row per lag
-        # gathered into reused memory and weighted in place (one pass, no fresh arrays)
-        H = _scratch("phasors", (k0.size, K), complex)
-        np.take(roots, k0 % n, axis=0, out=H, mode="clip")  # (in range: "raise" buffers)
-        H *= G
-    else:
+    p = k0.size
+    j = k0 % n
+    table = roots.ndim == 2  # the phasor table of a short window: one row per lag
+    A = -(-K // B)
+    if not table:
         # exp(1j om_{Ba+b} k0) = exp(1j om_{Ba} k0) exp(1j om_b k0): two small look-ups of
         # the roots per peak, one product per bin (within 2 ulp of the root itself)
-        j = k0 % n
-        A = -(-K // B)
         hi = roots[np.multiply.outer(j, np.arange(0, A * B, B)) % n]  # (p, A)
         lo = roots[np.multiply.outer(j, np.arange(B)) % n]  # (p, B)
-        Z = _scratch("phasors", (k0.size, A, B), complex)
-        np.multiply(hi[:, :, None], lo[:, None, :], out=Z)
-        H = Z.reshape(k0.size, A * B)[:, :K]
-        H *= G
-    return H.view(np.float64) @ P
+    rows = max(1, _PHASOR_CHUNK // (16 * (K if table else A * B)))
+    c = np.empty((p, P.shape[1]))
+    for i in range(0, p, rows):
+        s = slice(i, min(i + rows, p))
+        if table:  # gathered into reused memory and weighted in place
+            H = _scratch("phasors", (s.stop - i, K), complex)
+            np.take(roots, j[s], axis=0, out=H, mode="clip")  # (in range: "raise" buffers)
+        else:
+            Z = _scratch("phasors", (s.stop - i, A, B), complex)
+            np.multiply(hi[s, :, None], lo[s, None, :], out=Z)
+            H = Z.reshape(s.stop - i, A * B)[:, :K]
+        H *= G[s]
+        np.matmul(H.view(np.float64), P, out=c[s])
+    return c
 
 
 @functools.lru_cache(maxsize=32)
