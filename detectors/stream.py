@@ -943,7 +943,9 @@ def detect_events_read(
     """:func:`detect_events_stream` on audio that ``read(out)`` decodes block by block into
     the detector's buffer (:meth:`StreamingDetector.feed_from`; e.g. the ``read`` of
     :meth:`Recording.reader <soundgeom.pipeline.recording.Recording.reader>`): the same
-    events, without allocating and copying every block.
+    events, without allocating and copying every block. Complete events are copied out of
+    the buffer and GCC-refined a batch at a time (``StreamingDetector.defer``: a few
+    events, across blocks), as :func:`detect_events_stream` does.
 
     Parameters
     ----------
