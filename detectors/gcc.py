@@ -21,6 +21,8 @@ from __future__ import annotations
 import functools
 import math
 import threading
+from collections import OrderedDict
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -85,12 +87,42 @@ def _chebyshev_to_monomial(Q: int) -> np.ndarray:
     return to_cheb @ to_mono
 
 
-#: FFT lengths whose tables stay cached: the detector's growing windows (5 ms doubled up
-#: to 80 ms) use five; with fewer, every growth evicts them all.
-_CACHED_LENGTHS = 8
+#: Bytes of per-FFT-length tables each table cache keeps (:class:`_LengthCache`, least used
+#: dropped first): the detector's growing windows (5 ms doubled up to 80 ms at 48 kHz)
+#: use five lengths, about 10 MB in all; one 1 s window's tables are about 28 MB. The
+#: last length used is kept whatever its size (10 s windows: 280 MB, 4 s to build).
+_CACHE_BYTES = 64 << 20
 
 
-@functools.lru_cache(maxsize=_CACHED_LENGTHS)
+class _LengthCache:
+    """``build(n)`` per FFT length ``n``, kept while the tables of all kept lengths fit in
+    :data:`_CACHE_BYTES` (least recently used dropped first, the last one used always
+    kept); thread-safe."""
+
+    def __init__(self, build: Callable[[int], tuple]) -> None:
+        self.build, self.kept, self.nbytes = build, OrderedDict(), 0
+        self.lock = threading.Lock()
+        functools.update_wrapper(self, build)
+
+    def __call__(self, n: int) -> tuple:
+        with self.lock:
+            hit = self.kept.get(n)
+            if hit is not None:
+                self.kept.move_to_end(n)
+                return hit[0]
+        value = self.build(n)  # outside the lock: a build may use another cache
+        size = sum(a.nbytes for a in value if isinstance(a, np.ndarray))
+        with self.lock:
+            if n not in self.kept:
+                self.kept[n] = (value, size)
+                self.nbytes += size
+                while self.nbytes > _CACHE_BYTES and len(self.kept) > 1:
+                    _, (_, dropped) = self.kept.popitem(last=False)
+                    self.nbytes -= dropped
+        return value
+
+
+@_LengthCache
 def _kernel_polynomials(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The one expansion of the correlation near a peak, per rfft bin of length ``n``
     (cached): ``om`` (K,) the bin frequencies ``2 pi k / n`` and ``C``, ``S`` (K, Q) the
@@ -111,7 +143,7 @@ def _kernel_polynomials(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return om, C, S
 
 
-@functools.lru_cache(maxsize=_CACHED_LENGTHS)
+@_LengthCache
 def _spectral_basis(n: int) -> tuple[np.ndarray, int, np.ndarray]:
     """For the rfft bins k of length ``n`` (cached per n): the roots of unity
     ``exp(2j pi j / n)`` (n + 1,) -- or, for short lengths, the table (n, K) of

@@ -3,7 +3,9 @@
 :class:`StreamingDetector` is the one implementation; :func:`detect_events` feeds it a
 whole array at once and :func:`detect_events_stream` feeds it blocks, so both give the
 same numbers. Memory is bounded by the block size plus a few windows (about
-``2 * max_delay + max_window_s`` seconds of samples), not by the recording length.
+``2 * max_delay + max_window_s`` seconds of samples) and, in the streaming functions, the
+copies of complete events waiting to be refined as a batch (at most :data:`DEFER_BYTES`),
+not by the recording length.
 
 Per event the arrival times are refined by GCC-PHAT between all pairs of channels, each on
 a short window that starts just before that channel's own onset (so that every window
@@ -67,6 +69,20 @@ _BATCH_PAIRS = 1024
 def _batch_size(k: int) -> int:
     """Events of k channels that :meth:`StreamingDetector._refine_many` solves at once."""
     return max(1, min(_BATCH, _BATCH_PAIRS * 2 // max(k * (k - 1), 2)))
+
+
+#: Most bytes of complete events' samples copied out of the buffer to wait for a batch
+#: (:attr:`StreamingDetector.defer`, as set by the streaming functions): 8 MB, e.g. 8
+#: events of 16 channels at 48 kHz with the default windows (0.7 MB each).
+DEFER_BYTES = 1 << 23
+
+
+def _defer_count(det: StreamingDetector) -> int:
+    """``defer`` for ``det``: a GCC batch (:func:`_batch_size`) of events whose copies fit
+    in :data:`DEFER_BYTES`; 0 (refined as they complete) when fewer than 2 would."""
+    span = det.Lmax + 2 * (math.ceil(det.D) + det.pad) + 1  # samples of one event's copy
+    n = min(_batch_size(det.m), DEFER_BYTES // (8 * det.m * span))
+    return n if n >= 2 else 0
 
 
 @dataclass(frozen=True)
@@ -292,9 +308,10 @@ class StreamingDetector:
         # complete events wait up to this many samples to be GCC-refined in one batch with
         # later ones (0: each block's events at once; then the samples stay buffered)
         self.batch_samples = 0
-        # ... or complete events are copied out of the buffer (samples [lo, hi), so the
-        # buffer moves on) and refined once this many wait (0: not deferred; memory: this
-        # many times m * (Lmax + 2 * (D + pad)) samples); finish() refines the rest
+        # ... or complete events that would wait are copied out of the buffer (samples
+        # [lo, hi), so the buffer moves on) and refined once this many are complete (0:
+        # not deferred; memory: fewer than this many copies of m * (Lmax + 2 * (D + pad))
+        # samples each, float64); the final call refines whatever waits
         self.defer = 0
         self.deferred: list[_Event] = []
         # feed_from(): the buffer is a view of this storage, up to column _store_end
@@ -596,13 +613,13 @@ class StreamingDetector:
             done = []
         else:
             self.ready = waiting
-        if self.defer > 0:  # copied out of the buffer, refined once enough wait
+        if final or len(self.deferred) + len(done) >= max(self.defer, 1):
+            done, self.deferred = self.deferred + done, []  # in order: the waiting first
+        else:  # they wait for a batch: copied out of the buffer, which moves on
             for e in done:
                 e.samples = self._get(slice(None), e.lo, e.hi)
             self.deferred += done
             done = []
-            if final or len(self.deferred) >= self.defer:
-                done, self.deferred = self.deferred, []
         out = self._refine_many(done)
         # 4. drop samples nobody needs any more
         # (an event needs pre + pad samples before its earliest onset)
@@ -891,7 +908,8 @@ def detect_events_stream(
 ) -> Events:
     """:func:`detect_events` on audio given as an iterable of (channels, samples) blocks.
 
-    Memory is bounded by the block size (plus about ``2 * max_delay + max_window_s`` seconds),
+    Memory is bounded by the block size (plus about ``2 * max_delay + max_window_s`` seconds,
+    and :data:`DEFER_BYTES` of complete events waiting for a batch),
     not by the total length. With ``soundfile``:
     ``detect_events_stream((b.T for b in sf.blocks(path, blocksize=65536)), fs)``.
 
@@ -922,7 +940,7 @@ def detect_events_stream(
                     )
                 channels = b.shape[0]
             det = StreamingDetector(fs, channels, max_delay=max_delay, **kwargs)
-            det.defer = _batch_size(det.m)  # events of several blocks refined as one batch
+            det.defer = _defer_count(det)  # events of several blocks refined as one batch
         ev = det.feed(b)
         if ev.n:
             parts.append(ev)
@@ -967,7 +985,7 @@ def detect_events_read(
     """
     fs = check_fs(fs)
     det = StreamingDetector(fs, channels, max_delay=max_delay, **kwargs)
-    det.defer = _batch_size(det.m)  # events of several blocks GCC-refined as one batch
+    det.defer = _defer_count(det)  # events of several blocks GCC-refined as one batch
     parts: list[Events] = []
     while True:
         ev, k = det.feed_from(read, int(block))

@@ -66,10 +66,21 @@ MIN_MICS = {"toa": 4, "tdoa": 6}
 STREAM_SAMPLES = 1 << 25
 #: Block length (samples) of the streamed event detection.
 STREAM_BLOCK = 1 << 16
-#: ... read in blocks of up to this many samples over all channels (16 MB float64) and per
-#: channel (STREAM_READ_CHANNEL, 1 MB: libsndfile decodes FLAC slower into more than the
-#: cache holds), at least STREAM_BLOCK long: soundfile costs ~60 us per read call and file.
+#: ... read in blocks of up to this many samples over all channels decoded (16 MB float64;
+#: a multichannel file decodes all its channels) and per channel (STREAM_READ_CHANNEL,
+#: 1 MB: libsndfile decodes FLAC slower into more than the cache holds), at least
+#: STREAM_BLOCK long (:func:`stream_read_block`): soundfile costs ~60 us per read call and
+#: file on top of the decoding.
 STREAM_READ, STREAM_READ_CHANNEL = 1 << 21, 1 << 17
+
+
+def stream_read_block(rec: Recording, channels: int) -> int:
+    """Samples per read call of the streamed event detection of ``channels`` channels of
+    ``rec`` (:data:`STREAM_READ`): one file decodes all its channels at each call."""
+    decoded = rec.n_channels if len(rec.files) == 1 else channels
+    return max(STREAM_BLOCK, min(STREAM_READ_CHANNEL, STREAM_READ // max(decoded, 1)))
+
+
 #: Largest time of flight searched for a known signal, seconds (17 m at 343 m/s).
 KNOWN_MAX_TOF = 0.05
 #: Samples read before and after a known signal's window (streamed TOA detection).
@@ -446,7 +457,7 @@ def _detect_tdoa(
     if _streamed(rec, len(mics)):  # block by block: memory bounded by the block size
         from soundgeom.detectors.stream import detect_events_read
 
-        block = max(STREAM_BLOCK, min(STREAM_READ_CHANNEL, STREAM_READ // len(mics)))
+        block = stream_read_block(rec, len(mics))
         with rec.reader(mics) as read:  # decoded straight into the detector's buffer
             ev = detect_events_read(read, rec.fs, len(mics), block=block, max_delay=max_delay)
     else:

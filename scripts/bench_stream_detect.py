@@ -8,10 +8,11 @@ Usage::
 The first form runs :func:`detectors.stream.detect_events_read` on ``FOLDER`` as
 ``soundgeom process`` does (its read block and aperture delay, one BLAS thread advised:
 ``OPENBLAS_NUM_THREADS=1``), prints the best-of-``reps`` CPU time, the part spent inside
-libsndfile's ``sf_readf_*`` (the FLAC decoder) and the rest (the detector's own work plus
-the reader's), and saves the events. The second compares two saved event sets (say of two
-worktrees, each run with its own ``PYTHONPATH``): the same events (ids, NaN pattern,
-polarity) and the largest differences of arrival times (samples), confidences and onsets.
+libsndfile's ``sf_readf_*`` (the decoder: FLAC decoding, or PCM conversion for WAV) and
+the rest (the detector's own work plus the reader's), and saves the events. The second
+compares two saved event sets (say of two worktrees, each run with its own
+``PYTHONPATH``): the same events (ids, NaN pattern, polarity) and the largest
+differences of arrival times (samples), confidences and onsets.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def _run(folder: str, out: str, reps: int, block: int | None) -> None:
     mics = rec.mic_channels
     md = P._aperture_delay(rec, rec.session.c())
     if block is None:
-        block = max(P.STREAM_BLOCK, min(P.STREAM_READ_CHANNEL, P.STREAM_READ // len(mics)))
+        block = P.stream_read_block(rec, len(mics))
     runs = []
     for _ in range(reps):
         decoder[0] = 0.0

@@ -127,6 +127,62 @@ def _fed(det: S.StreamingDetector, x: np.ndarray, bs: int) -> list[D.Events]:
     return [*out, det.finish()]
 
 
+def _reads_outside_the_copies(det: S.StreamingDetector) -> list:
+    """Spy on ``det._get``: the reads of deferred events that leave their copy."""
+    outside, get = [], det._get
+
+    def spy(ch, lo, hi, e=None):
+        if e is not None and e.samples is not None and (lo < e.lo or hi > e.hi):
+            outside.append((ch, lo, hi, e.lo, e.hi))
+        return get(ch, lo, hi, e)
+
+    det._get = spy
+    return outside
+
+
+def _copies(det: S.StreamingDetector) -> list:
+    """Spy on ``det._get``: the events' copies made (all channels, out of the buffer)."""
+    made, get = [], det._get
+
+    def spy(ch, lo, hi, e=None):
+        if isinstance(ch, slice):
+            made.append((lo, hi))
+        return get(ch, lo, hi, e)
+
+    det._get = spy
+    return made
+
+
+def test_deferred_events_copied_only_while_they_wait_and_flushed_at_the_end(rng):
+    """Events refined in the call they complete in are not copied (one block of the whole
+    recording: no copy at all); the copies alive stay below ``defer``; what waits is
+    refined, not lost, when ``defer`` is set to 0 meanwhile; the streaming functions'
+    ``defer`` keeps the copies within ``DEFER_BYTES``."""
+    x, truth, md = clap_scene(rng, m=6, n_claps=7, snr_db=40, spacing_s=0.3)
+    whole = S.StreamingDetector(FS, 6, max_delay=md)
+    whole.defer = 3
+    made = _copies(whole)
+    assert D.Events.concatenate(6, [whole.feed(x), whole.finish()]).n == truth.shape[1]
+    assert made == []
+    det = S.StreamingDetector(FS, 6, max_delay=md)
+    det.defer = 100
+    made, parts = _copies(det), []
+    for i in range(0, x.shape[1], 1000):
+        parts.append(det.feed(x[:, i : i + 1000]))
+        assert len(det.deferred) < max(det.defer, 1)
+        if len(det.deferred) >= 3:
+            det.defer = 0  # the caller changes its mind: nothing may be lost
+    parts.append(det.finish())
+    assert len(made) >= 3 and not det.deferred
+    assert D.Events.concatenate(6, parts).n == truth.shape[1]
+    for m in (4, 16, 64):
+        d = S.StreamingDetector(FS, m, max_delay=0.01)
+        n = S._defer_count(d)
+        span = d.Lmax + 2 * (int(np.ceil(d.D)) + d.pad) + 1
+        assert n == 0 or (2 <= n <= S._batch_size(m) and n * 8 * m * span <= S.DEFER_BYTES)
+    assert S._defer_count(S.StreamingDetector(FS, 64, max_delay=0.01)) == 0  # 1 per batch
+
+
 def test_deferred_refinement_equals_immediate_across_blocks_and_at_the_end(rng):
     """Events copied out of the buffer and refined three at a time (``defer``) give the
     events refined as each completes: blocks shorter than an event's span (windows across
@@ -142,7 +198,9 @@ def test_deferred_refinement_equals_immediate_across_blocks_and_at_the_end(rng):
     now = S.StreamingDetector(FS, 6, max_delay=md)
     later = S.StreamingDetector(FS, 6, max_delay=md)
     later.defer = 3
+    outside = _reads_outside_the_copies(later)
     a, b = _fed(now, x, bs), _fed(later, x, bs)
+    assert not outside  # every read of a deferred event lies within its copy
     assert [e.n for e in b if e.n] == [3, 3, 1]  # in threes, the last one at the end
     assert b[-1].n == 1 and not later.deferred
     assert later.peak_buffer == now.peak_buffer
@@ -156,3 +214,24 @@ def test_deferred_refinement_equals_immediate_across_blocks_and_at_the_end(rng):
     np.testing.assert_array_equal(eb.inverted, ea.inverted)
     assert ea.inverted[4].all() and np.isnan(ea.times[1, 2])
     assert np.isfinite(ea.times[3, 4]) and np.isnan(ea.onsets[3, 4])  # recovered
+
+
+def test_length_cache_keeps_its_bytes_and_the_last_length(monkeypatch):
+    """The per-FFT-length tables: least recently used dropped beyond ``_CACHE_BYTES``, the
+    last length kept whatever its size, a kept length not built again."""
+    from soundgeom.detectors import gcc
+
+    built = []
+
+    def build(n):
+        built.append(n)
+        return np.zeros(n, dtype=np.uint8), n
+
+    monkeypatch.setattr(gcc, "_CACHE_BYTES", 100)
+    cache = gcc._LengthCache(build)
+    for n in (40, 50, 40, 30):  # 40 used again: 50 is the least recently used
+        assert cache(n)[1] == n
+    assert list(cache.kept) == [40, 30] and cache.nbytes == 70 and built == [40, 50, 30]
+    cache(500)  # larger than the budget: kept alone
+    assert list(cache.kept) == [500] and cache(500)[1] == 500 and built[-1] == 500
+    assert len(built) == 4

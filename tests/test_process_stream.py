@@ -51,3 +51,15 @@ def test_recording_reads_pieces_lazily(tmp_path, rng, per_channel):
         assert read(out) == 2000 and np.array_equal(out[:, :2000], whole[[2, 0], 3000:])
         assert read(out) == 0
     assert not r.loaded  # pieces never load the whole file
+
+
+def test_stream_read_block_counts_the_channels_a_file_decodes(tmp_path):
+    """One 64-channel file decodes all 64 at every read, whichever 8 are used: the read
+    block is sized by them (STREAM_READ samples in all), per-channel files by the 8."""
+    x = np.zeros((64, 100))
+    one = read_folder(write_folder(tmp_path / "one", x, 8000, audio_format="wav"))
+    per = read_folder(write_folder(tmp_path / "per", x, 8000, audio_format="wav", per_channel=True))
+    assert len(one.files) == 1 and len(per.files) == 64
+    b1, b8 = proc.stream_read_block(one, 8), proc.stream_read_block(per, 8)
+    assert b1 == max(proc.STREAM_BLOCK, proc.STREAM_READ // 64) < b8
+    assert b8 == min(proc.STREAM_READ_CHANNEL, proc.STREAM_READ // 8)
