@@ -203,7 +203,9 @@ def test_tasks_run_on_one_blas_thread_serially_and_on_a_cluster(two_blas_threads
         map_tasks(_fails_on_three_slowly, [3, 1], client=dask_client)
     import time
 
-    time.sleep(1.0)  # the slow task ends on its worker thread after the map has raised
+    deadline = time.monotonic() + 60  # the slow task ends on its worker thread later
+    while _blas_threads() != [2] and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert _blas_threads() == [2]
 
 
