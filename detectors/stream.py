@@ -77,6 +77,14 @@ def _batch_size(k: int) -> int:
 DEFER_BYTES = 1 << 23
 
 
+def _stream_detector(fs: float, m: int, max_delay: float | None, kwargs) -> StreamingDetector:
+    """The detector of the streaming functions: complete events of several blocks copied
+    out of the buffer and refined as one batch (:func:`_defer_count`)."""
+    det = StreamingDetector(fs, m, max_delay=max_delay, **kwargs)
+    det.defer = _defer_count(det)
+    return det
+
+
 def _defer_count(det: StreamingDetector) -> int:
     """``defer`` for ``det``: a GCC batch (:func:`_batch_size`) of events whose copies fit
     in :data:`DEFER_BYTES`; 0 (refined as they complete) when fewer than 2 would."""
@@ -305,14 +313,14 @@ class StreamingDetector:
         self.rejected = 0
         self.finished = False
         self.peak_buffer = 0  # largest buffer length seen (samples), for memory checks
-        # complete events wait up to this many samples to be GCC-refined in one batch with
-        # later ones (0: each block's events at once; then the samples stay buffered)
-        self.batch_samples = 0
-        # ... or complete events that would wait are copied out of the buffer (samples
-        # [lo, hi), so the buffer moves on) and refined once this many are complete (0:
-        # not deferred; memory: fewer than this many copies of m * (Lmax + 2 * (D + pad))
-        # samples each, float64); the final call refines whatever waits
+        # complete events wait until this many are complete, to be GCC-refined as one
+        # batch (0 or 1: each call's events at once); the final call refines whatever
+        # waits. While they wait, their samples either stay buffered (``hold``: the buffer
+        # is a view of the caller's array, detect_events) or are copied out of the buffer
+        # (samples [lo, hi), so the buffer moves on; memory: fewer than ``defer`` copies of
+        # m * (Lmax + 2 * (D + pad)) samples each, float64)
         self.defer = 0
+        self.hold = False
         self.deferred: list[_Event] = []
         # feed_from(): the buffer is a view of this storage, up to column _store_end
         self._store: np.ndarray | None = None
@@ -607,18 +615,16 @@ class StreamingDetector:
         done, waiting = [], []
         for e in self.ready:
             (done if e.hi <= end or final else waiting).append(e)
-        if (
-            done and not final and len(done) < _BATCH and done[0].hi + self.batch_samples > end
-        ):  # wait for more events to batch with
-            done = []
-        else:
-            self.ready = waiting
         if final or len(self.deferred) + len(done) >= max(self.defer, 1):
             done, self.deferred = self.deferred + done, []  # in order: the waiting first
+            self.ready = waiting
+        elif self.hold:  # they wait in ``ready``, their samples buffered
+            done = []
         else:  # they wait for a batch: copied out of the buffer, which moves on
             for e in done:
                 e.samples = self._get(slice(None), e.lo, e.hi)
             self.deferred += done
+            self.ready = waiting
             done = []
         out = self._refine_many(done)
         # 4. drop samples nobody needs any more
@@ -891,7 +897,8 @@ def detect_events(
     fs = check_fs(fs)
     a = check_audio(audio, finite=False)  # the detector checks every sample it is fed
     det = StreamingDetector(fs, a.shape[0], max_delay=max_delay, **kwargs)
-    det.batch_samples = n = a.shape[1]  # the samples are in memory anyway
+    det.defer, det.hold = _BATCH, True  # a batch at a time: the samples are in memory anyway
+    n = a.shape[1]
     # Feeding chunks gives the same result as one block (the detector is block-size
     # invariant) and keeps the working set in cache; the buffer is a view of ``a``.
     parts = [det._feed_view(a, min(i + _CHUNK, n)) for i in range(0, n, _CHUNK)]
@@ -939,8 +946,7 @@ def detect_events_stream(
                         f"{getattr(b, 'shape', type(b).__name__)}"
                     )
                 channels = b.shape[0]
-            det = StreamingDetector(fs, channels, max_delay=max_delay, **kwargs)
-            det.defer = _defer_count(det)  # events of several blocks refined as one batch
+            det = _stream_detector(fs, channels, max_delay, kwargs)
         ev = det.feed(b)
         if ev.n:
             parts.append(ev)
@@ -984,8 +990,7 @@ def detect_events_read(
     Events
     """
     fs = check_fs(fs)
-    det = StreamingDetector(fs, channels, max_delay=max_delay, **kwargs)
-    det.defer = _defer_count(det)  # events of several blocks GCC-refined as one batch
+    det = _stream_detector(fs, channels, max_delay, kwargs)
     parts: list[Events] = []
     while True:
         ev, k = det.feed_from(read, int(block))
