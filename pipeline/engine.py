@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, TypeVar
 
@@ -248,7 +249,10 @@ def _distributed_map(
     out: list[Any] = [None] * len(calls)
     distributed = _distributed()
     columns = [[fn] * len(calls), *[list(c) for c in zip(*calls)]]
-    futures = client.map(_one_thread, *columns, pure=False) if calls else []
+    # keys named after the task's function, not the wrapper (the dashboard shows them)
+    name = getattr(fn, "__name__", "task")
+    keys = [f"{name}-{uuid.uuid4().hex}" for _ in calls]
+    futures = client.map(_one_thread, *columns, key=keys, pure=False) if calls else []
     index = {f.key: k for k, f in enumerate(futures)}
     try:
         done = distributed.as_completed(futures)

@@ -249,3 +249,15 @@ def test_blas_loaded_inside_a_task_is_limited_too(tmp_path):
         env=env, check=True,
     )  # fmt: skip
     assert json.loads(run.stdout.strip().splitlines()[-1]) == [[1]]
+
+
+def test_cluster_tasks_are_named_after_their_function(dask_client):
+    """The tasks on the cluster carry the task function's name (not the one-thread
+    wrapper's), as the dashboard and the scheduler's logs show them."""
+    assert map_tasks(_affine, [1, 2], [3, 3], client=dask_client) == [4, 7]
+    names = {k.split("-")[0] for k in dask_client.run_on_scheduler(_task_keys)}
+    assert "affine" in names and "one_thread" not in names  # Dask drops the leading _
+
+
+def _task_keys(dask_scheduler=None):
+    return [str(k) for k in dask_scheduler.task_prefixes]
